@@ -305,6 +305,22 @@ def cmd_predict(args: argparse.Namespace) -> int:
     return 0
 
 
+def _image_files(paths: list[Path]) -> list[Path]:
+    """Files as given, and the JPEG / PNG files of folders, sorted."""
+    from app.detectors.objects import DetectorError
+
+    files: list[Path] = []
+    for path in paths:
+        if path.is_dir():
+            files += sorted(p for p in path.iterdir()
+                            if p.suffix.lower() in {".jpg", ".jpeg", ".png"})  # fmt: skip
+        elif path.is_file():
+            files.append(path)
+        else:
+            raise DetectorError(f"{path}: no such file or folder")
+    return files
+
+
 def cmd_detector(args: argparse.Namespace) -> int:
     from app.detectors.objects import DEFAULT_QUERIES, DetectorError
 
@@ -320,10 +336,13 @@ def cmd_detector(args: argparse.Namespace) -> int:
 
         model = args.model or settings.detector_model
         queries = args.queries or settings.detector_queries or DEFAULT_QUERIES
+        images = _image_files(args.check_images or [])
+        if images and not args.int8:
+            raise DetectorError("--check-images compares int8 with fp32: add --int8")
         if args.action == "fetch":
-            manifest = fetch(model, out, queries=queries, int8=args.int8)
+            manifest = fetch(model, out, queries=queries, int8=args.int8, check_images=images)
         else:
-            manifest = export(model, out, queries=queries, int8=args.int8)
+            manifest = export(model, out, queries=queries, int8=args.int8, check_images=images)
     except DetectorError as exc:
         print(f"mmitf detector {args.action}: {exc}", file=sys.stderr)
         return 2
@@ -380,6 +399,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, help="default $MMITF_DETECTOR_DIR (weights/detector)")
     p.add_argument("--queries", nargs="+", help="the default queries to embed")
     p.add_argument("--int8", action="store_true", help="also write the int8 image graph")
+    p.add_argument("--check-images", nargs="+", type=Path, metavar="IMAGE",
+                   help="with --int8: photos (or folders of them) on which to compare int8's "
+                   "detections with fp32's; the figures go to detector.json")  # fmt: skip
     p.set_defaults(func=cmd_detector)
 
     p = sub.add_parser("train", help="train MM-ITF or the baseline's pointing MLP")

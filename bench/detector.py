@@ -6,10 +6,12 @@ The base OWLv2 configuration (ViT-B/16, as google/owlv2-base-patch16-ensemble) w
 weights, since the checkpoint cannot be downloaded here (timing does not depend on the weights);
 at each input size, interleaved rounds of: transformers (torch, eager, no grad) and the exported
 ONNX graph in ONNX Runtime, both on the same preprocessed frame with ten text queries, both with
-2 threads; and the ONNX graph quantised to int8 (``quantize_dynamic``, MatMul weights) with its
-error against fp32. Then a websocket stream of a 640 x 480 frame through the service, with the
-client's objects (hands only) and with the detector's (a re-detection always running in the
-background), comparing per-frame latency.
+2 threads; and the ONNX graph with its vision tower quantised to int8 (``quantize_dynamic``,
+per-channel MatMul weights) with its error against fp32, raw and as detections on the real
+tabletop photos (with random weights these say only that the comparison runs). Then a
+websocket stream of a 640 x 480 frame through the service, with the client's objects (hands
+only) and with the detector's (a re-detection always running in the background), comparing
+per-frame latency.
 """
 
 from __future__ import annotations
@@ -72,6 +74,13 @@ def _mb(path: Path) -> int:
     return round(sum(p.stat().st_size for p in path.parent.glob(path.name + "*")) / 2**20)
 
 
+def _found(d: dict[str, Any] | None) -> str:
+    if not d or not d["fp32_objects"]:
+        return "-"
+    found = round(d["fp32_objects"] * d["fp32_found_by_int8"])
+    return f"{found}/{d['fp32_objects']} (+{d['int8_not_in_fp32']})"
+
+
 def median_ms(fn: Any, repeats: int) -> float:
     fn()  # warm
     times = []
@@ -96,7 +105,9 @@ def bench_size(size: int, repeats: int, rounds: int, work: Path) -> dict[str, An
     torch.set_num_threads(2)
     ckpt = base_checkpoint(work / f"base{size}", size)
     t = time.perf_counter()
-    manifest = export(ckpt, work / f"onnx{size}", queries=QUERIES, int8=True, strict=False)
+    photos = sorted(TABLETOP.glob("*.jpg"))  # int8 against fp32 as detections on real photos
+    manifest = export(ckpt, work / f"onnx{size}", queries=QUERIES, int8=True,
+                      check_images=photos, strict=False)  # fmt: skip
     export_s = time.perf_counter() - t
     ref = TransformersObjectDetector(ckpt, queries=QUERIES)
     onnx = OnnxObjectDetector(work / f"onnx{size}", threads=2)
@@ -198,12 +209,14 @@ def main() -> None:
         smallest = min(args.sizes)
         result["stream"] = bench_stream(work / f"onnx{smallest}", args.frames)
     print(f"\n{'input':>6} {'transformers':>13} {'ONNX':>8} {'int8':>8} {'ONNX speed-up':>14}"
-          f" {'int8 score err':>15} {'top-10 shared':>14}")  # fmt: skip
+          f" {'int8 score err':>15} {'top-10 shared':>14}"
+          f" {'fp32 objects int8 finds':>24}")  # fmt: skip
     for r in result["sizes"]:
         m, err = r["median_ms"], r["int8_error"]
         print(f"{r['input']:>6} {m['transformers']:>10.0f} ms {m['onnx']:>5.0f} ms "
               f"{m['onnx_int8']:>5.0f} ms {r['onnx_speedup']:>13.2f}x "
-              f"{err['scores_max_abs']:>15.3f} {err['top10_boxes_shared']:>11}/10")  # fmt: skip
+              f"{err['scores_max_abs']:>15.3f} {err['top10_boxes_shared']:>11}/10 "
+              f"{_found(err.get('detections')):>24}")  # fmt: skip
     s = result["stream"]
     print(f"\nstream of 640x480 frames, per-frame p50: {s['p50_ms']} -> ratio {s['ratio']}")
     args.out.write_text(json.dumps(result, indent=1) + "\n")

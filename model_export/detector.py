@@ -32,6 +32,7 @@ from app.detectors.objects import (
     MANIFEST,
     DetectorError,
     prompt,
+    sigmoid,
     tokenize,
 )
 from app.engine import sha256
@@ -88,12 +89,14 @@ def export(
     queries: Sequence[str] = DEFAULT_QUERIES,
     seed: int = 0,
     int8: bool = False,
+    check_images: Sequence[Path] = (),
     strict: bool = True,
 ) -> dict[str, Any]:
     """Export the checkpoint to ``out`` and check ONNX Runtime against transformers (``strict``:
     raise when they differ beyond the tolerance); with
     ``int8``, also the image graph with its MatMul weights quantised to int8 (ONNX Runtime's
-    dynamic quantisation), and its error against the fp32 graph."""
+    dynamic quantisation), and its error against the fp32 graph: on the parity input, and as
+    detections on ``check_images`` (real photos of the scenes it will serve, where given)."""
     import torch
 
     model, tokenizer = load_checkpoint(model_name)
@@ -170,7 +173,7 @@ def export(
              "queries.json"]  # fmt: skip
     quantised = None
     if int8:
-        quantised = _quantise(out, pixels.numpy(), text_embeds.numpy())
+        quantised = _quantise(out, pixels.numpy(), text_embeds.numpy(), queries, check_images)
         files.append(INT8_FILE)
     if strict and not parity["within_tolerance"]:
         raise DetectorError(f"the ONNX detector differs from transformers: {parity}")
@@ -221,7 +224,7 @@ def _parity(
     logits, boxes = image.run(
         ["logits", "boxes"], {"pixel_values": pixels, "query_embeds": embeds[None]}
     )
-    score_err = float(np.abs(_sigmoid(logits) - _sigmoid(ref.logits.numpy())).max())
+    score_err = float(np.abs(sigmoid(logits) - sigmoid(ref.logits.numpy())).max())
     box_err = float(np.abs(boxes - ref.pred_boxes.numpy()).max())
     return {
         "scores_max_abs": score_err,
@@ -236,34 +239,129 @@ def _parity(
     }
 
 
-def _quantise(out: Path, pixels: npt.NDArray[Any], embeds: npt.NDArray[Any]) -> dict[str, Any]:
-    """The int8 image graph, and how far it is from the fp32 one on the parity input."""
+def vision_tower_matmuls(path: Path) -> list[str] | None:
+    """The MatMul nodes of the vision tower in an image graph the dynamo exporter wrote (its nodes
+    carry their module's name scope), or None where the graph does not say."""
+    import onnx
+
+    graph = onnx.load(str(path), load_external_data=False).graph
+    names, scoped = [], False
+    for node in graph.node:
+        scopes = next((p.value for p in node.metadata_props
+                       if p.key == "pkg.torch.onnx.name_scopes"), None)  # fmt: skip
+        scoped = scoped or scopes is not None
+        if node.op_type == "MatMul" and scopes is not None and ".encoder.layers." in scopes:
+            names.append(node.name)
+    return names if scoped and names else None
+
+
+def _quantise(
+    out: Path,
+    pixels: npt.NDArray[Any],
+    embeds: npt.NDArray[Any],
+    queries: Sequence[str],
+    check_images: Sequence[Path] = (),
+) -> dict[str, Any]:
+    """The int8 image graph, and how far it is from the fp32 one: raw outputs on the parity
+    input, and detections (threshold 0.1, NMS) on ``check_images``.
+
+    Only the vision tower's MatMul weights are quantised (per output channel: ONNX Runtime's
+    dynamic quantisation); the class and box heads stay fp32: they are under 1 % of the work,
+    and the class head's logit scale and shift amplify any rounding straight into the scores
+    (on the base architecture at 480 px, quantising them too doubled the logit error for no
+    measurable speed)."""
     import onnxruntime as ort
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
-    quantize_dynamic(str(out / "detector_image.onnx"), str(out / INT8_FILE),
-                     weight_type=QuantType.QInt8, op_types_to_quantize=["MatMul"])  # fmt: skip
+    fp32_path = out / "detector_image.onnx"
+    nodes = vision_tower_matmuls(fp32_path)
+    quantize_dynamic(str(fp32_path), str(out / INT8_FILE), weight_type=QuantType.QInt8,
+                     op_types_to_quantize=["MatMul"], per_channel=True,
+                     nodes_to_quantize=nodes or [])  # fmt: skip
     cpu = ["CPUExecutionProvider"]
+    fp32 = ort.InferenceSession(str(fp32_path), providers=cpu)
+    int8 = ort.InferenceSession(str(out / INT8_FILE), providers=cpu)
     feeds = {"pixel_values": pixels, "query_embeds": embeds[None].astype(np.float32)}
-    logits, boxes = ort.InferenceSession(str(out / "detector_image.onnx"), providers=cpu).run(
-        None, feeds
-    )
-    q_logits, q_boxes = ort.InferenceSession(str(out / INT8_FILE), providers=cpu).run(None, feeds)
+    logits, boxes = fp32.run(None, feeds)
+    q_logits, q_boxes = int8.run(None, feeds)
     k = min(10, logits.shape[1])
     top = set(np.argsort(-logits[0].max(axis=1))[:k].tolist())
     q_top = set(np.argsort(-q_logits[0].max(axis=1))[:k].tolist())
     return {
         "file": INT8_FILE,
+        "quantised": "vision tower MatMul weights, per channel" if nodes else "every MatMul",
         "against": "the fp32 ONNX graph on the parity input",
-        "scores_max_abs": float(np.abs(_sigmoid(q_logits) - _sigmoid(logits)).max()),
+        "scores_max_abs": float(np.abs(sigmoid(q_logits) - sigmoid(logits)).max()),
         "logits_max_abs": float(np.abs(q_logits - logits).max()),
         "boxes_max_abs": float(np.abs(q_boxes - boxes).max()),
         f"top{k}_boxes_shared": len(top & q_top),
+        "detections": compare_detections(fp32, int8, embeds, queries, check_images),
     }
 
 
-def _sigmoid(x: npt.NDArray[Any]) -> npt.NDArray[Any]:
-    return np.asarray(0.5 * (1.0 + np.tanh(0.5 * np.asarray(x, dtype=np.float64))))
+def compare_detections(
+    fp32: Any,
+    int8: Any,
+    embeds: npt.NDArray[Any],
+    queries: Sequence[str],
+    images: Sequence[Path],
+    *,
+    threshold: float = 0.1,
+    match_iou: float = 0.5,
+) -> dict[str, Any] | None:
+    """The int8 graph's detections against fp32's on real images (what a user would see): how
+    many of fp32's objects int8 finds (same label, IoU ≥ ``match_iou``), how many it adds, and
+    how far the matched scores and boxes move. None without images."""
+    import cv2
+
+    from app.detectors.objects import postprocess, preprocess
+    from app.scenes import iou
+
+    if not images:
+        return None
+    size = int(fp32.get_inputs()[0].shape[-1])
+    found = {"fp32": 0, "int8": 0, "matched": 0}
+    score_d: list[float] = []
+    ious: list[float] = []
+    for path in images:
+        bgr = cv2.imread(str(path))
+        if bgr is None:
+            raise DetectorError(f"{path} is not an image OpenCV can read")
+        rgb = np.asarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), dtype=np.uint8)
+        pixels, scale = preprocess(rgb, size)
+        feeds = {"pixel_values": pixels, "query_embeds": embeds[None].astype(np.float32)}
+        h, w = rgb.shape[:2]
+        sets = []
+        for session in (fp32, int8):
+            logits, boxes = session.run(["logits", "boxes"], feeds)
+            sets.append(postprocess(logits[0], boxes[0], scale, w, h, list(queries),
+                                    threshold=threshold, iou=0.3, max_objects=32))  # fmt: skip
+        ref, got = sets
+        found["fp32"] += len(ref)
+        found["int8"] += len(got)
+        pairs = sorted(((iou(a.box, b.box), i, j) for i, a in enumerate(ref)
+                        for j, b in enumerate(got) if a.label == b.label),
+                       reverse=True)  # fmt: skip
+        used_i: set[int] = set()
+        used_j: set[int] = set()
+        for overlap, i, j in pairs:
+            if overlap < match_iou or i in used_i or j in used_j:
+                continue
+            used_i.add(i)
+            used_j.add(j)
+            score_d.append(abs(ref[i].score - got[j].score))
+            ious.append(overlap)
+        found["matched"] += len(used_i)
+    return {
+        "images": len(images),
+        "threshold": threshold,
+        "fp32_objects": found["fp32"],
+        "int8_objects": found["int8"],
+        "fp32_found_by_int8": found["matched"] / found["fp32"] if found["fp32"] else None,
+        "int8_not_in_fp32": found["int8"] - found["matched"],
+        "matched_score_max_abs": max(score_d, default=None),
+        "matched_iou_min": min(ious, default=None),
+    }
 
 
 def _unit(x: npt.NDArray[Any]) -> npt.NDArray[Any]:
@@ -276,13 +374,14 @@ def fetch(
     *,
     queries: Sequence[str] = DEFAULT_QUERIES,
     int8: bool = False,
+    check_images: Sequence[Path] = (),
     cache_dir: Path | None = None,
 ) -> dict[str, Any]:
     """Download ``model_id`` from the Hugging Face hub (a machine with internet) and export it."""
     from huggingface_hub import snapshot_download
 
     local = snapshot_download(model_id, cache_dir=cache_dir)
-    manifest = export(local, out, queries=queries, int8=int8)
+    manifest = export(local, out, queries=queries, int8=int8, check_images=check_images)
     manifest["checkpoint"] = model_id
     (Path(out) / MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n")
     return manifest

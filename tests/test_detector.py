@@ -249,22 +249,51 @@ def test_mmitf_detector_tiny_export_and_predict(tmp_path, monkeypatch, capsys) -
     assert main(["detector", "export", "--model", str(tmp_path / "absent"),
                  "--out", str(tmp_path / "x")]) == 2  # fmt: skip
     assert "mmitf detector fetch" in capsys.readouterr().err
+    # --check-images compares int8 with fp32, so it needs --int8, and images that exist
+    assert main(["detector", "export", "--model", str(tmp_path / "ckpt"), "--out", str(out),
+                 "--check-images", str(tmp_path)]) == 2  # fmt: skip
+    assert "add --int8" in capsys.readouterr().err
+    assert main(["detector", "export", "--model", str(tmp_path / "ckpt"), "--out", str(out),
+                 "--int8", "--check-images", str(tmp_path / "nope.jpg")]) == 2  # fmt: skip
+    assert "nope.jpg: no such file" in capsys.readouterr().err
+    assert main(["detector", "export", "--model", str(tmp_path / "ckpt"), "--out", str(out),
+                 "--int8", "--check-images", str(tmp_path)]) == 0  # fmt: skip
+    assert json.loads(capsys.readouterr().out)["int8"]["detections"]["images"] == 1  # f.png
 
 
 def test_int8_export_serves_and_reports_its_error(tmp_path, tiny) -> None:  # type: ignore[no-untyped-def]
+    import cv2
+    import onnx
+
     from model_export.detector import export
 
     checkpoint, onnx_dir, _ = tiny
     with pytest.raises(DetectorError, match="--int8"):
         OnnxObjectDetector(onnx_dir, int8=True)  # exported without it
-    manifest = export(checkpoint, tmp_path / "int8", queries=["mug", "bowl"], int8=True)
-    import onnx
-
+    photos = []
+    for seed in (0, 1):
+        photos.append(tmp_path / f"table{seed}.png")
+        cv2.imwrite(str(photos[-1]), frame(320, 200, seed))
+    queries = ["mug", "bowl"]
+    manifest = export(checkpoint, tmp_path / "int8", queries=queries, int8=True,
+                      check_images=photos)  # fmt: skip
     graph = onnx.load(str(tmp_path / "int8" / "detector_image.int8.onnx")).graph
-    assert "MatMulInteger" in {n.op_type for n in graph.node}  # really quantised
+
+    def scopes(node: onnx.NodeProto) -> str:
+        return next(p.value for p in node.metadata_props if p.key == "pkg.torch.onnx.name_scopes")
+
+    quantised = [n for n in graph.node if n.op_type == "MatMulInteger"]
+    fp32 = [n for n in graph.node if n.op_type == "MatMul"]
+    assert quantised and fp32  # the vision tower in int8, the heads kept in fp32
+    assert all(".encoder.layers." not in scopes(n) for n in fp32)
+    assert {s for n in fp32 for s in ("class_head", "box_head") if s in scopes(n)} == {
+        "class_head", "box_head"}  # fmt: skip
     err = manifest["int8"]
-    # the tiny model measured 0.12 on scores and 10 of the top 10 boxes kept
+    # the tiny model measured 0.06 on scores and 10 of the top 10 boxes kept
     assert err["scores_max_abs"] < 0.5 and err["top10_boxes_shared"] >= 8
+    found = err["detections"]  # measured: 9 objects in fp32, all found by int8, none added
+    assert found["images"] == 2 and found["fp32_objects"] > 0
+    assert found["fp32_found_by_int8"] >= 0.75 and found["int8_not_in_fp32"] <= 2
     detector, status = load_detector(tmp_path / "int8", threshold=0.0, int8=True)
     assert detector is not None and "int8" in status
     assert detector.detect(frame(320, 200))

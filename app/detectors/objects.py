@@ -115,6 +115,12 @@ def nms(
     return keep
 
 
+def sigmoid(x: npt.ArrayLike) -> npt.NDArray[np.float64]:
+    """The logistic, as tanh: no overflow warnings for a background patch's large negative
+    logits."""
+    return np.asarray(0.5 * (1.0 + np.tanh(0.5 * np.asarray(x, dtype=np.float64))))
+
+
 def postprocess(
     logits: npt.NDArray[np.floating[Any]],
     boxes: npt.NDArray[np.floating[Any]],
@@ -131,7 +137,7 @@ def postprocess(
     logits = np.asarray(logits, dtype=np.float64)
     rel = np.asarray(boxes, dtype=np.float64)
     best = logits.argmax(axis=1)
-    scores = 1.0 / (1.0 + np.exp(-logits[np.arange(len(logits)), best]))
+    scores = sigmoid(logits[np.arange(len(logits)), best])
     corners = (
         np.stack(
             [
