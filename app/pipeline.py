@@ -233,7 +233,7 @@ class Predictor:
         self.models = models
         self.settings = settings
         self.queues: dict[str, queue.Batcher[Job, Scored]] = {}
-        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="inference")
+        self._worker = queue.Worker("inference")  # one thread: one batch at a time, any model
         for name, m in models.items():
             self.queues[name] = queue.Batcher(
                 batch_function(m.engine),
@@ -241,7 +241,7 @@ class Predictor:
                 max_wait_ms=settings.max_wait_ms,
                 max_queue=settings.max_queue,
                 size_of=lambda job: max(1, len(job.scene.hands)),
-                executor=self._executor,
+                worker=self._worker,
                 observer=observer(name) if observer else None,
             )
 
@@ -251,7 +251,7 @@ class Predictor:
 
     async def stop(self, drain_s: float) -> None:
         await asyncio.gather(*(q.stop(drain_s) for q in self.queues.values()))
-        self._executor.shutdown(wait=False, cancel_futures=True)
+        self._worker.close()
 
     def warm_up(self) -> None:
         """One inference per model, so the first request does not pay for lazy initialisation."""
@@ -559,11 +559,23 @@ class Pipeline:
         scores, inference = await self.predictor.score(chosen.name, scene, deadline, gone)
         timings["inference"] = ms(inference)
         timings["queue"] = ms(max(0.0, time.perf_counter() - t - inference))
-        timings["total"] = ms(time.perf_counter() - start)
-        return {
-            "image": {"width": scene.width, "height": scene.height},
-            "objects": [o.as_json() for o in scene.objects],
-            "hands": rank(scene, scores, top_k),
-            "model": {"name": chosen.name, "version": chosen.version},
-            "timings_ms": timings,
-        }
+        return response(scene, chosen, scores, top_k, start, timings)
+
+
+def response(
+    scene: Scene,
+    chosen: LoadedModel,
+    scores: Sequence[FloatArray],
+    top_k: int | None,
+    start: float,
+    timings: dict[str, float],
+) -> dict[str, Any]:
+    """The ``POST /predict`` response for a scored scene."""
+    timings["total"] = ms(time.perf_counter() - start)
+    return {
+        "image": {"width": scene.width, "height": scene.height},
+        "objects": [o.as_json() for o in scene.objects],
+        "hands": rank(scene, scores, top_k),
+        "model": {"name": chosen.name, "version": chosen.version},
+        "timings_ms": timings,
+    }

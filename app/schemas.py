@@ -51,6 +51,35 @@ class PredictRequest(_Strict):
     model: ModelName | None = Field(None, description="mmitf3 (default), mmitf2 or baseline")
 
 
+class PredictParams(BaseModel):
+    """The query parameters of ``POST /predict`` (``app/routes/predict.py`` parses them from the
+    query string with this model and documents them in the OpenAPI spec from it)."""
+
+    model_config = ConfigDict(extra="ignore", frozen=True)
+
+    model: ModelName | None = Field(None, description="overrides the body's model")
+    top_k: int | None = Field(None, ge=1, description="for image bodies")
+    queries: str | None = Field(
+        None,
+        max_length=2000,
+        description="for images without objects: what the detector looks for, "
+        "comma-separated (default: the configured list)",
+    )
+    annotate: bool = Field(
+        False,
+        description="for images: answer with the frame as a JPEG with the answer drawn on it "
+        "(also when the request accepts image/jpeg and not JSON); header X-MMITF-Hands holds "
+        "each hand's pointing and target",
+    )
+    scene: str | None = Field(
+        None,
+        min_length=1,
+        max_length=128,
+        description="for images without objects: a scene id whose detections are reused "
+        "(detected on its first frame, refreshed in the background when stale or changed)",
+    )
+
+
 class ObjectOut(BaseModel):
     index: int
     label: str | None

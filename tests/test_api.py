@@ -155,6 +155,33 @@ def test_a_passed_deadline_is_504(client) -> None:  # type: ignore[no-untyped-de
     assert ok.status_code == 200
 
 
+@pytest.mark.parametrize(
+    ("query", "headers", "named"),
+    [
+        ("top_k=0", {}, "query.top_k"),
+        ("top_k=two", {}, "query.top_k"),
+        ("model=resnet", {}, "query.model"),
+        ("annotate=perhaps", {}, "query.annotate"),
+        ("scene=" + "s" * 129, {}, "query.scene"),
+        ("queries=" + "q" * 2001, {}, "query.queries"),
+        ("", {"X-Request-Deadline-Ms": "-5"}, "header.x-request-deadline-ms"),
+        ("", {"X-Request-Deadline-Ms": "soon"}, "header.x-request-deadline-ms"),
+        ("", {"X-Request-Deadline-Ms": "inf"}, "header.x-request-deadline-ms"),
+    ],
+)
+def test_bad_query_parameters_and_headers_are_422_naming_them(client, query, headers, named) -> None:  # type: ignore[no-untyped-def]
+    r = client.post(f"/predict?{query}", json=body(), headers=headers)
+    assert error_of(r) == (422, "invalid_input")
+    assert r.json()["error"]["message"].startswith(named)
+
+
+def test_query_parameters_are_read_and_unknown_ones_ignored(client) -> None:  # type: ignore[no-untyped-def]
+    r = client.post("/predict?model=baseline&top_k=1&utm_source=x", json=body())
+    assert r.status_code == 200 and r.json()["model"]["name"] == "baseline"
+    r = client.post("/predict?top_k=2&top_k=1", json=body())  # a repeated one: the last counts
+    assert r.status_code == 200
+
+
 def test_unknown_routes_answer_in_the_error_shape(client) -> None:  # type: ignore[no-untyped-def]
     assert error_of(client.get("/nope")) == (404, "not_found")
     assert error_of(client.get("/predict")) == (405, "method_not_allowed")
@@ -356,7 +383,13 @@ def test_benchmark_routes_only_when_asked_and_never_in_the_spec() -> None:
     with TestClient(create_app(settings(bench_routes=True))) as c:
         assert c.post("/_bench/features", content=json.dumps(body())).json() == {"hands": 1}
         direct = c.post("/_bench/direct", content=json.dumps(body())).json()
-        assert direct[0]["target"]["label"] == "below"
+        queued = c.post("/predict", json=body()).json()
+        assert direct["hands"][0]["target"]["label"] == "below"
+        # the baseline of the load benchmark answers what /predict answers, minus the queue
+        assert direct.keys() == queued.keys()
+        for d, q in ((direct, queued), (direct["hands"][0], queued["hands"][0])):
+            assert {k: v for k, v in d.items() if k not in ("timings_ms", "ranking")} == {
+                k: v for k, v in q.items() if k not in ("timings_ms", "ranking")}  # fmt: skip
         assert not any(p.startswith("/_bench") for p in c.app.openapi()["paths"])
     with TestClient(create_app(settings())) as c:
         assert c.post("/_bench/features", content=json.dumps(body())).status_code == 404

@@ -11,7 +11,7 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
-from app.batcher import Batcher, DeadlineExceeded, Draining, QueueFull
+from app.batcher import Batcher, DeadlineExceeded, Draining, QueueFull, Worker
 
 
 class Recorder:
@@ -286,5 +286,53 @@ def test_a_client_that_disconnects_is_withdrawn_before_inference() -> None:
         await first
         assert len(rec.batches) == 1  # the withdrawn request never ran
         await predictor.queues["m"].stop()
+
+    run(main())
+
+
+# ----------------------------------------------------------------------------- the worker thread
+
+
+def test_worker_runs_jobs_in_order_on_its_own_thread() -> None:
+    async def main() -> None:
+        w = Worker("test-worker")
+        seen: list[tuple[int, str]] = []
+
+        def job(i: int) -> int:
+            seen.append((i, threading.current_thread().name))
+            return i * i
+
+        assert await asyncio.gather(*(w.run(job, i) for i in range(5))) == [0, 1, 4, 9, 16]
+        assert seen == [(i, "test-worker") for i in range(5)]
+        with pytest.raises(ZeroDivisionError):  # an exception goes to its own caller
+            await w.run(lambda: 1 / 0)
+        assert await w.run(job, 7) == 49  # and the thread goes on
+        w.close()
+        with pytest.raises(RuntimeError, match="closed"):
+            w.run(job, 1)
+
+    run(main())
+
+
+def test_worker_skips_a_cancelled_job_and_drops_a_late_result() -> None:
+    async def main() -> None:
+        w = Worker("test-worker")
+        gate, entered, ran = threading.Event(), threading.Event(), []
+
+        def blocked() -> str:
+            entered.set()
+            gate.wait(10)
+            ran.append("blocked")
+            return "late"
+
+        first = w.run(blocked)
+        second = w.run(lambda: ran.append("second"))
+        await until(entered.is_set)
+        second.cancel()  # before it started
+        first.cancel()  # while it runs: its result has nobody to go to
+        gate.set()
+        assert await w.run(lambda: "after") == "after"
+        assert ran == ["blocked"] and first.cancelled()
+        w.close()
 
     run(main())

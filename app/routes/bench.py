@@ -2,16 +2,27 @@
 
 - ``POST /_bench/features``: parse and validate the keypoints body and compute the features, no
   model: the ceiling any /predict can approach;
-- ``POST /_bench/direct``: the same plus the model run per request in the handler itself, no
-  queue and no thread: what the batching queue is measured against.
+- ``POST /_bench/direct``: what ``POST /predict`` does for that body (the same model choice,
+  scene, ranking and response), with the model run per request in the handler itself, no queue
+  and no thread: what the batching queue is measured against.
 """
 
 from __future__ import annotations
 
+import time
+
 import orjson
 from fastapi import APIRouter, Request, Response
 
-from app.pipeline import Job, Scene, batch_function, build_scene, objects_from_request, rank
+from app.pipeline import (
+    Job,
+    Scene,
+    batch_function,
+    build_scene,
+    new_timings,
+    objects_from_request,
+    response,
+)
 from app.routes.deps import PipelineDep, StateDep
 from app.routes.predict import _loads
 from app.schemas import PredictRequest
@@ -36,8 +47,9 @@ async def features(request: Request, state: StateDep, pipeline: PipelineDep) -> 
 @router.post("/_bench/direct")
 async def direct(request: Request, state: StateDep, pipeline: PipelineDep) -> Response:
     # the model runs right here, on the event loop: no queue, no thread hop
+    start = time.perf_counter()
     req, scene = await _scene(request, state)
     model = pipeline.predictor.model(req.model)
-    ((scores, _took),) = batch_function(model.engine)([Job(scene)])
-    out = rank(scene, scores, req.top_k)
+    ((scores, took),) = batch_function(model.engine)([Job(scene)])
+    out = response(scene, model, scores, req.top_k, start, new_timings(inference=took * 1e3))
     return Response(orjson.dumps(out), media_type="application/json")

@@ -7,14 +7,13 @@ from collections.abc import Awaitable, Callable
 from typing import Annotated, Any
 
 import orjson
-from fastapi import APIRouter, Header, Query, Request, Response
-from pydantic import TypeAdapter, ValidationError
+from fastapi import APIRouter, Request, Response
+from pydantic import Field, TypeAdapter, ValidationError
 from starlette.datastructures import FormData, UploadFile
 
 from app.errors import BadRequest, InvalidInput, PayloadTooLarge, UnsupportedMedia, _describe
 from app.routes.deps import PipelineDep, StateDep
-from app.schemas import ErrorResponse, ObjectIn, PredictRequest, PredictResponse
-from app.settings import ModelName
+from app.schemas import ErrorResponse, ObjectIn, PredictParams, PredictRequest, PredictResponse
 
 router = APIRouter(tags=["predict"])
 
@@ -33,7 +32,51 @@ _ERRORS: dict[int | str, dict[str, Any]] = {
     }.items()
 }
 
+DEADLINE_HEADER = "x-request-deadline-ms"
+_DEADLINE_TEXT = "serve within this many ms, or answer 504"
+_DEADLINE = TypeAdapter(Annotated[float, Field(gt=0, allow_inf_nan=False)])
+_NO_PARAMS = PredictParams()
+
+
+def _parameters() -> list[dict[str, Any]]:
+    """The OpenAPI parameters, from the same model and constraint the handler parses with."""
+    schema = PredictParams.model_json_schema()
+    out = [
+        {"name": name, "in": "query", "required": False, "schema": prop,
+         "description": prop["description"]}
+        for name, prop in schema["properties"].items()
+    ]  # fmt: skip
+    deadline = {**_DEADLINE.json_schema(), "description": _DEADLINE_TEXT}
+    out.append({"name": DEADLINE_HEADER, "in": "header", "required": False, "schema": deadline,
+                "description": _DEADLINE_TEXT})  # fmt: skip
+    return out
+
+
+def _params(request: Request) -> tuple[PredictParams, float | None]:
+    """The query parameters and the deadline header, checked (422 naming the parameter).
+
+    Parsed here rather than declared to FastAPI, which validates each declared parameter on its
+    own: ≈50 µs a request for these six (measured on this machine), against ≈1 µs here when a
+    request sends none, as robots mostly do."""
+    params = _NO_PARAMS
+    if request.scope.get("query_string"):
+        try:
+            params = PredictParams.model_validate(dict(request.query_params))
+        except ValidationError as exc:
+            errors = [{**e, "loc": ("query", *e["loc"])} for e in exc.errors()]
+            raise InvalidInput(_describe(errors)) from exc
+    raw = request.headers.get(DEADLINE_HEADER)
+    if raw is None:
+        return params, None
+    try:
+        return params, _DEADLINE.validate_python(raw, strict=False)
+    except ValidationError as exc:
+        errors = [{**e, "loc": ("header", DEADLINE_HEADER)} for e in exc.errors()]
+        raise InvalidInput(_describe(errors)) from exc
+
+
 _BODY = {
+    "parameters": _parameters(),
     "requestBody": {
         "required": True,
         "content": {
@@ -165,49 +208,17 @@ def _queries(raw: str | None) -> list[str] | None:
     openapi_extra=_BODY,
     summary="Which object each hand points at",
 )
-async def predict(
-    request: Request,
-    pipeline: PipelineDep,
-    state: StateDep,
-    model: Annotated[ModelName | None, Query(description="overrides the body's model")] = None,
-    top_k: Annotated[int | None, Query(ge=1, description="for image bodies")] = None,
-    queries: Annotated[
-        str | None,
-        Query(
-            max_length=2000,
-            description="for images without objects: what the detector looks for, "
-            "comma-separated (default: the configured list)",
-        ),
-    ] = None,
-    annotate: Annotated[
-        bool,
-        Query(
-            description="for images: answer with the frame as a JPEG with the answer drawn "
-            "on it (also when the request accepts image/jpeg and not JSON); header "
-            "X-MMITF-Hands holds each hand's pointing and target"
-        ),
-    ] = False,
-    scene: Annotated[
-        str | None,
-        Query(
-            min_length=1,
-            max_length=128,
-            description="for images without objects: a scene id whose detections are reused "
-            "(detected on its first frame, refreshed in the background when stale or changed)",
-        ),
-    ] = None,
-    x_request_deadline_ms: Annotated[
-        float | None, Header(gt=0, description="serve within this many ms, or answer 504")
-    ] = None,
-) -> Response:
+async def predict(request: Request, pipeline: PipelineDep, state: StateDep) -> Response:
     """Keypoints and objects as JSON; or a JPEG / PNG frame, raw or as multipart with its objects.
 
     Each hand's objects come back ranked by score; the top token is the answer, the non-object
     token meaning "not pointing".
     """
     settings = state.settings
-    deadline = pipeline.deadline(x_request_deadline_ms)
-    wanted = _queries(queries)
+    params, deadline_ms = _params(request)
+    model, top_k, annotate, scene = params.model, params.top_k, params.annotate, params.scene
+    deadline = pipeline.deadline(deadline_ms)
+    wanted = _queries(params.queries)
     accept = request.headers.get("accept", "")
     drawn = annotate or ("image/jpeg" in accept and "application/json" not in accept)
     content_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
