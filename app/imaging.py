@@ -85,8 +85,21 @@ def decode(data: bytes, *, max_pixels: int, max_side: int) -> Decoded:
     fmt, width, height = probe(data, max_pixels=max_pixels, max_side=max_side)
     import cv2
 
-    bgr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
-    if bgr is None or bgr.shape[:2] != (height, width):
+    # straight to RGB (OpenCV >= 4.10): no BGR frame to convert and copy
+    rgb = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR_RGB)
+    if rgb is None or rgb.shape[:2] != (height, width):
         raise InvalidInput("the image is corrupt and cannot be decoded", code="invalid_image")
-    rgb = np.ascontiguousarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), dtype=np.uint8)
-    return Decoded(rgb=rgb, format=fmt)
+    return Decoded(rgb=np.ascontiguousarray(rgb, dtype=np.uint8), format=fmt)
+
+
+def warm_up() -> None:
+    """Decode a small JPEG and PNG once: the first decode in a process pays ≈15 ms of lazy
+    initialisation (Pillow's plugins, OpenCV's codecs), which would otherwise land on the first
+    request or the first frame of the first stream."""
+    import cv2
+
+    tile = np.zeros((16, 16, 3), dtype=np.uint8)
+    for ext in (".jpg", ".png"):
+        ok, buf = cv2.imencode(ext, tile)
+        if ok:
+            decode(buf.tobytes(), max_pixels=1 << 20, max_side=1 << 10)

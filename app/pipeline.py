@@ -311,25 +311,40 @@ class Predictor:
 
 class HandFinder:
     """MediaPipe on request images: one static-mode detector shared by all requests, used by one
-    thread at a time (MediaPipe's graph is not re-entrant)."""
+    thread at a time (MediaPipe's graph is not re-entrant). Also hands out each stream's own
+    detector, from a few kept initialised (``stream_spare_detectors``): made at start-up and
+    again when a stream ends, not while one starts (on one core, making one beside a new
+    stream's first frames slowed them from 22 to 47 ms)."""
 
     def __init__(self, settings: Settings) -> None:
         self.settings = settings
         self._detector: HandDetector | None = None
         self._lock = threading.Lock()
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="hands")
+        self._spares: list[HandDetector] = []
+        self._spares_lock = threading.Lock()
+        self._refill = ThreadPoolExecutor(max_workers=1, thread_name_prefix="spare-hands")
+        self._closed = False
+
+    def _new(self, tracking: bool) -> HandDetector:
+        return HandDetector(
+            max_hands=self.settings.max_hands,
+            min_detection_confidence=self.settings.hand_min_confidence,
+            model_complexity=self.settings.hand_model_complexity,
+            tracking=tracking,
+        )
 
     def _get(self) -> HandDetector:
         if self._detector is None:
-            self._detector = HandDetector(
-                max_hands=self.settings.max_hands,
-                min_detection_confidence=self.settings.hand_min_confidence,
-                model_complexity=self.settings.hand_model_complexity,
-            )
+            self._detector = self._new(tracking=False)
         return self._detector
 
     def warm_up(self) -> None:
+        from app import imaging
+
+        imaging.warm_up()
         self.detect(np.zeros((64, 64, 3), dtype=np.uint8))
+        self.fill_spares()
 
     def detect(self, rgb: npt.NDArray[np.uint8]) -> list[DetectedHand]:
         with self._lock:
@@ -338,8 +353,53 @@ class HandFinder:
     async def detect_async(self, rgb: npt.NDArray[np.uint8]) -> list[DetectedHand]:
         return await asyncio.get_running_loop().run_in_executor(self._executor, self.detect, rgb)
 
+    # -- streams
+
+    def stream_detector(self) -> HandDetector:
+        """A new detector for one stream (video mode unless ``stream_tracking`` is off), run once
+        on a blank frame: a fresh MediaPipe graph spends ≈70 ms on its first frame, ≈28 ms after.
+        A blank frame has no hand, so nothing is tracked from it."""
+        detector = self._new(tracking=self.settings.stream_tracking)
+        detector.detect(np.zeros((480, 640, 3), dtype=np.uint8))
+        return detector
+
+    def fill_spares(self) -> None:
+        """Initialise detectors until ``stream_spare_detectors`` are ready."""
+        while True:
+            with self._spares_lock:
+                if self._closed or len(self._spares) >= self.settings.stream_spare_detectors:
+                    return
+            detector = self.stream_detector()
+            with self._spares_lock:
+                if not self._closed:
+                    self._spares.append(detector)
+                    continue
+            detector.close()
+            return
+
+    def take_stream_detector(self) -> HandDetector:
+        """A stream's own detector (blocking: call it off the event loop): a spare when one is
+        ready, else a new one."""
+        with self._spares_lock:
+            detector = self._spares.pop() if self._spares else None
+        return detector or self.stream_detector()
+
+    def release_stream_detector(self, detector: HandDetector) -> None:
+        """A stream has ended: close its detector (it tracks that stream's hands) and make the
+        spares whole again, in the background."""
+        detector.close()
+        with self._spares_lock:
+            if not self._closed and self.settings.stream_spare_detectors:
+                self._refill.submit(self.fill_spares)
+
     def close(self) -> None:
+        with self._spares_lock:
+            self._closed = True
+            spares, self._spares = self._spares, []
         self._executor.shutdown(wait=False, cancel_futures=True)
+        self._refill.shutdown(wait=False, cancel_futures=True)
+        for detector in spares:
+            detector.close()
         if self._detector is not None:
             self._detector.close()
 

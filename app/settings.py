@@ -49,6 +49,13 @@ class Settings(BaseSettings):
     hand_min_confidence: float = Field(0.3, ge=0, le=1)
     hand_model_complexity: Literal[0, 1] = 1
     stream_tracking: bool = Field(True, description="video-mode MediaPipe per websocket")
+    stream_spare_detectors: int = Field(
+        1,
+        ge=0,
+        le=16,
+        description="MediaPipe instances kept initialised for streams that connect next (a "
+        "fresh one spends ≈70 ms on its first frame, in which a 30 fps stream drops frames)",
+    )
 
     # objects in images (OWLv2 exported to ONNX: `mmitf detector export` / `fetch`)
     detector_dir: Path = Field(

@@ -169,7 +169,9 @@ def test_a_passed_deadline_is_504(client) -> None:  # type: ignore[no-untyped-de
         ("", {"X-Request-Deadline-Ms": "inf"}, "header.x-request-deadline-ms"),
     ],
 )
-def test_bad_query_parameters_and_headers_are_422_naming_them(client, query, headers, named) -> None:  # type: ignore[no-untyped-def]
+def test_bad_query_parameters_and_headers_are_422_naming_them(
+    client, query, headers, named
+) -> None:  # type: ignore[no-untyped-def]
     r = client.post(f"/predict?{query}", json=body(), headers=headers)
     assert error_of(r) == (422, "invalid_input")
     assert r.json()["error"]["message"].startswith(named)

@@ -101,3 +101,25 @@ def test_the_stream_is_refused_before_the_service_is_ready() -> None:
     with pytest.raises(WebSocketDisconnect) as info, c.websocket_connect("/stream") as ws:
         ws.receive_json()
     assert info.value.code == 1013
+
+
+def test_a_stream_takes_an_initialised_detector_and_the_spares_refill_when_it_ends(
+    client, cubes
+) -> None:  # type: ignore[no-untyped-def]
+    import time
+
+    hands = client.app.state.service.hands
+    deadline = time.monotonic() + 30
+    while len(hands._spares) < 1 and time.monotonic() < deadline:  # refilled after earlier tests
+        time.sleep(0.05)
+    spare = hands._spares[-1]
+    frame = (TABLETOP / "frame1.jpg").read_bytes()
+    with client.websocket_connect("/stream") as ws:
+        ws.send_text(json.dumps({"type": "objects", "objects": cubes}))
+        ws.send_bytes(frame)
+        assert ws.receive_json()["hands"][0]["target"]["label"] == "red"
+        assert spare not in hands._spares  # this connection took it
+        assert not hands._spares  # and none is made while the stream runs
+    while not hands._spares and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert hands._spares and hands._spares[-1] is not spare  # a new one once it ended

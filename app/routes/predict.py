@@ -103,7 +103,7 @@ _BODY = {
             "image/jpeg": {"schema": {"type": "string", "format": "binary"}},
             "image/png": {"schema": {"type": "string", "format": "binary"}},
         },
-    }
+    },
 }
 
 

@@ -18,8 +18,10 @@ replaces any that waits, so memory and lag stay bounded when a client sends fast
 answers. A bad message gets ``{"type": "error", "error": {...}}`` and the connection stays open. On
 shutdown the server closes streams with code 1001 (going away).
 
-Each connection has its own MediaPipe instance in tracking (video) mode, so consecutive frames
-are cheaper than single photos.
+Each connection has its own MediaPipe instance in tracking (video) mode, which follows hands from
+frame to frame (it skips the palm detector only while it tracks ``max_hands`` hands, so with fewer
+hands in view a frame costs about what a photo does). It is taken from a few kept initialised
+(``stream_spare_detectors``), so a new stream's first frames cost what later ones do.
 """
 
 from __future__ import annotations
@@ -35,9 +37,9 @@ import orjson
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from pydantic import TypeAdapter, ValidationError
 
-from app.detectors.hands import HandDetector
+from app.detectors.hands import DetectedHand, HandDetector
 from app.errors import InvalidInput, ServiceError, _describe
-from app.imaging import decode
+from app.imaging import Decoded, decode
 from app.pipeline import Pipeline, build_scene, ms, new_timings, objects_from_request
 from app.scenes import SceneObjects
 from app.schemas import ObjectIn, PredictRequest
@@ -99,9 +101,9 @@ async def stream(ws: WebSocket) -> None:
     if state.draining or not state.ready or state.pipeline is None:
         await ws.close(code=1013, reason="the service is not ready")  # try again later
         return
-    conn = _Connection(ws, state)
+    conn, pipeline = _Connection(ws, state), state.pipeline
     state.streams.add(ws)
-    worker = asyncio.create_task(_work(conn, state.pipeline))
+    worker = asyncio.create_task(_work(conn, pipeline))
     try:
         await _read(conn)
     finally:
@@ -114,8 +116,7 @@ async def stream(ws: WebSocket) -> None:
         if conn.scene is not None:
             conn.scene.close()
         if conn.detector is not None:
-            detector = conn.detector
-            conn.executor.submit(detector.close)
+            conn.executor.submit(pipeline.hands.release_stream_detector, conn.detector)
         conn.executor.shutdown(wait=False)
 
 
@@ -218,30 +219,23 @@ async def _process(conn: _Connection, pipeline: Pipeline, frame: _Frame) -> dict
             code="objects_required",
         )
     loop = asyncio.get_running_loop()
-    t = time.perf_counter()
-    data = frame.data
-    decoded = await loop.run_in_executor(
-        conn.executor,
-        lambda: decode(
-            data, max_pixels=settings.max_image_pixels, max_side=settings.max_image_side
-        ),
-    )
-    timings = new_timings(decode=ms(time.perf_counter() - t))
-    t = time.perf_counter()
-    if conn.detector is None:
-        conn.detector = await loop.run_in_executor(
-            conn.executor,
-            lambda: HandDetector(
-                max_hands=settings.max_hands,
-                min_detection_confidence=settings.hand_min_confidence,
-                model_complexity=settings.hand_model_complexity,
-                tracking=settings.stream_tracking,
-            ),
-        )
+    data, hands = frame.data, pipeline.hands
+    if conn.detector is None:  # the connection's own, from the initialised spares
+        conn.detector = await loop.run_in_executor(conn.executor, hands.take_stream_detector)
     detector = conn.detector
-    found = await loop.run_in_executor(conn.executor, detector.detect, decoded.rgb)
-    took = time.perf_counter() - t
-    timings["hands"] = ms(took)
+
+    def decode_and_detect() -> tuple[Decoded, list[DetectedHand], float, float]:
+        t = time.perf_counter()
+        decoded = decode(
+            data, max_pixels=settings.max_image_pixels, max_side=settings.max_image_side
+        )
+        t_hands = time.perf_counter()
+        found = detector.detect(decoded.rgb)
+        return decoded, found, t_hands - t, time.perf_counter() - t_hands
+
+    # one hop to the connection's thread for both (a bad image raises before MediaPipe runs)
+    decoded, found, decode_s, took = await loop.run_in_executor(conn.executor, decode_and_detect)
+    timings = new_timings(decode=ms(decode_s), hands=ms(took))
     conn.state.metrics.detector.labels("hands").observe(took)
     detection = None
     if conn.objects is not None:
