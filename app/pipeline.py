@@ -370,12 +370,16 @@ class HandFinder:
                 if self._closed or len(self._spares) >= self.settings.stream_spare_detectors:
                     return
             detector = self.stream_detector()
-            with self._spares_lock:
-                if not self._closed:
-                    self._spares.append(detector)
-                    continue
-            detector.close()
-            return
+            if not self._keep(detector):  # closed meanwhile
+                detector.close()
+                return
+
+    def _keep(self, detector: HandDetector) -> bool:
+        with self._spares_lock:
+            if self._closed:
+                return False
+            self._spares.append(detector)
+            return True
 
     def take_stream_detector(self) -> HandDetector:
         """A stream's own detector (blocking: call it off the event loop): a spare when one is
