@@ -110,7 +110,7 @@ def finger_vectors(landmarks: npt.ArrayLike) -> npt.NDArray[np.float64]:
     tip = lm[..., INDEX_TIP, :]
     vec = tip - lm[..., INDEX_DIP, :]
     for joint in (INDEX_PIP, INDEX_MCP):
-        short = np.einsum("...i,...i->...", vec, vec)[..., None] < _EPS_PX**2
+        short = (vec[..., 0] ** 2 + vec[..., 1] ** 2)[..., None] < _EPS_PX**2
         if short.any():  # rare: keep the common path to a few array operations
             vec = np.where(short, tip - lm[..., joint, :], vec)
     return vec
@@ -167,15 +167,17 @@ def encode_batch(
     if counts.shape != (batch,) or not np.issubdtype(counts.dtype, np.integer):
         raise FeatureError(f"num_objects must be {batch} integers")
     n_max = cen.shape[1]
-    if np.any(counts < 0) or np.any(counts > n_max):
+    if (counts < 0).any() or (counts > n_max).any():
         raise FeatureError(f"num_objects must lie in [0, {n_max}]")
     size = _finite_array(image_size, "image size")
     if size.shape != (batch, 2):
         raise FeatureError(f"image_size must have shape ({batch}, 2) as (width, height)")
-    if np.any(size <= 0):
+    if (size <= 0).any():
         raise FeatureError("image width and height must be positive")
 
-    all_real = bool(np.all(counts == n_max))
+    # (array methods rather than np.any / np.all: a batch of one hand is dominated by numpy's
+    # per-call overhead, and these skip a Python wrapper each)
+    all_real = bool((counts == n_max).all())
     real = np.arange(n_max)[None, :] < counts[:, None]  # (B, N) which centroids are objects
     scale = size[:, None, :]  # (B, 1, 2)
     pose = lm / scale
@@ -238,7 +240,7 @@ def check_coordinates(
     """The range rule of :func:`encode_batch` on its own, for hands that are encoded later in a
     batch: no landmark or centroid more than ``margin`` of the image outside it."""
     size = _finite_array([image_size], "image size")
-    if np.any(size <= 0):
+    if (size <= 0).any():
         raise FeatureError("image width and height must be positive")
     for i, lm in enumerate(landmarks):
         pts = _finite_array(lm, "landmarks")
@@ -271,7 +273,7 @@ def _finite_array(value: npt.ArrayLike, what: str) -> npt.NDArray[np.float64]:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as exc:
         raise FeatureError(f"{what} must be numbers") from exc
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         raise FeatureError(f"{what} must be finite (no NaN or infinity)")
     return arr
 

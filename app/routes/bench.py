@@ -17,6 +17,7 @@ from fastapi import APIRouter, Request, Response
 from app.pipeline import (
     Job,
     Scene,
+    batch_features,
     batch_function,
     build_scene,
     new_timings,
@@ -41,7 +42,8 @@ async def _scene(request: Request, state: ServiceState) -> tuple[PredictRequest,
 @router.post("/_bench/features")
 async def features(request: Request, state: StateDep, pipeline: PipelineDep) -> Response:
     _, scene = await _scene(request, state)
-    return Response(b'{"hands": %d}' % len(scene.hands), media_type="application/json")
+    batch = batch_features([Job(scene)])  # the model's inputs, as the batch function makes them
+    return Response(b'{"hands": %d}' % len(batch.pose), media_type="application/json")
 
 
 @router.post("/_bench/direct")
