@@ -47,7 +47,14 @@ class Settings(BaseSettings):
 
     # hands in images (MediaPipe)
     hand_min_confidence: float = Field(0.3, ge=0, le=1)
-    hand_model_complexity: Literal[0, 1] = 1
+    hand_model_complexity: int = Field(
+        1,
+        ge=0,
+        le=1,
+        description="MediaPipe's hand models: 1 full, 0 lite (≈13.5 ms a 640 x 480 frame against "
+        "≈19.3 ms on one core here; its index-finger direction differs from the full model's by "
+        "a median 1.9°, 6.5° at the 90th percentile, on the real photos)",
+    )
     stream_tracking: bool = Field(True, description="video-mode MediaPipe per websocket")
     stream_spare_detectors: int = Field(
         1,

@@ -102,3 +102,23 @@ def test_serve_refuses_a_broken_weights_or_detector_folder(tmp_path, monkeypatch
     assert "refusing to start" in err and "detector.json" in err
     assert main(["serve", "--port", "0", "--weights", str(tmp_path)]) == 2
     assert "manifest.json" in capsys.readouterr().err
+
+
+def test_every_setting_can_be_given_as_its_environment_variable(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """Environment values are strings: each setting takes its own default spelled as one (an
+    int Literal refused MMITF_HAND_MODEL_COMPLEXITY=0)."""
+    from app.settings import Settings
+
+    defaults = Settings()
+    for name in Settings.model_fields:
+        value = getattr(defaults, name)
+        if value is None or isinstance(value, (list, tuple, dict)):
+            continue
+        text = str(value).lower() if isinstance(value, bool) else str(value)
+        monkeypatch.setenv(f"MMITF_{name.upper()}", text)
+    assert Settings() == defaults
+    monkeypatch.setenv("MMITF_HAND_MODEL_COMPLEXITY", "0")
+    assert Settings().hand_model_complexity == 0
+    monkeypatch.setenv("MMITF_HAND_MODEL_COMPLEXITY", "2")
+    with pytest.raises(ValueError, match="hand_model_complexity"):
+        Settings()
