@@ -298,11 +298,21 @@ BATCHING_OFF = {"MMITF_MAX_BATCH_SIZE": "1", "MMITF_MAX_WAIT_MS": "0"}
 
 
 def mediapipe_ms(jpeg: bytes, repeats: int = 30) -> float:
-    """MediaPipe's own time on the frame (static mode), in this process."""
-    from app.detectors.hands import HandDetector
+    """MediaPipe's own time on the frame (static mode), in this process, on the server's core
+    (idle between runs): the same core as the image path it is compared with."""
     from app.imaging import decode
 
     rgb = decode(jpeg, max_pixels=10**8, max_side=10**5).rgb
+    os.sched_setaffinity(0, {SERVER_CORE})
+    try:
+        return _mediapipe_ms(rgb, repeats)
+    finally:
+        os.sched_setaffinity(0, {CLIENT_CORE})
+
+
+def _mediapipe_ms(rgb: Any, repeats: int) -> float:
+    from app.detectors.hands import HandDetector
+
     with HandDetector() as d:
         for _ in range(5):
             d.detect(rgb)
@@ -333,6 +343,7 @@ def main() -> None:
     sweep: dict[str, dict[int, list[dict[str, Any]]]] = {}
     rate_runs: dict[int, list[dict[str, Any]]] = {}
     image_runs: list[dict[str, Any]] = []
+    mp_runs: list[float] = []
     for _round in range(args.rounds):
         for label, env in (("batching on", BATCHING_ON), ("batching off", BATCHING_OFF)):
             server = Server(env)
@@ -364,6 +375,7 @@ def main() -> None:
                     image_runs.append(
                         asyncio.run(closed_loop(server.port, image_request, 1, args.seconds))
                     )
+                    mp_runs.append(mediapipe_ms(jpeg))  # right after, on the same core
             finally:
                 server.stop()
 
@@ -381,7 +393,9 @@ def main() -> None:
         rss_after = server.rss_mb()
     finally:
         server.stop()
-    mp = mediapipe_ms(jpeg)
+    mp = statistics.median(mp_runs)
+    image_rounds = [{"p50_ms": r["p50_ms"], "mediapipe_ms": m}
+                    for r, m in zip(image_runs, mp_runs, strict=True)]  # fmt: skip
 
     def best(runs: list[dict[str, Any]]) -> dict[str, Any]:
         """Of repeated runs, the median by throughput."""
@@ -419,7 +433,7 @@ def main() -> None:
             name: {str(c): r for c, r in by_c.items()} for name, by_c in table.items()
         },
         "keypoints_constant_rate": {str(rate): best(runs) for rate, runs in rate_runs.items()},
-        "image_640x480": {"closed_loop_1": img, "mediapipe_ms": mp},
+        "image_640x480": {"closed_loop_1": img, "mediapipe_ms": mp, "rounds": image_rounds},
         "stream_one_30fps": one,
         "streams_four_30fps": many,
         "server_rss_mb": {"before_streams": rss_before, "after_streams": rss_after},
@@ -429,7 +443,10 @@ def main() -> None:
             "c1_median_vs_direct": round(
                 table["batching on"][1]["p50_ms"] / table["direct (no queue)"][1]["p50_ms"], 3
             ),
-            "image_median_minus_mediapipe_ms": round(img["p50_ms"] - mp, 2),
+            # per round, the image path's median less MediaPipe's own time measured right after
+            "image_median_minus_mediapipe_ms": round(
+                statistics.median(r["p50_ms"] - r["mediapipe_ms"] for r in image_rounds), 2
+            ),
         },
     }
     print(f"\nchecks: {result['checks']}")
