@@ -7,10 +7,11 @@ are 422s, a full queue or a draining service 503s, a passed deadline a 504.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import threading
 import time
 from collections.abc import Awaitable, Callable, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
@@ -324,6 +325,7 @@ class HandFinder:
         self._spares: list[HandDetector] = []
         self._spares_lock = threading.Lock()
         self._refill = ThreadPoolExecutor(max_workers=1, thread_name_prefix="spare-hands")
+        self._refilling: Future[None] | None = None
         self._closed = False
 
     def _new(self, tracking: bool) -> HandDetector:
@@ -383,9 +385,16 @@ class HandFinder:
 
     def take_stream_detector(self) -> HandDetector:
         """A stream's own detector (blocking: call it off the event loop): a spare when one is
-        ready, else a new one."""
+        ready, or the one being made when a refill runs (it is nearly done, and a second
+        MediaPipe start-up beside it would slow both), else a new one."""
         with self._spares_lock:
             detector = self._spares.pop() if self._spares else None
+            refill = self._refilling
+        if detector is None and refill is not None and not refill.done():
+            with contextlib.suppress(Exception):  # a failed refill: make one here instead
+                refill.result(timeout=10.0)
+            with self._spares_lock:
+                detector = self._spares.pop() if self._spares else None
         return detector or self.stream_detector()
 
     def release_stream_detector(self, detector: HandDetector) -> None:
@@ -394,7 +403,7 @@ class HandFinder:
         detector.close()
         with self._spares_lock:
             if not self._closed and self.settings.stream_spare_detectors:
-                self._refill.submit(self.fill_spares)
+                self._refilling = self._refill.submit(self.fill_spares)
 
     def close(self) -> None:
         with self._spares_lock:

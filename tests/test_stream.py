@@ -123,3 +123,27 @@ def test_a_stream_takes_an_initialised_detector_and_the_spares_refill_when_it_en
     while not hands._spares and time.monotonic() < deadline:
         time.sleep(0.05)
     assert hands._spares and hands._spares[-1] is not spare  # a new one once it ended
+
+
+def test_a_stream_that_connects_while_the_spare_is_made_waits_for_it(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """One MediaPipe start-up, not two side by side, when a stream comes right after another."""
+    from app.pipeline import HandFinder
+
+    hands = HandFinder(Settings(weights_dir=WEIGHTS))
+    made = []
+    real = hands.stream_detector
+
+    def counted():  # type: ignore[no-untyped-def]
+        made.append(1)
+        return real()
+
+    monkeypatch.setattr(hands, "stream_detector", counted)
+    try:
+        hands.fill_spares()
+        first = hands.take_stream_detector()
+        hands.release_stream_detector(first)  # the refill starts in the background
+        second = hands.take_stream_detector()  # ... and is waited for, not duplicated
+        assert second is not first and len(made) == 2 and not hands._spares
+        second.close()
+    finally:
+        hands.close()
