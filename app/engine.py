@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -98,6 +98,28 @@ def sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+def check_files(
+    folder: Path,
+    files: Mapping[str, Mapping[str, Any]],
+    error: type[Exception],
+    manifest: str,
+    remedy: str,
+) -> None:
+    """Every file a manifest lists (name -> entry with its ``sha256``) is in ``folder`` and is that
+    file; otherwise ``error``, naming the file and ending with ``remedy``. The shipped weights'
+    check and the exported detector's."""
+    for name, entry in files.items():
+        path = folder / name
+        if not path.is_file():
+            raise error(f"{path} is named in {manifest} but missing; {remedy}")
+        digest = sha256(path)
+        if digest != entry["sha256"]:
+            raise error(
+                f"{path} has sha256 {digest[:12]}…, {manifest} says {entry['sha256'][:12]}…: the "
+                f"file is not the one that was exported and checked; {remedy}"
+            )
+
+
 def load_models(
     weights_dir: Path, *, threads: int = 1, optimize: bool = True
 ) -> dict[str, LoadedModel]:
@@ -110,24 +132,19 @@ def load_models(
             "folder, or export models there with `mmitf export`"
         )
     manifest = json.loads(manifest_path.read_text())
+    files = manifest.get("files", {})
+    check_files(weights_dir, files, WeightsError, "manifest.json",
+                "restore it or re-export with `mmitf export`")  # fmt: skip
     models: dict[str, LoadedModel] = {}
-    for name, entry in manifest.get("files", {}).items():
+    for name, entry in files.items():
         path = weights_dir / name
-        if not path.is_file():
-            raise WeightsError(f"{path} is named in the manifest but missing")
-        digest = sha256(path)
-        if digest != entry["sha256"]:
-            raise WeightsError(
-                f"{path} has sha256 {digest[:12]}..., the manifest says {entry['sha256'][:12]}...: "
-                "the file is not the one that was exported and checked; restore it or re-export"
-            )
         kind = entry["kind"]
         engine: MMITFEngine | BaselineEngine = (
             BaselineEngine(path, threads=threads, optimize=optimize)
             if kind == "baseline"
             else MMITFEngine(path, threads=threads, optimize=optimize)
         )
-        models[kind] = LoadedModel(kind, name, digest[:12], entry, engine)
+        models[kind] = LoadedModel(kind, name, entry["sha256"][:12], entry, engine)
     if not models:
         raise WeightsError(f"{manifest_path} lists no model files")
     return models

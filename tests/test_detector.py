@@ -147,7 +147,7 @@ def test_a_missing_detector_is_reported_and_a_broken_one_refused(tmp_path, tiny)
     for f in onnx_dir.iterdir():
         (broken / f.name).write_bytes(f.read_bytes())
     (broken / "detector_image.onnx").write_bytes(b"not a model")
-    with pytest.raises(DetectorError, match=r"differs from detector\.json"):
+    with pytest.raises(DetectorError, match=r"detector\.json says"):
         load_detector(broken)
     manifest = json.loads((broken / "detector.json").read_text())
     manifest["files"]["detector_image.onnx"]["sha256"] = (

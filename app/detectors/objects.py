@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from app.engine import sha256
+from app.engine import check_files
 
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
 CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
@@ -200,21 +200,12 @@ def verify(folder: Path) -> dict[str, Any]:
         )
     try:
         manifest: dict[str, Any] = json.loads(manifest_path.read_text())
-        files = manifest["files"].items()
-    except (ValueError, KeyError, AttributeError) as exc:
+        files = dict(manifest["files"])
+    except (ValueError, KeyError, AttributeError, TypeError) as exc:
         raise DetectorError(
             f"{manifest_path} cannot be read ({exc}); export the detector again"
         ) from exc
-    for name, entry in files:
-        path = folder / name
-        if not path.is_file():
-            raise DetectorError(f"{path} is missing; export the detector again")
-        digest = sha256(path)
-        if digest != entry["sha256"]:
-            raise DetectorError(
-                f"{path} differs from {MANIFEST} (sha256 {digest[:12]}…, expected "
-                f"{entry['sha256'][:12]}…); export the detector again"
-            )
+    check_files(folder, files, DetectorError, MANIFEST, "export the detector again")
     return manifest
 
 
