@@ -315,7 +315,7 @@ class HandFinder:
     thread at a time (MediaPipe's graph is not re-entrant). Also hands out each stream's own
     detector, from a few kept initialised (``stream_spare_detectors``): made at start-up and
     again when a stream ends, not while one starts (on one core, making one beside a new
-    stream's first frames slowed them from 22 to 47 ms)."""
+    stream's first frames slows them)."""
 
     def __init__(self, settings: Settings) -> None:
         self.settings = settings
@@ -359,7 +359,8 @@ class HandFinder:
 
     def stream_detector(self) -> HandDetector:
         """A new detector for one stream (video mode unless ``stream_tracking`` is off), run once
-        on a blank frame: a fresh MediaPipe graph spends ≈70 ms on its first frame, ≈28 ms after.
+        on a blank frame: a fresh MediaPipe graph spends 40–55 ms on its first frame, ≈20 ms after
+        (``bench/overheads.py``).
         A blank frame has no hand, so nothing is tracked from it."""
         detector = self._new(tracking=self.settings.stream_tracking)
         detector.detect(np.zeros((480, 640, 3), dtype=np.uint8))

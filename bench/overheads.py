@@ -1,0 +1,262 @@
+"""The per-request overheads behind the service's design choices, on one core.
+
+    python bench/overheads.py [--out bench/results/overheads.json]
+
+- FastAPI validating ``POST /predict``'s six query / header parameters declared on the route,
+  against the route parsing them itself (``app.routes.predict._params``), for a request that sends
+  none: a bare ASGI call of each, no network;
+- a round trip to the inference thread with the real MM-ITF batch function (one hand, ten
+  objects): ``app.batcher.Worker`` against ``loop.run_in_executor``, less the function's own time;
+- MediaPipe on a real 640 x 480 photo (``../shared/data/images/tabletop/frame1.jpg``): a fresh
+  video-mode instance's first frame against later ones, and the first frame of a spare (what a
+  stream gets: ``HandFinder.stream_detector``, already run on a blank frame);
+  ONNX Runtime's first run right after a MediaPipe frame against the next;
+- the lite hand model (complexity 0) against the full one: time per frame, and how far its index
+  finger direction (the model's pointing feature) turns from the full model's on every real photo
+  in ``../shared/data/images``.
+
+Medians; the process is pinned to core 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import statistics
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Annotated, Any
+
+import numpy as np
+
+# at module level: the routes' annotations are strings (postponed evaluation), which FastAPI
+# resolves in this module's globals
+from fastapi import FastAPI, Header, Query, Request, Response
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+IMAGES = ROOT.parent / "shared" / "data" / "images"
+
+
+def median_us(fn: Callable[[], Any], repeats: int = 2000) -> float:
+    for _ in range(repeats // 10):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return round(statistics.median(times) * 1e6, 1)
+
+
+def fastapi_params() -> dict[str, float]:
+    from app.routes.predict import _params
+
+    app = FastAPI()
+
+    @app.post("/declared")
+    async def declared(  # the six parameters as /predict declared them before
+        request: Request,
+        model: Annotated[str | None, Query()] = None,
+        top_k: Annotated[int | None, Query(ge=1)] = None,
+        queries: Annotated[str | None, Query(max_length=2000)] = None,
+        annotate: Annotated[bool, Query()] = False,
+        scene: Annotated[str | None, Query(min_length=1, max_length=128)] = None,
+        x_request_deadline_ms: Annotated[float | None, Header(gt=0)] = None,
+    ) -> Response:
+        return Response(b"{}", media_type="application/json")
+
+    @app.post("/parsed")
+    async def parsed(request: Request) -> Response:
+        _params(request)
+        return Response(b"{}", media_type="application/json")
+
+    async def call(path: str) -> None:
+        scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1",
+                 "method": "POST", "scheme": "http", "path": path, "raw_path": path.encode(),
+                 "query_string": b"", "root_path": "", "client": ("127.0.0.1", 1),
+                 "server": ("127.0.0.1", 80),
+                 "headers": [(b"content-type", b"application/json"), (b"host", b"x")]}  # fmt: skip
+
+        async def receive() -> dict[str, Any]:
+            return {"type": "http.request", "body": b"{}", "more_body": False}
+
+        async def send(message: dict[str, Any]) -> None:
+            if message["type"] == "http.response.start" and message["status"] != 200:
+                raise RuntimeError(f"{path} answered {message['status']}")
+
+        await app(scope, receive, send)
+
+    async def measure(path: str) -> float:
+        for _ in range(300):
+            await call(path)
+        times = []
+        for _ in range(3000):
+            t = time.perf_counter()
+            await call(path)
+            times.append(time.perf_counter() - t)
+        return round(statistics.median(times) * 1e6, 1)
+
+    async def both() -> dict[str, float]:
+        out: dict[str, list[float]] = {"declared_us": [], "parsed_us": []}
+        for _ in range(3):  # interleaved
+            out["declared_us"].append(await measure("/declared"))
+            out["parsed_us"].append(await measure("/parsed"))
+        return {k: statistics.median(v) for k, v in out.items()}
+
+    return asyncio.run(both())
+
+
+def one_hand_job() -> tuple[Any, Any]:
+    from app.engine import load_models
+    from app.pipeline import Job, SceneObject, batch_function, build_scene
+    from app.settings import Settings
+
+    settings = Settings()
+    models = load_models(settings.weights_dir)
+    landmarks = np.random.default_rng(0).uniform(100, 300, (21, 2))
+    objects = [SceneObject(i, None, (50.0 + 50 * i, 300.0), None, None, "client")
+               for i in range(10)]  # fmt: skip
+    scene = build_scene(640, 480, objects, [(landmarks, None)], settings)
+    return batch_function(models["mmitf3"].engine), [Job(scene)]
+
+
+def thread_hop() -> dict[str, float]:
+    from concurrent.futures import ThreadPoolExecutor
+
+    from app.batcher import Worker
+
+    fn, jobs = one_hand_job()
+
+    def stamped() -> tuple[float, float]:
+        t = time.perf_counter()
+        fn(jobs)
+        return t, time.perf_counter()
+
+    async def measure() -> dict[str, float]:
+        loop = asyncio.get_running_loop()
+        executor, worker = ThreadPoolExecutor(max_workers=1), Worker("bench")
+        runners = {
+            "run_in_executor_us": lambda: loop.run_in_executor(executor, stamped),
+            "worker_us": lambda: worker.run(stamped),
+        }
+        out: dict[str, list[float]] = {k: [] for k in runners}
+        for _ in range(3):  # interleaved rounds
+            for name, run in runners.items():
+                hops = []
+                for _ in range(2000):
+                    t0 = time.perf_counter()
+                    t1, t2 = await run()
+                    hops.append((t1 - t0) + (time.perf_counter() - t2))
+                out[name].append(statistics.median(hops[200:]) * 1e6)
+        worker.close()
+        executor.shutdown()
+        return {k: round(statistics.median(v), 1) for k, v in out.items()}
+
+    return asyncio.run(measure())
+
+
+def mediapipe_start_and_cold_onnx() -> dict[str, float]:
+    import cv2
+
+    from app.detectors.hands import HandDetector, read_rgb
+    from app.engine import MMITFEngine
+    from model_export.export import random_batch
+
+    rgb = cv2.resize(read_rgb(str(IMAGES / "tabletop" / "frame1.jpg")), (640, 480))
+    HandDetector().detect(rgb)  # the module's own one-off loading, out of the figures
+    first, later = [], []
+    for _ in range(5):
+        with HandDetector(tracking=True) as d:
+            t = time.perf_counter()
+            d.detect(rgb)
+            first.append(time.perf_counter() - t)
+            for _ in range(5):
+                t = time.perf_counter()
+                d.detect(rgb)
+                later.append(time.perf_counter() - t)
+    from app.pipeline import HandFinder
+    from app.settings import Settings
+
+    hands = HandFinder(Settings(stream_spare_detectors=0))
+    spare_first = []
+    for _ in range(5):  # what a stream gets: an instance already run on a blank frame
+        with hands.stream_detector() as d:
+            t = time.perf_counter()
+            d.detect(rgb)
+            spare_first.append(time.perf_counter() - t)
+    hands.close()
+    engine = MMITFEngine(ROOT / "weights" / "mmitf3.onnx")
+    batch = random_batch(1, 11, np.random.default_rng(0))
+    after_mp, next_run = [], []
+    with HandDetector() as d:
+        for _ in range(40):
+            d.detect(rgb)
+            t = time.perf_counter()
+            engine.scores(batch)
+            after_mp.append(time.perf_counter() - t)
+            t = time.perf_counter()
+            engine.scores(batch)
+            next_run.append(time.perf_counter() - t)
+    ms = lambda v: round(statistics.median(v) * 1e3, 2)  # noqa: E731
+    return {"fresh_first_frame_ms": ms(first), "later_frames_ms": ms(later),
+            "spare_first_frame_ms": ms(spare_first),
+            "onnx_after_mediapipe_ms": ms(after_mp), "onnx_next_run_ms": ms(next_run)}  # fmt: skip
+
+
+def lite_against_full() -> dict[str, float]:
+    import cv2
+
+    from app.detectors.hands import HandDetector, read_rgb
+    from app.features import finger_vectors
+
+    frame = cv2.resize(read_rgb(str(IMAGES / "tabletop" / "frame1.jpg")), (640, 480))
+    full, lite = HandDetector(model_complexity=1), HandDetector(model_complexity=0)
+    times = {}
+    for name, d in (("full", full), ("lite", lite)):
+        times[f"{name}_ms"] = round(median_us(lambda d=d: d.detect(frame), 40) / 1e3, 1)
+    turns, missed, hands = [], 0, 0
+    for path in sorted(IMAGES.glob("*/*.jpg")):
+        rgb = read_rgb(str(path))
+        lite_hands = lite.detect(rgb)
+        for h in full.detect(rgb):
+            hands += 1
+            if not lite_hands:
+                missed += 1
+                continue
+            other = min(lite_hands, key=lambda x: float(np.abs(x.landmarks - h.landmarks).sum()))
+            a, b = finger_vectors(h.landmarks), finger_vectors(other.landmarks)
+            cos = float(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)))
+            turns.append(float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))))
+    full.close()
+    lite.close()
+    return {**times, "hands": hands, "lite_missed": missed,
+            "direction_turn_median_deg": round(float(np.median(turns)), 1),
+            "direction_turn_p90_deg": round(float(np.quantile(turns, 0.9)), 1)}  # fmt: skip
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", type=Path, default=ROOT / "bench/results/overheads.json")
+    args = parser.parse_args()
+    os.sched_setaffinity(0, {0})
+    result: dict[str, Any] = {"core": 0, "fastapi_parameters": fastapi_params(),
+                              "inference_thread_round_trip": thread_hop()}  # fmt: skip
+    if IMAGES.is_dir():
+        result["mediapipe"] = mediapipe_start_and_cold_onnx()
+        result["hand_model"] = lite_against_full()
+    for section, figures in result.items():
+        if isinstance(figures, dict):
+            print(f"{section}:")
+            for name, value in figures.items():
+                print(f"  {name:28} {value}")
+    args.out.write_text(json.dumps(result, indent=1) + "\n")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
