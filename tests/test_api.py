@@ -180,8 +180,8 @@ def test_bad_query_parameters_and_headers_are_422_naming_them(
 def test_query_parameters_are_read_and_unknown_ones_ignored(client) -> None:  # type: ignore[no-untyped-def]
     r = client.post("/predict?model=baseline&top_k=1&utm_source=x", json=body())
     assert r.status_code == 200 and r.json()["model"]["name"] == "baseline"
-    r = client.post("/predict?top_k=2&top_k=1", json=body())  # a repeated one: the last counts
-    assert r.status_code == 200
+    r = client.post("/predict?model=mmitf2&model=baseline", json=body())  # repeated: the last
+    assert r.status_code == 200 and r.json()["model"]["name"] == "baseline"
 
 
 def test_unknown_routes_answer_in_the_error_shape(client) -> None:  # type: ignore[no-untyped-def]
