@@ -30,7 +30,7 @@ from app.features import (
     check_coordinates,
     encode_batch,
 )
-from app.imaging import decode
+from app.imaging import Decoded, decode
 from app.schemas import ObjectIn, PredictRequest
 from app.settings import Settings
 
@@ -310,6 +310,24 @@ class Predictor:
             raise DeadlineExceeded(str(exc)) from exc
 
 
+def decode_frame(data: bytes, settings: Settings) -> Decoded:
+    """An encoded frame, checked against the image limits and decoded to RGB."""
+    return decode(data, max_pixels=settings.max_image_pixels, max_side=settings.max_image_side)
+
+
+def decode_and_detect(
+    detector: HandDetector, data: bytes, settings: Settings
+) -> tuple[Decoded, list[DetectedHand], float, float]:
+    """Decode a frame and find its hands in one go, so one hop to the thread that owns
+    ``detector`` does both (a bad image raises before MediaPipe runs): the frame, its hands, and
+    the seconds each step took."""
+    t = time.perf_counter()
+    decoded = decode_frame(data, settings)
+    t_hands = time.perf_counter()
+    found = detector.detect(decoded.rgb)
+    return decoded, found, t_hands - t, time.perf_counter() - t_hands
+
+
 class HandFinder:
     """MediaPipe on request images: one static-mode detector shared by all requests, used by one
     thread at a time (MediaPipe's graph is not re-entrant). Also hands out each stream's own
@@ -354,6 +372,17 @@ class HandFinder:
 
     async def detect_async(self, rgb: npt.NDArray[np.uint8]) -> list[DetectedHand]:
         return await asyncio.get_running_loop().run_in_executor(self._executor, self.detect, rgb)
+
+    async def decode_and_detect_async(
+        self, data: bytes
+    ) -> tuple[Decoded, list[DetectedHand], float, float]:
+        """:func:`decode_and_detect` with the shared photo detector, on its thread."""
+
+        def run() -> tuple[Decoded, list[DetectedHand], float, float]:
+            with self._lock:
+                return decode_and_detect(self._get(), data, self.settings)
+
+        return await asyncio.get_running_loop().run_in_executor(self._executor, run)
 
     # -- streams
 
@@ -572,21 +601,24 @@ class Pipeline:
                 code="objects_required",
             )
         client_objects = None if objects is None else objects_from_request(objects, self.settings)
-        loop = asyncio.get_running_loop()
-        t = time.perf_counter()
-        decoded = await loop.run_in_executor(
-            None,
-            lambda: decode(
-                data,
-                max_pixels=self.settings.max_image_pixels,
-                max_side=self.settings.max_image_side,
-            ),
-        )
-        timings = new_timings(decode=ms(time.perf_counter() - t))
-        hands_task = _timed(self.hands.detect_async(decoded.rgb))
-        if client_objects is None and scene is not None:
-            found, took = await hands_task
+        if client_objects is not None or scene is not None:  # hands first, objects from them
+            decoded, found, decode_s, took = await self.hands.decode_and_detect_async(data)
+            timings = new_timings(decode=ms(decode_s))
+        else:  # decode, then hands and objects at once, each in its own thread
             t = time.perf_counter()
+            decoded = await asyncio.get_running_loop().run_in_executor(
+                None, lambda: decode_frame(data, self.settings)
+            )
+            timings = new_timings(decode=ms(time.perf_counter() - t))
+            (found, took), (detected, objects_took) = await asyncio.gather(
+                _timed(self.hands.detect_async(decoded.rgb)),
+                _timed(self.objects.detect(decoded.rgb, queries)),
+            )
+            client_objects = detected[: self.settings.max_objects]
+            timings["objects"] = ms(objects_took)
+        if client_objects is None:  # a scene id: its cached detections
+            t = time.perf_counter()
+            assert scene is not None  # the only way here without client objects
             entry = self.scenes.get(scene)
             current = entry.observe(decoded.rgb, [h.landmarks for h in found], queries)
             if current is None:  # the scene's first frame: its detection is awaited
@@ -598,14 +630,6 @@ class Pipeline:
                 )
             client_objects = current[: self.settings.max_objects]
             timings["objects"] = ms(time.perf_counter() - t)
-        elif client_objects is None:  # hands and objects at once, each in its own thread
-            (found, took), (detected, objects_took) = await asyncio.gather(
-                hands_task, _timed(self.objects.detect(decoded.rgb, queries))
-            )
-            client_objects = detected[: self.settings.max_objects]
-            timings["objects"] = ms(objects_took)
-        else:
-            found, took = await hands_task
         timings["hands"] = ms(took)
         if self._on_detect is not None:
             self._on_detect(took)

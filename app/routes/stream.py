@@ -37,10 +37,16 @@ import orjson
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from pydantic import TypeAdapter, ValidationError
 
-from app.detectors.hands import DetectedHand, HandDetector
+from app.detectors.hands import HandDetector
 from app.errors import InvalidInput, ServiceError, _describe
-from app.imaging import Decoded, decode
-from app.pipeline import Pipeline, build_scene, ms, new_timings, objects_from_request
+from app.pipeline import (
+    Pipeline,
+    build_scene,
+    decode_and_detect,
+    ms,
+    new_timings,
+    objects_from_request,
+)
 from app.scenes import SceneObjects
 from app.schemas import ObjectIn, PredictRequest
 from app.state import ServiceState
@@ -224,17 +230,10 @@ async def _process(conn: _Connection, pipeline: Pipeline, frame: _Frame) -> dict
         conn.detector = await loop.run_in_executor(conn.executor, hands.take_stream_detector)
     detector = conn.detector
 
-    def decode_and_detect() -> tuple[Decoded, list[DetectedHand], float, float]:
-        t = time.perf_counter()
-        decoded = decode(
-            data, max_pixels=settings.max_image_pixels, max_side=settings.max_image_side
-        )
-        t_hands = time.perf_counter()
-        found = detector.detect(decoded.rgb)
-        return decoded, found, t_hands - t, time.perf_counter() - t_hands
-
-    # one hop to the connection's thread for both (a bad image raises before MediaPipe runs)
-    decoded, found, decode_s, took = await loop.run_in_executor(conn.executor, decode_and_detect)
+    # one hop to the connection's thread for both
+    decoded, found, decode_s, took = await loop.run_in_executor(
+        conn.executor, decode_and_detect, detector, data, settings
+    )
     timings = new_timings(decode=ms(decode_s), hands=ms(took))
     conn.state.metrics.detector.labels("hands").observe(took)
     detection = None
