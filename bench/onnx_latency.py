@@ -5,6 +5,10 @@
 Targets (issue 3): MM-ITF B=1 ≤ 0.5 ms, B=64 with T=11 (10 objects and the non-object token)
 ≤ 10 ms. Medians and 95th percentiles over ``--repeats`` runs after a warm-up, each case measured in
 three interleaved rounds on this noisy 2-core machine.
+
+Beside the shipped files it times the same checkpoints traced by ``torch.onnx.export`` (what
+``mmitf export`` wrote before ``model_export/graph.py``; rows ``mmitf3 (traced)``): what the
+hand-written graph buys.
 """
 
 from __future__ import annotations
@@ -12,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -23,8 +28,32 @@ sys.path.insert(0, str(ROOT))
 from app.engine import BaselineEngine, MMITFEngine  # noqa: E402
 from model_export.export import random_batch  # noqa: E402
 
-CASES = ((1, 11), (8, 11), (64, 11), (64, 13))
+CASES = ((1, 11), (8, 11), (16, 11), (32, 11), (64, 11), (64, 13))
 TARGETS_MS = {(1, 11): 0.5, (64, 11): 10.0}
+
+
+def traced(checkpoint: Path, out: Path) -> Path:
+    """The checkpoint's model traced by PyTorch's exporter (opset 18, dynamic B and T)."""
+    import io
+    import warnings
+    from contextlib import redirect_stdout
+
+    import torch
+
+    from model_export.export import _torch_inputs
+    from model_export.train import load_checkpoint
+
+    _, model, _ = load_checkpoint(checkpoint)
+    example = _torch_inputs(random_batch(4, 6, np.random.default_rng(0)))
+    names = ["pose", "objects", "relation", "mask"]
+    axes = {"pose": {0: "B"}, "objects": {0: "B", 1: "T"}, "relation": {0: "B", 1: "T"},
+            "mask": {0: "B", 1: "T"}, "scores": {0: "B", 1: "T"}}  # fmt: skip
+    with warnings.catch_warnings(), redirect_stdout(io.StringIO()):
+        warnings.simplefilter("ignore")
+        torch.onnx.export(model.eval(), example, str(out), input_names=names,
+                          output_names=["scores"], dynamic_axes=axes, opset_version=18,
+                          dynamo=False)  # fmt: skip
+    return out
 
 
 def main() -> None:
@@ -36,14 +65,17 @@ def main() -> None:
     manifest = json.loads((args.weights / "manifest.json").read_text())
     rng = np.random.default_rng(0)
     batches = {case: random_batch(*case, rng) for case in CASES}
-    engines = {}
+    engines: dict[str, MMITFEngine | BaselineEngine] = {}
+    tmp = Path(tempfile.mkdtemp())
     for name, entry in manifest["files"].items():
         path = args.weights / name
-        engines[name] = (
-            BaselineEngine(path, threads=1)
-            if entry["kind"] == "baseline"
-            else MMITFEngine(path, threads=1)
-        )
+        if entry["kind"] == "baseline":
+            engines[name] = BaselineEngine(path, threads=1)
+            continue
+        engines[name] = MMITFEngine(path, threads=1)
+        if entry["kind"] == "mmitf3":
+            ckpt = args.weights / entry["checkpoint"]["path"]
+            engines[f"{name} (traced)"] = MMITFEngine(traced(ckpt, tmp / name), threads=1)
     times: dict[tuple[str, tuple[int, int]], list[float]] = {}
     for _ in range(3):  # interleaved rounds
         for name, engine in engines.items():
@@ -60,14 +92,14 @@ def main() -> None:
                     run()
                     times.setdefault((name, case), []).append(time.perf_counter() - t)
     rows = []
-    print(f"{'model':20} {'B':>3} {'T':>3} {'median ms':>10} {'p95 ms':>8} {'target':>8}")
+    print(f"{'model':22} {'B':>3} {'T':>3} {'median ms':>10} {'p95 ms':>8} {'target':>8}")
     for (name, (b, t)), ts in times.items():
         med, p95 = float(np.median(ts) * 1e3), float(np.quantile(ts, 0.95) * 1e3)
-        target = TARGETS_MS.get((b, t)) if "mmitf" in name else None
+        target = TARGETS_MS.get((b, t)) if "mmitf" in name and "traced" not in name else None
         rows.append({"model": name, "B": b, "T": t, "median_ms": round(med, 3),
                      "p95_ms": round(p95, 3), "target_ms": target})  # fmt: skip
         shown = f"≤ {target:g}" if target else ""
-        print(f"{name:20} {b:3d} {t:3d} {med:10.3f} {p95:8.3f} {shown:>8}")
+        print(f"{name:22} {b:3d} {t:3d} {med:10.3f} {p95:8.3f} {shown:>8}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"threads": 1, "rows": rows}, indent=1) + "\n")
     print(f"wrote {args.out}")

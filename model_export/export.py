@@ -1,6 +1,7 @@
 """Export to ONNX, with a parity check against PyTorch and a padding check, and the manifest.
 
-MM-ITF exports with a dynamic batch B and token count T; the parity check runs ONNX Runtime and
+MM-ITF's graph is written node by node from the trained parameters (``model_export/graph.py``),
+with a dynamic batch B and token count T; the parity check runs ONNX Runtime and
 PyTorch on the same batches for B in {1, 7, 64} and T in {2, 5, 13, 65} and requires
 max |Δ| ≤ 1e-4; the padding check appends padded tokens to a batch and requires the real tokens'
 scores to stay within 1e-5. The baseline's MLP exports with a dynamic batch and the same parity
@@ -23,13 +24,14 @@ import torch
 from app.baseline import hand_vector
 from app.engine import BaselineEngine, MMITFEngine
 from app.features import FeatureBatch, encode_batch
+from model_export.graph import write_graph
 from model_export.model import MMITF, PointingMLP
 
 PARITY_B = (1, 7, 64)
 PARITY_T = (2, 5, 13, 65)
 PARITY_TOL = 1e-4
 PADDING_TOL = 1e-5
-OPSET = 18
+BASELINE_OPSET = 18  # the baseline's MLP, through torch.onnx.export
 
 
 def random_batch(batch: int, tokens: int, rng: np.random.Generator) -> FeatureBatch:
@@ -50,29 +52,10 @@ def _torch_inputs(batch: FeatureBatch) -> tuple[torch.Tensor, ...]:
 
 
 def export_mmitf(model: MMITF, path: Path) -> list[str]:
-    """Write ``path``; return the graph's input names (mmitf2 does not read ``relation``)."""
+    """Write ``path`` (the serving graph of :mod:`model_export.graph`); return the graph's input
+    names (mmitf2 does not read ``relation``)."""
     model.eval()
-    example = _torch_inputs(random_batch(4, 6, np.random.default_rng(0)))
-    names = ["pose", "objects", "relation", "mask"]
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with warnings.catch_warnings(), redirect_stdout(io.StringIO()):
-        warnings.simplefilter("ignore")  # the exporter's own chatter, not our problem
-        torch.onnx.export(
-            model,
-            example,
-            str(path),
-            input_names=names,
-            output_names=["scores"],
-            dynamic_axes={
-                "pose": {0: "B"},
-                "objects": {0: "B", 1: "T"},
-                "relation": {0: "B", 1: "T"},
-                "mask": {0: "B", 1: "T"},
-                "scores": {0: "B", 1: "T"},
-            },
-            opset_version=OPSET,
-            dynamo=False,
-        )
+    write_graph(model, path)
     return MMITFEngine(path).input_names
 
 
@@ -88,7 +71,7 @@ def export_baseline(mlp: PointingMLP, path: Path) -> None:
             input_names=["hand"],
             output_names=["pointing"],
             dynamic_axes={"hand": {0: "B"}, "pointing": {0: "B"}},
-            opset_version=OPSET,
+            opset_version=BASELINE_OPSET,
             dynamo=False,
         )
 

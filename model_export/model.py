@@ -16,8 +16,10 @@ Inputs (``app/features.py`` makes them): ``pose`` (B, 21, 2) normalised landmark
   each other, then to the memory; a feed-forward head gives one logit per token, and a sigmoid the
   score.
 
-Attention is written out with reshapes that keep the token axis symbolic (-1), so the ONNX graph
-takes any B and T (``nn.MultiheadAttention`` traced by the legacy exporter does not: FACTS.md).
+Attention is written out with reshapes that keep the token axis symbolic (-1), so a traced ONNX
+graph takes any B and T (``nn.MultiheadAttention`` traced by the legacy exporter does not:
+FACTS.md). The shipped graph is not traced: ``model_export/graph.py`` writes it from these
+modules' parameters, and the export checks it against this forward.
 """
 
 from __future__ import annotations

@@ -52,7 +52,7 @@ def export_checkpoints(checkpoints: Sequence[Path], out: Path) -> dict[str, Any]
 
     from app.engine import BaselineEngine, MMITFEngine, sha256
     from model_export.export import (
-        OPSET,
+        BASELINE_OPSET,
         export_baseline,
         export_mmitf,
         io_spec,
@@ -61,6 +61,7 @@ def export_checkpoints(checkpoints: Sequence[Path], out: Path) -> dict[str, Any]
         parity_mmitf,
         write_manifest,
     )
+    from model_export.graph import OPSET as MMITF_OPSET
     from model_export.model import MMITF, PointingMLP
     from model_export.train import load_checkpoint
 
@@ -87,11 +88,19 @@ def export_checkpoints(checkpoints: Sequence[Path], out: Path) -> dict[str, Any]
         kept.parent.mkdir(parents=True, exist_ok=True)
         if Path(ckpt_path).resolve() != kept.resolve():
             shutil.copyfile(ckpt_path, kept)
+        kept_sha = sha256(kept)
+        previous = manifest["files"].get(name, {})
+        evaluation = None  # filled by `mmitf evaluate --update-manifest`
+        if previous.get("checkpoint", {}).get("sha256") == kept_sha:
+            # the same trained model in a new file: its evaluation stays until re-run (its
+            # `file_sha256` names the file it was measured on; the cross-validation is the
+            # training recipe's and is kept by an evaluation without --cv)
+            evaluation = previous.get("evaluation")
         manifest["files"][name] = {
             "kind": kind,
             "sha256": sha256(path),
             "bytes": path.stat().st_size,
-            "opset": OPSET,
+            "opset": BASELINE_OPSET if kind == "baseline" else MMITF_OPSET,
             **io_spec(kind, input_names),
             "config": ckpt["model_args"],
             "parameters": ckpt.get("parameters"),
@@ -107,9 +116,9 @@ def export_checkpoints(checkpoints: Sequence[Path], out: Path) -> dict[str, Any]
                 "val_accuracy": round(history["best_val_accuracy"], 4),
                 "seconds": round(history["seconds"], 1),
             },
-            "checkpoint": {"path": f"checkpoints/{kind}.pt", "sha256": sha256(kept)},
+            "checkpoint": {"path": f"checkpoints/{kind}.pt", "sha256": kept_sha},
             "checks": checks,
-            "evaluation": None,  # filled by `mmitf evaluate --update-manifest`
+            "evaluation": evaluation,
         }
     manifest["format"] = MANIFEST_FORMAT
     write_manifest(out / "manifest.json", manifest)
@@ -249,12 +258,16 @@ def run_evaluation(
 
         for entry in manifest["files"].values():
             kind = entry["kind"]
+            cv_figures = report.get("cv", {}).get(kind, {}).get("mean_std")
+            if not cv:  # not re-run: an evaluation there is of this checkpoint (export kept it)
+                cv_figures = (entry.get("evaluation") or {}).get("cv")
             entry["evaluation"] = {
+                "file_sha256": entry["sha256"],  # the file these figures were measured on
                 "data": ds.meta.get("command"),
                 "test_scenes": list(ds.split.test),
                 "test": {k: round(v, 4) for k, v in report["test"][kind].items() if k in METRICS},
                 "test_hands": len(items),
-                "cv": report.get("cv", {}).get(kind, {}).get("mean_std"),
+                "cv": cv_figures,
                 "real_frames_all_correct": report.get("real", {}).get("all_correct", {}).get(kind),
             }
         write_manifest(Path(weights) / "manifest.json", manifest)

@@ -84,6 +84,31 @@ def test_evaluate_writes_the_report_and_fills_the_manifest(trained) -> None:
     md = (out / "evaluation.md").read_text()
     assert "MM-ITF, 3 modalities" in md and "± " in md
     manifest = json.loads((weights / "manifest.json").read_text())
-    assert manifest["files"]["mmitf3.onnx"]["evaluation"]["test"]["accuracy"] == pytest.approx(
+    evaluation = manifest["files"]["mmitf3.onnx"]["evaluation"]
+    assert evaluation["test"]["accuracy"] == pytest.approx(
         report["test"]["mmitf3"]["accuracy"], abs=1e-4
     )
+    assert evaluation["file_sha256"] == manifest["files"]["mmitf3.onnx"]["sha256"]
+    assert evaluation["cv"]["accuracy"]["mean"] == pytest.approx(
+        report["cv"]["mmitf3"]["mean_std"]["accuracy"]["mean"]
+    )
+
+    # re-exporting the same checkpoint keeps its evaluation; evaluating again without --cv
+    # measures the file again and keeps the cross-validation, which is the training's
+    assert main(["export", str(trained / "mmitf3.pt"), "--out", str(weights)]) == 0
+    kept = json.loads((weights / "manifest.json").read_text())["files"]["mmitf3.onnx"]
+    assert kept["evaluation"] == evaluation
+    assert main(["evaluate", "--data", str(trained / "data"), "--weights", str(weights), "--out",
+                 str(trained / "eval2"), "--update-manifest"]) == 0  # fmt: skip
+    again = json.loads((weights / "manifest.json").read_text())["files"]["mmitf3.onnx"]
+    assert again["evaluation"]["cv"] == evaluation["cv"]
+    assert again["evaluation"]["test"] == evaluation["test"]
+
+    # an entry that came from another checkpoint loses its evaluation when this one replaces it
+    other = json.loads((weights / "manifest.json").read_text())
+    other["files"]["mmitf3.onnx"]["checkpoint"]["sha256"] = "0" * 64
+    (weights / "manifest.json").write_text(json.dumps(other))
+    assert main(["export", str(trained / "mmitf3.pt"), "--out", str(weights)]) == 0
+    replaced = json.loads((weights / "manifest.json").read_text())["files"]
+    assert replaced["mmitf3.onnx"]["evaluation"] is None
+    assert replaced["mmitf2.onnx"]["evaluation"] is not None  # not exported now: kept

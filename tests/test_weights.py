@@ -39,6 +39,7 @@ def test_files_match_the_manifest(name: str) -> None:
     assert entry["training"]["command"].startswith("mmitf train")
     assert isinstance(entry["training"]["seed"], int)
     assert entry["evaluation"] is not None
+    assert entry["evaluation"]["file_sha256"] == entry["sha256"]  # measured on this very file
 
 
 @pytest.mark.parametrize("name", FILES)

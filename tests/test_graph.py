@@ -1,0 +1,60 @@
+"""The serving graph written from a model's parameters (model_export/graph.py) computes what the
+PyTorch model computes, for every configuration the model takes."""
+
+from __future__ import annotations
+
+from collections import Counter
+
+import onnx
+import pytest
+import torch
+
+from app.engine import MMITFEngine
+from model_export.export import padding_check, parity_mmitf
+from model_export.graph import OPSET, build_graph, write_graph
+from model_export.model import MMITF, MMITFConfig
+
+CONFIGS = {
+    "mmitf3": MMITFConfig(),
+    "mmitf2": MMITFConfig(modalities=2),
+    "relation_location": MMITFConfig(relation_location=True),
+    "other_shape": MMITFConfig(
+        d_model=32, heads=2, encoder_layers=1, decoder_layers=3, ffn=40, pe_scale=250.0
+    ),
+}
+
+
+def _model(cfg: MMITFConfig, seed: int = 0) -> MMITF:
+    """A model with every parameter away from its initial value (LayerNorm's ones and zeros
+    would hide a wrong scale or shift)."""
+    torch.manual_seed(seed)
+    model = MMITF(cfg).eval()
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.2 * torch.randn_like(p))
+    return model
+
+
+@pytest.mark.parametrize("name", sorted(CONFIGS))
+def test_the_graph_agrees_with_pytorch(name: str, tmp_path) -> None:
+    model = _model(CONFIGS[name])
+    path = tmp_path / f"{name}.onnx"
+    write_graph(model, path)
+    engine = MMITFEngine(path)
+    expected = ["pose", "objects", "relation", "mask"]
+    if name == "mmitf2":  # two modalities: no relationship tokens
+        expected.remove("relation")
+    assert engine.input_names == expected
+    assert parity_mmitf(model, engine).max_abs_diff <= 1e-4  # B in {1, 7, 64}, T in {2, 5, 13, 65}
+    assert padding_check(engine).max_abs_diff <= 1e-5
+
+
+def test_the_graph_reads_the_batch_size_once_and_the_mask_once() -> None:
+    graph = build_graph(_model(CONFIGS["mmitf3"]))
+    ops = Counter(node.op_type for node in graph.graph.node)
+    assert graph.opset_import[0].version == OPSET
+    assert ops["Shape"] == 1 and ops["Where"] == 1
+    # every linear layer is one Gemm with its bias: 5 per encoder block, 7 per decoder block
+    # (the self-attention's queries, keys and values in one), 2 in the head, 3 embeddings
+    assert ops["Gemm"] == 2 * 5 + 2 * 7 + 2 + 3
+    onnx.checker.check_model(graph, full_check=True)
