@@ -146,17 +146,7 @@ class RequestMetrics:
         finally:
             route = scope.get("route")
             path = getattr(route, "path", None) or "unmatched"
-            m = self.state.metrics
-            m.requests.labels(path, str(status)).inc()
-            m.latency.labels(path, str(status)).observe(time.perf_counter() - start)
-            if status == 499:
-                m.rejected.labels("client_gone").inc()
-            elif status == 503:
-                m.rejected.labels("unavailable").inc()
-            elif status == 504:
-                m.rejected.labels("deadline").inc()
-            elif 400 <= status < 500 and status != 404:
-                m.rejected.labels(f"client_{status}").inc()
+            self.state.metrics.request(path, status, time.perf_counter() - start)
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:

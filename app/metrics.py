@@ -3,11 +3,17 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 
 LATENCY_BUCKETS = (0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0)
 BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256)
+REJECTIONS = {
+    499: "client_gone",
+    503: "unavailable",
+    504: "deadline",
+}  # other 4xx but 404: client_<status>
 
 
 class Metrics:
@@ -67,6 +73,28 @@ class Metrics:
         self.rejected = Counter(
             "mmitf_rejected_total", "requests refused or dropped, by reason", ["reason"], registry=r
         )
+
+        # each (route, status)'s children, looked up once: ``labels()`` costs a few µs a call
+        self._per_request: dict[tuple[str, int], tuple[Any, Any, Any]] = {}
+
+    def request(self, route: str, status: int, seconds: float) -> None:
+        """One HTTP request answered: its count, its latency, and a rejection's reason."""
+        children = self._per_request.get((route, status))
+        if children is None:
+            reason = REJECTIONS.get(status)
+            if reason is None and 400 <= status < 500 and status != 404:
+                reason = f"client_{status}"
+            children = (
+                self.requests.labels(route, str(status)),
+                self.latency.labels(route, str(status)),
+                self.rejected.labels(reason) if reason else None,
+            )
+            self._per_request[(route, status)] = children
+        count, latency, rejected = children
+        count.inc()
+        latency.observe(seconds)
+        if rejected is not None:
+            rejected.inc()
 
     def observer(self, model: str) -> QueueObserver:
         return QueueObserver(self, model)

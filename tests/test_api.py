@@ -317,6 +317,35 @@ def test_health_ready_info_and_metrics(client) -> None:  # type: ignore[no-untyp
     assert 'route="/predict",status="200"' in text
 
 
+def test_metrics_count_each_request_by_route_status_and_rejection_reason() -> None:
+    from prometheus_client.parser import text_string_to_metric_families
+
+    def samples(c: TestClient) -> dict[tuple[str, tuple[tuple[str, str], ...]], float]:
+        families = text_string_to_metric_families(c.get("/metrics").text)
+        return {(s.name, tuple(sorted(s.labels.items()))): s.value
+                for f in families for s in f.samples}  # fmt: skip
+
+    with TestClient(create_app(settings())) as c:
+        for _ in range(3):
+            assert c.post("/predict", json=body()).status_code == 200
+        for _ in range(2):
+            assert c.post("/predict", content=b"{", headers={"content-type": "application/json"}
+                          ).status_code == 400  # fmt: skip
+        assert c.post("/predict", content=b"x", headers={"content-type": "text/plain"}
+                      ).status_code == 415  # fmt: skip
+        assert c.get("/nowhere").status_code == 404
+        got = samples(c)
+    ok = (("route", "/predict"), ("status", "200"))
+    assert got[("mmitf_requests_total", ok)] == 3
+    assert got[("mmitf_request_seconds_count", ok)] == 3
+    assert got[("mmitf_requests_total", (("route", "/predict"), ("status", "400")))] == 2
+    assert got[("mmitf_rejected_total", (("reason", "client_400"),))] == 2
+    assert got[("mmitf_rejected_total", (("reason", "client_415"),))] == 1
+    assert got[("mmitf_requests_total", (("route", "unmatched"), ("status", "404")))] == 1
+    assert (("mmitf_rejected_total", (("reason", "client_404"),))) not in got  # not a rejection
+    assert (("mmitf_rejected_total", (("reason", "client_200"),))) not in got
+
+
 def test_not_ready_before_startup() -> None:
     app = create_app(settings())
     c = TestClient(app)  # no `with`: the lifespan has not run

@@ -24,7 +24,7 @@ from app.pipeline import (
     objects_from_request,
     response,
 )
-from app.routes.deps import PipelineDep, StateDep
+from app.routes.deps import serving
 from app.routes.predict import _loads
 from app.schemas import PredictRequest
 from app.state import ServiceState
@@ -40,16 +40,18 @@ async def _scene(request: Request, state: ServiceState) -> tuple[PredictRequest,
 
 
 @router.post("/_bench/features")
-async def features(request: Request, state: StateDep, pipeline: PipelineDep) -> Response:
+async def features(request: Request) -> Response:
+    state, _ = serving(request)  # as /predict does
     _, scene = await _scene(request, state)
     batch = batch_features([Job(scene)])  # the model's inputs, as the batch function makes them
     return Response(b'{"hands": %d}' % len(batch.pose), media_type="application/json")
 
 
 @router.post("/_bench/direct")
-async def direct(request: Request, state: StateDep, pipeline: PipelineDep) -> Response:
+async def direct(request: Request) -> Response:
     # the model runs right here, on the event loop: no queue, no thread hop
     start = time.perf_counter()
+    state, pipeline = serving(request)
     req, scene = await _scene(request, state)
     model = pipeline.predictor.model(req.model)
     ((scores, took),) = batch_function(model.engine)([Job(scene)])

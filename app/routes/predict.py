@@ -12,7 +12,7 @@ from pydantic import Field, TypeAdapter, ValidationError
 from starlette.datastructures import FormData, UploadFile
 
 from app.errors import BadRequest, InvalidInput, PayloadTooLarge, UnsupportedMedia, _describe
-from app.routes.deps import PipelineDep, StateDep
+from app.routes.deps import serving
 from app.schemas import ErrorResponse, ObjectIn, PredictParams, PredictRequest, PredictResponse
 
 router = APIRouter(tags=["predict"])
@@ -208,12 +208,13 @@ def _queries(raw: str | None) -> list[str] | None:
     openapi_extra=_BODY,
     summary="Which object each hand points at",
 )
-async def predict(request: Request, pipeline: PipelineDep, state: StateDep) -> Response:
+async def predict(request: Request) -> Response:
     """Keypoints and objects as JSON; or a JPEG / PNG frame, raw or as multipart with its objects.
 
     Each hand's objects come back ranked by score; the top token is the answer, the non-object
     token meaning "not pointing".
     """
+    state, pipeline = serving(request)
     settings = state.settings
     params, deadline_ms = _params(request)
     model, top_k, annotate, scene = params.model, params.top_k, params.annotate, params.scene
