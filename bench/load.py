@@ -13,7 +13,10 @@ percentiles are skewed at low concurrency, shared/FACTS.md). Measured, interleav
   ``/_bench/features`` (parse and features only: the ceiling);
 - keypoints at constant request rates (open loop; latency counted from the scheduled send);
 - a 640 x 480 real JPEG with its objects as multipart, against MediaPipe's own time on it;
-- websocket streams of that JPEG at 30 frames/s: one, and four at once.
+- websocket streams of that JPEG at 30 frames/s: one, and four at once;
+- before each round, how much CPU time the server's core loses to the machine itself: a busy loop
+  on it for 3 s, counting the gaps between its clock reads (a VM's cores are taken away now and
+  then, for up to tens of ms: no request in flight then can be answered in time).
 """
 
 from __future__ import annotations
@@ -108,20 +111,25 @@ def multipart(jpeg: bytes, objects: list[dict[str, Any]]) -> tuple[bytes, str]:
 # ----------------------------------------------------------------------------- client
 
 
-async def _response(reader: asyncio.StreamReader) -> int:
+async def _response(reader: asyncio.StreamReader) -> tuple[int, bytes]:
     head = await reader.readuntil(b"\r\n\r\n")
     status = int(head.split(b" ", 2)[1])
     length = 0
     for line in head.split(b"\r\n"):
         if line[:15].lower() == b"content-length:":
             length = int(line[15:])
-    await reader.readexactly(length)
-    return status
+    return status, await reader.readexactly(length)
 
 
 async def closed_loop(
-    port: int, request: bytes, connections: int, seconds: float
+    port: int,
+    request: bytes,
+    connections: int,
+    seconds: float,
+    bodies: list[bytes] | None = None,
 ) -> dict[str, Any]:
+    """``connections`` clients each sending the next request when the last is answered; the
+    answers' bodies go to ``bodies`` when given."""
     latencies: list[float] = []
     errors = 0
     end = time.perf_counter() + seconds
@@ -133,9 +141,12 @@ async def closed_loop(
             while time.perf_counter() < end:
                 t = time.perf_counter()
                 writer.write(request)
-                if await _response(reader) != 200:
-                    errors += 1
+                status, body = await _response(reader)
                 latencies.append(time.perf_counter() - t)
+                if status != 200:
+                    errors += 1
+                elif bodies is not None:
+                    bodies.append(body)
         finally:
             writer.close()
 
@@ -159,7 +170,7 @@ async def open_loop(port: int, request: bytes, rate: float, seconds: float) -> d
         nonlocal errors
         reader, writer = await pool.get()
         writer.write(request)
-        if await _response(reader) != 200:
+        if (await _response(reader))[0] != 200:
             errors += 1
         latencies.append(time.perf_counter() - at)
         pool.put_nowait((reader, writer))
@@ -324,6 +335,29 @@ def _mediapipe_ms(rgb: Any, repeats: int) -> float:
     return round(statistics.median(times) * 1e3, 2)
 
 
+def stalls(core: int, seconds: float = 3.0) -> dict[str, float]:
+    """How much of ``seconds`` a busy loop on ``core`` did not get: the gaps of over 1 ms between
+    its clock reads (this machine is a VM whose cores are taken away now and then). Nothing else
+    of the benchmark runs meanwhile."""
+    os.sched_setaffinity(0, {core})
+    try:
+        gaps = []
+        last = start = time.perf_counter()
+        while last - start < seconds:
+            now = time.perf_counter()
+            if now - last > 1e-3:
+                gaps.append(now - last)
+            last = now
+    finally:
+        os.sched_setaffinity(0, {CLIENT_CORE})
+    return {
+        "seconds": seconds,
+        "lost_pct": round(100 * sum(gaps) / seconds, 1),
+        "gaps_over_10ms": sum(g > 0.01 for g in gaps),
+        "longest_ms": round(max(gaps, default=0.0) * 1e3, 1),
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seconds", type=float, default=4.0)
@@ -344,7 +378,11 @@ def main() -> None:
     rate_runs: dict[int, list[dict[str, Any]]] = {}
     image_runs: list[dict[str, Any]] = []
     mp_runs: list[float] = []
+    in_request_mp: list[float] = []  # the server's own MediaPipe time on those requests
+    stall_runs: list[dict[str, float]] = []
     for _round in range(args.rounds):
+        stall_runs.append(stalls(SERVER_CORE))
+        print(f"server core, a busy loop for 3 s: {stall_runs[-1]}", flush=True)
         for label, env in (("batching on", BATCHING_ON), ("batching off", BATCHING_OFF)):
             server = Server(env)
             try:
@@ -372,13 +410,21 @@ def main() -> None:
                             f"  p99 {r['p99_ms']:.2f} ms",
                             flush=True,
                         )
+                    answers: list[bytes] = []
                     image_runs.append(
-                        asyncio.run(closed_loop(server.port, image_request, 1, args.seconds))
+                        asyncio.run(
+                            closed_loop(server.port, image_request, 1, args.seconds, answers)
+                        )
+                    )
+                    in_request_mp.append(
+                        statistics.median(json.loads(a)["timings_ms"]["hands"] for a in answers)
                     )
                     mp_runs.append(mediapipe_ms(jpeg))  # right after, on the same core
             finally:
                 server.stop()
 
+    stream_stalls = stalls(SERVER_CORE)
+    print(f"server core, a busy loop for 3 s before the streams: {stream_stalls}", flush=True)
     server = Server(BATCHING_ON)
     try:
         rss_before = server.rss_mb()
@@ -394,8 +440,10 @@ def main() -> None:
     finally:
         server.stop()
     mp = statistics.median(mp_runs)
-    image_rounds = [{"p50_ms": r["p50_ms"], "mediapipe_ms": m}
-                    for r, m in zip(image_runs, mp_runs, strict=True)]  # fmt: skip
+    image_rounds = [
+        {"p50_ms": r["p50_ms"], "mediapipe_ms": m, "in_request_mediapipe_ms": h}
+        for r, m, h in zip(image_runs, mp_runs, in_request_mp, strict=True)
+    ]
 
     def best(runs: list[dict[str, Any]]) -> dict[str, Any]:
         """Of repeated runs, the median by throughput."""
@@ -420,7 +468,11 @@ def main() -> None:
             f"p95 {r['p95_ms']:.2f} ms, p99 {r['p99_ms']:.2f} ms"
         )
     img = best(image_runs)
-    print(f"\n640x480 JPEG, 1 connection: p50 {img['p50_ms']:.1f} ms; MediaPipe alone {mp:.1f} ms")
+    print(
+        f"\n640x480 JPEG, 1 connection: p50 {img['p50_ms']:.1f} ms; MediaPipe alone {mp:.1f} ms, "
+        f"in the requests (timings_ms.hands) {statistics.median(in_request_mp):.1f} ms"
+    )
+    print(f"server core stalls per round: {stall_runs}")
     print(f"stream, 1 at 30 fps: {one}")
     print(f"streams, 4 at 30 fps: {many}; server RSS {rss_before} -> {rss_after} MB")
     ceiling32 = table["features only (ceiling)"][32]["rps"]
@@ -433,7 +485,13 @@ def main() -> None:
             name: {str(c): r for c, r in by_c.items()} for name, by_c in table.items()
         },
         "keypoints_constant_rate": {str(rate): best(runs) for rate, runs in rate_runs.items()},
-        "image_640x480": {"closed_loop_1": img, "mediapipe_ms": mp, "rounds": image_rounds},
+        "image_640x480": {
+            "closed_loop_1": img,
+            "mediapipe_ms": mp,
+            "in_request_mediapipe_ms": statistics.median(in_request_mp),
+            "rounds": image_rounds,
+        },
+        "server_core_stalls": {"rounds": stall_runs, "before_streams": stream_stalls},
         "stream_one_30fps": one,
         "streams_four_30fps": many,
         "server_rss_mb": {"before_streams": rss_before, "after_streams": rss_after},
@@ -446,6 +504,11 @@ def main() -> None:
             # per round, the image path's median less MediaPipe's own time measured right after
             "image_median_minus_mediapipe_ms": round(
                 statistics.median(r["p50_ms"] - r["mediapipe_ms"] for r in image_rounds), 2
+            ),
+            # the same against MediaPipe's time inside those requests (frames with gaps between)
+            "image_median_minus_in_request_mediapipe_ms": round(
+                statistics.median(r["p50_ms"] - r["in_request_mediapipe_ms"] for r in image_rounds),
+                2,
             ),
         },
     }
