@@ -104,20 +104,25 @@ class Metrics:
 
 
 class QueueObserver:
-    """The batching queue's reports for one model (``app.batcher.BatchObserver``)."""
+    """The batching queue's reports for one model (``app.batcher.BatchObserver``), on that model's
+    metric children, looked up once."""
 
     def __init__(self, metrics: Metrics, model: str) -> None:
         self.m = metrics
         self.model = model
+        self._depth = metrics.queue_depth.labels(model)
+        self._size = metrics.batch_size.labels(model)
+        self._inference = metrics.inference.labels(model)
+        self._wait = metrics.queue_wait.labels(model)
 
     def queue_depth(self, units: int) -> None:
-        self.m.queue_depth.labels(self.model).set(units)
+        self._depth.set(units)
 
     def batch(self, size: int, units: int, waits_s: Sequence[float], run_s: float) -> None:
-        self.m.batch_size.labels(self.model).observe(units)
-        self.m.inference.labels(self.model).observe(run_s)
+        self._size.observe(units)
+        self._inference.observe(run_s)
         for w in waits_s:
-            self.m.queue_wait.labels(self.model).observe(w)
+            self._wait.observe(w)
 
     def dropped(self, reason: str, count: int) -> None:
         self.m.rejected.labels(reason).inc(count)

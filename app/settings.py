@@ -27,7 +27,10 @@ class Settings(BaseSettings):
     # the batching queue
     max_batch_size: int = Field(64, ge=1, description="hands per batch")
     max_wait_ms: float = Field(
-        2.0, ge=0, description="wait this long for more hands, only when requests are queuing"
+        0.0,
+        ge=0,
+        description="wait this long for more hands, only when requests are queuing (0: a batch "
+        "is whatever waits when the engine frees)",
     )
     max_queue: int = Field(1024, ge=1, description="hands waiting; beyond this: 503")
     deadline_ms: float = Field(

@@ -8,9 +8,9 @@ percentiles are skewed at low concurrency, shared/FACTS.md). Measured, interleav
 ``--rounds`` rounds since this machine is noisy:
 
 - keypoints JSON (21 landmarks, 10 objects), closed loop at 1 … 64 connections, on
-  ``POST /predict`` with batching on (64 hands, 2 ms only under load) and off (batches of one, no
-  wait), on ``/_bench/direct`` (the model run in the handler, no queue) and on
-  ``/_bench/features`` (parse and features only: the ceiling);
+  ``POST /predict`` with batching on (the defaults: 64 hands, no wait), on with a 2 ms wait (spent
+  only while requests queue) and off (batches of one), on ``/_bench/direct`` (the model run in
+  the handler, no queue) and on ``/_bench/features`` (parse and features only: the ceiling);
 - keypoints at constant request rates (open loop; latency counted from the scheduled send);
 - a 640 x 480 real JPEG with its objects as multipart, against MediaPipe's own time on it;
 - websocket streams of that JPEG at 30 frames/s: one, and four at once;
@@ -304,7 +304,8 @@ class Server:
             self.proc.kill()
 
 
-BATCHING_ON = {"MMITF_MAX_BATCH_SIZE": "64", "MMITF_MAX_WAIT_MS": "2"}
+BATCHING_ON = {"MMITF_MAX_BATCH_SIZE": "64", "MMITF_MAX_WAIT_MS": "0"}  # the defaults
+BATCHING_WAIT = {"MMITF_MAX_BATCH_SIZE": "64", "MMITF_MAX_WAIT_MS": "2"}
 BATCHING_OFF = {"MMITF_MAX_BATCH_SIZE": "1", "MMITF_MAX_WAIT_MS": "0"}
 
 
@@ -383,7 +384,11 @@ def main() -> None:
     for _round in range(args.rounds):
         stall_runs.append(stalls(SERVER_CORE))
         print(f"server core, a busy loop for 3 s: {stall_runs[-1]}", flush=True)
-        for label, env in (("batching on", BATCHING_ON), ("batching off", BATCHING_OFF)):
+        for label, env in (
+            ("batching on", BATCHING_ON),
+            ("batching on, 2 ms wait", BATCHING_WAIT),
+            ("batching off", BATCHING_OFF),
+        ):
             server = Server(env)
             try:
                 routes = {label: keypoints["/predict"]}
