@@ -13,7 +13,7 @@ percentiles are skewed at low concurrency, shared/FACTS.md). Measured, interleav
   the handler, no queue) and on ``/_bench/features`` (parse and features only: the ceiling);
 - keypoints at constant request rates (open loop; latency counted from the scheduled send);
 - a 640 x 480 real JPEG with its objects as multipart, against MediaPipe's own time on it;
-- websocket streams of that JPEG at 30 frames/s: one, and four at once;
+- websocket streams of that JPEG at 30 frames/s: one in each round, and four at once at the end;
 - before each round, how much CPU time the server's core loses to the machine itself: a busy loop
   on it for 3 s, counting the gaps between its clock reads (a VM's cores are taken away now and
   then, for up to tens of ms: no request in flight then can be answered in time).
@@ -381,6 +381,7 @@ def main() -> None:
     mp_runs: list[float] = []
     in_request_mp: list[float] = []  # the server's own MediaPipe time on those requests
     stall_runs: list[dict[str, float]] = []
+    stream_runs: list[dict[str, Any]] = []  # one stream at 30 frames/s, each round
     for _round in range(args.rounds):
         stall_runs.append(stalls(SERVER_CORE))
         print(f"server core, a busy loop for 3 s: {stall_runs[-1]}", flush=True)
@@ -425,6 +426,7 @@ def main() -> None:
                         statistics.median(json.loads(a)["timings_ms"]["hands"] for a in answers)
                     )
                     mp_runs.append(mediapipe_ms(jpeg))  # right after, on the same core
+                    stream_runs.append(asyncio.run(stream(server.port, jpeg, objects, 30, 8)))
             finally:
                 server.stop()
 
@@ -433,7 +435,6 @@ def main() -> None:
     server = Server(BATCHING_ON)
     try:
         rss_before = server.rss_mb()
-        one = asyncio.run(stream(server.port, jpeg, objects, 30, 8))
 
         async def four() -> list[dict[str, Any]]:
             return list(
@@ -449,6 +450,8 @@ def main() -> None:
         {"p50_ms": r["p50_ms"], "mediapipe_ms": m, "in_request_mediapipe_ms": h}
         for r, m, h in zip(image_runs, mp_runs, in_request_mp, strict=True)
     ]
+
+    one = sorted(stream_runs, key=lambda r: r["answered_fps"])[len(stream_runs) // 2]
 
     def best(runs: list[dict[str, Any]]) -> dict[str, Any]:
         """Of repeated runs, the median by throughput."""
@@ -478,10 +481,25 @@ def main() -> None:
         f"in the requests (timings_ms.hands) {statistics.median(in_request_mp):.1f} ms"
     )
     print(f"server core stalls per round: {stall_runs}")
-    print(f"stream, 1 at 30 fps: {one}")
+    print(f"stream, 1 at 30 fps (the median round): {one}")
     print(f"streams, 4 at 30 fps: {many}; server RSS {rss_before} -> {rss_after} MB")
-    ceiling32 = table["features only (ceiling)"][32]["rps"]
-    on32 = table["batching on"][32]
+    # the checks per round (each round's routes ran on one server, minutes apart at most: the
+    # machine's noise drifts between rounds more than within one), then their median
+    on, ceiling, direct = (sweep[k] for k in ("batching on", "features only (ceiling)",
+                                                  "direct (no queue)"))  # fmt: skip
+    per_round = {
+        "c32_share_of_ceiling": [round(a["rps"] / b["rps"], 3)
+                                 for a, b in zip(on[32], ceiling[32], strict=True)],
+        "c32_p99_ms": [r["p99_ms"] for r in on[32]],
+        "c1_median_vs_direct": [round(a["p50_ms"] / b["p50_ms"], 3)
+                                for a, b in zip(on[1], direct[1], strict=True)],
+        "image_median_minus_mediapipe_ms": [round(r["p50_ms"] - r["mediapipe_ms"], 2)
+                                            for r in image_rounds],
+        "image_median_minus_in_request_mediapipe_ms": [
+            round(r["p50_ms"] - r["in_request_mediapipe_ms"], 2) for r in image_rounds],
+        "one_stream_answered_fps": [r["answered_fps"] for r in stream_runs],
+    }  # fmt: skip
+
     result = {
         "machine": {"cpus": os.cpu_count(), "server_core": SERVER_CORE, "client_core": CLIENT_CORE},
         "seconds_per_point": args.seconds,
@@ -500,24 +518,11 @@ def main() -> None:
         "stream_one_30fps": one,
         "streams_four_30fps": many,
         "server_rss_mb": {"before_streams": rss_before, "after_streams": rss_after},
-        "checks": {
-            "c32_share_of_ceiling": round(on32["rps"] / ceiling32, 3),
-            "c32_p99_ms": on32["p99_ms"],
-            "c1_median_vs_direct": round(
-                table["batching on"][1]["p50_ms"] / table["direct (no queue)"][1]["p50_ms"], 3
-            ),
-            # per round, the image path's median less MediaPipe's own time measured right after
-            "image_median_minus_mediapipe_ms": round(
-                statistics.median(r["p50_ms"] - r["mediapipe_ms"] for r in image_rounds), 2
-            ),
-            # the same against MediaPipe's time inside those requests (frames with gaps between)
-            "image_median_minus_in_request_mediapipe_ms": round(
-                statistics.median(r["p50_ms"] - r["in_request_mediapipe_ms"] for r in image_rounds),
-                2,
-            ),
-        },
+        "checks": {k: round(statistics.median(v), 3) for k, v in per_round.items()},
+        "checks_per_round": per_round,
     }
-    print(f"\nchecks: {result['checks']}")
+    print(f"\nchecks (median over rounds): {result['checks']}")
+    print(f"per round: {per_round}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1) + "\n")
     print(f"wrote {args.out}")
