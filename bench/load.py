@@ -380,6 +380,7 @@ def main() -> None:
     image_runs: list[dict[str, Any]] = []
     mp_runs: list[float] = []
     in_request_mp: list[float] = []  # the server's own MediaPipe time on those requests
+    image_steps: list[dict[str, float]] = []  # the medians of those requests' timings_ms
     stall_runs: list[dict[str, float]] = []
     stream_runs: list[dict[str, Any]] = []  # one stream at 30 frames/s, each round
     for _round in range(args.rounds):
@@ -422,9 +423,11 @@ def main() -> None:
                             closed_loop(server.port, image_request, 1, args.seconds, answers)
                         )
                     )
-                    in_request_mp.append(
-                        statistics.median(json.loads(a)["timings_ms"]["hands"] for a in answers)
+                    steps = [json.loads(a)["timings_ms"] for a in answers]
+                    image_steps.append(
+                        {k: round(statistics.median(t[k] for t in steps), 2) for k in steps[0]}
                     )
+                    in_request_mp.append(image_steps[-1]["hands"])
                     mp_runs.append(mediapipe_ms(jpeg))  # right after, on the same core
                     stream_runs.append(asyncio.run(stream(server.port, jpeg, objects, 30, 8)))
             finally:
@@ -447,8 +450,13 @@ def main() -> None:
         server.stop()
     mp = statistics.median(mp_runs)
     image_rounds = [
-        {"p50_ms": r["p50_ms"], "mediapipe_ms": m, "in_request_mediapipe_ms": h}
-        for r, m, h in zip(image_runs, mp_runs, in_request_mp, strict=True)
+        {
+            "p50_ms": r["p50_ms"],
+            "mediapipe_ms": m,
+            "in_request_mediapipe_ms": h,
+            "timings_ms": steps,
+        }
+        for r, m, h, steps in zip(image_runs, mp_runs, in_request_mp, image_steps, strict=True)
     ]
 
     one = sorted(stream_runs, key=lambda r: r["answered_fps"])[len(stream_runs) // 2]
