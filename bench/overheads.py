@@ -4,7 +4,8 @@
 
 - FastAPI validating ``POST /predict``'s six query / header parameters declared on the route,
   against the route parsing them itself (``app.routes.predict._params``), for a request that sends
-  none: a bare ASGI call of each, no network;
+  none; and the service state and pipeline as declared dependencies against one call
+  (``app.routes.deps.serving``): a bare ASGI call of each, no network;
 - a round trip to the inference thread with the real MM-ITF batch function (one hand, ten
   objects): ``app.batcher.Worker`` against ``loop.run_in_executor``, less the function's own time;
 - MediaPipe on a real 640 x 480 photo (``../shared/data/images/tabletop/frame1.jpg``): a fresh
@@ -35,11 +36,13 @@ import numpy as np
 
 # at module level: the routes' annotations are strings (postponed evaluation), which FastAPI
 # resolves in this module's globals
-from fastapi import FastAPI, Header, Query, Request, Response
+from fastapi import Depends, FastAPI, Header, Query, Request, Response
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 IMAGES = ROOT.parent / "shared" / "data" / "images"
+
+from app.routes.deps import StateDep, ready_pipeline, serving  # noqa: E402
 
 
 def median_us(fn: Callable[[], Any], repeats: int = 2000) -> float:
@@ -53,10 +56,20 @@ def median_us(fn: Callable[[], Any], repeats: int = 2000) -> float:
     return round(statistics.median(times) * 1e6, 1)
 
 
-def fastapi_params() -> dict[str, float]:
+async def _stand_in_pipeline(state: StateDep) -> Any:  # as /predict's dependency was declared
+    return ready_pipeline(state)
+
+
+def fastapi_overheads() -> dict[str, dict[str, float]]:
+    """Bare ASGI calls of routes that differ in one thing: six query / header parameters declared
+    to FastAPI or parsed in the route; the service state and pipeline as declared dependencies or
+    fetched by one call (``app.routes.deps.serving``)."""
+    from types import SimpleNamespace
+
     from app.routes.predict import _params
 
     app = FastAPI()
+    app.state.service = SimpleNamespace(draining=False, ready=True, pipeline="ready")
 
     @app.post("/declared")
     async def declared(  # the six parameters as /predict declared them before
@@ -73,6 +86,19 @@ def fastapi_params() -> dict[str, float]:
     @app.post("/parsed")
     async def parsed(request: Request) -> Response:
         _params(request)
+        return Response(b"{}", media_type="application/json")
+
+    @app.post("/dependencies")
+    async def dependencies(
+        request: Request,
+        pipeline: Annotated[Any, Depends(_stand_in_pipeline)],
+        state: StateDep,
+    ) -> Response:
+        return Response(b"{}", media_type="application/json")
+
+    @app.post("/called")
+    async def called(request: Request) -> Response:
+        serving(request)
         return Response(b"{}", media_type="application/json")
 
     async def call(path: str) -> None:
@@ -101,14 +127,19 @@ def fastapi_params() -> dict[str, float]:
             times.append(time.perf_counter() - t)
         return round(statistics.median(times) * 1e6, 1)
 
-    async def both() -> dict[str, float]:
-        out: dict[str, list[float]] = {"declared_us": [], "parsed_us": []}
+    async def all_routes() -> dict[str, float]:
+        paths = ("/declared", "/parsed", "/dependencies", "/called")
+        out: dict[str, list[float]] = {path: [] for path in paths}
         for _ in range(3):  # interleaved
-            out["declared_us"].append(await measure("/declared"))
-            out["parsed_us"].append(await measure("/parsed"))
+            for path in paths:
+                out[path].append(await measure(path))
         return {k: statistics.median(v) for k, v in out.items()}
 
-    return asyncio.run(both())
+    us = asyncio.run(all_routes())
+    return {
+        "parameters": {"declared_us": us["/declared"], "parsed_us": us["/parsed"]},
+        "state_and_pipeline": {"dependencies_us": us["/dependencies"], "called_us": us["/called"]},
+    }
 
 
 def one_hand_job() -> tuple[Any, Any]:
@@ -244,7 +275,9 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=ROOT / "bench/results/overheads.json")
     args = parser.parse_args()
     os.sched_setaffinity(0, {0})
-    result: dict[str, Any] = {"core": 0, "fastapi_parameters": fastapi_params(),
+    fastapi = fastapi_overheads()
+    result: dict[str, Any] = {"core": 0, "fastapi_parameters": fastapi["parameters"],
+                              "fastapi_dependencies": fastapi["state_and_pipeline"],
                               "inference_thread_round_trip": thread_hop()}  # fmt: skip
     if IMAGES.is_dir():
         result["mediapipe"] = mediapipe_start_and_cold_onnx()

@@ -28,16 +28,10 @@ def ready_pipeline(state: ServiceState) -> Pipeline:
     return state.pipeline
 
 
-async def get_pipeline(state: StateDep) -> Pipeline:
-    return ready_pipeline(state)
-
-
-PipelineDep = Annotated[Pipeline, Depends(get_pipeline)]
-
-
 def serving(request: Request) -> tuple[ServiceState, Pipeline]:
-    """What ``get_state`` and ``get_pipeline`` give, called directly: for ``POST /predict`` (and
-    the benchmark routes measured against it), where FastAPI's dependency resolution costs
-    ≈28 µs a request (a bare ASGI call of the ceiling route: 254 against 226 µs)."""
+    """The state and the ready pipeline, called directly rather than declared as dependencies:
+    for ``POST /predict`` (and the benchmark routes measured against it), where FastAPI's
+    dependency resolution costs ≈26 µs a request (``bench/overheads.py``: a bare ASGI call
+    71.6 µs with the two declared, 45.6 µs with this call)."""
     state: ServiceState = request.app.state.service
     return state, ready_pipeline(state)
