@@ -346,9 +346,9 @@ class HandFinder:
         self._refilling: Future[None] | None = None
         self._closed = False
 
-    def _new(self, tracking: bool) -> HandDetector:
+    def _new(self, tracking: bool, max_hands: int | None = None) -> HandDetector:
         return HandDetector(
-            max_hands=self.settings.max_hands,
+            max_hands=max_hands or self.settings.max_hands,
             min_detection_confidence=self.settings.hand_min_confidence,
             model_complexity=self.settings.hand_model_complexity,
             tracking=tracking,
@@ -386,12 +386,12 @@ class HandFinder:
 
     # -- streams
 
-    def stream_detector(self) -> HandDetector:
+    def stream_detector(self, max_hands: int | None = None) -> HandDetector:
         """A new detector for one stream (video mode unless ``stream_tracking`` is off), run once
         on a blank frame: a fresh MediaPipe graph spends 40–55 ms on its first frame, ≈20 ms after
         (``bench/overheads.py``).
         A blank frame has no hand, so nothing is tracked from it."""
-        detector = self._new(tracking=self.settings.stream_tracking)
+        detector = self._new(tracking=self.settings.stream_tracking, max_hands=max_hands)
         detector.detect(np.zeros((480, 640, 3), dtype=np.uint8))
         return detector
 
@@ -413,10 +413,13 @@ class HandFinder:
             self._spares.append(detector)
             return True
 
-    def take_stream_detector(self) -> HandDetector:
+    def take_stream_detector(self, max_hands: int | None = None) -> HandDetector:
         """A stream's own detector (blocking: call it off the event loop): a spare when one is
         ready, or the one being made when a refill runs (it is nearly done, and a second
-        MediaPipe start-up beside it would slow both), else a new one."""
+        MediaPipe start-up beside it would slow both), else a new one. A stream that tracks
+        fewer hands than ``max_hands`` (the spares' count) gets a new one of its own."""
+        if max_hands is not None and max_hands != self.settings.max_hands:
+            return self.stream_detector(max_hands)
         with self._spares_lock:
             detector = self._spares.pop() if self._spares else None
             refill = self._refilling

@@ -12,6 +12,7 @@
   video-mode instance's first frame against later ones, and the first frame of a spare (what a
   stream gets: ``HandFinder.stream_detector``, already run on a blank frame);
   ONNX Runtime's first run right after a MediaPipe frame against the next;
+- a stream's MediaPipe on one pointing hand, tracking up to 4 hands against 1;
 - the lite hand model (complexity 0) against the full one: time per frame, and how far its index
   finger direction (the model's pointing feature) turns from the full model's on every real photo
   in ``../shared/data/images``.
@@ -239,6 +240,31 @@ def mediapipe_start_and_cold_onnx() -> dict[str, float]:
             "onnx_after_mediapipe_ms": ms(after_mp), "onnx_next_run_ms": ms(next_run)}  # fmt: skip
 
 
+def tracking_max_hands() -> dict[str, float]:
+    """A stream's MediaPipe (video mode) on the same photo of one pointing hand, 10 ms between
+    frames as in a stream, tracking up to 4 hands (the default) or 1 (``{"type": "config",
+    "max_hands": 1}``): with fewer hands in view than it tracks, it runs its palm detector on
+    every frame."""
+    import cv2
+
+    from app.detectors.hands import HandDetector, read_rgb
+
+    rgb = cv2.resize(read_rgb(str(IMAGES / "tabletop" / "frame1.jpg")), (640, 480))
+    out = {}
+    for max_hands in (4, 1):
+        with HandDetector(max_hands=max_hands, tracking=True) as d:
+            for _ in range(5):
+                d.detect(rgb)
+            times = []
+            for _ in range(40):
+                t = time.perf_counter()
+                d.detect(rgb)
+                times.append(time.perf_counter() - t)
+                time.sleep(0.01)
+        out[f"max_hands_{max_hands}_ms"] = round(statistics.median(times) * 1e3, 2)
+    return out
+
+
 def lite_against_full() -> dict[str, float]:
     import cv2
 
@@ -281,6 +307,7 @@ def main() -> None:
                               "inference_thread_round_trip": thread_hop()}  # fmt: skip
     if IMAGES.is_dir():
         result["mediapipe"] = mediapipe_start_and_cold_onnx()
+        result["stream_tracking"] = tracking_max_hands()
         result["hand_model"] = lite_against_full()
     for section, figures in result.items():
         if isinstance(figures, dict):

@@ -147,3 +147,36 @@ def test_a_stream_that_connects_while_the_spare_is_made_waits_for_it(monkeypatch
         second.close()
     finally:
         hands.close()
+
+
+def test_config_max_hands_tracks_fewer_hands_and_keeps_the_spare(client) -> None:  # type: ignore[no-untyped-def]
+    import time
+
+    need(TABLETOP)
+    notes = json.loads((TABLETOP / "annotations.json").read_text())["frame15.jpg"]
+    objects = [{"label": o["label"], "box": o["box"]} for o in notes["objects"]]
+    frame = (TABLETOP / "frame15.jpg").read_bytes()  # two hands, neither pointing
+    hands = client.app.state.service.hands
+    deadline = time.monotonic() + 30
+    while len(hands._spares) < 1 and time.monotonic() < deadline:  # refilled after earlier tests
+        time.sleep(0.05)
+    spare = hands._spares[-1]
+    with client.websocket_connect("/stream") as ws:
+        ws.send_text(json.dumps({"type": "objects", "objects": objects}))
+        ws.send_text(json.dumps({"type": "config", "max_hands": 1}))
+        ws.send_bytes(frame)
+        msg = ws.receive_json()
+        assert msg["type"] == "prediction" and len(msg["hands"]) == 1, msg
+        assert hands._spares == [spare]  # a detector of its own: the spare tracks up to four
+        for bad in (0, 5, "1", True, 1.5):
+            ws.send_text(json.dumps({"type": "config", "max_hands": bad}))
+            err = ws.receive_json()
+            assert err["type"] == "error" and err["error"]["code"] == "bad_message", err
+            assert "max_hands" in err["error"]["message"]
+        ws.send_bytes(frame)  # a bad config changes nothing
+        assert len(ws.receive_json()["hands"]) == 1
+        ws.send_text(json.dumps({"type": "config"}))  # back to the default, MMITF_MAX_HANDS
+        ws.send_bytes(frame)
+        msg = ws.receive_json()
+        assert len(msg["hands"]) == 2 and not any(h["pointing"] for h in msg["hands"])
+        assert spare not in hands._spares  # now it took the spare

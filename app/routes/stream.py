@@ -9,7 +9,12 @@ Messages from the client:
   first frame and again when the scene changes, see :mod:`app.scenes`; frames never wait for it,
   the first ones are answered with no objects, and each answer's ``"detection"`` says how old
   its objects are and whether a re-detection runs);
-- text, ``{"type": "config", "model": ..., "top_k": ...}``.
+- text, ``{"type": "config", "model": ..., "top_k": ..., "max_hands": ...}`` (each message sets
+  all three; one left out takes its default). ``max_hands`` (1 to ``MMITF_MAX_HANDS``) is how
+  many hands the connection's MediaPipe tracks: with as many in view as that, MediaPipe follows
+  them without its palm detector (one hand tracked: ≈14 against ≈24 ms a 640 x 480 frame on one
+  core, ``bench/overheads.py``), but with one, a second hand in view is not seen while the
+  first is tracked.
 
 Every processed frame is answered with the ``POST /predict`` response plus ``"type":
 "prediction"``, ``"seq"`` (the frame's number on this connection, from 0) and ``"dropped"`` (frames
@@ -76,6 +81,8 @@ class _Connection:
     wake: asyncio.Event = field(default_factory=asyncio.Event)
     closed: bool = False
     detector: HandDetector | None = None
+    max_hands: int | None = None  # the connection's own, below MMITF_MAX_HANDS; None: that
+    detector_hands: int | None = None  # the max_hands ``detector`` was made for
     scene: SceneObjects | None = None  # the detector's objects, when the client sends none
     executor: ThreadPoolExecutor = field(
         default_factory=lambda: ThreadPoolExecutor(max_workers=1, thread_name_prefix="stream")
@@ -89,6 +96,12 @@ class _Connection:
         if seq is not None:
             body["seq"] = seq
         await self.send(body)
+
+    def set_max_hands(self, max_hands: int | None) -> None:
+        """Track at most this many hands from the next frame on (``None``: ``MMITF_MAX_HANDS``).
+        MediaPipe fixes the count when its graph is made, so the next frame takes a new
+        instance (:func:`_process`)."""
+        self.max_hands = None if max_hands == self.state.settings.max_hands else max_hands
 
     def offer(self, frame: _Frame) -> None:
         """The newest frame wins: one that still waits is dropped for it."""
@@ -164,6 +177,7 @@ def _handle_text(conn: _Connection, text: str) -> None:
         conn.objects = objects
     elif kind == "config":
         model, top_k = payload.get("model"), payload.get("top_k")
+        max_hands = payload.get("max_hands")
         served = conn.state.predictor.models if conn.state.predictor else {}
         if model is not None and model not in served:
             raise InvalidInput(
@@ -171,7 +185,17 @@ def _handle_text(conn: _Connection, text: str) -> None:
             )
         if top_k is not None and (not isinstance(top_k, int) or top_k < 1):
             raise InvalidInput("top_k must be an integer of at least 1", code="bad_message")
+        limit = conn.state.settings.max_hands
+        if max_hands is not None and (
+            not isinstance(max_hands, int) or isinstance(max_hands, bool)
+            or not 1 <= max_hands <= limit
+        ):  # fmt: skip
+            raise InvalidInput(
+                f"max_hands must be an integer from 1 to {limit} (MMITF_MAX_HANDS)",
+                code="bad_message",
+            )
         conn.model, conn.top_k = model, top_k
+        conn.set_max_hands(max_hands)
     elif kind in (None, "predict"):
         body = {k: v for k, v in payload.items() if k != "type"}
         try:
@@ -226,8 +250,16 @@ async def _process(conn: _Connection, pipeline: Pipeline, frame: _Frame) -> dict
         )
     loop = asyncio.get_running_loop()
     data, hands = frame.data, pipeline.hands
+    if conn.detector is not None and conn.detector_hands != conn.max_hands:
+        # a config message changed max_hands: closed on the connection's thread, after its frames
+        conn.executor.submit(hands.release_stream_detector, conn.detector)
+        conn.detector = None
     if conn.detector is None:  # the connection's own, from the initialised spares
-        conn.detector = await loop.run_in_executor(conn.executor, hands.take_stream_detector)
+        wanted = conn.max_hands
+        conn.detector = await loop.run_in_executor(
+            conn.executor, hands.take_stream_detector, wanted
+        )
+        conn.detector_hands = wanted
     detector = conn.detector
 
     # one hop to the connection's thread for both
