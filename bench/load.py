@@ -13,7 +13,8 @@ percentiles are skewed at low concurrency, shared/FACTS.md). Measured, interleav
   the handler, no queue) and on ``/_bench/features`` (parse and features only: the ceiling);
 - keypoints at constant request rates (open loop; latency counted from the scheduled send);
 - a 640 x 480 real JPEG with its objects as multipart, against MediaPipe's own time on it;
-- websocket streams of that JPEG at 30 frames/s: one in each round, and four at once at the end;
+- websocket streams of that JPEG at 30 frames/s: one in each round (and one that tracks one hand,
+  ``{"type": "config", "max_hands": 1}``), and four at once at the end;
 - before each round, how much CPU time the server's core loses to the machine itself: a busy loop
   on it for 3 s, counting the gaps between its clock reads (a VM's cores are taken away now and
   then, for up to tens of ms: no request in flight then can be answered in time).
@@ -203,7 +204,12 @@ def _summary(latencies: list[float], elapsed: float, errors: int) -> dict[str, A
 
 
 async def stream(
-    port: int, jpeg: bytes, objects: list[dict[str, Any]], fps: float, seconds: float
+    port: int,
+    jpeg: bytes,
+    objects: list[dict[str, Any]],
+    fps: float,
+    seconds: float,
+    config: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     import websockets
 
@@ -211,6 +217,8 @@ async def stream(
     sent_at: dict[int, float] = {}
     async with websockets.connect(f"ws://127.0.0.1:{port}/stream", max_size=None) as ws:
         await ws.send(json.dumps({"type": "objects", "objects": objects}))
+        if config is not None:
+            await ws.send(json.dumps({"type": "config", **config}))
 
         async def receive() -> None:
             nonlocal answered, dropped
@@ -383,6 +391,7 @@ def main() -> None:
     image_steps: list[dict[str, float]] = []  # the medians of those requests' timings_ms
     stall_runs: list[dict[str, float]] = []
     stream_runs: list[dict[str, Any]] = []  # one stream at 30 frames/s, each round
+    stream_runs_one_hand: list[dict[str, Any]] = []  # the same with {"max_hands": 1}
     for _round in range(args.rounds):
         stall_runs.append(stalls(SERVER_CORE))
         print(f"server core, a busy loop for 3 s: {stall_runs[-1]}", flush=True)
@@ -430,6 +439,10 @@ def main() -> None:
                     in_request_mp.append(image_steps[-1]["hands"])
                     mp_runs.append(mediapipe_ms(jpeg))  # right after, on the same core
                     stream_runs.append(asyncio.run(stream(server.port, jpeg, objects, 30, 8)))
+                    track_one = {"max_hands": 1}
+                    stream_runs_one_hand.append(
+                        asyncio.run(stream(server.port, jpeg, objects, 30, 8, track_one))
+                    )
             finally:
                 server.stop()
 
@@ -460,6 +473,9 @@ def main() -> None:
     ]
 
     one = sorted(stream_runs, key=lambda r: r["answered_fps"])[len(stream_runs) // 2]
+    one_hand = sorted(stream_runs_one_hand, key=lambda r: r["answered_fps"])[
+        len(stream_runs_one_hand) // 2
+    ]
 
     def best(runs: list[dict[str, Any]]) -> dict[str, Any]:
         """Of repeated runs, the median by throughput."""
@@ -490,6 +506,7 @@ def main() -> None:
     )
     print(f"server core stalls per round: {stall_runs}")
     print(f"stream, 1 at 30 fps (the median round): {one}")
+    print(f"the same with max_hands 1: {one_hand}")
     print(f"streams, 4 at 30 fps: {many}; server RSS {rss_before} -> {rss_after} MB")
     # the checks per round (each round's routes ran on one server, minutes apart at most: the
     # machine's noise drifts between rounds more than within one), then their median
@@ -506,6 +523,7 @@ def main() -> None:
         "image_median_minus_in_request_mediapipe_ms": [
             round(r["p50_ms"] - r["in_request_mediapipe_ms"], 2) for r in image_rounds],
         "one_stream_answered_fps": [r["answered_fps"] for r in stream_runs],
+        "one_stream_max_hands_1_answered_fps": [r["answered_fps"] for r in stream_runs_one_hand],
     }  # fmt: skip
 
     result = {
@@ -524,6 +542,7 @@ def main() -> None:
         },
         "server_core_stalls": {"rounds": stall_runs, "before_streams": stream_stalls},
         "stream_one_30fps": one,
+        "stream_one_30fps_max_hands_1": one_hand,
         "streams_four_30fps": many,
         "server_rss_mb": {"before_streams": rss_before, "after_streams": rss_after},
         "checks": {k: round(statistics.median(v), 3) for k, v in per_round.items()},
