@@ -109,7 +109,6 @@ class QueueObserver:
 
     def __init__(self, metrics: Metrics, model: str) -> None:
         self.m = metrics
-        self.model = model
         self._depth = metrics.queue_depth.labels(model)
         self._size = metrics.batch_size.labels(model)
         self._inference = metrics.inference.labels(model)
