@@ -387,7 +387,6 @@ def main() -> None:
     rate_runs: dict[int, list[dict[str, Any]]] = {}
     image_runs: list[dict[str, Any]] = []
     mp_runs: list[float] = []
-    in_request_mp: list[float] = []  # the server's own MediaPipe time on those requests
     image_steps: list[dict[str, float]] = []  # the medians of those requests' timings_ms
     stall_runs: list[dict[str, float]] = []
     stream_runs: list[dict[str, Any]] = []  # one stream at 30 frames/s, each round
@@ -436,7 +435,6 @@ def main() -> None:
                     image_steps.append(
                         {k: round(statistics.median(t[k] for t in steps), 2) for k in steps[0]}
                     )
-                    in_request_mp.append(image_steps[-1]["hands"])
                     mp_runs.append(mediapipe_ms(jpeg))  # right after, on the same core
                     stream_runs.append(asyncio.run(stream(server.port, jpeg, objects, 30, 8)))
                     track_one = {"max_hands": 1}
@@ -466,20 +464,19 @@ def main() -> None:
         {
             "p50_ms": r["p50_ms"],
             "mediapipe_ms": m,
-            "in_request_mediapipe_ms": h,
+            "in_request_mediapipe_ms": steps["hands"],  # the server's own, in those requests
             "timings_ms": steps,
         }
-        for r, m, h, steps in zip(image_runs, mp_runs, in_request_mp, image_steps, strict=True)
+        for r, m, steps in zip(image_runs, mp_runs, image_steps, strict=True)
     ]
+    in_request_mp = statistics.median(r["in_request_mediapipe_ms"] for r in image_rounds)
 
-    one = sorted(stream_runs, key=lambda r: r["answered_fps"])[len(stream_runs) // 2]
-    one_hand = sorted(stream_runs_one_hand, key=lambda r: r["answered_fps"])[
-        len(stream_runs_one_hand) // 2
-    ]
+    def best(runs: list[dict[str, Any]], key: str = "rps") -> dict[str, Any]:
+        """Of repeated runs, the median by ``key`` (throughput, or a stream's answered rate)."""
+        return sorted(runs, key=lambda r: r[key])[len(runs) // 2]
 
-    def best(runs: list[dict[str, Any]]) -> dict[str, Any]:
-        """Of repeated runs, the median by throughput."""
-        return sorted(runs, key=lambda r: r["rps"])[len(runs) // 2]
+    one = best(stream_runs, "answered_fps")
+    one_hand = best(stream_runs_one_hand, "answered_fps")
 
     table = {name: {c: best(runs) for c, runs in by_c.items()} for name, by_c in sweep.items()}
     print(
@@ -502,7 +499,7 @@ def main() -> None:
     img = best(image_runs)
     print(
         f"\n640x480 JPEG, 1 connection: p50 {img['p50_ms']:.1f} ms; MediaPipe alone {mp:.1f} ms, "
-        f"in the requests (timings_ms.hands) {statistics.median(in_request_mp):.1f} ms"
+        f"in the requests (timings_ms.hands) {in_request_mp:.1f} ms"
     )
     print(f"server core stalls per round: {stall_runs}")
     print(f"stream, 1 at 30 fps (the median round): {one}")
@@ -516,6 +513,8 @@ def main() -> None:
         "c32_share_of_ceiling": [round(a["rps"] / b["rps"], 3)
                                  for a, b in zip(on[32], ceiling[32], strict=True)],
         "c32_p99_ms": [r["p99_ms"] for r in on[32]],
+        "ceiling_c32_p99_ms": [r["p99_ms"] for r in ceiling[32]],  # the machine's share of it
+        f"rate_{RATES[0]}_p99_ms": [r["p99_ms"] for r in rate_runs[RATES[0]]],
         "c1_median_vs_direct": [round(a["p50_ms"] / b["p50_ms"], 3)
                                 for a, b in zip(on[1], direct[1], strict=True)],
         "image_median_minus_mediapipe_ms": [round(r["p50_ms"] - r["mediapipe_ms"], 2)
@@ -537,7 +536,7 @@ def main() -> None:
         "image_640x480": {
             "closed_loop_1": img,
             "mediapipe_ms": mp,
-            "in_request_mediapipe_ms": statistics.median(in_request_mp),
+            "in_request_mediapipe_ms": in_request_mp,
             "rounds": image_rounds,
         },
         "server_core_stalls": {"rounds": stall_runs, "before_streams": stream_stalls},
