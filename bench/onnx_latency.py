@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import onnx
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -66,16 +67,21 @@ def main() -> None:
     rng = np.random.default_rng(0)
     batches = {case: random_batch(*case, rng) for case in CASES}
     engines: dict[str, MMITFEngine | BaselineEngine] = {}
-    tmp = Path(tempfile.mkdtemp())
-    for name, entry in manifest["files"].items():
-        path = args.weights / name
-        if entry["kind"] == "baseline":
-            engines[name] = BaselineEngine(path, threads=1)
-            continue
-        engines[name] = MMITFEngine(path, threads=1)
-        if entry["kind"] == "mmitf3":
-            ckpt = args.weights / entry["checkpoint"]["path"]
-            engines[f"{name} (traced)"] = MMITFEngine(traced(ckpt, tmp / name), threads=1)
+    nodes: dict[str, int] = {}  # each MM-ITF graph's node count, as written
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, entry in manifest["files"].items():
+            path = args.weights / name
+            if entry["kind"] == "baseline":
+                engines[name] = BaselineEngine(path, threads=1)
+                continue
+            graphs = {name: path}
+            if entry["kind"] == "mmitf3":
+                ckpt = args.weights / entry["checkpoint"]["path"]
+                graphs[f"{name} (traced)"] = traced(ckpt, Path(tmp) / name)
+            for label, graph in graphs.items():
+                engines[label] = MMITFEngine(graph, threads=1)  # loaded: the file may go
+                nodes[label] = len(onnx.load(str(graph)).graph.node)
+    print("graph nodes:", nodes)
     times: dict[tuple[str, tuple[int, int]], list[float]] = {}
     for _ in range(3):  # interleaved rounds
         for name, engine in engines.items():
@@ -101,7 +107,7 @@ def main() -> None:
         shown = f"≤ {target:g}" if target else ""
         print(f"{name:22} {b:3d} {t:3d} {med:10.3f} {p95:8.3f} {shown:>8}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"threads": 1, "rows": rows}, indent=1) + "\n")
+    args.out.write_text(json.dumps({"threads": 1, "nodes": nodes, "rows": rows}, indent=1) + "\n")
     print(f"wrote {args.out}")
 
 
