@@ -416,8 +416,8 @@ class HandFinder:
     def take_stream_detector(self, max_hands: int | None = None) -> HandDetector:
         """A stream's own detector (blocking: call it off the event loop): a spare when one is
         ready, or the one being made when a refill runs (it is nearly done, and a second
-        MediaPipe start-up beside it would slow both), else a new one. A stream that tracks
-        fewer hands than ``max_hands`` (the spares' count) gets a new one of its own."""
+        MediaPipe start-up beside it would slow both), else a new one. A stream that asks
+        for another ``max_hands`` than the spares track (``MMITF_MAX_HANDS``) gets a new one."""
         if max_hands is not None and max_hands != self.settings.max_hands:
             return self.stream_detector(max_hands)
         with self._spares_lock:
