@@ -59,6 +59,14 @@ class Settings(BaseSettings):
         "a median 1.9°, 6.5° at the 90th percentile, on the real photos: bench/overheads.py)",
     )
     stream_tracking: bool = Field(True, description="video-mode MediaPipe per websocket")
+    stream_backlog: int = Field(
+        3,
+        ge=1,
+        le=30,
+        description="frames a stream keeps waiting while it keeps up with its client on average, "
+        "so that a burst or a stall of the machine costs no frame (1: only the newest ever waits; "
+        "a stream that falls behind always keeps only the newest)",
+    )
     stream_spare_detectors: int = Field(
         1,
         ge=0,

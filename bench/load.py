@@ -213,7 +213,8 @@ async def stream(
 ) -> dict[str, Any]:
     import websockets
 
-    sent, answered, dropped, lags = 0, 0, 0, []
+    sent, answered, dropped, lags, seqs = 0, 0, 0, [], []
+    first: float | None = None  # when the first answer came
     sent_at: dict[int, float] = {}
     async with websockets.connect(f"ws://127.0.0.1:{port}/stream", max_size=None) as ws:
         await ws.send(json.dumps({"type": "objects", "objects": objects}))
@@ -221,13 +222,15 @@ async def stream(
             await ws.send(json.dumps({"type": "config", **config}))
 
         async def receive() -> None:
-            nonlocal answered, dropped
+            nonlocal answered, dropped, first
             async for message in ws:
                 m = json.loads(message)
                 if m.get("type") == "prediction":
+                    first = first or time.perf_counter()
                     answered += 1
                     dropped += m["dropped"]
                     lags.append(time.perf_counter() - sent_at[m["seq"]])
+                    seqs.append(m["seq"])
 
         reader = asyncio.create_task(receive())
         start = time.perf_counter()
@@ -238,11 +241,17 @@ async def stream(
             await asyncio.sleep(max(0.0, start + sent / fps - time.perf_counter()))
         await asyncio.sleep(0.5)
         reader.cancel()
+    # the steady state: the frames sent from 1 s on (a stream that asks for its own max_hands
+    # waits for a new MediaPipe instance on its first frame, ≈0.2 s, and drops frames meanwhile)
+    steady_sent = sum(t - start >= 1.0 for t in sent_at.values())
+    steady_answered = sum(sent_at[q] - start >= 1.0 for q in seqs)
     return {
         "sent": sent,
         "answered": answered,
         "dropped": dropped,
         "answered_fps": round(answered / seconds, 1),
+        "answered_fps_after_1s": round(fps * steady_answered / max(1, steady_sent), 1),
+        "first_answer_ms": round((first - start) * 1e3, 1) if first else None,
         "lag_p50_ms": round(statistics.median(lags) * 1e3, 1) if lags else None,
         "lag_p95_ms": round(float(np.quantile(lags, 0.95)) * 1e3, 1) if lags else None,
     }
@@ -523,6 +532,9 @@ def main() -> None:
             round(r["p50_ms"] - r["in_request_mediapipe_ms"], 2) for r in image_rounds],
         "one_stream_answered_fps": [r["answered_fps"] for r in stream_runs],
         "one_stream_max_hands_1_answered_fps": [r["answered_fps"] for r in stream_runs_one_hand],
+        "one_stream_answered_fps_after_1s": [r["answered_fps_after_1s"] for r in stream_runs],
+        "one_stream_max_hands_1_answered_fps_after_1s": [
+            r["answered_fps_after_1s"] for r in stream_runs_one_hand],
     }  # fmt: skip
 
     result = {

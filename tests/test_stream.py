@@ -180,3 +180,99 @@ def test_config_max_hands_tracks_fewer_hands_and_keeps_the_spare(client) -> None
         msg = ws.receive_json()
         assert len(msg["hands"]) == 2 and not any(h["pointing"] for h in msg["hands"])
         assert spare not in hands._spares  # now it took the spare
+
+
+def _connection(backlog: int):  # type: ignore[no-untyped-def]
+    from app.routes.stream import _Connection
+    from app.state import ServiceState
+
+    state = ServiceState(Settings(weights_dir=WEIGHTS, stream_backlog=backlog))
+    return _Connection(ws=None, state=state)  # type: ignore[arg-type]  # nothing is sent here
+
+
+def _paced(conn, frames: int, took: float, interval: float = 1 / 30) -> float:  # type: ignore[no-untyped-def]
+    """``frames`` frames from the client every ``interval`` s, each processed in ``took`` s
+    before the next came; the clock after them."""
+    from app.routes.stream import _Frame
+
+    now = 0.0
+    for _ in range(frames):
+        conn.offer(_Frame(seq=conn.seq), now=now)
+        conn.seq += 1
+        assert conn.take() is not None
+        conn.took.append(took)
+        now += interval
+    return now
+
+
+def _burst(conn, n: int, now: float) -> None:  # type: ignore[no-untyped-def]
+    from app.routes.stream import _Frame
+
+    for _ in range(n):
+        conn.offer(_Frame(seq=conn.seq), now=now)
+        conn.seq += 1
+
+
+def test_a_stream_that_keeps_up_answers_a_burst_oldest_first_up_to_the_backlog() -> None:
+    conn = _connection(backlog=3)
+    now = _paced(conn, 12, took=0.020)  # 20 of every 33 ms
+    assert conn.keeps_up()
+    _burst(conn, 2, now)  # a stall or a burst: two frames wait, neither is dropped
+    assert [f.seq for f in conn.pending] == [12, 13] and conn.dropped == 0
+    _burst(conn, 3, now)  # more than the backlog: the oldest go
+    assert [f.seq for f in conn.pending] == [14, 15, 16] and conn.dropped == 2
+    assert conn.state.metrics.stream_dropped._value.get() == 2
+    assert [conn.take().seq for _ in range(3)] == [14, 15, 16]  # type: ignore[union-attr]
+    assert conn.take() is None
+
+
+def test_a_stream_that_falls_behind_keeps_only_the_newest_frame() -> None:
+    conn = _connection(backlog=3)
+    now = _paced(conn, 12, took=0.040)  # 40 of every 33 ms: the server cannot keep up
+    assert not conn.keeps_up()
+    _burst(conn, 3, now)
+    assert [f.seq for f in conn.pending] == [14] and conn.dropped == 2
+
+
+def test_the_backlog_is_left_when_the_stream_stops_keeping_up() -> None:
+    conn = _connection(backlog=3)
+    now = _paced(conn, 12, took=0.020)
+    _burst(conn, 3, now)
+    for _ in range(30):  # its frames now take 50 ms (four streams on the core, say)
+        conn.took.append(0.050)
+    frame = conn.take()  # the two older ones are stale now
+    assert frame is not None and frame.seq == 14 and conn.dropped == 2 and not conn.pending
+
+
+def test_without_history_or_backlog_the_newest_frame_wins() -> None:
+    from app.routes.stream import _Frame
+
+    conn = _connection(backlog=3)
+    for seq in range(3):  # a new connection: not yet known to keep up
+        conn.offer(_Frame(seq=seq), now=0.0)
+    assert [f.seq for f in conn.pending] == [2] and conn.dropped == 2
+    one = _connection(backlog=1)
+    now = _paced(one, 12, took=0.001)
+    _burst(one, 2, now)
+    assert [f.seq for f in one.pending] == [13] and one.dropped == 1
+
+
+def test_a_burst_on_a_stream_that_keeps_up_is_answered_whole(client, cubes) -> None:  # type: ignore[no-untyped-def]
+    """Through the websocket: paced frames (each answered well before the next), then three at
+    once, which arrive while the first is processed: all answered, none dropped."""
+    import time
+
+    frame = (TABLETOP / "frame1.jpg").read_bytes()
+    with client.websocket_connect("/stream") as ws:
+        ws.send_text(json.dumps({"type": "objects", "objects": cubes}))
+        for seq in range(10):
+            ws.send_bytes(frame)
+            assert ws.receive_json()["seq"] == seq
+            time.sleep(0.1)
+        for _ in range(3):
+            ws.send_bytes(frame)
+        answers = [ws.receive_json()]
+        while answers[-1]["seq"] != 12:  # the newest is always answered
+            answers.append(ws.receive_json())
+    assert [a["seq"] for a in answers] == [10, 11, 12]
+    assert all(a["type"] == "prediction" and a["dropped"] == 0 for a in answers)

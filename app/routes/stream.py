@@ -18,10 +18,15 @@ Messages from the client:
 
 Every processed frame is answered with the ``POST /predict`` response plus ``"type":
 "prediction"``, ``"seq"`` (the frame's number on this connection, from 0) and ``"dropped"`` (frames
-skipped since the previous answer). Frames are not queued: while one is processed, a newer one
-replaces any that waits, so memory and lag stay bounded when a client sends faster than the server
-answers. A bad message gets ``{"type": "error", "error": {...}}`` and the connection stays open. On
-shutdown the server closes streams with code 1001 (going away).
+skipped since the previous answer). When a client sends faster than the server answers, the newest
+frame wins: while one is processed, a newer one replaces any that waits, so memory and lag stay
+bounded. A connection that keeps up on average (its last second's frames took less than 0.9 of
+the time between them) keeps up to ``stream_backlog`` frames waiting instead, oldest answered
+first: a burst from the client or a stall of the machine then costs no frame, only the time to
+catch up (on one core a 640 x 480 frame takes ≈25 of the 33 ms a 30 fps camera leaves, and this
+machine's stalls reach 50–100 ms: ``bench/load.py``). A bad message gets ``{"type": "error",
+"error": {...}}`` and the connection stays open. On shutdown the server closes streams with code
+1001 (going away).
 
 Each connection has its own MediaPipe instance in tracking (video) mode, which follows hands from
 frame to frame (it skips the palm detector only while it tracks ``max_hands`` hands, so with fewer
@@ -33,7 +38,9 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import statistics
 import time
+from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
@@ -60,6 +67,10 @@ router = APIRouter(tags=["stream"])
 
 _OBJECTS = TypeAdapter(list[ObjectIn])
 
+# A connection keeps up when its last KEEP_UP_WINDOW frames (1 s at 30 fps) took, on average,
+# less than KEEP_UP_MARGIN of the time between the client's frames.
+KEEP_UP_WINDOW, KEEP_UP_MARGIN = 30, 0.9
+
 
 @dataclass
 class _Frame:
@@ -77,7 +88,9 @@ class _Connection:
     top_k: int | None = None
     seq: int = 0
     dropped: int = 0
-    pending: _Frame | None = None
+    pending: deque[_Frame] = field(default_factory=deque)  # oldest first
+    arrived: deque[float] = field(default_factory=lambda: deque(maxlen=KEEP_UP_WINDOW))
+    took: deque[float] = field(default_factory=lambda: deque(maxlen=KEEP_UP_WINDOW))
     wake: asyncio.Event = field(default_factory=asyncio.Event)
     closed: bool = False
     detector: HandDetector | None = None
@@ -103,13 +116,35 @@ class _Connection:
         instance (:func:`_process`)."""
         self.max_hands = None if max_hands == self.state.settings.max_hands else max_hands
 
-    def offer(self, frame: _Frame) -> None:
-        """The newest frame wins: one that still waits is dropped for it."""
-        if self.pending is not None:
+    def keeps_up(self) -> bool:
+        """Whether the last ``KEEP_UP_WINDOW`` frames took less than ``KEEP_UP_MARGIN`` of the
+        time between the client's frames, on average (``False`` until 8 of each are known)."""
+        arrived, took = self.arrived, self.took
+        if len(arrived) < 8 or len(took) < 8:
+            return False
+        interval = (arrived[-1] - arrived[0]) / (len(arrived) - 1)
+        return statistics.fmean(took) < KEEP_UP_MARGIN * interval
+
+    def _trim(self) -> None:
+        """Drop the oldest waiting frames beyond what may wait: ``stream_backlog`` while the
+        connection keeps up, else only the newest."""
+        keep = self.state.settings.stream_backlog if self.keeps_up() else 1
+        while len(self.pending) > keep:
+            self.pending.popleft()
             self.dropped += 1
             self.state.metrics.stream_dropped.inc()
-        self.pending = frame
+
+    def offer(self, frame: _Frame, now: float | None = None) -> None:
+        """A frame from the client, to wait for the worker (see the module's doc)."""
+        self.arrived.append(time.perf_counter() if now is None else now)
+        self.pending.append(frame)
+        self._trim()
         self.wake.set()
+
+    def take(self) -> _Frame | None:
+        """The next frame to process, oldest first, of those still worth it."""
+        self._trim()  # the connection may have stopped keeping up since they came
+        return self.pending.popleft() if self.pending else None
 
 
 @router.websocket("/stream")
@@ -214,12 +249,13 @@ def _handle_text(conn: _Connection, text: str) -> None:
 
 async def _work(conn: _Connection, pipeline: Pipeline) -> None:
     while not conn.closed:
-        await conn.wake.wait()
-        conn.wake.clear()
-        frame, conn.pending = conn.pending, None
+        frame = conn.take()
         if frame is None:
+            await conn.wake.wait()
+            conn.wake.clear()
             continue
         dropped, conn.dropped = conn.dropped, 0
+        start = time.perf_counter()
         try:
             answer = await _process(conn, pipeline, frame)
         except ServiceError as err:
@@ -231,6 +267,7 @@ async def _work(conn: _Connection, pipeline: Pipeline) -> None:
             await conn.send(answer)
         except Exception:  # the client went away mid-send
             return
+        conn.took.append(time.perf_counter() - start)
 
 
 async def _process(conn: _Connection, pipeline: Pipeline, frame: _Frame) -> dict[str, Any]:
