@@ -341,8 +341,14 @@ def mediapipe_ms(jpeg: bytes, repeats: int = 30) -> float:
 
 def _mediapipe_ms(rgb: Any, repeats: int) -> float:
     from app.detectors.hands import HandDetector
+    from app.settings import Settings
 
-    with HandDetector() as d:
+    settings = Settings()  # the server's, as its photo detector is made (app.pipeline.HandFinder)
+    with HandDetector(
+        max_hands=settings.max_hands,
+        min_detection_confidence=settings.hand_min_confidence,
+        model_complexity=settings.hand_model_complexity,
+    ) as d:
         for _ in range(5):
             d.detect(rgb)
         times = []
