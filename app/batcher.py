@@ -43,7 +43,7 @@ class Worker:
 
     Lighter than ``loop.run_in_executor`` on a ``ThreadPoolExecutor``: a queue put on the way in
     and one ``call_soon_threadsafe`` on the way out, no ``concurrent.futures`` future to wrap (a
-    round trip 27 µs on one core against 46 µs, the batch function's own time taken out:
+    round trip 27 µs on one core against 75 µs, the batch function's own time taken out:
     ``bench/overheads.py``). Jobs run in order; one whose future was cancelled before it started
     is skipped; a result for a future that is done by then (its caller gave up) is dropped.
     ``close`` lets queued jobs finish and ends the thread.

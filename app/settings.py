@@ -54,9 +54,10 @@ class Settings(BaseSettings):
         1,
         ge=0,
         le=1,
-        description="MediaPipe's hand models: 1 full, 0 lite (≈14 ms a 640 x 480 frame against "
-        "≈20 ms on one core here; its index-finger direction differs from the full model's by "
-        "a median 1.9°, 6.5° at the 90th percentile, on the real photos: bench/overheads.py)",
+        description="MediaPipe's hand models: 1 full, 0 lite (≈13–15 ms a 640 x 480 frame "
+        "against ≈19–20 ms on one core here; its index-finger direction differs from the full "
+        "model's by a median 1.9°, 6.5° at the 90th percentile, on the real photos: "
+        "bench/overheads.py)",
     )
     stream_tracking: bool = Field(True, description="video-mode MediaPipe per websocket")
     stream_backlog: int = Field(
@@ -72,7 +73,7 @@ class Settings(BaseSettings):
         ge=0,
         le=16,
         description="MediaPipe instances kept initialised for streams that connect next (a "
-        "fresh one spends 40–55 ms on its first frame against ≈20 ms later: bench/overheads.py)",
+        "fresh one spends 45–57 ms on its first frame against ≈20 ms later: bench/overheads.py)",
     )
 
     # objects in images (OWLv2 exported to ONNX: `mmitf detector export` / `fetch`)

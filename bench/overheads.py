@@ -12,7 +12,8 @@
   video-mode instance's first frame against later ones, and the first frame of a spare (what a
   stream gets: ``HandFinder.stream_detector``, already run on a blank frame);
   ONNX Runtime's first run right after a MediaPipe frame against the next;
-- a stream's MediaPipe on one pointing hand, tracking up to 4 hands against 1;
+- a stream's MediaPipe on one pointing hand, tracking up to 4 hands against 1, and on two hands,
+  tracking up to 4 against 2;
 - the lite hand model (complexity 0) against the full one: time per frame, and how far its index
   finger direction (the model's pointing feature) turns from the full model's on every real photo
   in ``../shared/data/images``.
@@ -241,17 +242,21 @@ def mediapipe_start_and_cold_onnx() -> dict[str, float]:
 
 
 def tracking_max_hands() -> dict[str, float]:
-    """A stream's MediaPipe (video mode) on the same photo of one pointing hand, 10 ms between
-    frames as in a stream, tracking up to 4 hands (the default) or 1 (``{"type": "config",
-    "max_hands": 1}``): with fewer hands in view than it tracks, it runs its palm detector on
-    every frame."""
+    """A stream's MediaPipe (video mode), 10 ms between frames as in a stream, on the same photo
+    again and again: frame1 (one pointing hand, at 640 x 480) tracking up to 4 hands (the
+    default) or 1 (``{"type": "config", "max_hands": 1}``), and frame15 (two hands, as taken)
+    tracking up to 4 or 2. With fewer hands in view than it tracks, MediaPipe runs its palm
+    detector on every frame."""
     import cv2
 
     from app.detectors.hands import HandDetector, read_rgb
 
-    rgb = cv2.resize(read_rgb(str(IMAGES / "tabletop" / "frame1.jpg")), (640, 480))
+    one = cv2.resize(read_rgb(str(IMAGES / "tabletop" / "frame1.jpg")), (640, 480))
+    two = read_rgb(str(IMAGES / "tabletop" / "frame15.jpg"))
     out = {}
-    for max_hands in (4, 1):
+    for key, rgb, max_hands in (("max_hands_4", one, 4), ("max_hands_1", one, 1),
+                                ("two_hands_max_hands_4", two, 4),
+                                ("two_hands_max_hands_2", two, 2)):  # fmt: skip
         with HandDetector(max_hands=max_hands, tracking=True) as d:
             for _ in range(5):
                 d.detect(rgb)
@@ -261,7 +266,7 @@ def tracking_max_hands() -> dict[str, float]:
                 d.detect(rgb)
                 times.append(time.perf_counter() - t)
                 time.sleep(0.01)
-        out[f"max_hands_{max_hands}_ms"] = round(statistics.median(times) * 1e3, 2)
+        out[f"{key}_ms"] = round(statistics.median(times) * 1e3, 2)
     return out
 
 

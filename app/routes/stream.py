@@ -12,9 +12,10 @@ Messages from the client:
 - text, ``{"type": "config", "model": ..., "top_k": ..., "max_hands": ...}`` (each message sets
   all three; one left out takes its default). ``max_hands`` (1 to ``MMITF_MAX_HANDS``) is how
   many hands the connection's MediaPipe tracks: with as many in view as that, MediaPipe follows
-  them without its palm detector (one hand tracked: ≈14 against ≈24 ms a 640 x 480 frame on one
-  core, ``bench/overheads.py``), but with one, a second hand in view is not seen while the
-  first is tracked.
+  them without its palm detector (one hand tracked: ≈11–14 against ≈23–24 ms a 640 x 480
+  frame on one core; two hands in view, tracking 2: ≈19 against ≈32 ms tracking 4;
+  ``bench/overheads.py``), but with one, a second hand in view is not seen while the first is
+  tracked.
 
 Every processed frame is answered with the ``POST /predict`` response plus ``"type":
 "prediction"``, ``"seq"`` (the frame's number on this connection, from 0) and ``"dropped"`` (frames
