@@ -276,3 +276,28 @@ def test_a_burst_on_a_stream_that_keeps_up_is_answered_whole(client, cubes) -> N
             answers.append(ws.receive_json())
     assert [a["seq"] for a in answers] == [10, 11, 12]
     assert all(a["type"] == "prediction" and a["dropped"] == 0 for a in answers)
+
+
+@pytest.mark.timeout(60)  # without the fix the answer never comes
+def test_an_unexpected_failure_fails_its_frame_only(client, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """A bug on the server's side (here: the pipeline raising) answers that frame with an
+    ``internal`` error, like a 500 over HTTP, and the stream goes on."""
+    pipeline = client.app.state.service.pipeline
+    real = pipeline.predict_keypoints
+    calls = []
+
+    async def broken_once(*args, **kwargs):  # type: ignore[no-untyped-def]
+        calls.append(1)
+        if len(calls) == 1:
+            raise RuntimeError("boom")
+        return await real(*args, **kwargs)
+
+    monkeypatch.setattr(pipeline, "predict_keypoints", broken_once)
+    with client.websocket_connect("/stream") as ws:
+        ws.send_text(json.dumps(body()))
+        err = ws.receive_json()
+        assert err["type"] == "error" and err["seq"] == 0, err
+        assert err["error"] == {"code": "internal", "message": "internal error: RuntimeError"}
+        ws.send_text(json.dumps(body()))
+        msg = ws.receive_json()
+        assert msg["type"] == "prediction" and msg["seq"] == 1

@@ -26,8 +26,9 @@ the time between them) keeps up to ``stream_backlog`` frames waiting instead, ol
 first: a burst from the client or a stall of the machine then costs no frame, only the time to
 catch up (on one core a 640 x 480 frame takes ≈25 of the 33 ms a 30 fps camera leaves, and this
 machine's stalls reach 50–100 ms: ``bench/load.py``). A bad message gets ``{"type": "error",
-"error": {...}}`` and the connection stays open. On shutdown the server closes streams with code
-1001 (going away).
+"error": {...}}`` and the connection stays open, as it does when a frame fails on the server's
+side (code ``internal``, that frame's ``seq``, logged). On shutdown the server closes streams with
+code 1001 (going away).
 
 Each connection has its own MediaPipe instance in tracking (video) mode, which follows hands from
 frame to frame (it skips the palm detector only while it tracks ``max_hands`` hands, so with fewer
@@ -39,6 +40,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import logging
 import statistics
 import time
 from collections import deque
@@ -65,6 +67,7 @@ from app.schemas import ObjectIn, PredictRequest
 from app.state import ServiceState
 
 router = APIRouter(tags=["stream"])
+log = logging.getLogger("mmitf")
 
 _OBJECTS = TypeAdapter(list[ObjectIn])
 
@@ -261,6 +264,10 @@ async def _work(conn: _Connection, pipeline: Pipeline) -> None:
             answer = await _process(conn, pipeline, frame)
         except ServiceError as err:
             await conn.error(err, seq=frame.seq)
+            continue
+        except Exception as exc:  # a bug of ours: this frame fails, the stream goes on
+            log.exception("stream frame %d failed", frame.seq)
+            await conn.error(ServiceError(f"internal error: {type(exc).__name__}"), seq=frame.seq)
             continue
         answer.update(type="prediction", seq=frame.seq, dropped=dropped)
         conn.state.metrics.stream_frames.inc()
