@@ -294,6 +294,6 @@ def _check_inside(
         w, h = size[b]
         x, y = normalised[b, i] * size[b]
         raise FeatureError(
-            f"{what} {i} at ({x:.1f}, {y:.1f}) lies far outside the {w:g}x{h:g} image "
+            f"{what} {i} at ({x:.6g}, {y:.6g}) lies far outside the {w:g}x{h:g} image "
             f"(more than {margin:.0%} of its size)"
         )

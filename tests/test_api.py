@@ -140,6 +140,12 @@ def test_nan_and_infinity_are_422_not_500(client, token) -> None:  # type: ignor
     assert "finite" in r.json()["error"]["message"]
 
 
+def test_a_far_coordinate_is_named_readably(client) -> None:  # type: ignore[no-untyped-def]
+    r = client.post("/predict", json=body(hands=[{"landmarks": [[1e300, 2.5]] * 21}]))
+    assert error_of(r) == (422, "invalid_coordinates")
+    assert "landmark 0 at (1e+300, 2.5) lies far outside the 640x480 image" in r.text, r.text
+
+
 def test_too_large_and_unsupported_bodies(client) -> None:  # type: ignore[no-untyped-def]
     big = b"{" + b" " * (11 * 1024 * 1024) + b"}"
     r = client.post("/predict", content=big, headers={"content-type": "application/json"})

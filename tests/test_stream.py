@@ -60,6 +60,8 @@ def test_bad_messages_get_errors_and_the_connection_stays_open(client, cubes) ->
         for bad in ["{nope", "[1, 2]", json.dumps({"type": "dance"}),
                     json.dumps({"type": "objects", "objects": [{"label": "x"}]}),
                     json.dumps({"type": "config", "model": "gpt"}),
+                    json.dumps({"type": "config", "model": ["mmitf3"]}),  # was a TypeError
+                    json.dumps({"type": "config", "model": 3}),
                     json.dumps(body(hands=[{"landmarks": [[1, 2]]}]))]:  # fmt: skip
             ws.send_text(bad)
             msg = ws.receive_json()

@@ -218,7 +218,7 @@ def _handle_text(conn: _Connection, text: str) -> None:
         model, top_k = payload.get("model"), payload.get("top_k")
         max_hands = payload.get("max_hands")
         served = conn.state.predictor.models if conn.state.predictor else {}
-        if model is not None and model not in served:
+        if model is not None and (not isinstance(model, str) or model not in served):
             raise InvalidInput(
                 f"no model {model!r}; served: {', '.join(served)}", code="unknown_model"
             )
