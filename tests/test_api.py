@@ -112,6 +112,9 @@ def test_no_hands_and_no_objects(client) -> None:  # type: ignore[no-untyped-def
     ("payload", "status", "code"),
     [
         (b"{not json", 400, "bad_request"),
+        (b"[" * 5000 + b"]" * 5000, 400, "bad_request"),  # deeper than orjson takes
+        (b'{"a":' * 2000 + b"1" + b"}" * 2000, 400, "bad_request"),  # Python's json: RecursionError
+        (json.dumps(body()).encode("utf-16"), 400, "bad_request"),  # Python's json reads it
         (b'{"image": {"width": 640, "height": 480}, "hands": [], "objects": [], "x": 1}', 422,
          "invalid_input"),
         (json.dumps(body(hands=[{"landmarks": [[1, 2]] * 20}])).encode(), 422, "invalid_landmarks"),
@@ -259,6 +262,10 @@ def test_multipart_objects_may_come_as_a_file_part(client, annotations) -> None:
     # a third file is one too many
     files["extra"] = ("x.jpg", b"x", "image/jpeg")
     assert error_of(client.post("/predict", files=files)) == (400, "bad_request")
+    # a file part that is not UTF-8 is bad JSON, not a 500
+    files = {"image": files["image"], "objects": ("objects.json", b"\xff\xfe[]", "text/plain")}
+    r = client.post("/predict", files=files)
+    assert error_of(r) == (400, "bad_request") and "objects field" in r.text, r.text
 
 
 def test_a_raw_image_without_objects_says_to_send_them(client, annotations) -> None:  # type: ignore[no-untyped-def]

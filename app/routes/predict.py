@@ -126,14 +126,30 @@ def _loads(data: bytes | str, what: str) -> Any:
     try:
         return orjson.loads(data)
     except orjson.JSONDecodeError as exc:
-        try:  # Python's json takes NaN and Infinity, which orjson (rightly) refuses
-            json.loads(data)
-        except ValueError:
-            raise BadRequest(f"{what} is not valid JSON: {exc}") from exc
-        raise InvalidInput(
-            f"{what} holds NaN or Infinity: coordinates must be finite numbers",
-            code="invalid_coordinates",
-        ) from exc
+        if _reads_with_nan_or_infinity(data):
+            raise InvalidInput(
+                f"{what} holds NaN or Infinity: coordinates must be finite numbers",
+                code="invalid_coordinates",
+            ) from exc
+        raise BadRequest(f"{what} is not valid JSON: {exc}") from exc
+
+
+def _reads_with_nan_or_infinity(data: bytes | str) -> bool:
+    """Whether Python's json, which takes NaN and Infinity (orjson rightly refuses them), reads
+    ``data`` and meets one of them. Anything else orjson refused stays bad JSON: nesting deeper
+    than it takes, or a body that is not UTF-8 (Python's json would read UTF-16 bytes)."""
+    met = False
+
+    def constant(_name: str) -> float:
+        nonlocal met
+        met = True
+        return 0.0
+
+    try:
+        json.loads(data, parse_constant=constant)
+    except (ValueError, RecursionError):
+        return False
+    return met
 
 
 def _int_field(value: Any, name: str) -> int | None:
@@ -174,7 +190,8 @@ async def _read_form(
     objects = None
     raw_objects = form.get("objects")
     if raw_objects is not None:
-        text = raw_objects if isinstance(raw_objects, str) else (await raw_objects.read()).decode()
+        # a file part's bytes go to orjson as they are: it refuses any that are not UTF-8
+        text = raw_objects if isinstance(raw_objects, str) else await raw_objects.read()
         try:
             objects = _OBJECTS.validate_python(_loads(text, "the objects field"))
         except ValidationError as exc:
