@@ -18,6 +18,9 @@ import numpy.typing as npt
 from app.errors import InvalidInput, PayloadTooLarge, UnsupportedMedia
 
 FORMATS = {"JPEG": "image/jpeg", "PNG": "image/png"}
+# Pillow refuses to open an image whose header claims more pixels than this (twice its
+# Image.MAX_IMAGE_PIXELS), so MMITF_MAX_IMAGE_PIXELS may not exceed it (app.settings)
+PILLOW_MAX_PIXELS = 2 * 89_478_485
 
 
 @dataclass(frozen=True)
@@ -46,6 +49,12 @@ def probe(data: bytes, *, max_pixels: int, max_side: int) -> tuple[str, int, int
         try:
             with Image.open(io.BytesIO(data)) as img:
                 fmt, (width, height) = img.format or "", img.size
+        except Image.DecompressionBombError as exc:  # a header claiming over PILLOW_MAX_PIXELS
+            raise PayloadTooLarge(
+                f"the image has over {PILLOW_MAX_PIXELS} pixels; at most {max_pixels} are served "
+                "(MMITF_MAX_IMAGE_PIXELS)",
+                code="image_too_large",
+            ) from exc
         except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as exc:
             raise InvalidInput(
                 "the body is not an image (JPEG or PNG expected)", code="invalid_image"

@@ -283,6 +283,30 @@ def png_of(width: int, height: int) -> bytes:
     return buf.getvalue()
 
 
+def png_header(width: int, height: int) -> bytes:
+    """A PNG whose header claims ``width`` x ``height`` pixels (with no pixels behind it)."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        crc = struct.pack(">I", zlib.crc32(kind + data))
+        return struct.pack(">I", len(data)) + kind + data + crc
+
+    header = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IEND", b"")
+
+
+def test_the_pixel_limit_stays_under_what_pillow_opens() -> None:
+    from PIL import Image
+    from pydantic import ValidationError
+
+    from app.imaging import PILLOW_MAX_PIXELS
+
+    assert PILLOW_MAX_PIXELS == 2 * Image.MAX_IMAGE_PIXELS
+    with pytest.raises(ValidationError, match="max_image_pixels"):
+        Settings(max_image_pixels=PILLOW_MAX_PIXELS + 1)
+
+
 def test_bad_images_get_a_clear_4xx(client) -> None:  # type: ignore[no-untyped-def]
     def send(data: bytes, kind: str = "image/jpeg"):  # type: ignore[no-untyped-def]
         return client.post("/predict", files={"image": ("x", data, kind)}, data={"objects": "[]"})
@@ -294,6 +318,8 @@ def test_bad_images_get_a_clear_4xx(client) -> None:  # type: ignore[no-untyped-
     r = send(whole[: len(whole) // 2])
     assert error_of(r) == (422, "invalid_image") and "truncated" in r.text
     r = send(png_of(2000, 1500), "image/png")  # 3 MP > the fixture's 2 MP limit
+    assert error_of(r) == (413, "image_too_large") and "MMITF_MAX_IMAGE_PIXELS" in r.text
+    r = send(png_header(100_000, 100_000), "image/png")  # over what Pillow opens: was a 500
     assert error_of(r) == (413, "image_too_large") and "MMITF_MAX_IMAGE_PIXELS" in r.text
     gif = io.BytesIO()
     from PIL import Image
