@@ -63,6 +63,13 @@ class Settings(BaseSettings):
         "bench/overheads.py)",
     )
     stream_tracking: bool = Field(True, description="video-mode MediaPipe per websocket")
+    max_streams: int = Field(
+        16,
+        ge=1,
+        le=1024,
+        description="websocket streams open at once; more are closed with 1013 (try again "
+        "later): each holds a MediaPipe instance, ≈55 MB, and one core answers ≈40 frames/s in all",
+    )
     stream_backlog: int = Field(
         3,
         ge=1,

@@ -303,3 +303,28 @@ def test_an_unexpected_failure_fails_its_frame_only(client, monkeypatch) -> None
         ws.send_text(json.dumps(body()))
         msg = ws.receive_json()
         assert msg["type"] == "prediction" and msg["seq"] == 1
+
+
+@pytest.mark.timeout(60)  # without the limit the refused stream's receive never ends
+def test_streams_beyond_max_streams_are_refused_until_one_closes() -> None:
+    import time
+
+    from starlette.websockets import WebSocketDisconnect
+
+    with TestClient(create_app(Settings(weights_dir=WEIGHTS, max_streams=1))) as c:
+        state = c.app.state.service  # type: ignore[attr-defined]
+        with c.websocket_connect("/stream") as first:
+            first.send_text(json.dumps(body()))
+            assert first.receive_json()["type"] == "prediction"
+            with pytest.raises(WebSocketDisconnect) as info, c.websocket_connect("/stream") as ws:
+                ws.receive_json()
+            assert info.value.code == 1013 and "MMITF_MAX_STREAMS" in info.value.reason
+            first.send_text(json.dumps(body()))  # the open one is unaffected
+            assert first.receive_json()["type"] == "prediction"
+        deadline = time.monotonic() + 10
+        while state.streams and time.monotonic() < deadline:  # its close is handled by now
+            time.sleep(0.02)
+        with c.websocket_connect("/stream") as again:
+            again.send_text(json.dumps(body()))
+            assert again.receive_json()["type"] == "prediction"
+        assert 'mmitf_rejected_total{reason="streams_full"} 1.0' in c.get("/metrics").text

@@ -83,5 +83,9 @@ async def info(state: StateDep) -> dict[str, Any]:
             "max_queue": s.max_queue,
             "deadline_ms": s.deadline_ms,
         },
-        "stream": {"tracking": s.stream_tracking, "backlog": s.stream_backlog},
+        "stream": {
+            "max_streams": s.max_streams,
+            "tracking": s.stream_tracking,
+            "backlog": s.stream_backlog,
+        },
     }

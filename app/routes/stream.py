@@ -28,7 +28,8 @@ catch up (on one core a 640 x 480 frame takes ≈25 of the 33 ms a 30 fps camera
 machine's stalls reach 50–100 ms: ``bench/load.py``). A bad message gets ``{"type": "error",
 "error": {...}}`` and the connection stays open, as it does when a frame fails on the server's
 side (code ``internal``, that frame's ``seq``, logged). On shutdown the server closes streams with
-code 1001 (going away).
+code 1001 (going away); a stream beyond ``max_streams`` open at once is closed with 1013 (try
+again later) as soon as it connects.
 
 Each connection has its own MediaPipe instance in tracking (video) mode, which follows hands from
 frame to frame (it skips the palm detector only while it tracks ``max_hands`` hands, so with fewer
@@ -158,6 +159,12 @@ async def stream(ws: WebSocket) -> None:
     await ws.accept()
     if state.draining or not state.ready or state.pipeline is None:
         await ws.close(code=1013, reason="the service is not ready")  # try again later
+        return
+    limit = state.settings.max_streams
+    if len(state.streams) >= limit:  # each holds a MediaPipe instance (≈55 MB) and a thread
+        state.metrics.rejected.labels("streams_full").inc()
+        await ws.close(code=1013, reason=f"{limit} streams are open, the most served "
+                                         "(MMITF_MAX_STREAMS); try again later")  # fmt: skip
         return
     conn, pipeline = _Connection(ws, state), state.pipeline
     state.streams.add(ws)
