@@ -328,6 +328,9 @@ def decode_and_detect(
     return decoded, found, t_hands - t, time.perf_counter() - t_hands
 
 
+_T = TypeVar("_T")
+
+
 class HandFinder:
     """MediaPipe on request images: one static-mode detector shared by all requests, used by one
     thread at a time (MediaPipe's graph is not re-entrant). Also hands out each stream's own
@@ -345,6 +348,7 @@ class HandFinder:
         self._refill = ThreadPoolExecutor(max_workers=1, thread_name_prefix="spare-hands")
         self._refilling: Future[None] | None = None
         self._closed = False
+        self.waiting = 0  # images waiting for, or in, the photo detector (see _queued)
 
     def _new(self, tracking: bool, max_hands: int | None = None) -> HandDetector:
         return HandDetector(
@@ -370,19 +374,44 @@ class HandFinder:
         with self._lock:
             return self._get().detect(rgb)
 
-    async def detect_async(self, rgb: npt.NDArray[np.uint8]) -> list[DetectedHand]:
-        return await asyncio.get_running_loop().run_in_executor(self._executor, self.detect, rgb)
+    async def detect_async(
+        self, rgb: npt.NDArray[np.uint8], deadline: float | None = None
+    ) -> list[DetectedHand]:
+        return await self._queued(lambda: self._get().detect(rgb), deadline)
 
     async def decode_and_detect_async(
-        self, data: bytes
+        self, data: bytes, deadline: float | None = None
     ) -> tuple[Decoded, list[DetectedHand], float, float]:
         """:func:`decode_and_detect` with the shared photo detector, on its thread."""
+        return await self._queued(lambda: decode_and_detect(self._get(), data, self.settings),
+                                  deadline)  # fmt: skip
 
-        def run() -> tuple[Decoded, list[DetectedHand], float, float]:
+    async def _queued(self, job: Callable[[], _T], deadline: float | None) -> _T:
+        """``job`` on the photo detector's thread, one at a time. At most ``max_image_queue``
+        images wait for it (each holds its encoded bytes, up to ``MMITF_MAX_BODY_BYTES``): one
+        more is a 503. A job whose deadline (``time.monotonic()``) has passed by its turn is a 504
+        without running: MediaPipe's ≈20 ms go to the next image instead."""
+        limit = self.settings.max_image_queue
+        if self.waiting >= limit:
+            raise Unavailable(
+                f"{limit} images wait for hand detection, the most taken (MMITF_MAX_IMAGE_QUEUE); "
+                "retry shortly",
+                code="queue_full",
+            )
+
+        def run() -> _T:
             with self._lock:
-                return decode_and_detect(self._get(), data, self.settings)
+                if deadline is not None and time.monotonic() > deadline:
+                    raise DeadlineExceeded(
+                        "the request's deadline passed before its hands were found"
+                    )
+                return job()
 
-        return await asyncio.get_running_loop().run_in_executor(self._executor, run)
+        self.waiting += 1  # on the event loop only
+        try:
+            return await asyncio.get_running_loop().run_in_executor(self._executor, run)
+        finally:
+            self.waiting -= 1
 
     # -- streams
 
@@ -448,9 +477,6 @@ class HandFinder:
             detector.close()
         if self._detector is not None:
             self._detector.close()
-
-
-_T = TypeVar("_T")
 
 
 class ObjectFinder:
@@ -605,7 +631,9 @@ class Pipeline:
             )
         client_objects = None if objects is None else objects_from_request(objects, self.settings)
         if client_objects is not None or scene is not None:  # hands first, objects from them
-            decoded, found, decode_s, took = await self.hands.decode_and_detect_async(data)
+            decoded, found, decode_s, took = await self.hands.decode_and_detect_async(
+                data, deadline
+            )
             timings = new_timings(decode=ms(decode_s))
         else:  # decode, then hands and objects at once, each in its own thread
             t = time.perf_counter()
@@ -614,7 +642,7 @@ class Pipeline:
             )
             timings = new_timings(decode=ms(time.perf_counter() - t))
             (found, took), (detected, objects_took) = await asyncio.gather(
-                _timed(self.hands.detect_async(decoded.rgb)),
+                _timed(self.hands.detect_async(decoded.rgb, deadline)),
                 _timed(self.objects.detect(decoded.rgb, queries)),
             )
             client_objects = detected[: self.settings.max_objects]

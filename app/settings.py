@@ -34,6 +34,9 @@ class Settings(BaseSettings):
         "is whatever waits when the engine frees)",
     )
     max_queue: int = Field(1024, ge=1, description="hands waiting; beyond this: 503")
+    max_image_queue: int = Field(
+        64, ge=1, description="images waiting for hand detection (MediaPipe); beyond this: 503"
+    )
     deadline_ms: float = Field(
         2000, gt=0, description="default deadline; X-Request-Deadline-Ms overrides it"
     )

@@ -6,6 +6,7 @@ import io
 import json
 import threading
 import time
+from typing import Any
 
 import numpy as np
 import pytest
@@ -243,6 +244,56 @@ def test_a_photo_without_a_hand_gives_no_hands(client) -> None:  # type: ignore[
     assert r.status_code == 200 and r.json()["hands"] == []
 
 
+@pytest.mark.timeout(120)
+def test_images_waiting_for_mediapipe_are_bounded_and_a_late_one_is_not_run(annotations) -> None:  # type: ignore[no-untyped-def]
+    """While MediaPipe is busy (its lock held here), one image waits (MMITF_MAX_IMAGE_QUEUE=1)
+    and the next is a 503 with Retry-After; an image whose deadline passed while it waited is a
+    504 without MediaPipe running on it."""
+    with TestClient(create_app(settings(max_image_queue=1))) as c:
+        hands = c.app.state.service.hands  # type: ignore[attr-defined]
+        runs: list[int] = []
+        real = hands._get
+
+        def counted():  # type: ignore[no-untyped-def]
+            runs.append(1)
+            return real()
+
+        hands._get = counted
+        answers: dict[str, Any] = {}
+
+        def send(name: str, **kw: Any) -> None:
+            answers[name] = multipart(c, "frame1.jpg", annotations, **kw)
+
+        def until_waiting(n: int) -> None:
+            deadline = time.monotonic() + 30
+            while hands.waiting < n and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert hands.waiting == n
+
+        with hands._lock:  # MediaPipe is busy
+            first = threading.Thread(target=send, args=("first",))
+            first.start()
+            until_waiting(1)
+            r = multipart(c, "frame1.jpg", annotations)  # one too many
+            assert error_of(r) == (503, "queue_full") and r.headers["retry-after"]
+            assert "MMITF_MAX_IMAGE_QUEUE" in r.text
+        first.join()
+        assert answers["first"].status_code == 200 and runs == [1]
+
+        with hands._lock:
+            late = threading.Thread(target=lambda: answers.update(late=c.post(
+                "/predict", headers={"x-request-deadline-ms": "50"},
+                files={"image": ("f.jpg", jpeg(TABLETOP / "frame1.jpg"), "image/jpeg")},
+                data={"objects": "[]"})))  # fmt: skip
+            late.start()
+            until_waiting(1)
+            time.sleep(0.2)  # its deadline passes while it waits
+        late.join()
+        assert error_of(answers["late"]) == (504, "deadline_exceeded")
+        assert "before its hands were found" in answers["late"].text
+        assert runs == [1]  # MediaPipe never saw it
+
+
 def test_multipart_options_and_baseline(client, annotations) -> None:  # type: ignore[no-untyped-def]
     out = multipart(client, "frame1.jpg", annotations, top_k="1", model="baseline").json()
     assert out["model"]["name"] == "baseline" and len(out["hands"][0]["ranking"]) == 1
@@ -347,6 +398,7 @@ def test_health_ready_info_and_metrics(client) -> None:  # type: ignore[no-untyp
     assert info["models"]["mmitf3"]["evaluation"]["test"]["accuracy"] > 0.5
     assert info["limits"]["max_objects"] == 63 and info["objects"]["detector"] is None
     assert info["stream"] == {"max_streams": 16, "tracking": True, "backlog": 3}
+    assert info["batching"]["max_image_queue"] == 64
     client.post("/predict", json=body())
     text = client.get("/metrics").text
     for name in ("mmitf_requests_total", "mmitf_request_seconds_bucket", "mmitf_queue_depth_hands",

@@ -81,6 +81,7 @@ async def info(state: StateDep) -> dict[str, Any]:
             "max_batch_size": s.max_batch_size,
             "max_wait_ms": s.max_wait_ms,
             "max_queue": s.max_queue,
+            "max_image_queue": s.max_image_queue,
             "deadline_ms": s.deadline_ms,
         },
         "stream": {
