@@ -72,7 +72,10 @@ async def start_service(state: ServiceState) -> None:
         None, lambda: load_object_finder(settings)
     )
     objects = ObjectFinder(
-        detector, detector_status, state.metrics.detector.labels("objects").observe
+        detector,
+        detector_status,
+        state.metrics.detector.labels("objects").observe,
+        max_waiting=settings.max_image_queue,
     )
     predictor = Predictor(models, settings, state.metrics.observer)
     hands = HandFinder(settings)

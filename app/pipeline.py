@@ -20,7 +20,7 @@ import numpy.typing as npt
 
 from app import batcher as queue
 from app.detectors.hands import DetectedHand, HandDetector
-from app.detectors.objects import OnnxObjectDetector
+from app.detectors.objects import DetectedObject, OnnxObjectDetector
 from app.engine import BaselineEngine, LoadedModel, MMITFEngine
 from app.errors import ClientGone, DeadlineExceeded, InvalidInput, PayloadTooLarge, Unavailable
 from app.features import (
@@ -489,11 +489,14 @@ class ObjectFinder:
         detector: OnnxObjectDetector | None,
         status: str,
         on_detect: Callable[[float], None] | None = None,
+        max_waiting: int | None = None,
     ) -> None:
         self.detector = detector
         self.status = status
         self._on_detect = on_detect  # every detection's seconds (requests and streams)
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="objects")
+        self.max_waiting = max_waiting  # requests' images (MMITF_MAX_IMAGE_QUEUE); None: any
+        self.waiting = 0  # requests' images waiting for, or in, the detector
 
     @property
     def available(self) -> bool:
@@ -504,23 +507,48 @@ class ObjectFinder:
             self.detector.detect(np.zeros((64, 64, 3), dtype=np.uint8))
 
     async def detect(
-        self, rgb: npt.NDArray[np.uint8], queries: Sequence[str] | None
+        self,
+        rgb: npt.NDArray[np.uint8],
+        queries: Sequence[str] | None,
+        deadline: float | None = None,
     ) -> list[SceneObject]:
+        """The detector's objects in ``rgb``. With a ``deadline`` (a request's, on
+        ``time.monotonic()``), at most ``max_waiting`` such images wait (one more is a 503), and
+        one whose deadline has passed by its turn is a 504 without running; the background
+        detections of streams and scenes (:mod:`app.scenes`) come without one."""
         detector = self.detector
         if detector is None:
             raise InvalidInput(
                 f"this image came without `objects`, and {self.status}", code="objects_required"
             )
-        t = time.perf_counter()
-        try:
-            found = await asyncio.get_running_loop().run_in_executor(
-                self._executor, lambda: detector.detect(rgb, queries)
+        request = deadline is not None
+        if request and self.max_waiting is not None and self.waiting >= self.max_waiting:
+            raise Unavailable(
+                f"{self.max_waiting} images wait for the object detector, the most taken "
+                "(MMITF_MAX_IMAGE_QUEUE); retry shortly",
+                code="queue_full",
             )
+
+        def run() -> list[DetectedObject]:
+            if deadline is not None and time.monotonic() > deadline:
+                raise DeadlineExceeded(
+                    "the request's deadline passed before its objects were detected"
+                )
+            return detector.detect(rgb, queries)
+
+        t = time.perf_counter()
+        self.waiting += request  # on the event loop only
+        try:
+            found = await asyncio.get_running_loop().run_in_executor(self._executor, run)
+        except DeadlineExceeded:
+            raise
         except Exception as exc:  # the detector's own failure: the service stays up
             raise Unavailable(
                 f"the object detector failed: {type(exc).__name__}: {exc}",
                 code="detector_failed",
             ) from exc
+        finally:
+            self.waiting -= request
         if self._on_detect is not None:
             self._on_detect(time.perf_counter() - t)
         return [
@@ -643,7 +671,7 @@ class Pipeline:
             timings = new_timings(decode=ms(time.perf_counter() - t))
             (found, took), (detected, objects_took) = await asyncio.gather(
                 _timed(self.hands.detect_async(decoded.rgb, deadline)),
-                _timed(self.objects.detect(decoded.rgb, queries)),
+                _timed(self.objects.detect(decoded.rgb, queries, deadline)),
             )
             client_objects = detected[: self.settings.max_objects]
             timings["objects"] = ms(objects_took)

@@ -309,3 +309,65 @@ def test_owl_vit_exports_too(tmp_path) -> None:  # type: ignore[no-untyped-def]
     assert manifest["model_type"] == "owlvit" and manifest["parity"]["within_tolerance"]
     found = OnnxObjectDetector(tmp_path / "onnx", threshold=0.0).detect(frame(320, 200))
     assert found and {o.label for o in found} <= {"mug", "bowl"}
+
+
+@pytest.mark.timeout(120)
+def test_images_waiting_for_the_detector_are_bounded_and_a_late_one_is_not_run(tiny) -> None:  # type: ignore[no-untyped-def]
+    """While the object detector is busy (a job holding its thread here), one image without
+    objects waits (MMITF_MAX_IMAGE_QUEUE=1) and the next is a 503; one whose deadline passed
+    while it waited is a 504 without the detector running on it."""
+    import threading
+    import time
+
+    _, onnx_dir, _ = tiny
+    s = Settings(weights_dir=ROOT / "weights", detector_dir=onnx_dir, detector_threshold=0.0,
+                 max_image_queue=1)  # fmt: skip
+    with TestClient(create_app(s)) as client:
+        finder = client.app.state.service.objects  # type: ignore[attr-defined]
+        runs: list[int] = []
+        real = finder.detector.detect
+
+        def counted(*args, **kwargs):  # type: ignore[no-untyped-def]
+            runs.append(1)
+            return real(*args, **kwargs)
+
+        finder.detector.detect = counted
+        answers: dict[str, object] = {}
+        body = jpeg(frame(320, 200))
+
+        def send(name: str, headers: dict[str, str]) -> None:
+            kind = {"content-type": "image/jpeg", **headers}
+            answers[name] = client.post("/predict", content=body, headers=kind)
+
+        def busy() -> threading.Event:
+            free = threading.Event()
+            finder._executor.submit(free.wait)
+            return free
+
+        def until_waiting() -> None:
+            deadline = time.monotonic() + 30
+            while finder.waiting < 1 and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert finder.waiting == 1
+
+        free = busy()
+        first = threading.Thread(target=send, args=("first", {}))
+        first.start()
+        until_waiting()
+        r = client.post("/predict", content=body, headers={"content-type": "image/jpeg"})
+        assert error_of(r) == (503, "queue_full") and "MMITF_MAX_IMAGE_QUEUE" in r.text
+        free.set()
+        first.join()
+        assert answers["first"].status_code == 200 and runs == [1]  # type: ignore[attr-defined]
+
+        free = busy()
+        late = threading.Thread(target=send, args=("late", {"x-request-deadline-ms": "150"}))
+        late.start()
+        until_waiting()
+        time.sleep(0.5)  # its deadline passes while it waits
+        free.set()
+        late.join()
+        r = answers["late"]
+        assert error_of(r) == (504, "deadline_exceeded")
+        assert "before its objects were detected" in r.text  # type: ignore[attr-defined]
+        assert runs == [1]  # the detector never saw it
