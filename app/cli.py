@@ -277,7 +277,8 @@ def cmd_predict(args: argparse.Namespace) -> int:
     async def run() -> str:
         predictor = Predictor(load_models(settings.weights_dir), settings)
         hands = HandFinder(settings)
-        finder = ObjectFinder(*load_object_finder(settings)) if objects is None else None
+        finder = (ObjectFinder(*load_object_finder(settings), max_waiting=settings.max_image_queue)
+                  if objects is None else None)  # fmt: skip
         await predictor.start()
         try:
             pipeline = Pipeline(predictor, hands, settings, objects=finder)

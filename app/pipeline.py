@@ -20,9 +20,16 @@ import numpy.typing as npt
 
 from app import batcher as queue
 from app.detectors.hands import DetectedHand, HandDetector
-from app.detectors.objects import DetectedObject, OnnxObjectDetector
+from app.detectors.objects import OnnxObjectDetector
 from app.engine import BaselineEngine, LoadedModel, MMITFEngine
-from app.errors import ClientGone, DeadlineExceeded, InvalidInput, PayloadTooLarge, Unavailable
+from app.errors import (
+    ClientGone,
+    DeadlineExceeded,
+    InvalidInput,
+    PayloadTooLarge,
+    ServiceError,
+    Unavailable,
+)
 from app.features import (
     NUM_LANDMARKS,
     FeatureBatch,
@@ -331,6 +338,46 @@ def decode_and_detect(
 _T = TypeVar("_T")
 
 
+class ImageLine:
+    """One thread that runs a model on requests' images one at a time (MediaPipe's photo
+    detector, the object detector). At most ``limit`` requests' images wait for it, each holding
+    its frame: one more is a 503. One whose deadline (``time.monotonic()``) has passed by its turn
+    is a 504 without running, so the model's time goes to the next image instead. Work without a
+    deadline (the background re-detections of streams and scenes) is neither counted nor
+    refused."""
+
+    def __init__(self, what: str, thread: str, limit: int) -> None:
+        self.what = what  # "hand detection", "the object detector": named in the errors
+        self.limit = limit
+        self.waiting = 0  # requests' images waiting for, or in, the model (event loop only)
+        self.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix=thread)
+
+    async def run(self, job: Callable[[], _T], deadline: float | None) -> _T:
+        counted = deadline is not None
+        if counted and self.waiting >= self.limit:
+            raise Unavailable(
+                f"{self.limit} images wait for {self.what}, the most taken "
+                "(MMITF_MAX_IMAGE_QUEUE); retry shortly",
+                code="queue_full",
+            )
+
+        def turn() -> _T:
+            if deadline is not None and time.monotonic() > deadline:
+                raise DeadlineExceeded(
+                    f"the request's deadline passed while it waited for {self.what}"
+                )
+            return job()
+
+        self.waiting += counted
+        try:
+            return await asyncio.get_running_loop().run_in_executor(self.executor, turn)
+        finally:
+            self.waiting -= counted
+
+    def close(self) -> None:
+        self.executor.shutdown(wait=False, cancel_futures=True)
+
+
 class HandFinder:
     """MediaPipe on request images: one static-mode detector shared by all requests, used by one
     thread at a time (MediaPipe's graph is not re-entrant). Also hands out each stream's own
@@ -342,13 +389,12 @@ class HandFinder:
         self.settings = settings
         self._detector: HandDetector | None = None
         self._lock = threading.Lock()
-        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="hands")
+        self.line = ImageLine("hand detection", "hands", settings.max_image_queue)
         self._spares: list[HandDetector] = []
         self._spares_lock = threading.Lock()
         self._refill = ThreadPoolExecutor(max_workers=1, thread_name_prefix="spare-hands")
         self._refilling: Future[None] | None = None
         self._closed = False
-        self.waiting = 0  # images waiting for, or in, the photo detector (see _queued)
 
     def _new(self, tracking: bool, max_hands: int | None = None) -> HandDetector:
         return HandDetector(
@@ -377,41 +423,18 @@ class HandFinder:
     async def detect_async(
         self, rgb: npt.NDArray[np.uint8], deadline: float | None = None
     ) -> list[DetectedHand]:
-        return await self._queued(lambda: self._get().detect(rgb), deadline)
+        return await self.line.run(lambda: self.detect(rgb), deadline)
 
     async def decode_and_detect_async(
         self, data: bytes, deadline: float | None = None
     ) -> tuple[Decoded, list[DetectedHand], float, float]:
         """:func:`decode_and_detect` with the shared photo detector, on its thread."""
-        return await self._queued(lambda: decode_and_detect(self._get(), data, self.settings),
-                                  deadline)  # fmt: skip
 
-    async def _queued(self, job: Callable[[], _T], deadline: float | None) -> _T:
-        """``job`` on the photo detector's thread, one at a time. At most ``max_image_queue``
-        images wait for it (each holds its encoded bytes, up to ``MMITF_MAX_BODY_BYTES``): one
-        more is a 503. A job whose deadline (``time.monotonic()``) has passed by its turn is a 504
-        without running: MediaPipe's ≈20 ms go to the next image instead."""
-        limit = self.settings.max_image_queue
-        if self.waiting >= limit:
-            raise Unavailable(
-                f"{limit} images wait for hand detection, the most taken (MMITF_MAX_IMAGE_QUEUE); "
-                "retry shortly",
-                code="queue_full",
-            )
-
-        def run() -> _T:
+        def job() -> tuple[Decoded, list[DetectedHand], float, float]:
             with self._lock:
-                if deadline is not None and time.monotonic() > deadline:
-                    raise DeadlineExceeded(
-                        "the request's deadline passed before its hands were found"
-                    )
-                return job()
+                return decode_and_detect(self._get(), data, self.settings)
 
-        self.waiting += 1  # on the event loop only
-        try:
-            return await asyncio.get_running_loop().run_in_executor(self._executor, run)
-        finally:
-            self.waiting -= 1
+        return await self.line.run(job, deadline)
 
     # -- streams
 
@@ -471,7 +494,7 @@ class HandFinder:
         with self._spares_lock:
             self._closed = True
             spares, self._spares = self._spares, []
-        self._executor.shutdown(wait=False, cancel_futures=True)
+        self.line.close()
         self._refill.shutdown(wait=False, cancel_futures=True)
         for detector in spares:
             detector.close()
@@ -489,14 +512,12 @@ class ObjectFinder:
         detector: OnnxObjectDetector | None,
         status: str,
         on_detect: Callable[[float], None] | None = None,
-        max_waiting: int | None = None,
+        max_waiting: int = 64,  # MMITF_MAX_IMAGE_QUEUE
     ) -> None:
         self.detector = detector
         self.status = status
         self._on_detect = on_detect  # every detection's seconds (requests and streams)
-        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="objects")
-        self.max_waiting = max_waiting  # requests' images (MMITF_MAX_IMAGE_QUEUE); None: any
-        self.waiting = 0  # requests' images waiting for, or in, the detector
+        self.line = ImageLine("the object detector", "objects", max_waiting)
 
     @property
     def available(self) -> bool:
@@ -512,43 +533,24 @@ class ObjectFinder:
         queries: Sequence[str] | None,
         deadline: float | None = None,
     ) -> list[SceneObject]:
-        """The detector's objects in ``rgb``. With a ``deadline`` (a request's, on
-        ``time.monotonic()``), at most ``max_waiting`` such images wait (one more is a 503), and
-        one whose deadline has passed by its turn is a 504 without running; the background
-        detections of streams and scenes (:mod:`app.scenes`) come without one."""
+        """The detector's objects in ``rgb``, on its thread; a request's ``deadline`` bounds
+        the wait (:class:`ImageLine`), the background detections of streams and scenes
+        (:mod:`app.scenes`) come without one."""
         detector = self.detector
         if detector is None:
             raise InvalidInput(
                 f"this image came without `objects`, and {self.status}", code="objects_required"
             )
-        request = deadline is not None
-        if request and self.max_waiting is not None and self.waiting >= self.max_waiting:
-            raise Unavailable(
-                f"{self.max_waiting} images wait for the object detector, the most taken "
-                "(MMITF_MAX_IMAGE_QUEUE); retry shortly",
-                code="queue_full",
-            )
-
-        def run() -> list[DetectedObject]:
-            if deadline is not None and time.monotonic() > deadline:
-                raise DeadlineExceeded(
-                    "the request's deadline passed before its objects were detected"
-                )
-            return detector.detect(rgb, queries)
-
         t = time.perf_counter()
-        self.waiting += request  # on the event loop only
         try:
-            found = await asyncio.get_running_loop().run_in_executor(self._executor, run)
-        except DeadlineExceeded:
+            found = await self.line.run(lambda: detector.detect(rgb, queries), deadline)
+        except ServiceError:  # the line's own 503 or 504
             raise
         except Exception as exc:  # the detector's own failure: the service stays up
             raise Unavailable(
                 f"the object detector failed: {type(exc).__name__}: {exc}",
                 code="detector_failed",
             ) from exc
-        finally:
-            self.waiting -= request
         if self._on_detect is not None:
             self._on_detect(time.perf_counter() - t)
         return [
@@ -557,7 +559,7 @@ class ObjectFinder:
         ]
 
     def close(self) -> None:
-        self._executor.shutdown(wait=False, cancel_futures=True)
+        self.line.close()
 
 
 async def _timed(work: Awaitable[_T]) -> tuple[_T, float]:

@@ -35,7 +35,10 @@ class Settings(BaseSettings):
     )
     max_queue: int = Field(1024, ge=1, description="hands waiting; beyond this: 503")
     max_image_queue: int = Field(
-        64, ge=1, description="images waiting for hand detection (MediaPipe); beyond this: 503"
+        64,
+        ge=1,
+        description="requests' images waiting for hand detection (MediaPipe), and apart for the "
+        "object detector; beyond this: 503",
     )
     deadline_ms: float = Field(
         2000, gt=0, description="default deadline; X-Request-Deadline-Ms overrides it"

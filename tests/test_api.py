@@ -244,11 +244,26 @@ def test_a_photo_without_a_hand_gives_no_hands(client) -> None:  # type: ignore[
     assert r.status_code == 200 and r.json()["hands"] == []
 
 
+def busy(line: Any) -> threading.Event:
+    """Hold an ``app.pipeline.ImageLine``'s thread until the returned event is set."""
+    free = threading.Event()
+    line.executor.submit(free.wait)
+    return free
+
+
+def until_waiting(line: Any) -> None:
+    """Until one request's image waits on ``line``."""
+    deadline = time.monotonic() + 30
+    while line.waiting < 1 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert line.waiting == 1
+
+
 @pytest.mark.timeout(120)
 def test_images_waiting_for_mediapipe_are_bounded_and_a_late_one_is_not_run(annotations) -> None:  # type: ignore[no-untyped-def]
-    """While MediaPipe is busy (its lock held here), one image waits (MMITF_MAX_IMAGE_QUEUE=1)
-    and the next is a 503 with Retry-After; an image whose deadline passed while it waited is a
-    504 without MediaPipe running on it."""
+    """While MediaPipe's thread is busy (a job holding it here), one image waits
+    (MMITF_MAX_IMAGE_QUEUE=1) and the next is a 503 with Retry-After; an image whose deadline
+    passed while it waited is a 504 without MediaPipe running on it."""
     with TestClient(create_app(settings(max_image_queue=1))) as c:
         hands = c.app.state.service.hands  # type: ignore[attr-defined]
         runs: list[int] = []
@@ -264,33 +279,29 @@ def test_images_waiting_for_mediapipe_are_bounded_and_a_late_one_is_not_run(anno
         def send(name: str, **kw: Any) -> None:
             answers[name] = multipart(c, "frame1.jpg", annotations, **kw)
 
-        def until_waiting(n: int) -> None:
-            deadline = time.monotonic() + 30
-            while hands.waiting < n and time.monotonic() < deadline:
-                time.sleep(0.01)
-            assert hands.waiting == n
-
-        with hands._lock:  # MediaPipe is busy
-            first = threading.Thread(target=send, args=("first",))
-            first.start()
-            until_waiting(1)
-            r = multipart(c, "frame1.jpg", annotations)  # one too many
-            assert error_of(r) == (503, "queue_full") and r.headers["retry-after"]
-            assert "MMITF_MAX_IMAGE_QUEUE" in r.text
+        free = busy(hands.line)
+        first = threading.Thread(target=send, args=("first",))
+        first.start()
+        until_waiting(hands.line)
+        r = multipart(c, "frame1.jpg", annotations)  # one too many
+        assert error_of(r) == (503, "queue_full") and r.headers["retry-after"]
+        assert "MMITF_MAX_IMAGE_QUEUE" in r.text
+        free.set()
         first.join()
         assert answers["first"].status_code == 200 and runs == [1]
 
-        with hands._lock:
-            late = threading.Thread(target=lambda: answers.update(late=c.post(
-                "/predict", headers={"x-request-deadline-ms": "50"},
-                files={"image": ("f.jpg", jpeg(TABLETOP / "frame1.jpg"), "image/jpeg")},
-                data={"objects": "[]"})))  # fmt: skip
-            late.start()
-            until_waiting(1)
-            time.sleep(0.2)  # its deadline passes while it waits
+        free = busy(hands.line)
+        late = threading.Thread(target=lambda: answers.update(late=c.post(
+            "/predict", headers={"x-request-deadline-ms": "50"},
+            files={"image": ("f.jpg", jpeg(TABLETOP / "frame1.jpg"), "image/jpeg")},
+            data={"objects": "[]"})))  # fmt: skip
+        late.start()
+        until_waiting(hands.line)
+        time.sleep(0.2)  # its deadline passes while it waits
+        free.set()
         late.join()
         assert error_of(answers["late"]) == (504, "deadline_exceeded")
-        assert "before its hands were found" in answers["late"].text
+        assert "while it waited for hand detection" in answers["late"].text
         assert runs == [1]  # MediaPipe never saw it
 
 

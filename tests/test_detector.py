@@ -31,7 +31,7 @@ from app.schemas import PredictResponse
 from app.settings import Settings
 
 from .conftest import ROOT
-from .test_api import error_of, pointing_hand
+from .test_api import busy, error_of, pointing_hand, until_waiting
 
 pytest.importorskip("transformers")
 
@@ -339,35 +339,24 @@ def test_images_waiting_for_the_detector_are_bounded_and_a_late_one_is_not_run(t
             kind = {"content-type": "image/jpeg", **headers}
             answers[name] = client.post("/predict", content=body, headers=kind)
 
-        def busy() -> threading.Event:
-            free = threading.Event()
-            finder._executor.submit(free.wait)
-            return free
-
-        def until_waiting() -> None:
-            deadline = time.monotonic() + 30
-            while finder.waiting < 1 and time.monotonic() < deadline:
-                time.sleep(0.01)
-            assert finder.waiting == 1
-
-        free = busy()
+        free = busy(finder.line)
         first = threading.Thread(target=send, args=("first", {}))
         first.start()
-        until_waiting()
+        until_waiting(finder.line)
         r = client.post("/predict", content=body, headers={"content-type": "image/jpeg"})
         assert error_of(r) == (503, "queue_full") and "MMITF_MAX_IMAGE_QUEUE" in r.text
         free.set()
         first.join()
         assert answers["first"].status_code == 200 and runs == [1]  # type: ignore[attr-defined]
 
-        free = busy()
+        free = busy(finder.line)
         late = threading.Thread(target=send, args=("late", {"x-request-deadline-ms": "150"}))
         late.start()
-        until_waiting()
+        until_waiting(finder.line)
         time.sleep(0.5)  # its deadline passes while it waits
         free.set()
         late.join()
         r = answers["late"]
         assert error_of(r) == (504, "deadline_exceeded")
-        assert "before its objects were detected" in r.text  # type: ignore[attr-defined]
+        assert "while it waited for the object detector" in r.text  # type: ignore[attr-defined]
         assert runs == [1]  # the detector never saw it

@@ -112,3 +112,39 @@ def test_evaluate_writes_the_report_and_fills_the_manifest(trained) -> None:
     replaced = json.loads((weights / "manifest.json").read_text())["files"]
     assert replaced["mmitf3.onnx"]["evaluation"] is None
     assert replaced["mmitf2.onnx"]["evaluation"] is not None  # not exported now: kept
+
+
+def test_an_image_line_bounds_requests_only_and_skips_a_late_one() -> None:
+    """``ImageLine``: with its thread busy, requests (they carry a deadline) wait up to the limit
+    and one more is a 503; background work (no deadline) is neither counted nor refused; a
+    request whose deadline passes while it waits is a 504 and its job never runs."""
+    import asyncio
+    import threading
+    import time
+
+    from app.errors import DeadlineExceeded, Unavailable
+    from app.pipeline import ImageLine
+
+    ran: list[str] = []
+
+    async def scenario() -> None:
+        line = ImageLine("the test model", "test", limit=2)
+        free = threading.Event()
+        line.executor.submit(free.wait)
+        far = time.monotonic() + 60
+        waiting = asyncio.ensure_future(line.run(lambda: ran.append("request"), far))
+        background = asyncio.ensure_future(line.run(lambda: ran.append("background"), None))
+        soon = asyncio.ensure_future(line.run(lambda: ran.append("soon"), time.monotonic() + 0.02))
+        await asyncio.sleep(0.1)  # all three wait; soon's deadline passes meanwhile
+        assert line.waiting == 2  # the background job is not counted
+        with pytest.raises(Unavailable, match="2 images wait for the test model"):
+            await line.run(lambda: ran.append("refused"), far)
+        free.set()
+        await asyncio.gather(waiting, background)
+        with pytest.raises(DeadlineExceeded, match="while it waited for the test model"):
+            await soon
+        assert line.waiting == 0
+        line.close()
+
+    asyncio.run(scenario())
+    assert ran == ["request", "background"]  # never "soon", never "refused"
