@@ -402,6 +402,7 @@ class HandFinder:
             min_detection_confidence=self.settings.hand_min_confidence,
             model_complexity=self.settings.hand_model_complexity,
             tracking=tracking,
+            palm_every=self.settings.stream_palm_every,
         )
 
     def _get(self) -> HandDetector:

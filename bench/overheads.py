@@ -13,7 +13,8 @@
   stream gets: ``HandFinder.stream_detector``, already run on a blank frame);
   ONNX Runtime's first run right after a MediaPipe frame against the next;
 - a stream's MediaPipe on one pointing hand, tracking up to 4 hands against 1, and on two hands,
-  tracking up to 4 against 2;
+  tracking up to 4 against 2; with 4, its palm detector looking for more hands on every frame,
+  every second or every third (``MMITF_STREAM_PALM_EVERY``);
 - the lite hand model (complexity 0) against the full one: time per frame, and how far its index
   finger direction (the model's pointing feature) turns from the full model's on every real photo
   in ``../shared/data/images``.
@@ -245,28 +246,37 @@ def tracking_max_hands() -> dict[str, float]:
     """A stream's MediaPipe (video mode), 10 ms between frames as in a stream, on the same photo
     again and again: frame1 (one pointing hand, at 640 x 480) tracking up to 4 hands (the
     default) or 1 (``{"type": "config", "max_hands": 1}``), and frame15 (two hands, as taken)
-    tracking up to 4 or 2. With fewer hands in view than it tracks, MediaPipe runs its palm
-    detector on every frame."""
+    tracking up to 4 or 2. With fewer hands in view than it tracks, MediaPipe's palm detector
+    looks for more on every frame (``palm_every`` 1, MediaPipe's own way) or on every second or
+    third (``MMITF_STREAM_PALM_EVERY``); with as many, never. Means over the frames, since with
+    ``palm_every`` above 1 the frames alternate between two costs; the configurations are
+    interleaved, eight rounds of 15 frames each."""
     import cv2
 
     from app.detectors.hands import HandDetector, read_rgb
 
     one = cv2.resize(read_rgb(str(IMAGES / "tabletop" / "frame1.jpg")), (640, 480))
     two = read_rgb(str(IMAGES / "tabletop" / "frame15.jpg"))
-    out = {}
+    cases = {}
     for key, rgb, max_hands in (("max_hands_4", one, 4), ("max_hands_1", one, 1),
                                 ("two_hands_max_hands_4", two, 4),
                                 ("two_hands_max_hands_2", two, 2)):  # fmt: skip
-        with HandDetector(max_hands=max_hands, tracking=True) as d:
-            for _ in range(5):
+        for every in (1, 2, 3) if max_hands > 2 else (1,):
+            d = HandDetector(max_hands=max_hands, tracking=True, palm_every=every)
+            for _ in range(6):
                 d.detect(rgb)
-            times = []
-            for _ in range(40):
+            cases[f"{key}_palm_every_{every}_ms"] = (d, rgb, [])
+    for _ in range(8):
+        for d, rgb, times in cases.values():
+            for _ in range(15):
                 t = time.perf_counter()
                 d.detect(rgb)
                 times.append(time.perf_counter() - t)
                 time.sleep(0.01)
-        out[f"{key}_ms"] = round(statistics.median(times) * 1e3, 2)
+    out = {}
+    for key, (d, _, times) in cases.items():
+        out[key] = round(statistics.fmean(times) * 1e3, 2)
+        d.close()
     return out
 
 

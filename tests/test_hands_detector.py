@@ -64,3 +64,104 @@ def test_read_rgb_refuses_a_file_that_is_not_an_image(tmp_path) -> None:
     bad.write_bytes(b"not a jpeg")
     with pytest.raises(ValueError, match="cannot read"):
         read_rgb(str(bad))
+
+
+def _pixels(result, width: int, height: int) -> list[np.ndarray]:
+    return [
+        np.array([[p.x * width, p.y * height] for p in lm.landmark])
+        for lm in result.multi_hand_landmarks or []
+    ]
+
+
+def test_the_gated_graph_finds_what_mediapipe_hands_finds() -> None:
+    """The graph with the palm detector's extra gate, let through on every frame, is MediaPipe's
+    own: the same landmarks on photos, and frame after frame in tracking mode."""
+    need(TABLETOP)
+    from mediapipe.python.solutions import hands as mp_hands
+
+    with (
+        HandDetector(max_hands=2) as ours,
+        mp_hands.Hands(
+            static_image_mode=True, max_num_hands=2, min_detection_confidence=0.3
+        ) as theirs,
+    ):
+        for name in ("frame1.jpg", "frame13.jpg", "frame15.jpg"):
+            rgb = read_rgb(str(TABLETOP / name))
+            h, w = rgb.shape[:2]
+            mine = [hand.landmarks for hand in ours.detect(rgb)]
+            ref = _pixels(theirs.process(rgb), w, h)
+            assert len(mine) == len(ref) > 0
+            for a, b in zip(mine, ref, strict=True):
+                np.testing.assert_allclose(a, b, atol=1e-3)
+    rgb = read_rgb(str(TABLETOP / "frame15.jpg"))
+    h, w = rgb.shape[:2]
+    with (
+        HandDetector(max_hands=4, tracking=True, palm_every=1) as ours,
+        mp_hands.Hands(
+            static_image_mode=False, max_num_hands=4, min_detection_confidence=0.3
+        ) as theirs,
+    ):
+        for _ in range(4):
+            mine = [hand.landmarks for hand in ours.detect(rgb)]
+            ref = _pixels(theirs.process(rgb), w, h)
+            assert len(mine) == len(ref) == 2
+            for a, b in zip(mine, ref, strict=True):
+                np.testing.assert_allclose(a, b, atol=1e-3)
+
+
+def test_a_stream_looks_for_more_hands_on_every_palm_every_th_frame() -> None:
+    """Two hands in view, up to 4 tracked: the palm detector runs on frames 0, 2 and 4 with
+    ``palm_every`` 2, on all six with 1, and the tracked hands' landmarks are the same."""
+    need(TABLETOP)
+    rgb = read_rgb(str(TABLETOP / "frame15.jpg"))
+    with (
+        HandDetector(max_hands=4, tracking=True, palm_every=1) as every,
+        HandDetector(max_hands=4, tracking=True, palm_every=2) as second,
+    ):
+        for _ in range(6):
+            a, b = every.detect(rgb), second.detect(rgb)
+            assert len(a) == len(b) == 2
+            for x, y in zip(a, b, strict=True):
+                np.testing.assert_allclose(x.landmarks, y.landmarks, atol=1e-3)
+                assert x.handedness == y.handedness
+        assert (every.frames, every.palm_frames) == (6, 6)
+        assert (second.frames, second.palm_frames) == (6, 3)
+
+
+def test_with_no_hand_tracked_the_palm_detector_runs_on_every_frame() -> None:
+    """A hand that comes into view is found on its first frame, however seldom the palm detector
+    looks for more while a hand is tracked."""
+    need(TABLETOP)
+    rgb = read_rgb(str(TABLETOP / "frame1.jpg"))
+    blank = np.zeros_like(rgb)
+    with HandDetector(max_hands=4, tracking=True, palm_every=3) as d:
+        assert d.detect(blank) == [] and d.detect(blank) == []
+        assert len(d.detect(rgb)) == 1  # the third frame: no skip while nothing is tracked
+        assert d.palm_frames == 1
+        for _ in range(3):
+            assert len(d.detect(rgb)) == 1
+        assert d.palm_frames == 2  # frames 3 and 4 skipped it, frame 5 ran it
+
+
+def test_with_as_many_hands_as_it_tracks_the_palm_detector_never_runs() -> None:
+    need(TABLETOP)
+    rgb = read_rgb(str(TABLETOP / "frame15.jpg"))
+    with HandDetector(max_hands=2, tracking=True, palm_every=1) as d:
+        for _ in range(4):
+            assert len(d.detect(rgb)) == 2
+        assert d.palm_frames == 1
+
+
+def test_photos_run_the_palm_detector_on_every_image() -> None:
+    need(TABLETOP)
+    rgb = read_rgb(str(TABLETOP / "frame1.jpg"))
+    with HandDetector(max_hands=4, palm_every=3) as d:
+        assert d.palm_every == 1
+        for _ in range(3):
+            assert len(d.detect(rgb)) == 1
+        assert d.palm_frames == 3
+
+
+def test_palm_every_must_be_positive() -> None:
+    with pytest.raises(ValueError, match="palm_every"):
+        HandDetector(tracking=True, palm_every=0)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
@@ -147,6 +148,23 @@ def test_a_stream_that_connects_while_the_spare_is_made_waits_for_it(monkeypatch
         second = hands.take_stream_detector()  # ... and is waited for, not duplicated
         assert second is not first and len(made) == 2 and not hands._spares
         second.close()
+    finally:
+        hands.close()
+
+
+def test_streams_detectors_look_for_more_hands_as_often_as_set() -> None:
+    """``MMITF_STREAM_PALM_EVERY`` reaches every stream's MediaPipe, the spares and those made
+    for another ``max_hands``; the photo detector runs its palm detector on every image."""
+    from app.pipeline import HandFinder
+
+    hands = HandFinder(Settings(weights_dir=WEIGHTS, stream_palm_every=3))
+    try:
+        hands.fill_spares()
+        for detector in (hands.take_stream_detector(), hands.take_stream_detector(max_hands=1)):
+            assert detector.palm_every == 3
+            detector.close()
+        hands.detect(np.zeros((64, 64, 3), dtype=np.uint8))
+        assert hands._detector is not None and hands._detector.palm_every == 1
     finally:
         hands.close()
 

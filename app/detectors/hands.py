@@ -8,11 +8,23 @@ not mirrored, so the label is swapped here: we report the hand the way the perso
 name their own hand. Checked on a real frame (``shared/data/images/tabletop/frame1.jpg``: the person
 faces the camera and points with their right hand, on the image's left; legacy ``solutions.hands``
 calls it "Left"; we report "Right").
+
+Palm detector: in tracking mode MediaPipe's graph runs its palm detector (≈12 ms of a 640 x 480
+frame's ≈23 ms on one core, ``bench/overheads.py``) on every frame on which it tracks fewer hands
+than ``max_hands``, to look for more. Its graph is loaded here with one more gate in front of the
+palm detector, fed a flag per frame: while at least one hand is tracked the detector looks for
+more on every ``palm_every``-th frame only, and with none tracked on every frame, so a first hand
+is found on the frame it appears in and a further one within ``palm_every - 1`` frames. The
+landmarks of a tracked hand come from its previous frame's landmarks either way (MediaPipe keeps
+the tracked box over a palm detection of the same hand). ``palm_every=1`` is MediaPipe's own
+behaviour, and photos (``tracking=False``) run the palm detector on every image.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -28,9 +40,46 @@ class DetectedHand:
     score: float  # MediaPipe's handedness confidence
 
 
+_PALM_GATE = "palm_allowed"  # the graph input added in front of the palm detector
+
+
+@lru_cache(maxsize=1)
+def _gated_graph() -> Any:
+    """MediaPipe's hand tracking graph (the one ``solutions.hands.Hands`` loads) with a second
+    gate after the one that skips the palm detector while enough hands are tracked: it passes
+    the frame to the palm detector only when the ``palm_allowed`` input is true."""
+    import mediapipe
+    from mediapipe.framework import calculator_pb2
+    from mediapipe.python.solutions import hands as mp_hands
+
+    path = Path(mp_hands._BINARYPB_FILE_PATH)
+    if not path.is_absolute():  # relative to the folder above the mediapipe package
+        path = Path(mediapipe.__file__).parents[1] / path
+    config = calculator_pb2.CalculatorGraphConfig()
+    config.ParseFromString(path.read_bytes())
+    gates = [
+        n
+        for n in config.node
+        if n.calculator == "GateCalculator" and list(n.output_stream) == ["palm_detection_image"]
+    ]
+    if len(gates) != 1:  # another MediaPipe version laid the graph out differently
+        raise RuntimeError(
+            f"{path} has no single gate in front of the palm detector; this code knows the graph "
+            "of mediapipe 0.10.21 (pyproject.toml pins it)"
+        )
+    gates[0].output_stream[0] = "palm_detection_image_ungated"
+    gate = config.node.add()
+    gate.calculator = "GateCalculator"
+    gate.input_stream.extend(["palm_detection_image_ungated", f"ALLOW:{_PALM_GATE}"])
+    gate.output_stream.append("palm_detection_image")
+    config.input_stream.append(f"PALM_ALLOWED:{_PALM_GATE}")
+    return config
+
+
 class HandDetector:
     """MediaPipe Hands. ``tracking=False`` treats every frame as a new photo; ``tracking=True``
-    follows hands from frame to frame (one instance per video stream)."""
+    follows hands from frame to frame (one instance per video stream), and while it tracks a
+    hand looks for more on every ``palm_every``-th frame (module docstring)."""
 
     def __init__(
         self,
@@ -40,24 +89,47 @@ class HandDetector:
         min_tracking_confidence: float = 0.5,
         model_complexity: int = 1,
         tracking: bool = False,
+        palm_every: int = 1,
     ) -> None:
-        from mediapipe.python.solutions import hands as mp_hands
+        from mediapipe.python.solution_base import PacketDataType, SolutionBase
 
-        self._hands: Any = mp_hands.Hands(
-            static_image_mode=not tracking,
-            max_num_hands=max_hands,
-            model_complexity=model_complexity,
-            min_detection_confidence=min_detection_confidence,
-            min_tracking_confidence=min_tracking_confidence,
+        if palm_every < 1:
+            raise ValueError(f"palm_every must be at least 1, got {palm_every}")
+        # what solutions.hands.Hands passes, on the graph with the palm detector's extra gate
+        self._hands: Any = SolutionBase(
+            graph_config=_gated_graph(),
+            side_inputs={
+                "model_complexity": model_complexity,
+                "num_hands": max_hands,
+                "use_prev_landmarks": tracking,
+            },
+            calculator_params={
+                "palmdetectioncpu__TensorsToDetectionsCalculator.min_score_thresh": (
+                    min_detection_confidence
+                ),
+                "handlandmarkcpu__ThresholdingCalculator.threshold": min_tracking_confidence,
+            },
+            outputs=["multi_hand_landmarks", "multi_handedness", "palm_detections"],
+            stream_type_hints={_PALM_GATE: PacketDataType.BOOL},
         )
+        self.palm_every = palm_every if tracking else 1
+        self._tracked = 0  # hands found on the previous frame, which MediaPipe now tracks
+        self._without_palm = 0  # frames since the palm detector was last let run
+        self.frames = 0
+        self.palm_frames = 0  # frames on which the palm detector ran and found a palm
 
     def detect(self, rgb: npt.NDArray[np.uint8]) -> list[DetectedHand]:
         """Hands in an RGB image (H, W, 3), uint8."""
         if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
             raise ValueError(f"expected an RGB uint8 image (H, W, 3), got {rgb.dtype} {rgb.shape}")
         height, width = rgb.shape[:2]
-        result = self._hands.process(np.ascontiguousarray(rgb))
+        palm = self._tracked == 0 or self._without_palm + 1 >= self.palm_every
+        self._without_palm = 0 if palm else self._without_palm + 1
+        result = self._hands.process({"image": np.ascontiguousarray(rgb), _PALM_GATE: palm})
+        self.frames += 1
+        self.palm_frames += result.palm_detections is not None
         found = result.multi_hand_landmarks or []
+        self._tracked = len(found)
         labels = result.multi_handedness or []
         hands = []
         for i, lm in enumerate(found):

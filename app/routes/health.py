@@ -88,5 +88,6 @@ async def info(state: StateDep) -> dict[str, Any]:
             "max_streams": s.max_streams,
             "tracking": s.stream_tracking,
             "backlog": s.stream_backlog,
+            "palm_every": s.stream_palm_every,
         },
     }
