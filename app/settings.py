@@ -70,14 +70,14 @@ class Settings(BaseSettings):
     )
     stream_tracking: bool = Field(True, description="video-mode MediaPipe per websocket")
     stream_palm_every: int = Field(
-        2,
+        3,
         ge=1,
         le=30,
         description="while a stream tracks a hand, MediaPipe's palm detector looks for more on "
         "every this-many-th frame only, and with none tracked on every frame (1: every frame, "
-        "MediaPipe's own way): one hand tracked, 4 looked for, ≈15 against ≈23 ms a 640 x 480 "
-        "frame on one core; a further hand is found up to this minus one frames late "
-        "(bench/overheads.py)",
+        "MediaPipe's own way): one hand tracked, 4 looked for, 22.3 against 34.0 ms a 640 x 480 "
+        "frame on one core in a slow stretch; a hand that joins a tracked one is found up to "
+        "this minus one frames late (bench/overheads.py)",
     )
     max_streams: int = Field(
         16,

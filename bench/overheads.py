@@ -1,6 +1,6 @@
 """The per-request overheads behind the service's design choices, on one core.
 
-    python bench/overheads.py [--out bench/results/overheads.json]
+    python bench/overheads.py [--only SECTION] [--out bench/results/overheads.json]
 
 - FastAPI validating ``POST /predict``'s six query / header parameters declared on the route,
   against the route parsing them itself (``app.routes.predict._params``), for a request that sends
@@ -19,7 +19,9 @@
   finger direction (the model's pointing feature) turns from the full model's on every real photo
   in ``../shared/data/images``.
 
-Medians; the process is pinned to core 0.
+Medians unless said otherwise; the process is pinned to core 0. ``--only stream_tracking`` (or
+another section's name) measures that section alone and replaces it in the results file, keeping
+the others as they were measured.
 """
 
 from __future__ import annotations
@@ -314,23 +316,41 @@ def lite_against_full() -> dict[str, float]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, default=ROOT / "bench/results/overheads.json")
+    parser.add_argument("--only", choices=sorted(SECTIONS), default=None)
     args = parser.parse_args()
     os.sched_setaffinity(0, {0})
-    fastapi = fastapi_overheads()
-    result: dict[str, Any] = {"core": 0, "fastapi_parameters": fastapi["parameters"],
-                              "fastapi_dependencies": fastapi["state_and_pipeline"],
-                              "inference_thread_round_trip": thread_hop()}  # fmt: skip
-    if IMAGES.is_dir():
-        result["mediapipe"] = mediapipe_start_and_cold_onnx()
-        result["stream_tracking"] = tracking_max_hands()
-        result["hand_model"] = lite_against_full()
+    if args.only is not None and SECTIONS[args.only][1] and not IMAGES.is_dir():
+        parser.error(f"{args.only} needs {IMAGES}")
+    result: dict[str, Any] = {"core": 0}
+    if args.only is not None:
+        result = json.loads(args.out.read_text()) if args.out.exists() else result
+    for name, (measure, needs_images) in SECTIONS.items():
+        if args.only in (None, name) and (IMAGES.is_dir() or not needs_images):
+            result.update(measure())
     for section, figures in result.items():
         if isinstance(figures, dict):
             print(f"{section}:")
             for name, value in figures.items():
-                print(f"  {name:28} {value}")
+                print(f"  {name:36} {value}")
     args.out.write_text(json.dumps(result, indent=1) + "\n")
     print(f"wrote {args.out}")
+
+
+def _fastapi() -> dict[str, Any]:
+    fastapi = fastapi_overheads()
+    return {"fastapi_parameters": fastapi["parameters"],
+            "fastapi_dependencies": fastapi["state_and_pipeline"]}  # fmt: skip
+
+
+# section -> (what measures it, whether it needs ../shared/data/images); the results file keeps
+# this order
+SECTIONS: dict[str, tuple[Callable[[], dict[str, Any]], bool]] = {
+    "fastapi": (_fastapi, False),
+    "inference_thread_round_trip": (lambda: {"inference_thread_round_trip": thread_hop()}, False),
+    "mediapipe": (lambda: {"mediapipe": mediapipe_start_and_cold_onnx()}, True),
+    "stream_tracking": (lambda: {"stream_tracking": tracking_max_hands()}, True),
+    "hand_model": (lambda: {"hand_model": lite_against_full()}, True),
+}
 
 
 if __name__ == "__main__":

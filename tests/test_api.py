@@ -408,7 +408,7 @@ def test_health_ready_info_and_metrics(client) -> None:  # type: ignore[no-untyp
     assert set(info["models"]) == {"mmitf3", "mmitf2", "baseline"}
     assert info["models"]["mmitf3"]["evaluation"]["test"]["accuracy"] > 0.5
     assert info["limits"]["max_objects"] == 63 and info["objects"]["detector"] is None
-    assert info["stream"] == {"max_streams": 16, "tracking": True, "backlog": 3, "palm_every": 2}
+    assert info["stream"] == {"max_streams": 16, "tracking": True, "backlog": 3, "palm_every": 3}
     assert info["batching"]["max_image_queue"] == 64
     client.post("/predict", json=body())
     text = client.get("/metrics").text

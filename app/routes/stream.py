@@ -12,10 +12,10 @@ Messages from the client:
 - text, ``{"type": "config", "model": ..., "top_k": ..., "max_hands": ...}`` (each message sets
   all three; one left out takes its default). ``max_hands`` (1 to ``MMITF_MAX_HANDS``) is how
   many hands the connection's MediaPipe tracks: with as many in view as that, MediaPipe follows
-  them without its palm detector (one hand tracked: ≈11–14 against ≈23–24 ms a 640 x 480
-  frame on one core; two hands in view, tracking 2: ≈19 against ≈32 ms tracking 4;
-  ``bench/overheads.py``), but with one, a second hand in view is not seen while the first is
-  tracked.
+  them without its palm detector (one hand tracked, tracking 1: 16.6 against 22.3 ms a
+  640 x 480 frame tracking 4; two hands in view, tracking 2: 27.5 against 35.9 ms; means on one
+  core in a slow stretch, ``bench/overheads.py``), but with one, a second hand in view is not
+  seen while the first is tracked.
 
 Every processed frame is answered with the ``POST /predict`` response plus ``"type":
 "prediction"``, ``"seq"`` (the frame's number on this connection, from 0) and ``"dropped"`` (frames
@@ -32,8 +32,10 @@ code 1001 (going away); a stream beyond ``max_streams`` open at once is closed w
 again later) as soon as it connects.
 
 Each connection has its own MediaPipe instance in tracking (video) mode, which follows hands from
-frame to frame (it skips the palm detector only while it tracks ``max_hands`` hands, so with fewer
-hands in view a frame costs about what a photo does). It is taken from a few kept initialised
+frame to frame. While it tracks fewer than ``max_hands``, its palm detector looks for more on
+every ``stream_palm_every``-th frame (3), and on every frame while none is tracked
+(:mod:`app.detectors.hands`): one pointing hand costs 22.3 ms a frame against 34.0 with the palm
+detector on every frame, MediaPipe's own way. It is taken from a few kept initialised
 (``stream_spare_detectors``), so a new stream's first frames cost what later ones do.
 """
 
