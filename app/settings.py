@@ -10,7 +10,7 @@ from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from app.detectors.objects import DEFAULT_QUERIES
-from app.imaging import PILLOW_MAX_PIXELS
+from app.imaging import MAX_PIXELS_CAP
 
 ModelName = Literal["mmitf3", "mmitf2", "baseline"]
 DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "weights"
@@ -48,7 +48,7 @@ class Settings(BaseSettings):
     # input limits
     max_body_bytes: int = Field(10 * 1024 * 1024, ge=1024)
     max_image_pixels: int = Field(
-        4096 * 4096, ge=1, le=PILLOW_MAX_PIXELS, description="pixels per image (width x height)"
+        4096 * 4096, ge=1, le=MAX_PIXELS_CAP, description="pixels per image (width x height)"
     )
     max_image_side: int = Field(8192, ge=16)
     max_hands: int = Field(4, ge=1, le=16, description="hands per frame, found or sent")

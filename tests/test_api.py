@@ -358,15 +358,14 @@ def png_header(width: int, height: int) -> bytes:
     return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IEND", b"")
 
 
-def test_the_pixel_limit_stays_under_what_pillow_opens() -> None:
-    from PIL import Image
+def test_the_pixel_limit_stays_under_what_opencv_decodes() -> None:
     from pydantic import ValidationError
 
-    from app.imaging import PILLOW_MAX_PIXELS
+    from app.imaging import MAX_PIXELS_CAP
 
-    assert PILLOW_MAX_PIXELS == 2 * Image.MAX_IMAGE_PIXELS
+    assert MAX_PIXELS_CAP < 2**30
     with pytest.raises(ValidationError, match="max_image_pixels"):
-        Settings(max_image_pixels=PILLOW_MAX_PIXELS + 1)
+        Settings(max_image_pixels=MAX_PIXELS_CAP + 1)
 
 
 def test_bad_images_get_a_clear_4xx(client) -> None:  # type: ignore[no-untyped-def]
@@ -382,7 +381,7 @@ def test_bad_images_get_a_clear_4xx(client) -> None:  # type: ignore[no-untyped-
     r = send(png_of(2000, 1500), "image/png")  # 3 MP > the fixture's 2 MP limit
     assert error_of(r) == (413, "image_too_large") and "MMITF_MAX_IMAGE_PIXELS" in r.text
     r = send(png_header(100_000, 100_000), "image/png")  # over what Pillow opens: was a 500
-    assert error_of(r) == (413, "image_too_large") and "MMITF_MAX_IMAGE_PIXELS" in r.text
+    assert error_of(r) == (413, "image_too_large") and "MMITF_MAX_IMAGE_SIDE" in r.text
     gif = io.BytesIO()
     from PIL import Image
 
