@@ -77,6 +77,33 @@ def _gated_graph() -> Any:
     return config
 
 
+def _hands_graph(**kwargs: Any) -> Any:
+    """MediaPipe's ``SolutionBase`` on the gated graph, with a ``run`` that returns the outputs
+    as a dict: ``SolutionBase.process`` makes a new namedtuple class on every call (≈30 µs,
+    0.3–0.4 ms on a core whose caches MediaPipe has just filled, and garbage with cycles)."""
+    from mediapipe.python.solution_base import SolutionBase
+
+    class HandsGraph(SolutionBase):  # type: ignore[misc]
+        def run(self, inputs: dict[str, Any]) -> dict[str, Any]:
+            """``process`` (mediapipe 0.10.21) less the namedtuple: the outputs that came
+            (``None`` for an empty packet)."""
+            self._graph_outputs.clear()
+            self._simulated_timestamp += 33333  # as process does: 30 frames/s
+            for name, data in inputs.items():
+                packet = self._make_packet(self._input_stream_type_info[name], data)
+                self._graph.add_packet_to_input_stream(
+                    stream=name, packet=packet.at(self._simulated_timestamp)
+                )
+            self._graph.wait_until_idle()
+            return {
+                name: self._get_packet_content(kind, self._graph_outputs[name])
+                for name, kind in self._output_stream_type_info.items()
+                if name in self._graph_outputs
+            }
+
+    return HandsGraph(**kwargs)
+
+
 class HandDetector:
     """MediaPipe Hands. ``tracking=False`` treats every frame as a new photo; ``tracking=True``
     follows hands from frame to frame (one instance per video stream), and while it tracks a
@@ -92,12 +119,12 @@ class HandDetector:
         tracking: bool = False,
         palm_every: int = 1,
     ) -> None:
-        from mediapipe.python.solution_base import PacketDataType, SolutionBase
+        from mediapipe.python.solution_base import PacketDataType
 
         if palm_every < 1:
             raise ValueError(f"palm_every must be at least 1, got {palm_every}")
         # what solutions.hands.Hands passes, on the graph with the palm detector's extra gate
-        self._hands: Any = SolutionBase(
+        self._hands: Any = _hands_graph(
             graph_config=_gated_graph(),
             side_inputs={
                 "model_complexity": model_complexity,
@@ -126,12 +153,12 @@ class HandDetector:
         height, width = rgb.shape[:2]
         palm = self._tracked == 0 or self._without_palm + 1 >= self.palm_every
         self._without_palm = 0 if palm else self._without_palm + 1
-        result = self._hands.process({"image": np.ascontiguousarray(rgb), _PALM_GATE: palm})
+        result = self._hands.run({"image": np.ascontiguousarray(rgb), _PALM_GATE: palm})
         self.frames += 1
-        self.palm_frames += result.palm_detections is not None
-        found = result.multi_hand_landmarks or []
+        self.palm_frames += result.get("palm_detections") is not None
+        found = result.get("multi_hand_landmarks") or []
         self._tracked = len(found)
-        labels = result.multi_handedness or []
+        labels = result.get("multi_handedness") or []
         hands = []
         for i, lm in enumerate(found):
             pts = np.array([[p.x * width, p.y * height] for p in lm.landmark], dtype=np.float64)
