@@ -112,9 +112,14 @@ def build_scene(
     objects: list[SceneObject],
     hands: Sequence[tuple[Sequence[Sequence[float]] | FloatArray, str | None]],
     settings: Settings,
+    *,
+    detected: bool = False,
 ) -> Scene:
     """Check a frame's hands and objects (422 on anything unusable); the features themselves are
-    computed for a whole batch at once, in the batch function."""
+    computed for a whole batch at once, in the batch function. ``detected``: the hands are
+    MediaPipe's, found in the frame, so only the objects are checked against the image: a hand
+    partly out of the frame has landmarks beyond its edge, further than the margin a client's
+    may lie when the frame is a close crop, and the request must not fail on it."""
     if len(hands) > settings.max_hands:
         raise InvalidInput(
             f"{len(hands)} hands sent; at most {settings.max_hands} are served (MMITF_MAX_HANDS)",
@@ -132,7 +137,10 @@ def build_scene(
         checked.append(Hand(lm, handedness))
     try:
         check_coordinates(
-            [h.landmarks for h in checked], centroids, (width, height), settings.coordinate_margin
+            [] if detected else [h.landmarks for h in checked],
+            centroids,
+            (width, height),
+            settings.coordinate_margin,
         )
     except FeatureError as exc:
         raise InvalidInput(str(exc), code="invalid_coordinates") from exc
@@ -701,6 +709,7 @@ class Pipeline:
             client_objects,
             [(h.landmarks, h.handedness) for h in found[: self.settings.max_hands]],
             self.settings,
+            detected=True,
         )
         result = await self.answer(frame, chosen, top_k, deadline, start, timings, gone)
         return result, decoded.rgb

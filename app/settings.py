@@ -54,7 +54,11 @@ class Settings(BaseSettings):
     max_hands: int = Field(4, ge=1, le=16, description="hands per frame, found or sent")
     max_objects: int = Field(63, ge=1, le=255, description="objects per frame (T = objects + 1)")
     coordinate_margin: float = Field(
-        0.25, ge=0, description="how far outside the image (share of its size) a point may lie"
+        0.25,
+        ge=0,
+        description="how far outside the image (share of its size) a point sent by the client, "
+        "or an object's centroid, may lie (the landmarks MediaPipe finds in a frame may lie "
+        "further out: a hand partly out of the frame)",
     )
 
     # hands in images (MediaPipe)

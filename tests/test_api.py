@@ -244,6 +244,32 @@ def test_a_photo_without_a_hand_gives_no_hands(client) -> None:  # type: ignore[
     assert r.status_code == 200 and r.json()["hands"] == []
 
 
+def test_a_hand_reaching_past_a_close_crop_is_still_answered(client) -> None:  # type: ignore[no-untyped-def]
+    """A close crop of frame1 that cuts the pointing hand: MediaPipe still finds it and puts
+    its fingertips 37 % of the crop's height below its bottom edge, past the margin a client's
+    landmarks may lie at (`MMITF_COORDINATE_MARGIN`, 25 %). The frame's own hands are not
+    refused for that (it was a 422 "lies far outside the image")."""
+    need(TABLETOP)
+    import cv2
+
+    whole = cv2.imread(str(TABLETOP / "frame1.jpg"))
+    crop = whole[188:334, 92:313]  # around the hand, cut at 40 % of its height
+    ok, data = cv2.imencode(".jpg", crop, [cv2.IMWRITE_JPEG_QUALITY, 95])
+    assert ok
+    r = client.post("/predict", files={"image": ("c.jpg", data.tobytes(), "image/jpeg")},
+                    data={"objects": json.dumps([{"centroid": [100, 60]}])})  # fmt: skip
+    assert r.status_code == 200, r.text
+    (hand,) = r.json()["hands"]
+    assert max(y for _, y in hand["landmarks"]) > 1.25 * crop.shape[0]
+    # the same landmarks sent by a client are refused: the margin holds for them
+    body = {
+        "image": {"width": crop.shape[1], "height": crop.shape[0]},
+        "hands": [{"landmarks": hand["landmarks"]}],
+        "objects": [{"centroid": [100, 60]}],
+    }
+    assert error_of(client.post("/predict", json=body)) == (422, "invalid_coordinates")
+
+
 def busy(line: Any) -> threading.Event:
     """Hold an ``app.pipeline.ImageLine``'s thread until the returned event is set."""
     free = threading.Event()

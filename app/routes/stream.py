@@ -337,6 +337,7 @@ async def _process(conn: _Connection, pipeline: Pipeline, frame: _Frame) -> dict
         objects,
         [(h.landmarks, h.handedness) for h in found[: settings.max_hands]],
         settings,
+        detected=True,
     )
     result = await pipeline.answer(scene, chosen, conn.top_k, deadline, start, timings)
     if detection is not None:
