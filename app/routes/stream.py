@@ -25,11 +25,11 @@ bounded. A connection that keeps up on average (its last second's frames took le
 the time between them) keeps up to ``stream_backlog`` frames waiting instead, oldest answered
 first: a burst from the client or a stall of the machine then costs no frame, only the time to
 catch up (on one core a 640 x 480 frame takes up to two thirds of the 33 ms a 30 fps camera
-leaves on a slow stretch, and this machine's stalls reach 50–100 ms: ``bench/load.py``). A bad message gets ``{"type": "error",
-"error": {...}}`` and the connection stays open, as it does when a frame fails on the server's
-side (code ``internal``, that frame's ``seq``, logged). On shutdown the server closes streams with
-code 1001 (going away); a stream beyond ``max_streams`` open at once is closed with 1013 (try
-again later) as soon as it connects.
+leaves on a slow stretch, and this machine's stalls reach 50–100 ms: ``bench/load.py``). A bad
+message gets ``{"type": "error", "error": {...}}`` and the connection stays open, as it does
+when a frame fails on the server's side (code ``internal``, that frame's ``seq``, logged). On
+shutdown the server closes streams with code 1001 (going away); a stream beyond ``max_streams``
+open at once is closed with 1013 (try again later) as soon as it connects.
 
 Each connection has its own MediaPipe instance in tracking (video) mode, which follows hands from
 frame to frame. While it tracks fewer than ``max_hands``, its palm detector looks for more on
