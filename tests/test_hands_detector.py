@@ -165,3 +165,26 @@ def test_photos_run_the_palm_detector_on_every_image() -> None:
 def test_palm_every_must_be_positive() -> None:
     with pytest.raises(ValueError, match="palm_every"):
         HandDetector(tracking=True, palm_every=0)
+
+
+def test_a_hand_lost_where_the_palm_detector_did_not_look_is_looked_for_again() -> None:
+    """frame1 four times, then frame15 (the same size): the hand tracked in frame1 is not where
+    frame15's hands are, and the palm detector is not due. The frame is run again with it, and
+    both of frame15's hands are found on it, as MediaPipe's own way finds them (it was []).
+    The palm detector is then due again three frames later."""
+    need(TABLETOP)
+    one, two = read_rgb(str(TABLETOP / "frame1.jpg")), read_rgb(str(TABLETOP / "frame15.jpg"))
+    assert one.shape == two.shape
+    with (
+        HandDetector(max_hands=4, tracking=True, palm_every=3) as d,
+        HandDetector(max_hands=4, tracking=True, palm_every=1) as every,
+    ):
+        for _ in range(4):
+            assert len(d.detect(one)) == len(every.detect(one)) == 1
+        assert len(every.detect(two)) == 2
+        assert len(d.detect(two)) == 2
+        assert d.frames == 5  # the rerun is one frame to the caller
+        before = d.palm_frames
+        for _ in range(3):
+            assert len(d.detect(two)) == 2
+        assert d.palm_frames == before + 1  # two frames tracked, the third looked

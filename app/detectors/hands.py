@@ -15,7 +15,10 @@ in a slow stretch; ``bench/overheads.py``) on every frame on which it tracks few
 ``max_hands``, to look for more. Its graph is loaded here with one more gate in front of the
 palm detector, fed a flag per frame: while at least one hand is tracked the detector looks for
 more on every ``palm_every``-th frame only, and with none tracked on every frame, so a first hand
-is found on the frame it appears in and a further one within ``palm_every - 1`` frames. The
+is found on the frame it appears in and a further one within ``palm_every - 1`` frames. A frame
+on which a tracked hand is lost while the palm detector did not look is run again with it (the
+hand moved too fast to follow, or the view changed), so no hand MediaPipe's own way would have
+found on that frame is missed. The
 landmarks of a tracked hand come from its previous frame's landmarks either way (MediaPipe keeps
 the tracked box over a palm detection of the same hand). ``palm_every=1`` is MediaPipe's own
 behaviour, and photos (``tracking=False``) run the palm detector on every image.
@@ -151,12 +154,20 @@ class HandDetector:
         if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
             raise ValueError(f"expected an RGB uint8 image (H, W, 3), got {rgb.dtype} {rgb.shape}")
         height, width = rgb.shape[:2]
+        image = np.ascontiguousarray(rgb)
         palm = self._tracked == 0 or self._without_palm + 1 >= self.palm_every
         self._without_palm = 0 if palm else self._without_palm + 1
-        result = self._hands.run({"image": np.ascontiguousarray(rgb), _PALM_GATE: palm})
+        result = self._hands.run({"image": image, _PALM_GATE: palm})
+        found = result.get("multi_hand_landmarks") or []
+        if not palm and len(found) < self._tracked:
+            # a tracked hand was lost (it moved fast, or the view changed) on a frame where the
+            # palm detector did not look: the same frame again, with it, as MediaPipe would have
+            self.palm_frames += result.get("palm_detections") is not None
+            self._without_palm = 0
+            result = self._hands.run({"image": image, _PALM_GATE: True})
+            found = result.get("multi_hand_landmarks") or []
         self.frames += 1
         self.palm_frames += result.get("palm_detections") is not None
-        found = result.get("multi_hand_landmarks") or []
         self._tracked = len(found)
         labels = result.get("multi_handedness") or []
         hands = []
