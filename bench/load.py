@@ -128,10 +128,12 @@ async def closed_loop(
     connections: int,
     seconds: float,
     bodies: list[bytes] | None = None,
+    latencies: list[float] | None = None,
 ) -> dict[str, Any]:
     """``connections`` clients each sending the next request when the last is answered; the
-    answers' bodies go to ``bodies`` when given."""
-    latencies: list[float] = []
+    answers' bodies go to ``bodies`` when given, and every latency to ``latencies``."""
+    latencies = [] if latencies is None else latencies
+    first = len(latencies)
     errors = 0
     end = time.perf_counter() + seconds
 
@@ -153,7 +155,7 @@ async def closed_loop(
 
     start = time.perf_counter()
     await asyncio.gather(*(worker() for _ in range(connections)))
-    return _summary(latencies, time.perf_counter() - start, errors)
+    return _summary(latencies[first:], time.perf_counter() - start, errors)
 
 
 async def open_loop(port: int, request: bytes, rate: float, seconds: float) -> dict[str, Any]:

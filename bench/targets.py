@@ -1,0 +1,186 @@
+"""Issue 4's latency and throughput targets, each measured as an A/B in short interleaved slices.
+
+    python bench/targets.py [--pairs 12] [--slice 1.0] [--out bench/results/targets.json]
+
+``bench/load.py`` runs each route for 4 s in turn, so a stall of this VM's core (tens of ms, a
+few times a second on a bad stretch) lands in one route's run and not the other's, and the
+targets it checks flip from run to run. Here the two sides of each target alternate in slices of
+``--slice`` seconds, ``--pairs`` times, on one server (``mmitf serve`` pinned to core 0 with the
+benchmark routes on; this client on core 1), and each side's latencies are pooled over its
+slices, so both meet the same stretch of the machine:
+
+- keypoints at 32 connections: ``POST /predict`` (batching on, the defaults) against the ceiling
+  ``/_bench/features`` (parse, validate, features): the throughput share and ``/predict``'s p99
+  (targets: at least 0.8, at most 50 ms), and the ceiling's own p99;
+- keypoints at 1 connection: ``/predict``'s median against ``/_bench/direct`` (the model run in
+  the handler, no queue; target: at most 1.1 times);
+- the 640 x 480 JPEG with its objects (multipart, 1 connection) against MediaPipe alone on that
+  frame: a detector with the server's settings made on the server's core, run back to back
+  there between the image slices while the server idles (target: the image path's median at
+  most MediaPipe's plus 5 ms); also against MediaPipe's time inside those requests
+  (``timings_ms.hands``).
+
+A busy loop on the server's core for 3 s, first and last, says how much of it the machine took.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import load  # bench/load.py: the server, the client, the request bodies, the stall meter
+
+
+def _q(values: list[float], q: float) -> float:
+    return round(float(np.quantile(values, q)) * 1e3, 2)
+
+
+def ab(
+    port: int, a: bytes, b: bytes, connections: int, pairs: int, seconds: float
+) -> dict[str, Any]:
+    """``a`` and ``b`` in alternating closed-loop slices (``b`` first in every other pair)."""
+    lat: dict[str, list[float]] = {"a": [], "b": []}
+    took = {"a": 0.0, "b": 0.0}
+    ratios = []
+    for k in range(pairs):
+        rps = {}
+        for side in ("a", "b") if k % 2 == 0 else ("b", "a"):
+            request = a if side == "a" else b
+            t = time.perf_counter()
+            r = asyncio.run(
+                load.closed_loop(port, request, connections, seconds, latencies=lat[side])
+            )
+            took[side] += time.perf_counter() - t
+            rps[side] = r["rps"]
+        ratios.append(rps["a"] / rps["b"])
+    out: dict[str, Any] = {}
+    for side in ("a", "b"):
+        v = lat[side]
+        out[side] = {"requests": len(v), "rps": round(len(v) / took[side], 1),
+                     "p50_ms": _q(v, 0.5), "p99_ms": _q(v, 0.99)}  # fmt: skip
+    out["rps_ratio_per_pair"] = [round(x, 3) for x in ratios]
+    return out
+
+
+def image_against_mediapipe(port: int, pairs: int, seconds: float) -> dict[str, Any]:
+    from app.detectors.hands import HandDetector
+    from app.imaging import decode
+    from app.settings import Settings
+
+    jpeg, objects = load.frame_640x480()
+    form, form_type = load.multipart(jpeg, objects)
+    request = load.http_request("/predict", form, form_type)
+    rgb = decode(jpeg, max_pixels=10**8, max_side=10**5).rgb
+    settings = Settings()  # the server's photo detector (app.pipeline.HandFinder)
+    os.sched_setaffinity(0, {load.SERVER_CORE})  # MediaPipe's threads start on the server's core
+    detector = HandDetector(
+        max_hands=settings.max_hands,
+        min_detection_confidence=settings.hand_min_confidence,
+        model_complexity=settings.hand_model_complexity,
+    )
+    for _ in range(5):
+        detector.detect(rgb)
+    os.sched_setaffinity(0, {load.CLIENT_CORE})
+    image: list[float] = []
+    alone: list[float] = []
+    steps: list[dict[str, float]] = []
+    try:
+        for _ in range(pairs):
+            answers: list[bytes] = []
+            asyncio.run(load.closed_loop(port, request, 1, seconds, answers, image))
+            steps += [json.loads(a)["timings_ms"] for a in answers]
+            os.sched_setaffinity(0, {load.SERVER_CORE})
+            try:
+                for _ in range(max(5, int(seconds * 25))):
+                    t = time.perf_counter()
+                    detector.detect(rgb)
+                    alone.append(time.perf_counter() - t)
+            finally:
+                os.sched_setaffinity(0, {load.CLIENT_CORE})
+    finally:
+        detector.close()
+    med = {k: round(statistics.median(s[k] for s in steps), 2) for k in steps[0]}
+    return {
+        "requests": len(image),
+        "p50_ms": _q(image, 0.5),
+        "mediapipe_alone_runs": len(alone),
+        "mediapipe_alone_p50_ms": _q(alone, 0.5),
+        "in_request_timings_p50_ms": med,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--pairs", type=int, default=12)
+    parser.add_argument("--slice", type=float, default=1.0, help="seconds per slice")
+    parser.add_argument("--out", type=Path, default=load.ROOT / "bench/results/targets.json")
+    args = parser.parse_args()
+    os.sched_setaffinity(0, {load.CLIENT_CORE})
+    body = load.keypoints_body()
+    predict, direct, ceiling = (
+        load.http_request(path, body, "application/json")
+        for path in ("/predict", "/_bench/direct", "/_bench/features")
+    )
+    stalls_before = load.stalls(load.SERVER_CORE)
+    print(f"server core, a busy loop for 3 s: {stalls_before}", flush=True)
+    server = load.Server(load.BATCHING_ON)
+    try:
+        c32 = ab(server.port, predict, ceiling, 32, args.pairs, args.slice)
+        print(f"c=32 /predict {c32['a']}, ceiling {c32['b']}", flush=True)
+        c1 = ab(server.port, predict, direct, 1, args.pairs, args.slice)
+        print(f"c=1 /predict {c1['a']}, direct {c1['b']}", flush=True)
+        img = image_against_mediapipe(server.port, args.pairs, args.slice)
+        print(f"image {img}", flush=True)
+    finally:
+        server.stop()
+    stalls_after = load.stalls(load.SERVER_CORE)
+    hands = img["in_request_timings_p50_ms"]["hands"]
+    checks = {
+        "c32_share_of_ceiling": round(c32["a"]["rps"] / c32["b"]["rps"], 3),
+        "c32_p99_ms": c32["a"]["p99_ms"],
+        "ceiling_c32_p99_ms": c32["b"]["p99_ms"],
+        "c1_median_vs_direct": round(c1["a"]["p50_ms"] / c1["b"]["p50_ms"], 3),
+        "image_median_minus_mediapipe_ms": round(img["p50_ms"] - img["mediapipe_alone_p50_ms"], 2),
+        "image_median_minus_in_request_mediapipe_ms": round(img["p50_ms"] - hands, 2),
+    }
+    targets = {
+        "c32_share_of_ceiling": checks["c32_share_of_ceiling"] >= 0.8,
+        "c32_p99_ms": checks["c32_p99_ms"] <= 50,
+        "c1_median_vs_direct": checks["c1_median_vs_direct"] <= 1.1,
+        "image_median_minus_mediapipe_ms": checks["image_median_minus_mediapipe_ms"] <= 5,
+    }
+    print(f"\n{'target':44} {'measured':>10}   met")
+    for key, value in checks.items():
+        met = targets.get(key)
+        print(f"{key:44} {value:>10}   {'' if met is None else ('yes' if met else 'no')}")
+    print(f"server core stalls: before {stalls_before}, after {stalls_after}")
+    result = {
+        "pairs": args.pairs,
+        "slice_s": args.slice,
+        "server_core_stalls": {"before": stalls_before, "after": stalls_after},
+        "keypoints_c32": {"predict": c32["a"], "ceiling": c32["b"],
+                          "rps_ratio_per_pair": c32["rps_ratio_per_pair"]},
+        "keypoints_c1": {"predict": c1["a"], "direct": c1["b"],
+                         "rps_ratio_per_pair": c1["rps_ratio_per_pair"]},
+        "image_640x480": img,
+        "checks": checks,
+        "met": targets,
+    }  # fmt: skip
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=1) + "\n")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
