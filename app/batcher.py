@@ -56,8 +56,16 @@ class Worker:
         self._closed = False
         self._lock = threading.Lock()
 
-    def run(self, fn: Callable[..., R], *args: Any) -> asyncio.Future[R]:
-        """``fn(*args)`` on the worker's thread; the future gets its result or exception."""
+    def run(
+        self,
+        fn: Callable[..., R],
+        *args: Any,
+        then: Callable[[Any, bool], None] | None = None,
+    ) -> asyncio.Future[R]:
+        """``fn(*args)`` on the worker's thread; the future gets its result or exception.
+        ``then(outcome, ok)``, when given, runs on the loop first, in the same callback, even
+        when the future is done by then: what it wakes runs a loop step before the awaiter of
+        the future does."""
         if self._closed:
             raise RuntimeError(f"worker {self.name} is closed")
         with self._lock:
@@ -66,7 +74,7 @@ class Worker:
                 self._thread.start()
         loop = asyncio.get_running_loop()
         future: asyncio.Future[R] = loop.create_future()
-        self._jobs.put((loop, future, fn, args))
+        self._jobs.put((loop, future, fn, args, then))
         return future
 
     def close(self) -> None:
@@ -78,7 +86,7 @@ class Worker:
             job = self._jobs.get()
             if job is None:
                 return
-            loop, future, fn, args = job
+            loop, future, fn, args, then = job
             if future.done():  # cancelled while it waited (a read; set only on the loop)
                 continue
             try:
@@ -86,16 +94,44 @@ class Worker:
             except Exception as exc:  # the caller's to handle
                 outcome, ok = exc, False
             with contextlib.suppress(RuntimeError):  # the loop has closed: nobody to tell
-                loop.call_soon_threadsafe(_settle, future, outcome, ok)
+                loop.call_soon_threadsafe(_settle, future, outcome, ok, then)
 
 
-def _settle(future: asyncio.Future[Any], outcome: Any, ok: bool) -> None:
-    if future.done():
-        return
+def _deliver(batch: Sequence[_Entry[Any, Any]], outcome: Any, ok: bool) -> None:
+    """A batch's results, one to each caller still waiting, or its failure to all of them."""
     if ok:
-        future.set_result(outcome)
-    else:
-        future.set_exception(outcome)
+        try:
+            count = len(outcome)
+        except TypeError:
+            count = -1
+        if count != len(batch):
+            outcome = RuntimeError(f"batch function gave {count} results for {len(batch)}")
+            ok = False
+    if not ok:
+        for e in batch:
+            if not e.future.done():
+                e.future.set_exception(outcome)
+        return
+    for e, r in zip(batch, outcome, strict=True):
+        if not e.future.done():
+            e.future.set_result(r)
+
+
+def _settle(
+    future: asyncio.Future[Any],
+    outcome: Any,
+    ok: bool,
+    then: Callable[[Any, bool], None] | None = None,
+) -> None:
+    try:
+        if then is not None:
+            then(outcome, ok)
+    finally:
+        if not future.done():
+            if ok:
+                future.set_result(outcome)
+            else:
+                future.set_exception(outcome)
 
 
 class BatcherError(Exception):
@@ -262,20 +298,19 @@ class Batcher(Generic[T, R]):
             items = [e.item for e in batch]
             started = time.monotonic()
             waits = [started - e.enqueued for e in batch]
+
+            # the callers get their results in the worker's own callback, so they answer a loop
+            # step before this task goes on (≈30–45 µs of a request at one request a batch)
+            def deliver(outcome: Any, ok: bool, batch: list[_Entry[T, R]] = batch) -> None:
+                _deliver(batch, outcome, ok)
+
             try:
-                results = await self._worker.run(self._fn, items)
-                if len(results) != len(items):
-                    raise RuntimeError(
-                        f"batch function gave {len(results)} results for {len(items)}"
-                    )
-            except Exception as exc:  # the batch's own failure goes to its callers
-                for e in batch:
-                    if not e.future.done():
-                        e.future.set_exception(exc)
+                done = self._worker.run(self._fn, items, then=deliver)
+            except Exception as exc:  # the worker is closed
+                _deliver(batch, exc, False)
             else:
-                for e, r in zip(batch, results, strict=True):
-                    if not e.future.done():
-                        e.future.set_result(r)
+                with contextlib.suppress(Exception):  # delivered to the callers already
+                    await done
             self._inflight = []
             self._observer.batch(len(batch), sum(e.units for e in batch), waits,
                                  time.monotonic() - started)  # fmt: skip

@@ -336,3 +336,70 @@ def test_worker_skips_a_cancelled_job_and_drops_a_late_result() -> None:
         w.close()
 
     run(main())
+
+
+def test_worker_then_runs_on_the_loop_before_the_awaiter_and_cannot_strand_it() -> None:
+    async def main() -> None:
+        w = Worker("test-worker")
+        order: list[str] = []
+        loop_thread = threading.current_thread().name
+
+        def then(outcome: object, ok: bool) -> None:
+            order.append(f"then {outcome} {ok} {threading.current_thread().name == loop_thread}")
+
+        async def awaiter() -> None:
+            assert await w.run(lambda: 3, then=then) == 3
+            order.append("awaiter")
+
+        await awaiter()
+        assert order == ["then 3 True True", "awaiter"]
+
+        def broken(outcome: object, ok: bool) -> None:
+            raise ValueError("then failed")
+
+        # a failing then is the loop's to log; the future is settled all the same
+        loop = asyncio.get_running_loop()
+        loop.set_exception_handler(lambda _loop, _ctx: order.append("logged"))
+        assert await asyncio.wait_for(w.run(lambda: 4, then=broken), 5) == 4
+        assert order[-1] == "logged"
+        w.close()
+
+    run(main())
+
+
+def test_callers_get_their_results_before_the_batcher_goes_on() -> None:
+    """The results are set in the worker's callback: a caller answers a loop step before the
+    batcher task records the batch (its metrics) and takes the next one."""
+    order: list[str] = []
+
+    class Recorder:
+        def queue_depth(self, units: int) -> None:
+            pass
+
+        def batch(self, size: int, units: int, waits_s: object, run_s: float) -> None:
+            order.append("batch recorded")
+
+        def dropped(self, reason: str, count: int) -> None:
+            pass
+
+    async def main() -> None:
+        b: Batcher[int, int] = Batcher(lambda xs: [x + 1 for x in xs], observer=Recorder())
+        await b.start()
+
+        async def caller() -> None:
+            assert await b(1) == 2
+            order.append("caller answered")
+
+        await caller()
+        await until(lambda: len(order) == 2)
+        assert order == ["caller answered", "batch recorded"]
+        # a batch function giving too few results still fails its callers, and only them
+        bad: Batcher[int, int] = Batcher(lambda xs: [])
+        await bad.start()
+        with pytest.raises(RuntimeError, match="0 results for 1"):
+            await bad(1)
+        await bad.stop()
+        assert await b(5) == 6
+        await b.stop()
+
+    run(main())
