@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -126,6 +126,69 @@ class PredictResponse(BaseModel):
     hands: list[HandOut]
     model: ModelInfo
     timings_ms: Timings
+
+
+class ServedModel(BaseModel):
+    file: str
+    version: str
+    sha256: str
+    config: dict[str, Any] | None = None
+    parameters: int | None = None
+    evaluation: dict[str, Any] | None = None
+
+
+class HandsInfo(BaseModel):
+    detector: str
+    max_hands: int
+    handedness: str
+
+
+class ObjectsInfo(BaseModel):
+    detector: str | None = Field(description="the installed object detector; null when none is")
+    note: str = Field(description="what to do when there is none, or its status")
+    queries: list[str] | None = None
+    threshold: float | None = None
+    input_size: int | None = None
+
+
+class LimitsInfo(BaseModel):
+    max_body_bytes: int
+    max_image_pixels: int
+    max_image_side: int
+    max_hands: int
+    max_objects: int
+    coordinate_margin: float
+
+
+class BatchingInfo(BaseModel):
+    max_batch_size: int
+    max_wait_ms: float
+    max_queue: int
+    max_image_queue: int
+    deadline_ms: float
+
+
+class StreamInfo(BaseModel):
+    max_streams: int
+    tracking: bool
+    backlog: int
+    palm_every: int = Field(
+        description="while a hand is tracked, the palm detector looks for more every this many "
+        "frames (MMITF_STREAM_PALM_EVERY)"
+    )
+
+
+class InfoResponse(BaseModel):
+    """``GET /info``: what the service serves and the limits a client meets."""
+
+    status: str
+    default_model: str
+    models: dict[str, ServedModel]
+    hands: HandsInfo
+    objects: ObjectsInfo
+    limits: LimitsInfo
+    batching: BatchingInfo
+    stream: StreamInfo
 
 
 class ErrorBody(BaseModel):

@@ -20,3 +20,19 @@ def test_operation_ids_are_stable_names() -> None:
     assert {"predict", "healthz", "readyz", "info", "metrics"} <= ids
     body = spec["paths"]["/predict"]["post"]["requestBody"]["content"]
     assert set(body) == {"application/json", "multipart/form-data", "image/jpeg", "image/png"}
+
+
+def test_info_describes_the_settings_a_client_meets() -> None:
+    """``GET /info`` is typed, so the spec names its sections and their fields (it was a bare
+    object, which no change to the route could make stale)."""
+    spec = openapi_spec()
+    ref = spec["paths"]["/info"]["get"]["responses"]["200"]["content"]["application/json"]
+    assert ref["schema"]["$ref"].endswith("/InfoResponse")
+    schemas = spec["components"]["schemas"]
+    assert set(schemas["InfoResponse"]["properties"]) == {
+        "status", "default_model", "models", "hands", "objects", "limits", "batching", "stream"
+    }  # fmt: skip
+    assert set(schemas["StreamInfo"]["properties"]) == {
+        "max_streams", "tracking", "backlog", "palm_every"
+    }  # fmt: skip
+    assert "max_image_queue" in schemas["BatchingInfo"]["properties"]

@@ -2,11 +2,18 @@
 
 from __future__ import annotations
 
-from typing import Any
-
 from fastapi import APIRouter, Response
 
 from app.routes.deps import StateDep
+from app.schemas import (
+    BatchingInfo,
+    HandsInfo,
+    InfoResponse,
+    LimitsInfo,
+    ObjectsInfo,
+    ServedModel,
+    StreamInfo,
+)
 from app.state import ServiceState
 
 router = APIRouter(tags=["health"])
@@ -27,67 +34,67 @@ async def readyz(state: StateDep, response: Response) -> dict[str, str]:
     return {"status": state.status}
 
 
-def _objects(state: ServiceState) -> dict[str, Any]:
+def _objects(state: ServiceState) -> ObjectsInfo:
     finder = state.objects
     detector = finder.detector if finder is not None else None
     if detector is None:
-        return {
-            "detector": None,
-            "note": finder.status if finder is not None else "the service is starting",
-        }
-    return {
-        "detector": detector.name,
-        "note": finder.status if finder is not None else "",
-        "queries": list(detector.queries),
-        "threshold": detector.threshold,
-        "input_size": detector.size,
-    }
+        return ObjectsInfo(
+            detector=None,
+            note=finder.status if finder is not None else "the service is starting",
+        )
+    return ObjectsInfo(
+        detector=detector.name,
+        note=finder.status if finder is not None else "",
+        queries=list(detector.queries),
+        threshold=detector.threshold,
+        input_size=detector.size,
+    )
 
 
 @router.get("/info")
-async def info(state: StateDep) -> dict[str, Any]:
+async def info(state: StateDep) -> InfoResponse:
     """The models (name, version, config, evaluation figures) and the limits a client meets."""
     s = state.settings
     models = {}
     if state.predictor is not None:
         for name, m in state.predictor.models.items():
-            models[name] = {
-                "file": m.file,
-                "version": m.version,
-                "sha256": m.entry["sha256"],
-                "config": m.entry.get("config"),
-                "parameters": m.entry.get("parameters"),
-                "evaluation": m.entry.get("evaluation"),
-            }
-    return {
-        "status": state.status,
-        "default_model": s.default_model,
-        "models": models,
-        "hands": {
-            "detector": "mediapipe",
-            "max_hands": s.max_hands,
-            "handedness": "the person's own hand, as they would name it",
-        },
-        "objects": _objects(state),
-        "limits": {
-            "max_body_bytes": s.max_body_bytes,
-            "max_image_pixels": s.max_image_pixels,
-            "max_image_side": s.max_image_side,
-            "max_hands": s.max_hands,
-            "max_objects": s.max_objects,
-            "coordinate_margin": s.coordinate_margin,
-        },
-        "batching": {
-            "max_batch_size": s.max_batch_size,
-            "max_wait_ms": s.max_wait_ms,
-            "max_queue": s.max_queue,
-            "max_image_queue": s.max_image_queue,
-            "deadline_ms": s.deadline_ms,
-        },
-        "stream": {
-            "max_streams": s.max_streams,
-            "tracking": s.stream_tracking,
-            "backlog": s.stream_backlog,
-            "palm_every": s.stream_palm_every,
-        },
-    }
+            models[name] = ServedModel(
+                file=m.file,
+                version=m.version,
+                sha256=m.entry["sha256"],
+                config=m.entry.get("config"),
+                parameters=m.entry.get("parameters"),
+                evaluation=m.entry.get("evaluation"),
+            )
+    return InfoResponse(
+        status=state.status,
+        default_model=s.default_model,
+        models=models,
+        hands=HandsInfo(
+            detector="mediapipe",
+            max_hands=s.max_hands,
+            handedness="the person's own hand, as they would name it",
+        ),
+        objects=_objects(state),
+        limits=LimitsInfo(
+            max_body_bytes=s.max_body_bytes,
+            max_image_pixels=s.max_image_pixels,
+            max_image_side=s.max_image_side,
+            max_hands=s.max_hands,
+            max_objects=s.max_objects,
+            coordinate_margin=s.coordinate_margin,
+        ),
+        batching=BatchingInfo(
+            max_batch_size=s.max_batch_size,
+            max_wait_ms=s.max_wait_ms,
+            max_queue=s.max_queue,
+            max_image_queue=s.max_image_queue,
+            deadline_ms=s.deadline_ms,
+        ),
+        stream=StreamInfo(
+            max_streams=s.max_streams,
+            tracking=s.stream_tracking,
+            backlog=s.stream_backlog,
+            palm_every=s.stream_palm_every,
+        ),
+    )
