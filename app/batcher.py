@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import queue
 import threading
 import time
@@ -300,12 +301,9 @@ class Batcher(Generic[T, R]):
             waits = [started - e.enqueued for e in batch]
 
             # the callers get their results in the worker's own callback, so they answer a loop
-            # step before this task goes on (≈30–45 µs of a request at one request a batch)
-            def deliver(outcome: Any, ok: bool, batch: list[_Entry[T, R]] = batch) -> None:
-                _deliver(batch, outcome, ok)
-
+            # step before this task goes on (≈30 µs of a request at one request a batch)
             try:
-                done = self._worker.run(self._fn, items, then=deliver)
+                done = self._worker.run(self._fn, items, then=functools.partial(_deliver, batch))
             except Exception as exc:  # the worker is closed
                 _deliver(batch, exc, False)
             else:

@@ -521,7 +521,8 @@ class ObjectFinder:
         detector: OnnxObjectDetector | None,
         status: str,
         on_detect: Callable[[float], None] | None = None,
-        max_waiting: int = 64,  # MMITF_MAX_IMAGE_QUEUE
+        *,
+        max_waiting: int,  # MMITF_MAX_IMAGE_QUEUE
     ) -> None:
         self.detector = detector
         self.status = status
@@ -602,7 +603,9 @@ class Pipeline:
         self.hands = hands
         self.settings = settings
         self._on_detect = on_detect
-        self.objects = objects or ObjectFinder(None, "no object detector is loaded")
+        self.objects = objects or ObjectFinder(
+            None, "no object detector is loaded", max_waiting=settings.max_image_queue
+        )
         from app.scenes import SceneCache
 
         self.scenes = SceneCache(

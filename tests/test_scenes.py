@@ -77,7 +77,9 @@ def test_a_scene_detects_once_then_again_when_it_changes(detector_dir) -> None: 
     from app.detectors.objects import OnnxObjectDetector
 
     async def main() -> None:
-        finder = ObjectFinder(OnnxObjectDetector(detector_dir, threshold=0.0), "test")
+        finder = ObjectFinder(
+            OnnxObjectDetector(detector_dir, threshold=0.0), "test", max_waiting=64
+        )
         scene = SceneObjects(finder, refresh_s=0, change_threshold=0.01)
         img = frame(320, 200)
         assert scene.observe(img, []) is None  # the first frame does not wait
@@ -109,7 +111,9 @@ def test_a_timed_re_detection_of_an_unchanged_scene_keeps_every_index(detector_d
     from app.detectors.objects import OnnxObjectDetector
 
     async def main() -> None:
-        finder = ObjectFinder(OnnxObjectDetector(detector_dir, threshold=0.0), "test")
+        finder = ObjectFinder(
+            OnnxObjectDetector(detector_dir, threshold=0.0), "test", max_waiting=64
+        )
         scene = SceneObjects(finder, refresh_s=0.05, change_threshold=0.01)
         img = frame(320, 200, seed=3)
         scene.observe(img, [])

@@ -162,7 +162,6 @@ class HandDetector:
         if not palm and len(found) < self._tracked:
             # a tracked hand was lost (it moved fast, or the view changed) on a frame where the
             # palm detector did not look: the same frame again, with it, as MediaPipe would have
-            self.palm_frames += result.get("palm_detections") is not None
             self._without_palm = 0
             result = self._hands.run({"image": image, _PALM_GATE: True})
             found = result.get("multi_hand_landmarks") or []
