@@ -85,9 +85,10 @@ def _header(data: bytes) -> tuple[str, int, int] | None:
     return None
 
 
-def _other_format(data: bytes) -> str:
-    """What Pillow calls an image that is not a JPEG or PNG with a readable header ('' when it
-    knows none), to name it in the 415; a JPEG or PNG here has a broken header: a 422."""
+def _unsupported(data: bytes) -> str | None:
+    """What to call an image Pillow knows that is not a JPEG or PNG with a readable header, for
+    the 415 ("GIF images"); ``None`` for anything else (a JPEG or PNG here has a broken header:
+    a 422)."""
     from PIL import Image, UnidentifiedImageError
 
     with warnings.catch_warnings():
@@ -96,10 +97,10 @@ def _other_format(data: bytes) -> str:
             with Image.open(io.BytesIO(data)) as img:
                 fmt = img.format or ""
         except Image.DecompressionBombError:  # a huge GIF, say: still not served
-            return "this"
+            return "images of this format"
         except (UnidentifiedImageError, OSError, ValueError, SyntaxError, struct.error):
-            return ""
-    return "" if fmt in FORMATS else fmt
+            return None
+    return None if not fmt or fmt in FORMATS else f"{fmt} images"
 
 
 def probe(data: bytes, *, max_pixels: int, max_side: int) -> tuple[str, int, int]:
@@ -109,9 +110,9 @@ def probe(data: bytes, *, max_pixels: int, max_side: int) -> tuple[str, int, int
         raise InvalidInput("the image is empty", code="invalid_image")
     header = _header(data)
     if header is None:
-        fmt = _other_format(data)
-        if fmt:
-            raise UnsupportedMedia(f"{fmt} images are not served; send JPEG or PNG")
+        kind = _unsupported(data)
+        if kind is not None:
+            raise UnsupportedMedia(f"{kind} are not served; send JPEG or PNG")
         raise InvalidInput("the body is not an image (JPEG or PNG expected)", code="invalid_image")
     fmt, width, height = header
     if width == 0 or height == 0:

@@ -341,16 +341,22 @@ def mediapipe_ms(jpeg: bytes, repeats: int = 30) -> float:
         os.sched_setaffinity(0, {CLIENT_CORE})
 
 
-def _mediapipe_ms(rgb: Any, repeats: int) -> float:
+def photo_detector() -> Any:
+    """MediaPipe with the server's settings, as its photo detector is made
+    (``app.pipeline.HandFinder``)."""
     from app.detectors.hands import HandDetector
     from app.settings import Settings
 
-    settings = Settings()  # the server's, as its photo detector is made (app.pipeline.HandFinder)
-    with HandDetector(
+    settings = Settings()
+    return HandDetector(
         max_hands=settings.max_hands,
         min_detection_confidence=settings.hand_min_confidence,
         model_complexity=settings.hand_model_complexity,
-    ) as d:
+    )
+
+
+def _mediapipe_ms(rgb: Any, repeats: int) -> float:
+    with photo_detector() as d:
         for _ in range(5):
             d.detect(rgb)
         times = []

@@ -74,21 +74,14 @@ def ab(
 
 
 def image_against_mediapipe(port: int, pairs: int, seconds: float) -> dict[str, Any]:
-    from app.detectors.hands import HandDetector
     from app.imaging import decode
-    from app.settings import Settings
 
     jpeg, objects = load.frame_640x480()
     form, form_type = load.multipart(jpeg, objects)
     request = load.http_request("/predict", form, form_type)
     rgb = decode(jpeg, max_pixels=10**8, max_side=10**5).rgb
-    settings = Settings()  # the server's photo detector (app.pipeline.HandFinder)
     os.sched_setaffinity(0, {load.SERVER_CORE})  # MediaPipe's threads start on the server's core
-    detector = HandDetector(
-        max_hands=settings.max_hands,
-        min_detection_confidence=settings.hand_min_confidence,
-        model_complexity=settings.hand_model_complexity,
-    )
+    detector = load.photo_detector()
     for _ in range(5):
         detector.detect(rgb)
     os.sched_setaffinity(0, {load.CLIENT_CORE})
