@@ -76,21 +76,9 @@ async def info(state: StateDep) -> InfoResponse:
             handedness="the person's own hand, as they would name it",
         ),
         objects=_objects(state),
-        limits=LimitsInfo(
-            max_body_bytes=s.max_body_bytes,
-            max_image_pixels=s.max_image_pixels,
-            max_image_side=s.max_image_side,
-            max_hands=s.max_hands,
-            max_objects=s.max_objects,
-            coordinate_margin=s.coordinate_margin,
-        ),
-        batching=BatchingInfo(
-            max_batch_size=s.max_batch_size,
-            max_wait_ms=s.max_wait_ms,
-            max_queue=s.max_queue,
-            max_image_queue=s.max_image_queue,
-            deadline_ms=s.deadline_ms,
-        ),
+        # the settings of the same names
+        limits=LimitsInfo.model_validate(s, from_attributes=True),
+        batching=BatchingInfo.model_validate(s, from_attributes=True),
         stream=StreamInfo(
             max_streams=s.max_streams,
             tracking=s.stream_tracking,
