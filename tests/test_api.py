@@ -13,6 +13,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from app.main import create_app
+from app.routes.predict import FORM_FIELDS
 from app.schemas import PredictResponse
 from app.settings import Settings
 
@@ -354,6 +355,29 @@ def test_multipart_objects_may_come_as_a_file_part(client, annotations) -> None:
     files = {"image": files["image"], "objects": ("objects.json", b"\xff\xfe[]", "text/plain")}
     r = client.post("/predict", files=files)
     assert error_of(r) == (400, "bad_request") and "objects field" in r.text, r.text
+
+
+def test_multipart_refuses_unknown_and_repeated_fields(client, annotations) -> None:  # type: ignore[no-untyped-def]
+    """As the JSON body refuses unknown keys: a misspelt `objects` would run the detector (or
+    ask for objects that were sent), and a second image would go unanswered."""
+    objects = json.dumps([{"label": o["label"], "box": o["box"]}
+                          for o in annotations["frame1.jpg"]["objects"]])  # fmt: skip
+    image = ("frame1.jpg", jpeg(TABLETOP / "frame1.jpg"), "image/jpeg")
+    r = client.post("/predict", files={"image": image}, data={"objcts": objects})
+    assert error_of(r) == (422, "invalid_input") and "'objcts'" in r.text, r.text
+    r = client.post(
+        "/predict", files=[("image", image), ("image", image)], data={"objects": objects}
+    )
+    assert error_of(r) == (422, "invalid_input") and "2 `image` fields" in r.text, r.text
+    r = client.post(
+        "/predict", files={"image": image}, data={"objects": objects, "top_k": ["1", "2"]}
+    )
+    assert error_of(r) == (422, "invalid_input") and "`top_k`" in r.text, r.text
+    r = client.post("/predict", files={"image": image}, data={"objects": objects})
+    assert r.status_code == 200, r.text
+    body = client.get("/openapi.json").json()["paths"]["/predict"]["post"]["requestBody"]
+    form = body["content"]["multipart/form-data"]["schema"]
+    assert set(form["properties"]) == set(FORM_FIELDS) and form["additionalProperties"] is False
 
 
 def test_a_raw_image_without_objects_says_to_send_them(client, annotations) -> None:  # type: ignore[no-untyped-def]

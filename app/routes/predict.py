@@ -85,6 +85,7 @@ _BODY = {
                 "schema": {
                     "type": "object",
                     "required": ["image"],
+                    "additionalProperties": False,  # refused (_read_form)
                     "properties": {
                         "image": {
                             "type": "string",
@@ -177,15 +178,33 @@ def _disconnected(request: Request) -> Callable[[], Awaitable[None]]:
     return wait
 
 
+FORM_FIELDS = ("image", "objects", "model", "top_k")
+
+
 async def _read_form(
     form: FormData, limit: int
 ) -> tuple[bytes, list[ObjectIn] | None, str | None, int | None]:
-    """The multipart fields: image bytes, objects, model and top_k."""
+    """The multipart fields: image bytes, objects, model and top_k. Any other field, or one of
+    these twice, is refused, as the JSON body refuses unknown keys: a misspelt ``objects`` would
+    otherwise send the frame to the object detector, and a second image would go unanswered."""
     image = form.get("image")
     if not isinstance(image, UploadFile):
         raise InvalidInput(
             "the multipart body needs a file field `image` (JPEG or PNG)", code="image_required"
         )
+    unknown = sorted(set(form.keys()) - set(FORM_FIELDS))
+    if unknown:
+        raise InvalidInput(
+            f"the multipart body has unknown fields {', '.join(map(repr, unknown))}; it takes "
+            f"{', '.join(FORM_FIELDS)}"
+        )
+    for name in FORM_FIELDS:
+        if (count := len(form.getlist(name))) > 1:
+            hint = " (one frame a request: a camera's frames go to WS /stream)"
+            raise InvalidInput(
+                f"the multipart body has {count} `{name}` fields; send one"
+                + (hint if name == "image" else "")
+            )
     data = await image.read(limit + 1)
     objects = None
     raw_objects = form.get("objects")
