@@ -60,6 +60,13 @@ class DrainingServer(uvicorn.Server):
         self.should_exit = True
 
 
+def ws_max_size(settings: Settings) -> int:
+    """The largest websocket message uvicorn takes: one over ``max_body_bytes`` is answered with
+    an error and the stream goes on (``app.routes.stream``); one over twice that, or over
+    uvicorn's own 16 MiB, whichever is more, closes the connection with 1009 (too big)."""
+    return max(16 * 1024 * 1024, 2 * settings.max_body_bytes)
+
+
 def serve(settings: Settings) -> None:
     if settings.workers > 1:
         # each worker process builds its own app from the MMITF_* environment
@@ -68,7 +75,7 @@ def serve(settings: Settings) -> None:
         uvicorn.run(
             "app.main:create_app", factory=True, host=settings.host, port=settings.port,
             workers=settings.workers, log_level=settings.log_level,
-            timeout_graceful_shutdown=int(settings.drain_s) + 5,
+            timeout_graceful_shutdown=int(settings.drain_s) + 5, ws_max_size=ws_max_size(settings),
         )  # fmt: skip
         return
     from app.main import create_app
@@ -81,5 +88,6 @@ def serve(settings: Settings) -> None:
         log_level=settings.log_level,
         lifespan="on",
         timeout_graceful_shutdown=int(settings.drain_s) + 5,
+        ws_max_size=ws_max_size(settings),
     )
     DrainingServer(config, app.state.service).run()

@@ -56,6 +56,7 @@ def test_keypoint_messages_and_config(client) -> None:  # type: ignore[no-untype
         assert msg["hands"][0]["target"]["label"] == "below"
 
 
+@pytest.mark.timeout(60)  # a bad message taken silently leaves its receive waiting
 def test_bad_messages_get_errors_and_the_connection_stays_open(client, cubes) -> None:  # type: ignore[no-untyped-def]
     with client.websocket_connect("/stream") as ws:
         for bad in ["{nope", "[1, 2]", json.dumps({"type": "dance"}),
@@ -63,6 +64,10 @@ def test_bad_messages_get_errors_and_the_connection_stays_open(client, cubes) ->
                     json.dumps({"type": "config", "model": "gpt"}),
                     json.dumps({"type": "config", "model": ["mmitf3"]}),  # was a TypeError
                     json.dumps({"type": "config", "model": 3}),
+                    json.dumps({"type": "config", "top_k": True}),
+                    json.dumps({"type": "config", "max_hand": 1}),  # misspelt: was ignored
+                    json.dumps({"type": ["config"]}),
+                    json.dumps({"type": "objects", "objects": cubes, "scene": "t"}),
                     json.dumps(body(hands=[{"landmarks": [[1, 2]]}]))]:  # fmt: skip
             ws.send_text(bad)
             msg = ws.receive_json()
@@ -77,6 +82,24 @@ def test_bad_messages_get_errors_and_the_connection_stays_open(client, cubes) ->
         assert msg["seq"] == 2  # the bad keypoints frame was 0, the first binary frame 1
         ws.send_text(json.dumps(body()))  # still serving
         assert ws.receive_json()["type"] == "prediction"
+
+
+def test_a_message_over_the_body_limit_gets_an_error_and_the_stream_goes_on(client, cubes) -> None:  # type: ignore[no-untyped-def]
+    """It was not checked: a frame of any size up to uvicorn's 16 MiB was held and decoded."""
+    limit = client.app.state.service.settings.max_body_bytes
+    with client.websocket_connect("/stream") as ws:
+        ws.send_text(json.dumps({"type": "objects", "objects": cubes}))
+        ws.send_bytes(b"\xff\xd8\xff" + b"\0" * limit)
+        msg = ws.receive_json()
+        assert msg["type"] == "error" and msg["error"]["code"] == "too_large", msg
+        assert msg["seq"] == 0 and "MMITF_MAX_BODY_BYTES" in msg["error"]["message"]
+        ws.send_text(" " * (limit + 1))
+        msg = ws.receive_json()
+        assert msg["error"]["code"] == "too_large" and "seq" not in msg
+        ws.send_bytes((TABLETOP / "frame1.jpg").read_bytes())
+        msg = ws.receive_json()
+        assert msg["type"] == "prediction" and msg["seq"] == 1
+        assert msg["hands"][0]["target"]["label"] == "red"
 
 
 def test_a_flood_is_answered_newest_first_with_drops(client, cubes) -> None:  # type: ignore[no-untyped-def]

@@ -26,10 +26,11 @@ the time between them) keeps up to ``stream_backlog`` frames waiting instead, ol
 first: a burst from the client or a stall of the machine then costs no frame, only the time to
 catch up (on one core a 640 x 480 frame takes up to two thirds of the 33 ms a 30 fps camera
 leaves on a slow stretch, and this machine's stalls reach 50–100 ms: ``bench/load.py``). A bad
-message gets ``{"type": "error", "error": {...}}`` and the connection stays open, as it does
-when a frame fails on the server's side (code ``internal``, that frame's ``seq``, logged). On
-shutdown the server closes streams with code 1001 (going away); a stream beyond ``max_streams``
-open at once is closed with 1013 (try again later) as soon as it connects.
+message (an ``objects`` or ``config`` message with a key it does not take, anything over
+``MMITF_MAX_BODY_BYTES``) gets ``{"type": "error", "error": {...}}`` and the connection stays
+open, as it does when a frame fails on the server's side (code ``internal``, that frame's
+``seq``, logged). On shutdown the server closes streams with code 1001 (going away); a stream
+beyond ``max_streams`` open at once is closed with 1013 (try again later) as soon as it connects.
 
 Each connection has its own MediaPipe instance in tracking (video) mode, which follows hands from
 frame to frame. While it tracks fewer than ``max_hands``, its palm detector looks for more on
@@ -56,7 +57,7 @@ from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from pydantic import TypeAdapter, ValidationError
 
 from app.detectors.hands import HandDetector
-from app.errors import InvalidInput, ServiceError, _describe
+from app.errors import InvalidInput, PayloadTooLarge, ServiceError, _describe
 from app.pipeline import (
     Pipeline,
     build_scene,
@@ -195,17 +196,33 @@ async def _read(conn: _Connection) -> None:
             return
         if message["type"] == "websocket.disconnect":
             return
-        if message.get("bytes") is not None:
-            conn.offer(_Frame(seq=conn.seq, data=message["bytes"]))
+        data, text = message.get("bytes"), message.get("text")
+        limit = conn.state.settings.max_body_bytes
+        # a text's characters: at most its UTF-8 bytes
+        if len(data if data is not None else text or "") > limit:
+            # refused as it comes, holding no place among the waiting frames
+            err = PayloadTooLarge(
+                f"the message is over {limit} bytes, the most taken (MMITF_MAX_BODY_BYTES)"
+            )
+            if data is not None:
+                await conn.error(err, seq=conn.seq)
+                conn.seq += 1
+            else:
+                await conn.error(err)
+            continue
+        if data is not None:
+            conn.offer(_Frame(seq=conn.seq, data=data))
             conn.seq += 1
             continue
-        text = message.get("text")
         if text is None:
             continue
         try:
             _handle_text(conn, text)
         except ServiceError as err:
             await conn.error(err)
+
+
+_KEYS = {"objects": {"type", "objects"}, "config": {"type", "model", "top_k", "max_hands"}}
 
 
 def _handle_text(conn: _Connection, text: str) -> None:
@@ -216,6 +233,16 @@ def _handle_text(conn: _Connection, text: str) -> None:
     if not isinstance(payload, dict):
         raise InvalidInput("a text message must be a JSON object", code="bad_message")
     kind = payload.get("type")
+    if (
+        isinstance(kind, str) and kind in _KEYS
+    ):  # as a request's body does, refuse what would be ignored (a misspelling)
+        unknown = sorted(set(payload) - _KEYS[kind])
+        if unknown:
+            raise InvalidInput(
+                f"the {kind} message has no {', '.join(map(repr, unknown))}; it takes "
+                f"{', '.join(sorted(_KEYS[kind] - {'type'}))}",
+                code="bad_message",
+            )
     if kind == "objects":
         try:
             objects = _OBJECTS.validate_python(payload.get("objects"))
@@ -231,7 +258,9 @@ def _handle_text(conn: _Connection, text: str) -> None:
             raise InvalidInput(
                 f"no model {model!r}; served: {', '.join(served)}", code="unknown_model"
             )
-        if top_k is not None and (not isinstance(top_k, int) or top_k < 1):
+        if top_k is not None and (
+            not isinstance(top_k, int) or isinstance(top_k, bool) or top_k < 1
+        ):
             raise InvalidInput("top_k must be an integer of at least 1", code="bad_message")
         limit = conn.state.settings.max_hands
         if max_hands is not None and (
