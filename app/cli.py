@@ -249,7 +249,10 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 
 def _read_objects(path: Path) -> list[Any]:
-    data = json.loads(Path(path).read_text())
+    try:
+        data = json.loads(Path(path).read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path} is not valid JSON: {exc}") from exc
     if isinstance(data, dict):
         data = data.get("objects", data)
     if not isinstance(data, list):
@@ -260,11 +263,11 @@ def _read_objects(path: Path) -> list[Any]:
 def cmd_predict(args: argparse.Namespace) -> int:
     import asyncio
 
-    from pydantic import TypeAdapter
+    from pydantic import TypeAdapter, ValidationError
 
     from app.detectors.objects import DetectorError
     from app.engine import load_models
-    from app.errors import ServiceError
+    from app.errors import ServiceError, _describe
     from app.main import load_object_finder
     from app.pipeline import HandFinder, ObjectFinder, Pipeline, Predictor
     from app.schemas import ObjectIn
@@ -272,13 +275,23 @@ def cmd_predict(args: argparse.Namespace) -> int:
     settings = _settings(args)
     objects = None
     if args.objects:
-        objects = TypeAdapter(list[ObjectIn]).validate_python(_read_objects(args.objects))
+        try:
+            objects = TypeAdapter(list[ObjectIn]).validate_python(_read_objects(args.objects))
+        except ValidationError as exc:
+            raise ValueError(f"{args.objects}: {_describe(exc.errors())}") from exc
+    finder = None
+    if objects is None:
+        finder = ObjectFinder(*load_object_finder(settings), max_waiting=settings.max_image_queue)
+        if not finder.available:
+            finder.close()
+            raise ValueError(
+                f"{finder.status}; or pass the frame's objects with --objects objects.json "
+                "(the JSON list of {label, centroid | box})"
+            )
 
     async def run() -> str:
         predictor = Predictor(load_models(settings.weights_dir), settings)
         hands = HandFinder(settings)
-        finder = (ObjectFinder(*load_object_finder(settings), max_waiting=settings.max_image_queue)
-                  if objects is None else None)  # fmt: skip
         await predictor.start()
         try:
             pipeline = Pipeline(predictor, hands, settings, objects=finder)
@@ -458,7 +471,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args.invocation = " ".join(["mmitf", *argv])  # recorded in datasets and checkpoints
     try:
         code: int = args.func(args)
-    except (FileNotFoundError, ValueError, KeyError) as exc:
+    except (OSError, ValueError, KeyError) as exc:  # a file that is missing or bad
         print(f"mmitf {args.command}: {exc}", file=sys.stderr)
         return 2
     return code

@@ -89,9 +89,26 @@ def test_predict_runs_the_image_pipeline_in_process(tmp_path, capsys) -> None:
 
     with Image.open(drawn) as img:
         assert img.size == (700, 950)
-    # without objects: the service's 422 message, as an exit code and on stderr
+    # without objects and without a detector: what to do, as an exit code and on stderr
     assert main(["predict", str(TABLETOP / "frame1.jpg")]) == 2
-    assert "objects" in capsys.readouterr().err
+    assert "--objects objects.json" in capsys.readouterr().err
+
+
+def test_predict_names_a_bad_input_file_in_one_line(tmp_path, capsys) -> None:
+    """Each was a traceback or pydantic's multi-line report."""
+    need(TABLETOP)
+    frame = str(TABLETOP / "frame1.jpg")
+    bad = tmp_path / "bad.json"
+    bad.write_text('[{"label": "x", "centroid": [1]}]')
+    assert main(["predict", frame, "--objects", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert f"{bad}: 0.centroid" in err and len(err.strip().splitlines()) == 1, err
+    bad.write_text("nope")
+    assert main(["predict", frame, "--objects", str(bad)]) == 2
+    assert f"{bad} is not valid JSON" in capsys.readouterr().err
+    bad.write_text("[]")
+    assert main(["predict", str(tmp_path), "--objects", str(bad)]) == 2  # a folder
+    assert "Is a directory" in capsys.readouterr().err
 
 
 def test_serve_refuses_a_broken_weights_or_detector_folder(tmp_path, monkeypatch, capsys) -> None:  # type: ignore[no-untyped-def]
