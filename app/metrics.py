@@ -70,6 +70,12 @@ class Metrics:
         self.stream_frames = Counter(
             "mmitf_stream_frames_total", "stream frames answered", registry=r
         )
+        self.stream_errors = Counter(
+            "mmitf_stream_errors_total",
+            "error messages sent on streams (a bad message, or a frame that failed), by code",
+            ["code"],
+            registry=r,
+        )
         self.rejected = Counter(
             "mmitf_rejected_total", "requests refused or dropped, by reason", ["reason"], registry=r
         )

@@ -82,6 +82,9 @@ def test_bad_messages_get_errors_and_the_connection_stays_open(client, cubes) ->
         assert msg["seq"] == 2  # the bad keypoints frame was 0, the first binary frame 1
         ws.send_text(json.dumps(body()))  # still serving
         assert ws.receive_json()["type"] == "prediction"
+    metrics = client.get("/metrics").text
+    assert 'mmitf_stream_errors_total{code="invalid_image"} ' in metrics
+    assert 'mmitf_stream_errors_total{code="unknown_model"} ' in metrics
 
 
 def test_a_message_over_the_body_limit_gets_an_error_and_the_stream_goes_on(client, cubes) -> None:  # type: ignore[no-untyped-def]

@@ -113,6 +113,7 @@ class _Connection:
         await self.ws.send_text(orjson.dumps(message).decode())
 
     async def error(self, err: ServiceError, seq: int | None = None) -> None:
+        self.state.metrics.stream_errors.labels(err.code).inc()
         body: dict[str, Any] = {"type": "error", **err.body()}
         if seq is not None:
             body["seq"] = seq
