@@ -154,6 +154,52 @@ def test_a_stream_takes_an_initialised_detector_and_the_spares_refill_when_it_en
     assert hands._spares and hands._spares[-1] is not spare  # a new one once it ended
 
 
+@pytest.mark.timeout(120)
+def test_a_detector_being_taken_when_the_client_goes_away_is_released(monkeypatch, cubes) -> None:  # type: ignore[no-untyped-def]
+    """The stream's task was cancelled while its detector was taken on the connection's thread,
+    so the detector (a MediaPipe graph: ≈75 MB and two threads) was never closed: a client that
+    dropped its connection in its first frames leaked one each time."""
+    import threading
+    import time
+
+    from app.detectors.hands import HandDetector
+    from app.pipeline import HandFinder
+
+    taking, go = threading.Event(), threading.Event()
+    taken: list[HandDetector] = []
+    closed: list[HandDetector] = []
+    real_take, real_close = HandFinder.take_stream_detector, HandDetector.close
+
+    def slow_take(self, max_hands=None):  # type: ignore[no-untyped-def]
+        taking.set()
+        go.wait(30)
+        taken.append(real_take(self, max_hands))
+        return taken[-1]
+
+    def close(self) -> None:  # type: ignore[no-untyped-def]
+        closed.append(self)
+        real_close(self)
+
+    monkeypatch.setattr(HandFinder, "take_stream_detector", slow_take)
+    monkeypatch.setattr(HandDetector, "close", close)
+    with TestClient(create_app(Settings(weights_dir=WEIGHTS))) as c:
+        with c.websocket_connect("/stream") as ws:
+            ws.send_text(json.dumps({"type": "objects", "objects": cubes}))
+            ws.send_bytes((TABLETOP / "frame1.jpg").read_bytes())
+            assert taking.wait(30)
+        # the client has gone while its detector is being taken
+        state = c.app.state.service  # type: ignore[attr-defined]
+        deadline = time.monotonic() + 10
+        while state.streams and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert not state.streams
+        go.set()
+        deadline = time.monotonic() + 30
+        while not (taken and taken[0] in closed) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert taken and taken[0] in closed
+
+
 def test_a_stream_that_connects_while_the_spare_is_made_waits_for_it(monkeypatch) -> None:  # type: ignore[no-untyped-def]
     """One MediaPipe start-up, not two side by side, when a stream comes right after another."""
     from app.pipeline import HandFinder

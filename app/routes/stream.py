@@ -59,6 +59,7 @@ from pydantic import TypeAdapter, ValidationError
 from app.detectors.hands import HandDetector
 from app.errors import InvalidInput, PayloadTooLarge, ServiceError, _describe
 from app.pipeline import (
+    HandFinder,
     Pipeline,
     build_scene,
     decode_and_detect,
@@ -184,8 +185,9 @@ async def stream(ws: WebSocket) -> None:
         state.streams.discard(ws)
         if conn.scene is not None:
             conn.scene.close()
-        if conn.detector is not None:
-            conn.executor.submit(pipeline.hands.release_stream_detector, conn.detector)
+        # on the connection's thread, after whatever runs there: a detector being taken when the
+        # client went away is released once it is taken (the cancelled await never saw it)
+        conn.executor.submit(_release_detector, conn, pipeline.hands)
         conn.executor.shutdown(wait=False)
 
 
@@ -317,6 +319,21 @@ async def _work(conn: _Connection, pipeline: Pipeline) -> None:
         conn.took.append(time.perf_counter() - start)
 
 
+def _take_detector(conn: _Connection, hands: HandFinder) -> None:
+    """The connection's detector, set on the connection's thread, so that a take still running
+    when the client goes away is seen by :func:`_release_detector` queued after it."""
+    wanted = conn.max_hands
+    conn.detector = hands.take_stream_detector(wanted)
+    conn.detector_hands = wanted
+
+
+def _release_detector(conn: _Connection, hands: HandFinder) -> None:
+    """The connection has ended: its detector goes back (closed, the spares refilled)."""
+    detector, conn.detector = conn.detector, None
+    if detector is not None:
+        hands.release_stream_detector(detector)
+
+
 async def _process(conn: _Connection, pipeline: Pipeline, frame: _Frame) -> dict[str, Any]:
     settings = conn.state.settings
     deadline = pipeline.deadline(None)
@@ -339,12 +356,9 @@ async def _process(conn: _Connection, pipeline: Pipeline, frame: _Frame) -> dict
         conn.executor.submit(hands.release_stream_detector, conn.detector)
         conn.detector = None
     if conn.detector is None:  # the connection's own, from the initialised spares
-        wanted = conn.max_hands
-        conn.detector = await loop.run_in_executor(
-            conn.executor, hands.take_stream_detector, wanted
-        )
-        conn.detector_hands = wanted
+        await loop.run_in_executor(conn.executor, _take_detector, conn, hands)
     detector = conn.detector
+    assert detector is not None
 
     # one hop to the connection's thread for both
     decoded, found, decode_s, took = await loop.run_in_executor(
