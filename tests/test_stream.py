@@ -200,6 +200,31 @@ def test_a_detector_being_taken_when_the_client_goes_away_is_released(monkeypatc
         assert taken and taken[0] in closed
 
 
+def test_making_a_streams_detector_does_not_count_against_its_first_frames_deadline(
+    monkeypatch, cubes
+) -> None:  # type: ignore[no-untyped-def]
+    """With eight streams starting at once on one core, one's first frame came back "deadline
+    passed in the queue": its clock ran while its MediaPipe instance was made."""
+    import time
+
+    from app.pipeline import HandFinder
+
+    real_take = HandFinder.take_stream_detector
+
+    def slow_take(self, max_hands=None):  # type: ignore[no-untyped-def]
+        time.sleep(0.6)  # longer than the deadline
+        return real_take(self, max_hands)
+
+    monkeypatch.setattr(HandFinder, "take_stream_detector", slow_take)
+    app = create_app(Settings(weights_dir=WEIGHTS, deadline_ms=400))
+    with TestClient(app) as c, c.websocket_connect("/stream") as ws:
+        ws.send_text(json.dumps({"type": "objects", "objects": cubes}))
+        ws.send_bytes((TABLETOP / "frame1.jpg").read_bytes())
+        msg = ws.receive_json()
+    assert msg["type"] == "prediction", msg
+    assert msg["hands"][0]["target"]["label"] == "red"
+
+
 def test_a_stream_that_connects_while_the_spare_is_made_waits_for_it(monkeypatch) -> None:  # type: ignore[no-untyped-def]
     """One MediaPipe start-up, not two side by side, when a stream comes right after another."""
     from app.pipeline import HandFinder

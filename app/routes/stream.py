@@ -336,10 +336,8 @@ def _release_detector(conn: _Connection, hands: HandFinder) -> None:
 
 async def _process(conn: _Connection, pipeline: Pipeline, frame: _Frame) -> dict[str, Any]:
     settings = conn.state.settings
-    deadline = pipeline.deadline(None)
     if frame.request is not None:
-        result = await pipeline.predict_keypoints(frame.request, conn.model, deadline)
-        return result
+        return await pipeline.predict_keypoints(frame.request, conn.model, pipeline.deadline(None))
     assert frame.data is not None
     start = time.perf_counter()
     chosen = pipeline.predictor.model(conn.model)
@@ -359,6 +357,9 @@ async def _process(conn: _Connection, pipeline: Pipeline, frame: _Frame) -> dict
         await loop.run_in_executor(conn.executor, _take_detector, conn, hands)
     detector = conn.detector
     assert detector is not None
+    # from here: the stream's own MediaPipe instance, made for its first frame (≈0.2 s, seconds
+    # when several streams start at once on one core), is no part of a frame's time to serve
+    deadline = pipeline.deadline(None)
 
     # one hop to the connection's thread for both
     decoded, found, decode_s, took = await loop.run_in_executor(
