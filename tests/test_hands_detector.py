@@ -188,3 +188,17 @@ def test_a_hand_lost_where_the_palm_detector_did_not_look_is_looked_for_again() 
         for _ in range(3):
             assert len(d.detect(two)) == 2
         assert d.palm_frames == before + 1  # two frames tracked, the third looked
+
+
+def test_closing_a_detector_gives_its_memory_back_to_the_os(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """glibc keeps what a closed MediaPipe graph freed (≈50–75 MB) for reuse: a server whose
+    streams come and go levelled off near 1 GB (``bench/stream_churn.py``). ``close`` trims."""
+    import app.detectors.hands as hands
+
+    trim = hands._malloc_trim()
+    assert trim is not None  # this machine's libc is glibc, as the Docker image's is
+    calls: list[int] = []
+    monkeypatch.setattr(hands, "_malloc_trim", lambda: lambda pad: calls.append(pad) or 1)
+    HandDetector(tracking=True).close()
+    assert calls == [0]
+    assert trim(0) in (0, 1)  # the real call: 1 when memory was released

@@ -181,12 +181,34 @@ class HandDetector:
 
     def close(self) -> None:
         self._hands.close()
+        _return_freed_memory()
 
     def __enter__(self) -> HandDetector:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+@lru_cache(maxsize=1)
+def _malloc_trim() -> Any:
+    """glibc's ``malloc_trim``, or ``None`` elsewhere (musl, macOS)."""
+    import ctypes
+
+    try:
+        return ctypes.CDLL("libc.so.6").malloc_trim
+    except (OSError, AttributeError):
+        return None
+
+
+def _return_freed_memory() -> None:
+    """Give the memory a closed MediaPipe graph freed (≈50–75 MB) back to the OS. glibc keeps
+    freed memory in its arenas for reuse, so a server whose streams come and go, each with its
+    own graph, levelled off near 1 GB instead of half that (``bench/stream_churn.py``). It takes
+    a few ms, once per closed graph."""
+    trim = _malloc_trim()
+    if trim is not None:
+        trim(0)
 
 
 def read_rgb(path: str) -> npt.NDArray[np.uint8]:
