@@ -306,17 +306,7 @@ class Predictor:
             if gone is None or not waits:
                 return await future
             # the client going away cancels the future, and the queue drops it before inference
-            # (callbacks, not asyncio.wait: this runs once per request under load)
-            watcher: asyncio.Future[None] = asyncio.ensure_future(gone())
-            watcher.add_done_callback(lambda w: w.cancelled() or future.cancel())
-            try:
-                return await future
-            except asyncio.CancelledError:
-                if watcher.done() and not watcher.cancelled():
-                    raise ClientGone("the client disconnected while its request waited") from None
-                raise
-            finally:
-                watcher.cancel()
+            return await unless_gone(future, gone, "while its request waited")
         except queue.QueueFull as exc:
             raise Unavailable(f"overloaded: {exc}; retry shortly", code="queue_full") from exc
         except queue.Draining as exc:
@@ -346,6 +336,22 @@ def decode_and_detect(
 _T = TypeVar("_T")
 
 
+async def unless_gone(future: asyncio.Future[_T], gone: Gone, when: str) -> _T:
+    """``future``'s result, or :class:`ClientGone` once the client has disconnected: that
+    cancels the future, so work not yet started never runs (callbacks, not ``asyncio.wait``:
+    this runs once per request under load)."""
+    watcher: asyncio.Future[None] = asyncio.ensure_future(gone())
+    watcher.add_done_callback(lambda w: w.cancelled() or future.cancel())
+    try:
+        return await future
+    except asyncio.CancelledError:
+        if watcher.done() and not watcher.cancelled():
+            raise ClientGone(f"the client disconnected {when}") from None
+        raise
+    finally:
+        watcher.cancel()
+
+
 class ImageLine:
     """One thread that runs a model on requests' images one at a time (MediaPipe's photo
     detector, the object detector). At most ``limit`` requests' images wait for it, each holding
@@ -360,7 +366,11 @@ class ImageLine:
         self.waiting = 0  # requests' images waiting for, or in, the model (event loop only)
         self.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix=thread)
 
-    async def run(self, job: Callable[[], _T], deadline: float | None) -> _T:
+    async def run(
+        self, job: Callable[[], _T], deadline: float | None, gone: Gone | None = None
+    ) -> _T:
+        """``job`` on the line's thread. ``gone`` resolves when the request's client has
+        disconnected: a job still waiting then never runs (:class:`ClientGone`)."""
         counted = deadline is not None
         if counted and self.waiting >= self.limit:
             raise Unavailable(
@@ -376,9 +386,13 @@ class ImageLine:
                 )
             return job()
 
+        ahead = self.waiting  # requests' images before this one: it waits
         self.waiting += counted
         try:
-            return await asyncio.get_running_loop().run_in_executor(self.executor, turn)
+            future = asyncio.get_running_loop().run_in_executor(self.executor, turn)
+            if gone is None or not ahead:  # runs at once: nothing to watch
+                return await future
+            return await unless_gone(future, gone, f"while its image waited for {self.what}")
         finally:
             self.waiting -= counted
 
@@ -430,20 +444,21 @@ class HandFinder:
             return self._get().detect(rgb)
 
     async def detect_async(
-        self, rgb: npt.NDArray[np.uint8], deadline: float | None = None
+        self, rgb: npt.NDArray[np.uint8], deadline: float | None = None, gone: Gone | None = None
     ) -> list[DetectedHand]:
-        return await self.line.run(lambda: self.detect(rgb), deadline)
+        return await self.line.run(lambda: self.detect(rgb), deadline, gone)
 
     async def decode_and_detect_async(
-        self, data: bytes, deadline: float | None = None
+        self, data: bytes, deadline: float | None = None, gone: Gone | None = None
     ) -> tuple[Decoded, list[DetectedHand], float, float]:
-        """:func:`decode_and_detect` with the shared photo detector, on its thread."""
+        """:func:`decode_and_detect` with the shared photo detector, on its thread; not run
+        when the client has gone by its turn (``gone``, :meth:`ImageLine.run`)."""
 
         def job() -> tuple[Decoded, list[DetectedHand], float, float]:
             with self._lock:
                 return decode_and_detect(self._get(), data, self.settings)
 
-        return await self.line.run(job, deadline)
+        return await self.line.run(job, deadline, gone)
 
     # -- streams
 
@@ -542,6 +557,7 @@ class ObjectFinder:
         rgb: npt.NDArray[np.uint8],
         queries: Sequence[str] | None,
         deadline: float | None = None,
+        gone: Gone | None = None,
     ) -> list[SceneObject]:
         """The detector's objects in ``rgb``, on its thread; a request's ``deadline`` bounds
         the wait (:class:`ImageLine`), the background detections of streams and scenes
@@ -553,8 +569,8 @@ class ObjectFinder:
             )
         t = time.perf_counter()
         try:
-            found = await self.line.run(lambda: detector.detect(rgb, queries), deadline)
-        except ServiceError:  # the line's own 503 or 504
+            found = await self.line.run(lambda: detector.detect(rgb, queries), deadline, gone)
+        except (ServiceError, ClientGone):  # the line's own 503 or 504; a client gone
             raise
         except Exception as exc:  # the detector's own failure: the service stays up
             raise Unavailable(
@@ -674,7 +690,7 @@ class Pipeline:
         client_objects = None if objects is None else objects_from_request(objects, self.settings)
         if client_objects is not None or scene is not None:  # hands first, objects from them
             decoded, found, decode_s, took = await self.hands.decode_and_detect_async(
-                data, deadline
+                data, deadline, gone
             )
             timings = new_timings(decode=ms(decode_s))
         else:  # decode, then hands and objects at once, each in its own thread
@@ -684,8 +700,8 @@ class Pipeline:
             )
             timings = new_timings(decode=ms(time.perf_counter() - t))
             (found, took), (detected, objects_took) = await asyncio.gather(
-                _timed(self.hands.detect_async(decoded.rgb, deadline)),
-                _timed(self.objects.detect(decoded.rgb, queries, deadline)),
+                _timed(self.hands.detect_async(decoded.rgb, deadline, gone)),
+                _timed(self.objects.detect(decoded.rgb, queries, deadline, gone)),
             )
             client_objects = detected[: self.settings.max_objects]
             timings["objects"] = ms(objects_took)
