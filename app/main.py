@@ -10,7 +10,6 @@ work finishes within ``drain_s``.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import gc
 import logging
 import time
@@ -103,9 +102,7 @@ async def start_service(state: ServiceState) -> None:
 async def stop_service(state: ServiceState) -> None:
     state.draining = True
     state.ready = False
-    for ws in list(state.streams):
-        with contextlib.suppress(Exception):
-            await ws.close(code=1001, reason="the service is shutting down")
+    await state.close_streams()
     if state.predictor is not None:
         await state.predictor.stop(state.settings.drain_s)
     if state.hands is not None:

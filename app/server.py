@@ -55,6 +55,9 @@ class DrainingServer(uvicorn.Server):
         until = time.monotonic() + self.state.settings.drain_s
         while time.monotonic() < until and not self._drained():
             await asyncio.sleep(0.02)
+        # streams get 1001 (going away) here: uvicorn's own shutdown, before the lifespan's,
+        # would close them with 1012 (service restart)
+        await self.state.close_streams()
         # stop as asked, without uvicorn re-raising the signal afterwards: a drained service
         # exits 0
         self.should_exit = True

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -23,6 +24,13 @@ class ServiceState:
     ready: bool = False  # models loaded, warmed up, queues running
     draining: bool = False  # shutting down: new work is refused
     streams: set[Any] = field(default_factory=set)  # open websockets
+
+    async def close_streams(self) -> None:
+        """Close every open stream with 1001 (going away), each handler then ending as on a
+        client's close."""
+        for ws in list(self.streams):
+            with contextlib.suppress(Exception):  # closed meanwhile
+                await ws.close(code=1001, reason="the service is shutting down")
 
     @property
     def status(self) -> str:

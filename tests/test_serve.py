@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import socket
@@ -65,7 +66,25 @@ def test_sigterm_drains_and_every_request_gets_one_answer(tmp_path) -> None:  # 
                         assert r.headers.get("connection") == "close"
                         return
 
+        closed: list[int | None] = []
+
+        def stream() -> None:
+            """A stream of keypoint messages across the SIGTERM: closed with 1001 (going away),
+            not uvicorn's 1012, once the HTTP requests have drained."""
+            from websockets.exceptions import ConnectionClosed
+            from websockets.sync.client import connect
+
+            with connect(f"ws://127.0.0.1:{port}/stream") as ws:
+                try:
+                    while True:
+                        ws.send(json.dumps(body()))
+                        assert json.loads(ws.recv(timeout=10))["type"] == "prediction"
+                        time.sleep(0.02)
+                except ConnectionClosed as exc:
+                    closed.append(exc.rcvd.code if exc.rcvd else None)
+
         threads = [threading.Thread(target=client) for _ in range(8)]
+        threads.append(threading.Thread(target=stream))
         for t in threads:
             t.start()
         time.sleep(1.5)
@@ -78,6 +97,7 @@ def test_sigterm_drains_and_every_request_gets_one_answer(tmp_path) -> None:  # 
         assert before > 0 and outcomes.count("200") >= before
         assert set(outcomes) <= {"200", "503", "refused"}, outcomes
         assert "503" in outcomes  # the drain answered, rather than dropping connections
+        assert closed == [1001]
     finally:
         if proc.poll() is None:
             proc.kill()
