@@ -236,9 +236,8 @@ def _handle_text(conn: _Connection, text: str) -> None:
     if not isinstance(payload, dict):
         raise InvalidInput("a text message must be a JSON object", code="bad_message")
     kind = payload.get("type")
-    if (
-        isinstance(kind, str) and kind in _KEYS
-    ):  # as a request's body does, refuse what would be ignored (a misspelling)
+    # as a request's body does, refuse what would be ignored (a misspelt key)
+    if isinstance(kind, str) and kind in _KEYS:
         unknown = sorted(set(payload) - _KEYS[kind])
         if unknown:
             raise InvalidInput(
@@ -320,15 +319,18 @@ async def _work(conn: _Connection, pipeline: Pipeline) -> None:
 
 
 def _take_detector(conn: _Connection, hands: HandFinder) -> None:
-    """The connection's detector, set on the connection's thread, so that a take still running
-    when the client goes away is seen by :func:`_release_detector` queued after it."""
+    """The connection's detector for its ``max_hands`` (one it had for another count goes back
+    first), set on the connection's thread, as the only place besides
+    :func:`_release_detector`: a take still running when the client goes away is seen by the
+    release queued after it."""
+    _release_detector(conn, hands)
     wanted = conn.max_hands
     conn.detector = hands.take_stream_detector(wanted)
     conn.detector_hands = wanted
 
 
 def _release_detector(conn: _Connection, hands: HandFinder) -> None:
-    """The connection has ended: its detector goes back (closed, the spares refilled)."""
+    """The connection's detector, if any, goes back (closed, the spares refilled)."""
     detector, conn.detector = conn.detector, None
     if detector is not None:
         hands.release_stream_detector(detector)
@@ -349,11 +351,9 @@ async def _process(conn: _Connection, pipeline: Pipeline, frame: _Frame) -> dict
         )
     loop = asyncio.get_running_loop()
     data, hands = frame.data, pipeline.hands
-    if conn.detector is not None and conn.detector_hands != conn.max_hands:
-        # a config message changed max_hands: closed on the connection's thread, after its frames
-        conn.executor.submit(hands.release_stream_detector, conn.detector)
-        conn.detector = None
-    if conn.detector is None:  # the connection's own, from the initialised spares
+    if conn.detector is None or conn.detector_hands != conn.max_hands:
+        # the connection's own, from the initialised spares; or a config message changed
+        # max_hands and the one it has goes back first
         await loop.run_in_executor(conn.executor, _take_detector, conn, hands)
     detector = conn.detector
     assert detector is not None
