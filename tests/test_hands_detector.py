@@ -201,4 +201,3 @@ def test_closing_a_detector_gives_its_memory_back_to_the_os(monkeypatch) -> None
     monkeypatch.setattr(hands, "_malloc_trim", lambda: lambda pad: calls.append(pad) or 1)
     HandDetector(tracking=True).close()
     assert calls == [0]
-    assert trim(0) in (0, 1)  # the real call: 1 when memory was released

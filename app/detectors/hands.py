@@ -18,10 +18,10 @@ more on every ``palm_every``-th frame only, and with none tracked on every frame
 is found on the frame it appears in and a further one within ``palm_every - 1`` frames. A frame
 on which a tracked hand is lost while the palm detector did not look is run again with it (the
 hand moved too fast to follow, or the view changed), so no hand MediaPipe's own way would have
-found on that frame is missed. The
-landmarks of a tracked hand come from its previous frame's landmarks either way (MediaPipe keeps
-the tracked box over a palm detection of the same hand). ``palm_every=1`` is MediaPipe's own
-behaviour, and photos (``tracking=False``) run the palm detector on every image.
+found on that frame is missed. The landmarks of a tracked hand come from its previous frame's
+landmarks either way (MediaPipe keeps the tracked box over a palm detection of the same hand).
+``palm_every=1`` is MediaPipe's own behaviour, and photos (``tracking=False``) run the palm
+detector on every image.
 """
 
 from __future__ import annotations
