@@ -24,6 +24,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from app.detectors.objects import OnnxObjectDetector, load_detector
 from app.engine import load_models
 from app.errors import install_handlers
+from app.keepawake import KeepAwake
 from app.pipeline import HandFinder, ObjectFinder, Pipeline, Predictor
 from app.routes import api_router
 from app.settings import Settings, get_settings
@@ -95,6 +96,9 @@ async def start_service(state: ServiceState) -> None:
     # (in one A/B at 32 concurrent, full collections went from 55 to 5 ms each)
     gc.collect()
     gc.freeze()
+    keep_awake = KeepAwake(settings.idle_spin_ms)
+    keep_awake.start()
+    state.keep_awake = keep_awake
     state.ready = True
     log.info("mmitf ready: %s", ", ".join(f"{m.name} {m.version}" for m in models.values()))
 
@@ -111,22 +115,45 @@ async def stop_service(state: ServiceState) -> None:
         state.pipeline.scenes.close()
     if state.objects is not None:
         state.objects.close()
+    if state.keep_awake is not None:
+        state.keep_awake.close()
 
 
 CLOSE = (b"connection", b"close")
 
 
 class RequestMetrics:
-    """Counts and times every HTTP request by route and status; no keep-alive while draining."""
+    """Counts and times every HTTP request by route and status; no keep-alive while draining.
+    Every request, and every message a stream gets or sends, tells the idle spinners when the
+    service is busy and when it is idle again (``app/keepawake.py``)."""
 
     def __init__(self, app: ASGIApp, state: ServiceState) -> None:
         self.app = app
         self.state = state
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        spin = self.state.keep_awake
+        if spin is not None and not spin.running:
+            spin = None
         if scope["type"] != "http":
-            await self.app(scope, receive, send)
+            if spin is None or scope["type"] != "websocket":
+                await self.app(scope, receive, send)
+                return
+            busy, idle = spin.busy, spin.idle
+
+            async def received() -> Message:
+                message = await receive()
+                busy(False)
+                return message
+
+            async def sent(message: Message) -> None:
+                await send(message)
+                idle(False)
+
+            await self.app(scope, received, sent)
             return
+        if spin is not None:
+            spin.busy()
         start = time.perf_counter()
         status = 500
 
@@ -147,6 +174,8 @@ class RequestMetrics:
             route = scope.get("route")
             path = getattr(route, "path", None) or "unmatched"
             self.state.metrics.request(path, status, time.perf_counter() - start)
+            if spin is not None:
+                spin.idle()
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:

@@ -178,6 +178,15 @@ class StreamInfo(BaseModel):
     )
 
 
+class IdleSpinInfo(BaseModel):
+    window_ms: float = Field(
+        description="how long after each request the service's CPUs are kept from halting "
+        "(MMITF_IDLE_SPIN_MS)"
+    )
+    cpus: list[int] = Field(description="the CPUs with a spinner; empty when it is off")
+    off: str | None = Field(description="why it is off, or null")
+
+
 class InfoResponse(BaseModel):
     """``GET /info``: what the service serves and the limits a client meets."""
 
@@ -189,6 +198,9 @@ class InfoResponse(BaseModel):
     limits: LimitsInfo
     batching: BatchingInfo
     stream: StreamInfo
+    idle_spin: IdleSpinInfo | None = Field(
+        None, description="the idle spinners (app/keepawake.py); null before start-up"
+    )
 
 
 class ErrorBody(BaseModel):

@@ -141,6 +141,18 @@ class Settings(BaseSettings):
     host: str = "0.0.0.0"
     port: int = Field(8000, ge=0, le=65535)
     workers: int = Field(1, ge=1)
+    idle_spin_ms: float = Field(
+        40.0,
+        ge=0,
+        le=1000,
+        description="while a client keeps the service busy at least this often (its requests, "
+        "or a stream's messages, less than this apart), keep the CPUs the service may run on "
+        "from halting in the gaps, this long after each, with a lowest-priority (SCHED_IDLE) "
+        "spinner per CPU that any other work takes over at once: a core that halted between "
+        "requests runs the next one slower (a 640 x 480 image at one client 24.3 against "
+        "37.0 ms, a 30 frames/s stream 17.6 against 23.4 ms; app/keepawake.py, "
+        "bench/idle_spin.py). Linux, at most 8 CPUs (pin the service); 0: off",
+    )
     log_level: str = "info"
     bench_routes: bool = Field(False, description="the load benchmark's extra routes")
 

@@ -6,6 +6,7 @@ import contextlib
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
+from app.keepawake import KeepAwake
 from app.metrics import Metrics
 from app.settings import Settings
 
@@ -24,6 +25,7 @@ class ServiceState:
     ready: bool = False  # models loaded, warmed up, queues running
     draining: bool = False  # shutting down: new work is refused
     streams: set[Any] = field(default_factory=set)  # open websockets
+    keep_awake: KeepAwake | None = None  # the idle spinners (app/keepawake.py)
 
     async def close_streams(self) -> None:
         """Close every open stream with 1001 (going away), each handler then ending as on a

@@ -30,8 +30,10 @@ def test_info_describes_the_settings_a_client_meets() -> None:
     assert ref["schema"]["$ref"].endswith("/InfoResponse")
     schemas = spec["components"]["schemas"]
     assert set(schemas["InfoResponse"]["properties"]) == {
-        "status", "default_model", "models", "hands", "objects", "limits", "batching", "stream"
+        "status", "default_model", "models", "hands", "objects", "limits", "batching", "stream",
+        "idle_spin",
     }  # fmt: skip
+    assert set(schemas["IdleSpinInfo"]["properties"]) == {"window_ms", "cpus", "off"}
     assert set(schemas["StreamInfo"]["properties"]) == {
         "max_streams", "tracking", "backlog", "palm_every"
     }  # fmt: skip

@@ -8,6 +8,7 @@ from app.routes.deps import StateDep
 from app.schemas import (
     BatchingInfo,
     HandsInfo,
+    IdleSpinInfo,
     InfoResponse,
     LimitsInfo,
     ObjectsInfo,
@@ -84,5 +85,10 @@ async def info(state: StateDep) -> InfoResponse:
             tracking=s.stream_tracking,
             backlog=s.stream_backlog,
             palm_every=s.stream_palm_every,
+        ),
+        idle_spin=None
+        if (spin := state.keep_awake) is None
+        else IdleSpinInfo(
+            window_ms=s.idle_spin_ms, cpus=spin.cpus if spin.running else [], off=spin.why_off
         ),
     )
