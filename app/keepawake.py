@@ -118,8 +118,9 @@ class KeepAwake:
     def busy(self, counted: bool = True) -> None:
         """Work has come (a request, ``counted`` until its :meth:`idle`; or a stream's message):
         the window closes, so that a spinner does not run in the moments the service waits
-        inside its work (a busy service's micro-idles: spinning in those cost 9 % of the
-        keypoints throughput at 32 clients), and the gap since the service went idle ends."""
+        inside its work (a busy service's micro-idles: spinning in those cost ≈9 % of the
+        keypoints throughput at 32 clients, 12 interleaved pairs), and the gap since the service
+        went idle ends."""
         now = time.monotonic()
         if self._idle_since is not None:
             self._gap, self._idle_since = now - self._idle_since, None

@@ -11,9 +11,12 @@ once.
 from __future__ import annotations
 
 import asyncio
+import copy
+import logging
 import os
 import time
 from types import FrameType
+from typing import Any
 
 import uvicorn
 
@@ -70,6 +73,16 @@ def ws_max_size(settings: Settings) -> int:
     return max(16 * 1024 * 1024, 2 * settings.max_body_bytes)
 
 
+def log_config(settings: Settings) -> dict[str, Any]:
+    """uvicorn's logging, with the service's own logger (``mmitf``: start-up, idle spinning,
+    the detector) on its handler at ``MMITF_LOG_LEVEL``: without one, Python drops its info
+    lines."""
+    config = copy.deepcopy(uvicorn.config.LOGGING_CONFIG)
+    level = uvicorn.config.LOG_LEVELS.get(settings.log_level.lower(), logging.INFO)
+    config["loggers"]["mmitf"] = {"handlers": ["default"], "level": level, "propagate": False}
+    return config
+
+
 def serve(settings: Settings) -> None:
     if settings.workers > 1:
         # each worker process builds its own app from the MMITF_* environment
@@ -77,7 +90,7 @@ def serve(settings: Settings) -> None:
             os.environ[f"MMITF_{key}"] = str(value)
         uvicorn.run(
             "app.main:create_app", factory=True, host=settings.host, port=settings.port,
-            workers=settings.workers, log_level=settings.log_level,
+            workers=settings.workers, log_level=settings.log_level, log_config=log_config(settings),
             timeout_graceful_shutdown=int(settings.drain_s) + 5, ws_max_size=ws_max_size(settings),
         )  # fmt: skip
         return
@@ -89,6 +102,7 @@ def serve(settings: Settings) -> None:
         host=settings.host,
         port=settings.port,
         log_level=settings.log_level,
+        log_config=log_config(settings),
         lifespan="on",
         timeout_graceful_shutdown=int(settings.drain_s) + 5,
         ws_max_size=ws_max_size(settings),

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -10,8 +11,11 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import httpx
+
+from app.keepawake import MAX_CPUS
 
 from .conftest import ROOT
 from .test_api import body
@@ -23,9 +27,17 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def children(pid: int) -> list[int]:
+    found = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        with contextlib.suppress(FileNotFoundError):  # a thread that ended meanwhile
+            found += [int(c) for c in (task / "children").read_text().split()]
+    return found
+
+
 def test_sigterm_drains_and_every_request_gets_one_answer(tmp_path) -> None:  # type: ignore[no-untyped-def]
     port = free_port()
-    env = {**os.environ, "MMITF_DRAIN_S": "5", "MMITF_LOG_LEVEL": "warning"}
+    env = {**os.environ, "MMITF_DRAIN_S": "5", "MMITF_LOG_LEVEL": "info"}
     mmitf = [sys.executable, "-m", "app.cli", "serve", "--host", "127.0.0.1", "--port", str(port)]
     log = (tmp_path / "serve.log").open("wb")
     proc = subprocess.Popen(mmitf, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
@@ -88,6 +100,7 @@ def test_sigterm_drains_and_every_request_gets_one_answer(tmp_path) -> None:  # 
         for t in threads:
             t.start()
         time.sleep(1.5)
+        spinners = children(proc.pid)  # the idle spinners (app/keepawake.py)
         before = len(outcomes)
         proc.send_signal(signal.SIGTERM)
         for t in threads:
@@ -98,6 +111,11 @@ def test_sigterm_drains_and_every_request_gets_one_answer(tmp_path) -> None:  # 
         assert set(outcomes) <= {"200", "503", "refused"}, outcomes
         assert "503" in outcomes  # the drain answered, rather than dropping connections
         assert closed == [1001]
+        assert not any(Path(f"/proc/{pid}").exists() for pid in spinners)
+        text = (tmp_path / "serve.log").read_text()
+        assert "mmitf ready: mmitf3" in text  # the service's own log lines are shown
+        if len(os.sched_getaffinity(0)) <= MAX_CPUS:  # else idle spinning is off, and says so
+            assert spinners and "idle spinning on CPU" in text
     finally:
         if proc.poll() is None:
             proc.kill()
