@@ -1,8 +1,8 @@
 """Keep the service's cores from halting in the short gaps between a busy client's requests.
 
 On this VM a core that halts, even for a millisecond, comes back slow: MediaPipe's 20 ms on a
-640 x 480 frame become 25–30 ms when the core slept while the client read the last answer and
-sent the next frame, and a keypoints request's 1.1 ms become 1.7–1.9 (``bench/idle_spin.py``).
+640 x 480 frame become 26 ms when the core slept while the client read the last answer and
+sent the next frame, and a keypoints request's 1.1 ms become 1.5 (``bench/idle_spin.py``).
 Bare metal pays the same way for its deep idle states, less. ONNX Runtime's and XNNPACK's thread
 pools spin for a while after their work for the same reason; this does it for the whole service.
 
@@ -47,7 +47,9 @@ class KeepAwake:
 
     def __init__(self, window_ms: float, cpus: set[int] | None = None) -> None:
         self.window = window_ms / 1e3
-        self.cpus = sorted(os.sched_getaffinity(0) if cpus is None else cpus)
+        if cpus is None:  # macOS has no affinity to read, nor SCHED_IDLE (start says so)
+            cpus = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else set()
+        self.cpus = sorted(cpus)
         self.procs: list[subprocess.Popen[bytes]] = []
         self._wake: list[int] = []  # each spinner's pipe, the service's end
         self._mem: mmap.mmap | None = None
