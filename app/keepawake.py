@@ -25,7 +25,6 @@ the service closes the pipe, or dies.
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import math
 import mmap
@@ -34,10 +33,18 @@ import struct
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 
 log = logging.getLogger("mmitf")
 MAX_CPUS = 8  # more CPUs than this to spin on: pin the service instead
 _UNTIL = struct.Struct("d")  # the window's end, time.monotonic()
+
+
+@dataclass(frozen=True)
+class _Spinner:
+    cpu: int
+    proc: subprocess.Popen[bytes]
+    wake: int  # its pipe, the service's end
 
 
 class KeepAwake:
@@ -50,8 +57,7 @@ class KeepAwake:
         if cpus is None:  # macOS has no affinity to read, nor SCHED_IDLE (start says so)
             cpus = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else set()
         self.cpus = sorted(cpus)
-        self.procs: list[subprocess.Popen[bytes]] = []
-        self._wake: list[int] = []  # each spinner's pipe, the service's end
+        self.spinners: list[_Spinner] = []
         self._mem: mmap.mmap | None = None
         self._until = 0.0  # the window's end, as last written
         self.in_flight = 0  # requests between their busy() and idle()
@@ -61,7 +67,16 @@ class KeepAwake:
 
     @property
     def running(self) -> bool:
-        return bool(self.procs)
+        return bool(self.spinners)
+
+    @property
+    def procs(self) -> list[subprocess.Popen[bytes]]:
+        return [sp.proc for sp in self.spinners]
+
+    @property
+    def spinning_cpus(self) -> list[int]:
+        """The CPUs with a spinner (one whose spinner was killed has none)."""
+        return [sp.cpu for sp in self.spinners]
 
     def start(self) -> None:
         if self.window <= 0:
@@ -96,21 +111,18 @@ class KeepAwake:
             for cpu in self.cpus:
                 read_end, write_end = os.pipe()
                 try:
-                    self.procs.append(
-                        subprocess.Popen(
-                            [sys.executable, "-m", "app.keepawake", str(cpu), str(fd),
-                             str(read_end)],
-                            pass_fds=(fd, read_end),
-                            stdin=subprocess.DEVNULL,
-                        )
-                    )  # fmt: skip
+                    proc = subprocess.Popen(
+                        [sys.executable, "-m", "app.keepawake", str(cpu), str(fd), str(read_end)],
+                        pass_fds=(fd, read_end),
+                        stdin=subprocess.DEVNULL,
+                    )
                 except BaseException:
                     os.close(write_end)
                     raise
                 finally:
                     os.close(read_end)
                 os.set_blocking(write_end, False)
-                self._wake.append(write_end)
+                self.spinners.append(_Spinner(cpu, proc, write_end))
         except BaseException:
             self.close()
             raise
@@ -150,26 +162,44 @@ class KeepAwake:
         _UNTIL.pack_into(mem, 0, until)
         now = time.monotonic()
         if until > now and self._until <= now:  # it had closed: the spinners block on their pipes
-            for fd in self._wake:
-                with contextlib.suppress(BlockingIOError):  # a wake-up is already waiting
-                    os.write(fd, b"\0")
+            gone = []
+            for sp in self.spinners:
+                try:
+                    os.write(sp.wake, b"\0")
+                except BlockingIOError:  # a wake-up is already waiting
+                    pass
+                except OSError:  # its spinner was killed: the service goes on without it
+                    gone.append(sp)
+            if gone:
+                self._forget(gone)
         self._until = until
+
+    def _forget(self, gone: list[_Spinner]) -> None:
+        for sp in gone:
+            os.close(sp.wake)
+            sp.proc.poll()  # reaped
+            self.spinners.remove(sp)
+            log.warning(
+                "the idle spinner on CPU %d has gone (exit code %s); %d left",
+                sp.cpu,
+                sp.proc.returncode,
+                len(self.spinners),
+            )
 
     def close(self) -> None:
         """Stop the spinners: their pipes close (a blocked one exits at once, a spinning one
         when the window ends), and one still there after 2 s is killed."""
-        for fd in self._wake:
-            os.close(fd)
-        self._wake = []
+        spinners, self.spinners = self.spinners, []
+        for sp in spinners:
+            os.close(sp.wake)
         if self._mem is not None:
             _UNTIL.pack_into(self._mem, 0, 0.0)  # the window ends now
-        for proc in self.procs:
+        for sp in spinners:
             try:
-                proc.wait(2.0)
+                sp.proc.wait(2.0)
             except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-        self.procs = []
+                sp.proc.kill()
+                sp.proc.wait()
         if self._mem is not None:
             self._mem.close()
             self._mem = None

@@ -15,7 +15,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from app import keepawake
-from app.keepawake import MAX_CPUS, KeepAwake
+from app.keepawake import MAX_CPUS, KeepAwake, _Spinner
 from app.main import create_app
 from app.settings import Settings
 
@@ -97,7 +97,7 @@ def fake_spinner(window_ms: float) -> tuple[KeepAwake, int]:
     spin._mem = mmap.mmap(-1, 8)
     read_end, write_end = os.pipe()
     os.set_blocking(read_end, False)
-    spin._wake = [write_end]
+    spin.spinners = [_Spinner(CPU, subprocess.Popen(["true"]), write_end)]
     return spin, read_end
 
 
@@ -169,6 +169,17 @@ def test_it_is_off_with_a_clear_reason_when_it_cannot_or_should_not_spin() -> No
     off.busy()  # no window, no spinner: nothing happens
     off.idle()
     off.close()
+
+
+def test_a_killed_spinner_is_forgotten_and_the_service_goes_on(spinner: KeepAwake) -> None:
+    (proc,) = spinner.procs
+    eventually(lambda: proc_state(proc.pid)[0] == "S", "blocked on its pipe")
+    proc.kill()
+    proc.wait()
+    for _ in range(3):  # the window opens: the wake-up finds the pipe broken (EPIPE)
+        spinner.busy()
+        spinner.idle()
+    assert not spinner.running and spinner.spinning_cpus == []
 
 
 def test_the_spinners_end_when_the_service_is_killed() -> None:

@@ -88,7 +88,5 @@ async def info(state: StateDep) -> InfoResponse:
         ),
         idle_spin=None
         if (spin := state.keep_awake) is None
-        else IdleSpinInfo(
-            window_ms=s.idle_spin_ms, cpus=spin.cpus if spin.running else [], off=spin.why_off
-        ),
+        else IdleSpinInfo(window_ms=s.idle_spin_ms, cpus=spin.spinning_cpus, off=spin.why_off),
     )
