@@ -59,7 +59,7 @@ def _q(values: list[float], q: float) -> float:
 
 
 def _median(runs: list[dict[str, Any]], key: str) -> float:
-    return round(statistics.median(r[key] for r in runs), 1)
+    return round(float(statistics.median(r[key] for r in runs)), 1)
 
 
 def main() -> None:
@@ -117,7 +117,6 @@ def main() -> None:
     result: dict[str, Any] = {"pairs": args.pairs, "slice_s": args.slice,
                               "server_core_stalls": {"before": stalls_before,
                                                      "after": stalls_after}}  # fmt: skip
-    rows = []
     for side in servers:
         img = lat[side]["image"]
         out = {
@@ -137,7 +136,6 @@ def main() -> None:
             },
         }
         result[side] = out
-        rows.append((side, out))
     print(f"\n{'':32} {'spinner on':>12} {'off':>12}")
     for key in result["on"]:
         if key == "spinner_cpu_share":
