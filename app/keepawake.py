@@ -16,9 +16,11 @@ closed it blocks until the service goes idle again: a service under load, an idl
 asked less often than the window costs nothing. The cost is power, and the gaps of a client that
 comes back quickly show as busy CPU (``top`` counts them).
 
-Linux only (``SCHED_IDLE``, ``memfd_create``); elsewhere, or with more than :data:`MAX_CPUS`
-CPUs to spin on (pin the service with ``taskset`` or a cpuset), it is off and says so in the log
-and in ``GET /info``. Each spinner is ``python -m app.keepawake``: it reads one shared
+Linux only (``SCHED_IDLE``, ``memfd_create``); elsewhere, with more than :data:`MAX_CPUS` CPUs
+to spin on (pin the service with ``taskset`` or a cpuset), or under a cgroup's cap on CPU time
+(a Kubernetes CPU limit, ``docker run --cpus``: a spinner's time counts against the cap, and
+spending it would get the service throttled; :func:`cpu_quota`), it is off and says so in the
+log and in ``GET /info``. Each spinner is ``python -m app.keepawake``: it reads one shared
 ``time.monotonic()``, the window's end, and blocks on a pipe once that has passed; it exits when
 the service closes the pipe, or dies.
 """
@@ -34,6 +36,7 @@ import subprocess
 import sys
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 log = logging.getLogger("mmitf")
 MAX_CPUS = 8  # more CPUs than this to spin on: pin the service instead
@@ -87,6 +90,11 @@ class KeepAwake:
             self.why_off = (
                 f"the service may run on {len(self.cpus)} CPUs, more than {MAX_CPUS} to spin on; "
                 "pin it to its cores (taskset, a cpuset) to have it"
+            )
+        elif (quota := cpu_quota()) is not None:
+            self.why_off = (
+                f"its cgroup caps its CPU time ({quota}): a spinner's time counts against that "
+                "cap, and spending it would get the service throttled"
             )
         if self.why_off is not None:
             log.info("idle spinning is off: %s", self.why_off)
@@ -203,6 +211,56 @@ class KeepAwake:
         if self._mem is not None:
             self._mem.close()
             self._mem = None
+
+
+def cpu_quota(proc: Path = Path("/proc/self"), root: Path = Path("/")) -> str | None:
+    """The CPU-time cap (CFS bandwidth) on this process's cgroup or one above it, as its file
+    says it (``cpu.max 200000 100000``: two CPUs' worth), or ``None`` without one: a Kubernetes
+    CPU limit, ``docker run --cpus``, systemd's ``CPUQuota``. cgroup v2 and v1 (``cpu``
+    controller). ``root`` is where the mount points lie (tests)."""
+    try:
+        cgroups = (proc / "cgroup").read_text().splitlines()
+        mounts = (proc / "mountinfo").read_text().splitlines()
+    except OSError:
+        return None
+    paths: dict[str, str] = {}  # "v2", or "v1": the cgroup's path in that hierarchy
+    for line in cgroups:
+        _, controllers, path = line.split(":", 2)
+        if controllers == "":
+            paths.setdefault("v2", path)
+        elif "cpu" in controllers.split(","):
+            paths["v1"] = path
+    for line in mounts:
+        fields = line.split()
+        if " - " not in line or len(fields) < 5:
+            continue
+        after = line.split(" - ", 1)[1].split()
+        kind, options = after[0], (after[2] if len(after) > 2 else "")
+        if kind == "cgroup2":
+            version, name = "v2", "cpu.max"
+        elif kind == "cgroup" and "cpu" in options.split(","):
+            version, name = "v1", "cpu.cfs_quota_us"
+        else:
+            continue
+        if version not in paths:
+            continue
+        mount_root, mount_point = fields[3], root / fields[4].lstrip("/")
+        here = Path(paths[version])
+        try:  # the cgroup's folder under this mount (a container sees its own as the root)
+            folder = mount_point / here.relative_to(mount_root)
+        except ValueError:
+            folder = mount_point
+        while True:
+            try:
+                value = (folder / name).read_text().split()
+            except OSError:
+                value = []
+            if value and value[0] not in ("max", "-1"):
+                return f"{name} {' '.join(value)}"
+            if folder == mount_point or folder.parent == folder:
+                break
+            folder = folder.parent
+    return None
 
 
 def spin(cpu: int, mem_fd: int, wake_fd: int) -> None:

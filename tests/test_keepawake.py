@@ -25,6 +25,11 @@ pytestmark = pytest.mark.skipif(
     not hasattr(os, "SCHED_IDLE"), reason="idle spinning needs Linux's SCHED_IDLE"
 )
 CPU = min(os.sched_getaffinity(0))
+# where the service itself would spin (no CPU cap on this machine's cgroup, few enough CPUs)
+SPINS = keepawake.cpu_quota() is None and len(os.sched_getaffinity(0)) <= MAX_CPUS
+needs_spinning = pytest.mark.skipif(
+    not SPINS, reason="this machine's cgroup caps CPU time, or it has too many CPUs to spin on"
+)
 
 
 def proc_state(pid: int) -> tuple[str, int]:
@@ -50,6 +55,8 @@ def eventually(check: Callable[[], bool], what: str, timeout: float = 20.0) -> N
 
 @pytest.fixture
 def spinner() -> Iterator[KeepAwake]:
+    if keepawake.cpu_quota() is not None:
+        pytest.skip("this machine's cgroup caps CPU time: the spinners stay off")
     spin = KeepAwake(300.0, {CPU})
     spin.start()
     assert spin.running, spin.why_off
@@ -182,6 +189,7 @@ def test_a_killed_spinner_is_forgotten_and_the_service_goes_on(spinner: KeepAwak
     assert not spinner.running and spinner.spinning_cpus == []
 
 
+@needs_spinning
 def test_the_spinners_end_when_the_service_is_killed() -> None:
     parent = subprocess.Popen(
         [sys.executable, "-c",
@@ -203,9 +211,7 @@ def test_the_spinners_end_when_the_service_is_killed() -> None:
     eventually(lambda: not any(alive(p) for p in pids), "the spinners exited")
 
 
-@pytest.mark.skipif(
-    len(os.sched_getaffinity(0)) > MAX_CPUS, reason="more CPUs than the service spins on"
-)
+@needs_spinning
 def test_the_service_starts_its_spinners_reports_them_and_stops_them() -> None:
     weights = ROOT / "weights"
     app = create_app(Settings(weights_dir=weights, idle_spin_ms=40.0))
@@ -223,3 +229,53 @@ def test_the_service_starts_its_spinners_reports_them_and_stops_them() -> None:
     with TestClient(create_app(Settings(weights_dir=weights, idle_spin_ms=0))) as client:
         info = client.get("/info").json()["idle_spin"]
         assert info == {"window_ms": 0.0, "cpus": [], "off": "MMITF_IDLE_SPIN_MS is 0"}
+
+
+def cgroup_tree(tmp: Path, cgroup: str, mount: str, files: dict[str, str]) -> Path:
+    """A /proc/self and a /sys of one cgroup hierarchy, as cpu_quota reads them."""
+    proc = tmp / "proc"
+    proc.mkdir()
+    (proc / "cgroup").write_text(cgroup + "\n")
+    (proc / "mountinfo").write_text(
+        "22 1 0:21 / /proc rw,nosuid - proc proc rw\n" + mount + "\n"
+    )  # fmt: skip
+    for name, text in files.items():
+        path = tmp / "root" / name
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text + "\n")
+    return proc
+
+
+@pytest.mark.parametrize(
+    ("cgroup", "mount", "files", "found"),
+    [
+        # a container on cgroup v2 (`docker run --cpus 2`): its own cgroup is the mount's root
+        ("0::/", "30 23 0:26 / /sys/fs/cgroup rw shared:4 - cgroup2 cgroup2 rw",
+         {"sys/fs/cgroup/cpu.max": "200000 100000"}, "cpu.max 200000 100000"),
+        ("0::/", "30 23 0:26 / /sys/fs/cgroup rw - cgroup2 cgroup2 rw",
+         {"sys/fs/cgroup/cpu.max": "max 100000"}, None),
+        # a pod's limit on the cgroup above the container's
+        ("0::/kubepods/pod1/c1", "30 23 0:26 / /sys/fs/cgroup rw - cgroup2 cgroup2 rw",
+         {"sys/fs/cgroup/kubepods/pod1/cpu.max": "50000 100000",
+          "sys/fs/cgroup/kubepods/pod1/c1/cpu.max": "max 100000"}, "cpu.max 50000 100000"),
+        # cgroup v1 without a cgroup namespace: the mount's root is the container's cgroup
+        ("4:cpu,cpuacct:/docker/abc\n0::/",
+         "33 32 0:30 /docker/abc /sys/fs/cgroup/cpu,cpuacct rw - cgroup cgroup rw,cpu,cpuacct",
+         {"sys/fs/cgroup/cpu,cpuacct/cpu.cfs_quota_us": "150000"}, "cpu.cfs_quota_us 150000"),
+        ("1:cpu:/\n0::/", "33 32 0:30 / /sys/fs/cgroup/cpu rw - cgroup cgroup rw,cpu",
+         {"sys/fs/cgroup/cpu/cpu.cfs_quota_us": "-1"}, None),
+        ("0::/", "30 23 0:26 / /sys/fs/cgroup rw - cgroup2 cgroup2 rw", {}, None),  # no file
+    ],
+)  # fmt: skip
+def test_a_cgroup_cpu_cap_is_found(
+    tmp_path: Path, cgroup: str, mount: str, files: dict[str, str], found: str | None
+) -> None:
+    proc = cgroup_tree(tmp_path, cgroup, mount, files)
+    assert keepawake.cpu_quota(proc, tmp_path / "root") == found
+
+
+def test_under_a_cpu_cap_it_is_off(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(keepawake, "cpu_quota", lambda: "cpu.max 100000 100000")
+    spin = KeepAwake(40.0, {CPU})
+    spin.start()
+    assert not spin.running and spin.why_off is not None and "throttled" in spin.why_off

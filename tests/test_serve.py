@@ -15,7 +15,7 @@ from pathlib import Path
 
 import httpx
 
-from app.keepawake import MAX_CPUS
+from app.keepawake import MAX_CPUS, cpu_quota
 
 from .conftest import ROOT
 from .test_api import body
@@ -114,7 +114,7 @@ def test_sigterm_drains_and_every_request_gets_one_answer(tmp_path) -> None:  # 
         assert not any(Path(f"/proc/{pid}").exists() for pid in spinners)
         text = (tmp_path / "serve.log").read_text()
         assert "mmitf ready: mmitf3" in text  # the service's own log lines are shown
-        if len(os.sched_getaffinity(0)) <= MAX_CPUS:  # else idle spinning is off, and says so
+        if len(os.sched_getaffinity(0)) <= MAX_CPUS and cpu_quota() is None:  # else it is off
             assert spinners and "idle spinning on CPU" in text
     finally:
         if proc.poll() is None:
