@@ -274,7 +274,7 @@ def spin(cpu: int, mem_fd: int, wake_fd: int) -> None:
     while True:
         if clock() < until(mem)[0]:
             continue
-        if not os.read(wake_fd, 64):  # the service closed the pipe, or died
+        if not os.read(wake_fd, 4096):  # the service closed the pipe, or died (EOF)
             return
 
 
