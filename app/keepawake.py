@@ -225,16 +225,19 @@ def cpu_quota(proc: Path = Path("/proc/self"), root: Path = Path("/")) -> str | 
         return None
     paths: dict[str, str] = {}  # "v2", or "v1": the cgroup's path in that hierarchy
     for line in cgroups:
-        _, controllers, path = line.split(":", 2)
+        parts = line.split(":", 2)
+        if len(parts) != 3:
+            continue
+        _, controllers, path = parts
         if controllers == "":
             paths.setdefault("v2", path)
         elif "cpu" in controllers.split(","):
             paths["v1"] = path
     for line in mounts:
         fields = line.split()
-        if " - " not in line or len(fields) < 5:
+        after = line.split(" - ", 1)[1].split() if " - " in line else []
+        if len(fields) < 5 or not after:
             continue
-        after = line.split(" - ", 1)[1].split()
         kind, options = after[0], (after[2] if len(after) > 2 else "")
         if kind == "cgroup2":
             version, name = "v2", "cpu.max"

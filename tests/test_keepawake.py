@@ -265,6 +265,8 @@ def cgroup_tree(tmp: Path, cgroup: str, mount: str, files: dict[str, str]) -> Pa
         ("1:cpu:/\n0::/", "33 32 0:30 / /sys/fs/cgroup/cpu rw - cgroup cgroup rw,cpu",
          {"sys/fs/cgroup/cpu/cpu.cfs_quota_us": "-1"}, None),
         ("0::/", "30 23 0:26 / /sys/fs/cgroup rw - cgroup2 cgroup2 rw", {}, None),  # no file
+        ("garbage\n0::/", "garbage -\n30 23 0:26 / /sys/fs/cgroup rw - cgroup2 cgroup2 rw",
+         {"sys/fs/cgroup/cpu.max": "100000 100000"}, "cpu.max 100000 100000"),  # odd lines
     ],
 )  # fmt: skip
 def test_a_cgroup_cpu_cap_is_found(
