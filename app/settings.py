@@ -149,8 +149,8 @@ class Settings(BaseSettings):
         "or a stream's messages, less than this apart), keep the CPUs the service may run on "
         "from halting in the gaps, this long after each, with a lowest-priority (SCHED_IDLE) "
         "spinner per CPU that any other work takes over at once: a core that halted between "
-        "requests runs the next one slower (a 640 x 480 image at one client 25.4 against "
-        "32.0 ms, a 30 frames/s stream's lag 18.8 against 26.9 ms; app/keepawake.py, "
+        "requests runs the next one slower (a 640 x 480 image at one client 24.4 against "
+        "28.8 ms, a 30 frames/s stream's lag 19.4 against 23.8 ms; app/keepawake.py, "
         "bench/idle_spin.py). Linux, at most 8 CPUs (pin the service); 0: off",
     )
     log_level: str = "info"

@@ -14,6 +14,10 @@ the same stretches of this noisy VM), each is sent
 - one websocket stream of that JPEG at 30 frames/s, for at least 3 s (its first second is not
   counted: ``bench/load.py``).
 
+Then the spinner's claim to take only time nobody else wants: a CPU-bound program on the server's
+core counts loop turns for 2 s, with a spinner's window held open on that core (``KeepAwake``
+itself, no server) and without, six interleaved pairs.
+
 While a server is not being sent anything its window has closed, so its spinner blocks and does
 not take the core from the other. The spinner's CPU seconds, per second of each slice, say what
 the window cost (``/proc``: the children of the server process).
@@ -26,6 +30,7 @@ import asyncio
 import json
 import os
 import statistics
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -56,6 +61,44 @@ def _children_cpu_s(pid: int) -> float:
 
 def _q(values: list[float], q: float) -> float:
     return round(float(np.quantile(values, q)) * 1e3, 2)
+
+
+NEIGHBOUR = """
+import os, time
+os.sched_setaffinity(0, {%d})
+n, end = 0, time.perf_counter() + 2.0
+while time.perf_counter() < end:
+    n += 1
+print(n)
+"""
+
+
+def neighbour_turns(pairs: int = 6) -> dict[str, list[int]]:
+    """Loop turns of a CPU-bound program on the server's core in 2 s, beside an open spinner
+    window and beside none."""
+    from app.keepawake import KeepAwake
+
+    def turns() -> int:
+        code = NEIGHBOUR % load.SERVER_CORE
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+        return int(out.stdout)
+
+    spin = KeepAwake(5000.0, {load.SERVER_CORE})
+    spin.start()
+    found: dict[str, list[int]] = {"spinning": [], "none": []}
+    try:
+        for k in range(pairs):
+            for side in ("spinning", "none") if k % 2 == 0 else ("none", "spinning"):
+                if side == "spinning":
+                    for _ in range(2):  # two short idle gaps open the window (5 s)
+                        spin.busy()
+                        spin.idle()
+                found[side].append(turns())
+                spin.busy()  # the window closes
+                time.sleep(0.2)
+    finally:
+        spin.close()
+    return found
 
 
 def _median(runs: list[dict[str, Any]], key: str) -> float:
@@ -113,10 +156,12 @@ def main() -> None:
         for server in servers.values():
             server.stop()
     stalls_after = load.stalls(load.SERVER_CORE)
+    neighbour = neighbour_turns()
 
     result: dict[str, Any] = {"pairs": args.pairs, "slice_s": args.slice,
                               "server_core_stalls": {"before": stalls_before,
-                                                     "after": stalls_after}}  # fmt: skip
+                                                     "after": stalls_after},
+                              "neighbour_turns_in_2s": neighbour}  # fmt: skip
     for side in servers:
         img = lat[side]["image"]
         out = {
@@ -143,6 +188,10 @@ def main() -> None:
         print(f"{key:32} {result['on'][key]:>12} {result['off'][key]:>12}")
     for kind in kinds:
         print(f"{'spinner CPU share, ' + kind:32} {result['on']['spinner_cpu_share'][kind]:>12}")
+    ratio = statistics.median(neighbour["spinning"]) / statistics.median(neighbour["none"])
+    result["neighbour_work_ratio"] = round(ratio, 3)
+    print(f"a CPU-bound program on the server's core, its work beside an open spinner window "
+          f"against beside none: {ratio:.3f} (medians of {len(neighbour['none'])})")  # fmt: skip
     print(f"server core stalls: before {stalls_before}, after {stalls_after}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1) + "\n")
