@@ -1,8 +1,8 @@
 """Keep the service's cores from halting in the short gaps between a busy client's requests.
 
 On this VM a core that halts, even for a millisecond, comes back slow: MediaPipe's 20 ms on a
-640 x 480 frame become 26 ms when the core slept while the client read the last answer and
-sent the next frame, and a keypoints request's 1.1 ms become 1.5 (``bench/idle_spin.py``).
+640 x 480 frame become 23–26 ms when the core slept while the client read the last answer and
+sent the next frame, and a keypoints request's 1.1–1.2 ms become 1.5 (``bench/idle_spin.py``).
 Bare metal pays the same way for its deep idle states, less. ONNX Runtime's and XNNPACK's thread
 pools spin for a while after their work for the same reason; this does it for the whole service.
 
@@ -140,15 +140,15 @@ class KeepAwake:
     def busy(self, counted: bool = True) -> None:
         """Work has come (a request, ``counted`` until its :meth:`idle`; or a stream's message):
         the window closes, so that a spinner does not run in the moments the service waits
-        inside its work (a busy service's micro-idles: spinning in those cost ≈9 % of the
-        keypoints throughput at 32 clients, 12 interleaved pairs), and the gap since the service
-        went idle ends."""
+        inside its work (a busy service's micro-idles: a first version that spun in those, never
+        committed, lost keypoints throughput at 32 clients), and the gap since the service went
+        idle ends."""
         now = time.monotonic()
         if self._idle_since is not None:
             self._gap, self._idle_since = now - self._idle_since, None
         self.in_flight += counted
         if self._until > now:
-            self._write(0.0)
+            self._write(0.0, now)
 
     def idle(self, counted: bool = True) -> None:
         """Work has ended (``counted``: a request's, begun with :meth:`busy`). When nothing else
@@ -161,14 +161,13 @@ class KeepAwake:
         now = time.monotonic()
         self._idle_since = now
         if self._gap < self.window:
-            self._write(now + self.window)
+            self._write(now + self.window, now)
 
-    def _write(self, until: float) -> None:
+    def _write(self, until: float, now: float) -> None:
         mem = self._mem
         if mem is None:
             return
         _UNTIL.pack_into(mem, 0, until)
-        now = time.monotonic()
         if until > now and self._until <= now:  # it had closed: the spinners block on their pipes
             gone = []
             for sp in self.spinners:
