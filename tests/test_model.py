@@ -7,6 +7,12 @@ import torch
 from app.features import encode_batch
 from model_export.model import MMITF, MMITFConfig, PointingMLP, count_parameters
 
+# A padded batch, or another batch shape, may take other CPU kernels (other blocking, other SIMD
+# paths) than the unpadded one; on some processors the scores then differ by about 1e-7. Scores
+# lie in [0, 1], so 1e-6 is far below any difference that would change a ranking, and far above
+# that rounding. The ONNX parity checks hold exported files to the same kind of bound.
+ATOL = 1e-6
+
 
 def batch(b: int, n: int, seed: int = 0) -> tuple[torch.Tensor, ...]:
     rng = np.random.default_rng(seed)
@@ -35,7 +41,7 @@ def test_padding_never_changes_real_scores(modalities: int) -> None:
         a = model(pose, objects, relation, mask)
         b = model(*padded)[:, : objects.shape[1]]
     real = ~mask
-    assert torch.equal(a[real], b[real])
+    torch.testing.assert_close(b[real], a[real], rtol=0, atol=ATOL)
     assert (a >= 0).all() and (a <= 1).all()
 
 
@@ -44,14 +50,17 @@ def test_the_two_modality_model_ignores_the_angles() -> None:
     model = MMITF(MMITFConfig(modalities=2)).eval()
     pose, objects, relation, mask = batch(3, 4)
     with torch.no_grad():
-        assert torch.equal(
-            model(pose, objects, relation, mask), model(pose, objects, -relation, mask)
+        torch.testing.assert_close(
+            model(pose, objects, -relation, mask),
+            model(pose, objects, relation, mask),
+            rtol=0,
+            atol=ATOL,
         )
     three = MMITF(MMITFConfig(modalities=3)).eval()
     with torch.no_grad():
-        assert not torch.equal(
-            three(pose, objects, relation, mask), three(pose, objects, -relation, mask)
-        )
+        moved = three(pose, objects, relation, mask) - three(pose, objects, -relation, mask)
+    # the three-modality model reads them: far more than rounding apart
+    assert moved.abs().max() > 1000 * ATOL
 
 
 def fanned_batch(b: int, n: int, seed: int) -> tuple[torch.Tensor, ...]:
