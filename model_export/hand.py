@@ -38,7 +38,7 @@ _ARCH = np.array([0.0, 0.0, 0.03, 0.07])
 _THUMB_CMC = np.array([0.30, 0.32, 0.06])
 _THUMB_SEGMENTS = np.array([0.42, 0.36, 0.29])  # CMC -> MCP -> IP -> tip
 
-KINDS = ("point", "flat", "relaxed", "fist", "open")
+KINDS = ("point", "flat", "relaxed", "fist", "open", "half", "ok", "thumbs_up", "grasp", "hold")
 
 
 @dataclass(frozen=True)
@@ -58,7 +58,10 @@ def _u(rng: np.random.Generator, lo: float, hi: float, size: int | None = None) 
 
 def sample_pose(kind: str, rng: np.random.Generator) -> HandPose:
     """Joint angles of a hand shape: ``point`` (index out, others curled), ``flat`` (on a table),
-    ``relaxed``, ``fist`` or ``open`` (fingers out and spread, as a hand hanging by the body)."""
+    ``relaxed``, ``fist``, ``open`` (fingers out and spread, as a hand hanging by the body),
+    ``half`` (half closed), ``ok`` (index curled onto the thumb, the others out), ``thumbs_up`` (a
+    fist with the thumb out), ``grasp`` (the open C of a hand about to take an object) or ``hold``
+    (the closed C of a hand holding one). Only ``point`` is a pointing shape."""
     if kind == "point":
         index = [_u(rng, -5, 30), _u(rng, 0, 15), _u(rng, 0, 10)]
         curled = np.stack([_u(rng, 50, 95, 3), _u(rng, 70, 110, 3), _u(rng, 25, 65, 3)], axis=1)
@@ -91,6 +94,28 @@ def sample_pose(kind: str, rng: np.random.Generator) -> HandPose:
         flexion = np.stack([_u(rng, 0, 20, 4), _u(rng, 0, 25, 4), _u(rng, 0, 15, 4)], axis=1)
         thumb = (_u(rng, 35, 60), _u(rng, 5, 25), (_u(rng, 0, 15), _u(rng, 0, 20)))
         spread = _u(rng, 0.4, 1.0)
+    elif kind == "half":
+        flexion = np.stack([_u(rng, 30, 65, 4), _u(rng, 45, 85, 4), _u(rng, 20, 50, 4)], axis=1)
+        thumb = (_u(rng, 15, 35), _u(rng, 25, 45), (_u(rng, 15, 40), _u(rng, 15, 40)))
+        spread = _u(rng, 0.0, 0.3)
+    elif kind == "ok":
+        index = [_u(rng, 25, 45), _u(rng, 45, 70), _u(rng, 25, 45)]  # curled onto the thumb
+        out = np.stack([_u(rng, 0, 20, 3), _u(rng, 0, 25, 3), _u(rng, 0, 15, 3)], axis=1)
+        flexion = np.vstack([index, out])
+        thumb = (_u(rng, 30, 50), _u(rng, 35, 55), (_u(rng, 20, 40), _u(rng, 10, 30)))
+        spread = _u(rng, 0.3, 0.8)
+    elif kind == "thumbs_up":
+        flexion = np.stack([_u(rng, 70, 95, 4), _u(rng, 90, 115, 4), _u(rng, 40, 70, 4)], axis=1)
+        thumb = (_u(rng, 5, 25), _u(rng, 0, 20), (_u(rng, 0, 15), _u(rng, 0, 15)))
+        spread = _u(rng, 0.0, 0.2)
+    elif kind == "grasp":
+        flexion = np.stack([_u(rng, 15, 40, 4), _u(rng, 15, 45, 4), _u(rng, 5, 25, 4)], axis=1)
+        thumb = (_u(rng, 40, 70), _u(rng, 30, 60), (_u(rng, 5, 25), _u(rng, 5, 25)))
+        spread = _u(rng, 0.2, 0.6)
+    elif kind == "hold":
+        flexion = np.stack([_u(rng, 35, 60, 4), _u(rng, 45, 75, 4), _u(rng, 20, 40, 4)], axis=1)
+        thumb = (_u(rng, 30, 55), _u(rng, 40, 65), (_u(rng, 15, 35), _u(rng, 10, 30)))
+        spread = _u(rng, 0.0, 0.3)
     else:
         raise ValueError(f"unknown hand kind {kind!r}; expected one of {KINDS}")
     abduction, palmar, thumb_flex = thumb

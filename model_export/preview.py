@@ -2,8 +2,10 @@
 
 Each panel is one frame in pixel coordinates: the table's outline (simulated scenes), the objects'
 boxes and centroids (dotted: a false detection), each hand's skeleton (orange: pointing, blue:
-resting), the target's box in red with the pointing line from the fingertip to its centroid
-(dashed) and the finger's own direction (TIP − DIP, solid, thin).
+resting, labelled with its shape and where it is), the target's box in red with the pointing line
+from the fingertip to its centroid (dashed) and the finger's own direction (TIP − DIP, solid,
+thin); a resting hand whose finger line passes an object (``finger_on_object``) has that line
+dotted.
 """
 
 from __future__ import annotations
@@ -62,14 +64,23 @@ def draw_sample(
                 end = tip + finger / norm * np.linalg.norm(c - tip)
                 ax.plot([tip[0], end[0]], [tip[1], end[1]], "-", color=POINTING, lw=0.6)
         else:
-            ax.text(lm[0, 0], lm[0, 1] + 0.04 * h, "rest", fontsize=5, color=RESTING, ha="center")
+            # what a hand that points at nothing is doing, and (a hard negative's) finger line
+            label = "rest" if hand.kind in ("unknown", "") else f"{hand.kind} {hand.placement}"
+            ax.text(lm[0, 0], lm[0, 1] + 0.04 * h, label, fontsize=5, color=RESTING, ha="center")
+            finger = tip - lm[INDEX_DIP]
+            norm = np.linalg.norm(finger)
+            if "finger_on_object" in hand.tags and norm > 0:
+                end = tip + finger / norm * 0.5 * max(w, h)
+                ax.plot([tip[0], end[0]], [tip[1], end[1]], ":", color=RESTING, lw=0.6)
     ax.set_xlim(0, w)
     ax.set_ylim(h, 0)
     ax.set_aspect("equal")
     ax.set_xticks([])
     ax.set_yticks([])
     shown = [t for t in sample.tags if t not in ("two_hands",)]
-    hand_tags = sorted({t for hand in sample.hands for t in hand.tags if t.startswith("aligned_")})
+    marked = ("hard_negative", "finger_on_object")
+    hand_tags = sorted({t for hand in sample.hands for t in hand.tags
+                        if t.startswith("aligned_") or t in marked})  # fmt: skip
     ax.set_title(f"{sample.id}  {w}x{h}\n{' '.join(shown + hand_tags)}", fontsize=5.5)
 
 
@@ -108,7 +119,8 @@ def pick_for_preview(samples: Sequence[Sample], n: int, seed: int = 0) -> list[S
     scenes = list(by_scene)
     rng.shuffle(scenes)
     chosen: list[Sample] = []
-    wanted = ["bimanual", "aligned", "resting", "one_object", "pointing"]
+    wanted = ["bimanual", "hard_negative", "aligned", "finger_on_object", "resting", "one_object",
+              "pointing"]  # fmt: skip
     for k, sid in enumerate(scenes[:n]):
         frames = by_scene[sid]
         tag = wanted[k % len(wanted)]

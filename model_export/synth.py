@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from app.features import INDEX_TIP
+from app.features import INDEX_TIP, relation_angles
 from model_export.camera import Camera
 from model_export.dataset import HandRecord, ObjectRecord, Sample, Split, make_split
 from model_export.hand import (
@@ -40,7 +40,7 @@ from model_export.hand import (
 from model_export.shapes import HandShapes, place_shape
 
 Array = npt.NDArray[np.float64]
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2  # 2: hard negatives (hands held up, reaching, grasping, holding)
 
 # Household objects of the YCB set (Calli et al. 2015) and the cubes of the real frames:
 # (label, width, depth, height) in metres.
@@ -120,6 +120,7 @@ class SimConfig:
     centroid_noise: float = 0.03  # detector box-edge noise, as a share of the box size
     finger_error_deg: float = 3.0  # per-gesture random error of the finger's direction
     person_bias_deg: float = 2.0  # σ of each person's systematic finger offset, per axis
+    hard_negatives: float = 0.5  # share of non-pointing hands held up, reaching or grasping
 
     def to_json(self) -> dict[str, Any]:
         d = self.__dict__.copy()
@@ -260,6 +261,7 @@ class _Hand:
     placement: str
     pixels: Array = field(default_factory=lambda: np.zeros((21, 2)))
     eye: Array | None = None  # the eye a pointing hand aligned its fingertip with
+    decoy: int | None = None  # a hard negative's index finger line was aimed at this object
 
 
 # --------------------------------------------------------------------------- scenes
@@ -546,6 +548,121 @@ def _resting_hand(
     return _Hand(side=side, world=world, target=None, kind=kind, placement=where)
 
 
+# Hands that point at nothing but are held where pointing hands are: up in the air over and beside
+# the table, reaching towards an object, about to grasp one or holding one. (placement, shape,
+# weight.) A share of the "air" hands have their index finger's DIP -> TIP line aimed at an
+# object, the case that fools a rule reading the finger's angle; a reach aims the hand, and so
+# often that line, at its object by itself.
+HARD_NEGATIVES = (("air", "fist", 0.17), ("air", "open", 0.10), ("air", "relaxed", 0.09),
+                  ("air", "half", 0.11), ("air", "ok", 0.08), ("air", "thumbs_up", 0.06),
+                  ("reach", "open", 0.06), ("reach", "relaxed", 0.05), ("reach", "grasp", 0.08),
+                  ("pregrasp", "grasp", 0.11), ("hold", "hold", 0.09))  # fmt: skip
+AIMED_SHARE = 0.6  # of the "air" hands: the DIP -> TIP line aimed at an object
+
+
+def _random_unit(rng: np.random.Generator) -> Array:
+    v = rng.normal(size=3)
+    out: Array = v / np.linalg.norm(v)
+    return out
+
+
+def _in_cone(axis: Array, rng: np.random.Generator, max_deg: float) -> Array:
+    """A random direction within ``max_deg`` of ``axis``, uniform over the cone's solid angle."""
+    axis = axis / np.linalg.norm(axis)
+    cos_t = rng.uniform(np.cos(np.deg2rad(max_deg)), 1.0)
+    perp = np.cross(axis, _random_unit(rng))
+    perp /= np.linalg.norm(perp)
+    out: Array = cos_t * axis + np.sqrt(1.0 - cos_t**2) * perp
+    return out
+
+
+def _hard_negative_kind(rng: np.random.Generator) -> tuple[str, str, bool]:
+    """(placement, shape, aimed) of a hard negative, drawn from ``HARD_NEGATIVES``."""
+    weights = np.array([r[2] for r in HARD_NEGATIVES])
+    where, kind, _ = HARD_NEGATIVES[int(rng.choice(len(HARD_NEGATIVES), p=weights / weights.sum()))]
+    return where, kind, where == "air" and rng.random() < AIMED_SHARE
+
+
+def _hard_negative_hand(
+    scene: Scene, side: str, variant: tuple[str, str, bool], rng: np.random.Generator
+) -> _Hand | None:
+    """A non-pointing hand held where a pointing hand could be: ``variant`` is its placement,
+    shape, and whether its DIP -> TIP line is aimed at an object (``HARD_NEGATIVES``).
+
+    The forearm is taken along the shoulder -> wrist line, as ``_arm_can_hold`` does: the hand's
+    axis stays within 70° of it, and the wrist within the arm's reach."""
+    person = scene.person
+    where, kind, aimed = variant
+    # leaning over the table as far as a reach for an object takes
+    shoulder = person.shoulder(side, rng.uniform(0, 50 if person.standing else 25))
+    local = chiral(skeleton(sample_pose(kind, rng)) * person.palm, side)
+    up = np.array([0.0, 0.0, 1.0])
+    reach = person.arm + person.palm
+    near = [j for j, o in enumerate(scene.objects)
+            if np.linalg.norm(o.aim_point() - shoulder) < reach]  # fmt: skip
+    if where != "air" and not near:
+        return None
+    j = int(rng.choice(near)) if where != "air" else int(rng.integers(len(scene.objects)))
+    obj = scene.objects[j]
+    aim = obj.aim_point()
+    flat = aim - shoulder
+    flat[2] = 0.0
+    ahead = flat / max(float(np.linalg.norm(flat)), 1e-9)  # from the person towards the object
+    for _ in range(12):
+        if aimed:
+            # the fingertip in the air in reach, its DIP -> TIP line through the object's middle
+            # in the image: the finger along any direction in the plane of the camera, the tip and
+            # the object that heads towards the object, the hand rolled any way about it
+            u = _random_unit(rng)
+            u[1] = -abs(u[1])
+            u[2] = np.clip(u[2], -0.85, 0.4)
+            tip = shoulder + u * rng.uniform(0.4, 1.0) * reach
+            to_object = (aim - tip) / np.linalg.norm(aim - tip)
+            camera = scene.camera.position - tip
+            along = float(camera @ to_object)  # a move towards the camera does not show
+            to_camera = camera - along * to_object
+            k = along / float(np.linalg.norm(to_camera))
+            to_camera /= np.linalg.norm(to_camera)
+            beta = np.deg2rad(rng.uniform(-75, 75))
+            if np.cos(beta) - k * np.sin(beta) < 0.2:  # its image would not head at the object
+                continue
+            direction = np.cos(beta) * to_object + np.sin(beta) * to_camera
+            rot = align_rotation(local[INDEX_TIP] - local[7], _random_unit(rng), direction,
+                                 _random_unit(rng))  # fmt: skip
+            world = tip + (local - local[INDEX_TIP]) @ rot.T
+        elif where == "air":  # anywhere in reach in front of the person, any orientation
+            u = _random_unit(rng)
+            u[1] = -abs(u[1])  # forwards, over the table, from below the shoulder to above it
+            u[2] = np.clip(u[2], -0.85, 0.4)
+            wrist = shoulder + u * rng.uniform(0.35, 0.95) * person.arm
+            distal = _in_cone(wrist - shoulder, rng, 70.0)
+            world = wrist + local @ frame_rotation(distal, _random_unit(rng)).T
+        else:
+            if where == "pregrasp":  # the palm over the object, facing down onto it
+                distal = _in_cone(ahead - up * rng.uniform(0.0, 0.6), rng, 35.0)
+                palmar = _in_cone(-up, rng, 20.0)
+                lift = obj.size[2] + rng.uniform(0.04, 0.14)
+                at = np.array([obj.x, obj.y, 0.0]) + up * lift
+            else:
+                # a reach on its way to the object, or a hand around it: the fingers towards it, the
+                # palm down onto it or turned sideways to take it
+                distal = _in_cone(ahead - up * rng.uniform(0.0, 1.0), rng, 15.0)
+                turn = np.deg2rad(rng.uniform(60, 95) if rng.random() < 0.5 else rng.normal(0, 20))
+                palmar = np.cos(turn) * -up + np.sin(turn) * np.cross(up, ahead)
+                gap = rng.uniform(0.12, 0.35) if where == "reach" else obj.radius * 0.6
+                at = aim - ahead * (gap + person.palm * 0.5)
+                at[2] = max(at[2], 0.02) + (rng.uniform(0.0, 0.12) if where == "reach" else 0.0)
+            rot = frame_rotation(distal, palmar)
+            centre = (local[0] + local[9]) / 2 @ rot.T  # the palm's middle, where ``at`` is
+            world = at - centre + local @ rot.T
+            # fingers that would reach under the table top rest on it: the hand is lifted
+            world[:, 2] += max(0.0, 0.008 - float(world[:, 2].min()))
+        if world[:, 2].min() >= 0.005 and _arm_can_hold(world, shoulder, person):
+            return _Hand(side=side, world=world, target=None, kind=kind, placement=where,
+                         decoy=j if aimed else None)  # fmt: skip
+    return None
+
+
 def _visible(hand: _Hand, scene: Scene) -> bool:
     """Would MediaPipe report this hand: in the image, not hidden by the table, big enough."""
     cam = scene.camera
@@ -645,11 +762,19 @@ def _frame_hands(scene: Scene, rng: np.random.Generator, cfg: SimConfig) -> list
 
     hands: list[_Hand] = []
     placement: str | None = None
+    hard: dict[str, tuple[str, str, bool] | None] = {
+        side: _hard_negative_kind(rng) if rng.random() < cfg.hard_negatives else None
+        for side, _ in sides_targets
+    }
     for side, target in sides_targets:
         hand = None
-        for _ in range(10):
+        for attempt in range(40 if hard[side] is not None and target is None else 10):
+            if target is None and attempt == 30:
+                hard[side] = None  # no hard negative fits here: a resting hand instead
             if target is not None:
                 hand = _pointing_hand(scene, side, target, rng, cfg)
+            elif (variant := hard[side]) is not None:
+                hand = _hard_negative_hand(scene, side, variant, rng)
             else:
                 # two resting hands are often alike: both on the table, or both hanging
                 same = placement if (placement and rng.random() < 0.6) else None
@@ -683,20 +808,26 @@ def _observe(
     for h in hands:
         px = h.pixels
         shape = "sim"
-        if shapes is not None and rng.random() < cfg.real_shapes:
+        labels = REAL_SHAPE_LABELS.get(h.kind)
+        if shapes is not None and labels and rng.random() < cfg.real_shapes:
             pointing = h.target is not None
-            labels = {"point": (2,), "fist": (1,), "flat": (0,), "open": (0,)}.get(
-                h.kind, (0, 1, 3)
-            )
             row_id, row = shapes.draw(labels, shape_pool, rng)
-            placed = place_shape(row, px, pointing)
-            if cam.inside(placed, margin=1.0).all():
+            placed: Array | None = place_shape(row, px, pointing)
+            if placed is not None and h.decoy is not None:  # its own finger aimed again
+                placed = _aim_at(placed, _box_centre(cam, scene.objects[h.decoy]))
+            if placed is not None and cam.inside(placed, margin=1.0).all():
                 px, shape = placed, f"real:{row_id}"
+        if shape == "sim" and h.decoy is not None:  # undo the fisheye's bend of the aimed line
+            aimed = _aim_at(px, _box_centre(cam, scene.objects[h.decoy]))
+            if aimed is not None and cam.inside(aimed, margin=1.0).all():
+                px = aimed
         noisy, outlier = _mediapipe_noise(px, rng, cfg)
         noisy = np.clip(noisy, 0.0, [cam.width - 1e-3, cam.height - 1e-3])
         tags = ["outlier"] if outlier else []
         if shape != "sim":
             tags.append("real_shape")
+        if h.placement in HARD_PLACEMENTS:
+            tags.append("hard_negative")
         records.append(
             HandRecord(
                 handedness=h.side,
@@ -757,6 +888,53 @@ def _observe(
     return tag_sample(sample)
 
 
+# The real shapes a simulated hand kind may take (shapes.LABELS: 0 Open, 1 Close, 2 Pointer, 3 OK);
+# the kinds with no real counterpart keep the simulated configuration.
+REAL_SHAPE_LABELS: dict[str, tuple[int, ...]] = {
+    "point": (2,), "fist": (1,), "half": (1,), "flat": (0,), "open": (0,), "relaxed": (0, 1, 3),
+    "ok": (3,),
+}  # fmt: skip
+HARD_PLACEMENTS = ("air", "reach", "pregrasp", "hold")
+MAX_AIM_TURN_DEG = 60.0
+
+
+def _box_centre(cam: Camera, obj: SceneObject) -> Array:
+    corners, _ = cam.project(obj.corners())
+    out: Array = (corners.min(0) + corners.max(0)) / 2
+    return out
+
+
+def _aim_at(px: Array, point: Array) -> Array | None:
+    """The hand (21, 2) turned about its wrist in the image so that its DIP -> TIP line passes
+    through ``point`` beyond the tip; None when that takes more than MAX_AIM_TURN_DEG (a real
+    shape whose finger lies otherwise than the simulated one's)."""
+    wrist, tip = px[0], px[INDEX_TIP]
+    d = tip - px[7]
+    if np.linalg.norm(d) < 1e-6:
+        return None
+    d = d / np.linalg.norm(d)
+    r = float(np.linalg.norm(point - wrist))
+    # points tip + s·d (s > 0) at the target's distance r from the wrist
+    b = float(d @ (tip - wrist))
+    disc = b * b - (float((tip - wrist) @ (tip - wrist)) - r * r)
+    if disc < 0:
+        return None
+    best: float | None = None
+    for s in (-b + np.sqrt(disc), -b - np.sqrt(disc)):
+        if s <= 0:
+            continue
+        q = tip + s * d - wrist
+        c = point - wrist
+        turn = float(np.arctan2(q[0] * c[1] - q[1] * c[0], q @ c))
+        if best is None or abs(turn) < abs(best):
+            best = turn
+    if best is None or abs(np.degrees(best)) > MAX_AIM_TURN_DEG:
+        return None
+    rot = np.array([[np.cos(best), -np.sin(best)], [np.sin(best), np.cos(best)]])
+    out: Array = (px - wrist) @ rot.T + wrist
+    return out
+
+
 def _detection(
     label: str, lo: Array, hi: Array, rng: np.random.Generator, cfg: SimConfig, cam: Camera
 ) -> ObjectRecord:
@@ -797,10 +975,15 @@ def hand_tags(
     ``pointing`` or ``resting``; for pointing hands ``aligned`` when another object's centroid lies
     within ``cone_deg`` of the pointing line (fingertip -> target centroid), ``aligned_front`` when
     it lies before the target along that line (between the hand and the target) and
-    ``aligned_behind`` when beyond it.
+    ``aligned_behind`` when beyond it; for resting hands ``finger_on_object`` when an object's
+    centroid lies within ``cone_deg`` of the finger vector (the feature's DIP -> TIP angle θ), so
+    that a rule reading θ would call the hand pointing.
     """
     if target is None:
-        return ["resting"]
+        tags = ["resting"]
+        if len(centroids) and np.degrees(relation_angles(landmarks, centroids).min()) <= cone_deg:
+            tags.append("finger_on_object")
+        return tags
     tags = ["pointing"]
     tip = landmarks[INDEX_TIP]
     to_target = centroids[target] - tip
@@ -836,7 +1019,7 @@ def tag_sample(sample: Sample) -> Sample:
     if any(o.spurious for o in sample.objects):
         frame_tags.append("spurious_object")
     for h in sample.hands:
-        own = [t for t in h.tags if t in ("outlier", "real_shape")]
+        own = [t for t in h.tags if t in ("outlier", "real_shape", "hard_negative")]
         h.tags = [*hand_tags(h.landmarks, centroids, h.target), *own, *frame_tags]
     sample.tags = frame_tags
     return sample

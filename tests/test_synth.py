@@ -5,15 +5,22 @@ import json
 import numpy as np
 import pytest
 
-from app.features import INDEX_TIP
+from app.features import INDEX_TIP, relation_angles
 from model_export.camera import Camera
 from model_export.dataset import HandRecord, ObjectRecord, Sample
+from model_export.hand import KINDS
 from model_export.synth import (
+    ALIGNED_DEG,
+    HARD_NEGATIVES,
+    HARD_PLACEMENTS,
     MAX_OBJECTS,
     Scene,
     SceneObject,
     SimConfig,
     Table,
+    _aim_at,
+    _box_centre,
+    _hard_negative_hand,
     _pointing_hand,
     _sample_person,
     generate,
@@ -91,11 +98,18 @@ def test_the_mix_of_frames_over_a_full_dataset() -> None:
     pointing = [h for h in hands if h.target is not None]
     assert 0.4 < len(pointing) / len(hands) < 0.65
     placements = {h.placement for h in hands}
-    assert placements == {"pointing", "table", "hanging", "body"}
-    assert {h.kind for h in hands} == {"point", "flat", "relaxed", "fist", "open"}
+    assert placements == {"pointing", "table", "hanging", "body", *HARD_PLACEMENTS}
+    assert {h.kind for h in hands} == set(KINDS)
     tags = {t for h in hands for t in h.tags}
-    for tag in ("bimanual", "aligned_front", "aligned_behind", "one_object", "many_objects"):
+    for tag in ("bimanual", "aligned_front", "aligned_behind", "one_object", "many_objects",
+                "hard_negative", "finger_on_object"):  # fmt: skip
         assert tag in tags
+    resting = [h for h in hands if h.target is None]
+    hard = [h for h in resting if "hard_negative" in h.tags]
+    # about half the hands that point at nothing are held up, reaching or grasping (a few fall
+    # back to resting where no such hand fits the scene), and many of those line up with an object
+    assert 0.35 < len(hard) / len(resting) < 0.55
+    assert sum("finger_on_object" in h.tags for h in hard) / len(hard) > 0.3
     counts = np.array([len(s.objects) for s in samples])
     assert counts.min() == 1 and counts.max() <= MAX_OBJECTS
     assert 8 <= np.median(counts) <= 11  # most often about ten
@@ -214,6 +228,20 @@ def test_real_shapes_in_test_scenes_come_from_the_test_pool(hand_shapes) -> None
     assert used > 20
 
 
+def test_hard_negatives_with_real_shapes_keep_their_finger_lines_on_objects(hand_shapes) -> None:
+    cfg = SimConfig(n_scenes=12, frames_per_scene=20, n_test=2, n_folds=4, real_shapes=0.6)
+    _, samples, _ = generate(cfg, hand_shapes)
+    hard = [(s, h) for s in samples for h in s.hands if "hard_negative" in h.tags]
+    real = [(s, h) for s, h in hard if h.shape.startswith("real:")]
+    assert len(real) > 12
+    assert {int(hand_shapes.labels[int(h.shape[5:])]) for _, h in real} <= {0, 1, 3}
+    assert sum("finger_on_object" in h.tags for _, h in real) / len(real) > 0.25
+    for s, h in hard:
+        assert h.target is None and "resting" in h.tags and h.placement in HARD_PLACEMENTS
+        near = np.degrees(relation_angles(h.landmarks, s.centroids()).min()) <= ALIGNED_DEG
+        assert ("finger_on_object" in h.tags) == near  # the tag says what the feature sees
+
+
 EXACT = SimConfig(
     jitter_px=(0.0, 0.0), outlier_rate=0.0, miss_rate=0.0, occluded_miss_rate=0.0,
     spurious_rate=0.0, centroid_noise=0.0, real_shapes=0.0,
@@ -278,3 +306,55 @@ def test_one_object_and_bimanual_scenes_are_tagged() -> None:
     for f in both:  # each hand points at the object on its own side
         by_side = {h.handedness: f.objects[h.target].label for h in f.hands}
         assert by_side == {"Right": "mug", "Left": "bowl"}
+
+
+@pytest.mark.parametrize("variant", sorted({(w, k) for w, k, _ in HARD_NEGATIVES}))
+def test_a_hard_negative_is_a_hand_an_arm_can_hold_over_the_table(variant) -> None:
+    # objects on the person's side of the table, in reach
+    objects = [SceneObject("red cube", -0.05, 0.68, (0.07, 0.07, 0.07), 0.0),
+               SceneObject("mug", -0.2, 0.72, (0.1, 0.08, 0.08), 0.3),
+               SceneObject("bowl", 0.15, 0.7, (0.16, 0.16, 0.055), 0.0)]  # fmt: skip
+    scene = constructed_scene(objects)
+    rng = np.random.default_rng(2)
+    made = []
+    for aimed in (False, True) if variant[0] == "air" else (False,):
+        for _ in range(2000):
+            hand = _hard_negative_hand(scene, "Right", (*variant, aimed), rng)
+            if hand is not None:
+                made.append((aimed, hand))
+                break
+    assert len(made) == (2 if variant[0] == "air" else 1), variant
+    person = scene.person
+    for aimed, hand in made:
+        assert hand.target is None and (hand.placement, hand.kind) == variant
+        assert hand.world[:, 2].min() >= 0.005  # above the table top
+        assert (hand.decoy is not None) == aimed
+        if aimed:
+            # the 3D finger line heads at the object's middle: in the image it passes through it
+            # up to the lens's bend, which _aim_at takes out
+            px, _ = scene.camera.project(hand.world)
+            centre = _box_centre(scene.camera, scene.objects[hand.decoy])
+            assert np.degrees(relation_angles(px, centre[None])[0]) < 8.0
+            fixed = _aim_at(px, centre)
+            assert fixed is not None
+            assert np.degrees(relation_angles(fixed, centre[None])[0]) < 1e-6
+        wrist = hand.world[0]
+        shoulder_reach = min(
+            np.linalg.norm(wrist - person.shoulder("Right", lean)) for lean in range(0, 51, 5)
+        )
+        assert shoulder_reach <= person.arm + 0.02
+
+
+def test_aim_at_turns_the_hand_about_its_wrist() -> None:
+    lm = np.zeros((21, 2))
+    lm[:, 0] = np.linspace(0, 40, 21)  # a straight hand along +x from the wrist at the origin
+    lm[7], lm[8] = (30, 0), (40, 0)
+    point = np.array([0.0, 100.0])  # straight below the wrist: a quarter turn away
+    assert _aim_at(lm, point) is None  # more than the hand may be turned
+    point = np.array([100.0, 30.0])  # about 17° off the line from the wrist
+    turned = _aim_at(lm, point)
+    assert turned is not None
+    np.testing.assert_allclose(turned[0], lm[0])  # the wrist stays
+    np.testing.assert_allclose(np.linalg.norm(turned - turned[0], axis=1),
+                               np.linalg.norm(lm - lm[0], axis=1))  # fmt: skip
+    assert np.degrees(relation_angles(turned, point[None])[0]) < 1e-6
