@@ -17,23 +17,19 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
-from app.features import INDEX_TIP, WRIST, FeatureError
+from app.features import INDEX_TIP, WRIST, FeatureError, hand_shape
 
 FloatArray = npt.NDArray[np.float64]
 
 
 def hand_vector(landmarks: npt.ArrayLike) -> npt.NDArray[np.float32]:
-    """Landmarks (..., 21, 2) in pixels -> (..., 42): wrist-relative, divided by the largest
-    coordinate magnitude, so position and size drop out and the in-image orientation stays."""
+    """Landmarks (..., 21, 2) in pixels -> (..., 42): the ``hand`` feature of
+    :func:`app.features.hand_shape` (wrist-relative, divided by the largest wrist-to-landmark
+    distance, so position and size drop out and the in-image orientation stays), flattened."""
     lm = np.asarray(landmarks, dtype=np.float64)
     if lm.shape[-2:] != (21, 2):
         raise FeatureError(f"landmarks must be 21 points of (x, y), got shape {lm.shape[-2:]}")
-    rel = lm - lm[..., WRIST : WRIST + 1, :]
-    scale = np.abs(rel).reshape(*rel.shape[:-2], -1).max(axis=-1)
-    scale = np.where(scale > 0, scale, 1.0)
-    out: npt.NDArray[np.float32] = (
-        (rel / scale[..., None, None]).reshape(*rel.shape[:-2], 42).astype(np.float32)
-    )
+    out: npt.NDArray[np.float32] = hand_shape(lm).reshape(*lm.shape[:-2], 42).astype(np.float32)
     return out
 
 

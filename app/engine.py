@@ -19,6 +19,7 @@ import numpy as np
 import numpy.typing as npt
 
 from app.baseline import baseline_scores, hand_vector
+from app.calibration import score_logits
 from app.features import FeatureBatch
 
 
@@ -44,15 +45,27 @@ class MMITFEngine:
         self.path = Path(path)
         self.session = make_session(self.path, threads=threads, optimize=optimize)
         self.input_names = [i.name for i in self.session.get_inputs()]
-        expected = {"pose", "objects", "relation", "mask"}
+        expected = {"pose", "objects", "relation", "mask", "hand", "angles"}
         if not set(self.input_names) <= expected or "pose" not in self.input_names:
             raise ValueError(f"{self.path}: inputs {self.input_names} are not MM-ITF's {expected}")
+        self.has_logits = "logits" in {o.name for o in self.session.get_outputs()}
+
+    def _feeds(self, batch: FeatureBatch) -> dict[str, npt.NDArray[np.generic]]:
+        return {k: v for k, v in batch.as_inputs().items() if k in self.input_names}
 
     def scores(self, batch: FeatureBatch) -> npt.NDArray[np.float32]:
         """(B, T) scores for a padded batch; padded tokens' scores are meaningless."""
-        feeds = {k: v for k, v in batch.as_inputs().items() if k in self.input_names}
-        (out,) = self.session.run(["scores"], feeds)
+        (out,) = self.session.run(["scores"], self._feeds(batch))
         return np.asarray(out, dtype=np.float32)
+
+    def run(self, batch: FeatureBatch) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+        """(B, T) scores and logits (the scores before the sigmoid) in one run. A graph exported
+        before it had a ``logits`` output gets them from its scores."""
+        if not self.has_logits:
+            scores = self.scores(batch)
+            return scores, score_logits(scores).astype(np.float32)
+        scores, logits = self.session.run(["scores", "logits"], self._feeds(batch))
+        return np.asarray(scores, dtype=np.float32), np.asarray(logits, dtype=np.float32)
 
 
 class BaselineEngine:
@@ -82,11 +95,17 @@ class WeightsError(RuntimeError):
 
 @dataclass(frozen=True)
 class LoadedModel:
-    name: str  # "mmitf3", "mmitf2" or "baseline"
+    name: str  # the manifest's kind: "mmitf3", "mmitf2", "baseline", ...
     file: str
     version: str  # the first 12 hex digits of the file's sha256
     entry: dict[str, Any]  # its manifest entry
     engine: MMITFEngine | BaselineEngine
+
+    @property
+    def temperature(self) -> float:
+        """The calibration's temperature (``app/calibration.py``); 1 for a file exported
+        without one."""
+        return float((self.entry.get("calibration") or {}).get("temperature", 1.0))
 
 
 def sha256(path: Path) -> str:

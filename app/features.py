@@ -14,6 +14,19 @@ Per hand (Müller et al., "Pointing-Guided Target Estimation via Transformer-Bas
                         angles);
                         −1 for the non-relation token.
 
+Not in the paper, for the models that read it (``weights/manifest.json`` names each model's inputs):
+
+- ``angles``   [T, 3]   θ of each object from three lines of the index finger through its tip:
+                        DIP -> TIP (``relation``), PIP -> TIP and MCP -> TIP; −1 for the
+                        non-relation token. The two longer lines are steadier than the
+                        DIP -> TIP segment, whose two landmarks lie a few pixels apart;
+- ``hand``     [21, 2]  the hand's shape: the landmarks relative to the wrist, divided by the
+                        largest wrist-to-landmark distance, so position and size drop out and the
+                        orientation in the image stays (a unit disc about the wrist). In ``pose``
+                        a hand 60 px tall in a 1280-pixel-wide frame spans 0.05, and its finger
+                        joints differ by thousandths: too little for a model to read a fist from a
+                        pointing hand. The baseline's MLP reads the same values (``hand_vector``).
+
 A batch pads every item to the longest T and carries ``mask`` [B, T], true where a token is padding.
 
 Degenerate geometry is defined, never NaN:
@@ -31,6 +44,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -62,6 +76,8 @@ class HandFeatures:
     pose: FloatArray  # (21, 2)
     objects: FloatArray  # (T, 2)
     relation: FloatArray  # (T, 1)
+    hand: FloatArray  # (21, 2)
+    angles: FloatArray  # (T, 3)
 
     @property
     def num_tokens(self) -> int:
@@ -76,17 +92,22 @@ class FeatureBatch:
     objects: FloatArray  # (B, T, 2)
     relation: FloatArray  # (B, T, 1)
     mask: BoolArray  # (B, T), True where the token is padding
+    hand: FloatArray  # (B, 21, 2)
+    angles: FloatArray  # (B, T, 3)
 
     def __len__(self) -> int:
         return int(self.pose.shape[0])
 
     def as_inputs(self) -> dict[str, npt.NDArray[np.generic]]:
-        """The batch as ONNX Runtime / torch input names -> arrays."""
+        """The batch as ONNX Runtime / torch input names -> arrays (a model takes those it
+        names)."""
         return {
             "pose": self.pose,
             "objects": self.objects,
             "relation": self.relation,
             "mask": self.mask,
+            "hand": self.hand,
+            "angles": self.angles,
         }
 
 
@@ -116,23 +137,58 @@ def finger_vectors(landmarks: npt.ArrayLike) -> npt.NDArray[np.float64]:
     return vec
 
 
-def relation_angles(landmarks: npt.ArrayLike, centroids: npt.ArrayLike) -> npt.NDArray[np.float64]:
-    """θ between the finger vector and tip → centroid, (..., 21, 2) and (..., N, 2) -> (..., N).
-
-    Computed as atan2(|f × v|, f · v), which is exact near 0 and π where arccos of a normalised dot
-    product is not, and is 0 (not NaN) when v is zero.
+def hand_shape(landmarks: npt.ArrayLike) -> npt.NDArray[np.float64]:
+    """The ``hand`` feature, (..., 21, 2) pixels -> (..., 21, 2): landmarks relative to the wrist,
+    divided by the largest wrist-to-landmark distance (all zeros for a hand collapsed to a point).
     """
     lm = np.asarray(landmarks, dtype=np.float64)
-    c = np.asarray(centroids, dtype=np.float64)
-    finger = finger_vectors(lm)[..., None, :]  # (..., 1, 2)
-    to_obj = c - lm[..., None, INDEX_TIP, :]  # (..., N, 2)
+    rel = lm - lm[..., WRIST : WRIST + 1, :]
+    size = np.sqrt((rel**2).sum(-1)).max(-1)  # (...,)
+    size = np.where(size > _EPS_PX, size, 1.0)
+    out: npt.NDArray[np.float64] = rel / size[..., None, None]
+    return out
+
+
+def _angles_to(finger: npt.NDArray[np.float64], to_obj: npt.NDArray[np.float64]) -> Any:
+    """θ between finger vectors (..., 1, 2) and tip -> centroid vectors (..., N, 2): atan2(|f × v|,
+    f · v), exact near 0 and π where arccos of a normalised dot product is not, and 0 (not NaN)
+    when v is zero; π/2 where the finger has no direction."""
     cross = finger[..., 0] * to_obj[..., 1] - finger[..., 1] * to_obj[..., 0]
     dot = finger[..., 0] * to_obj[..., 0] + finger[..., 1] * to_obj[..., 1]
-    theta: npt.NDArray[np.float64] = np.arctan2(np.abs(cross), dot)
+    theta = np.arctan2(np.abs(cross), dot)
     no_direction = (finger[..., 0] ** 2 + finger[..., 1] ** 2) < _EPS_PX**2  # (..., 1)
     if no_direction.any():
         theta = np.where(no_direction, np.pi / 2.0, theta)
     return theta
+
+
+def relation_angles(landmarks: npt.ArrayLike, centroids: npt.ArrayLike) -> npt.NDArray[np.float64]:
+    """θ between the finger vector and tip → centroid, (..., 21, 2) and (..., N, 2) -> (..., N)."""
+    lm = np.asarray(landmarks, dtype=np.float64)
+    c = np.asarray(centroids, dtype=np.float64)
+    to_obj = c - lm[..., None, INDEX_TIP, :]  # (..., N, 2)
+    theta: npt.NDArray[np.float64] = _angles_to(finger_vectors(lm)[..., None, :], to_obj)
+    return theta
+
+
+def finger_angles(landmarks: npt.ArrayLike, centroids: npt.ArrayLike) -> npt.NDArray[np.float64]:
+    """The ``angles`` feature, (..., 21, 2) and (..., N, 2) -> (..., N, 3): θ of each object from
+    the index finger's lines through its tip: DIP -> TIP (the paper's ``relation``), PIP -> TIP and
+    MCP -> TIP. The longer lines are steadier: MediaPipe's DIP and TIP lie a few pixels apart."""
+    lm = np.asarray(landmarks, dtype=np.float64)
+    c = np.asarray(centroids, dtype=np.float64)
+    tip = lm[..., INDEX_TIP, :]
+    to_obj = c - tip[..., None, :]  # (..., N, 2)
+    out = np.empty((*to_obj.shape[:-1], 3))
+    out[..., 0] = _angles_to(finger_vectors(lm)[..., None, :], to_obj)
+    for k, joint in ((1, INDEX_PIP), (2, INDEX_MCP)):
+        vec = tip - lm[..., joint, :]
+        if joint == INDEX_PIP:  # a PIP on the tip falls back to the MCP, as finger_vectors does
+            short = (vec[..., 0] ** 2 + vec[..., 1] ** 2)[..., None] < _EPS_PX**2
+            if short.any():
+                vec = np.where(short, tip - lm[..., INDEX_MCP, :], vec)
+        out[..., k] = _angles_to(vec[..., None, :], to_obj)
+    return out
 
 
 def encode_batch(
@@ -185,22 +241,25 @@ def encode_batch(
     if margin is not None:
         _check_inside(pose, None, size, margin, "landmark")
         _check_inside(cen_n, None if all_real else real, size, margin, "object centroid")
-    theta = relation_angles(lm, cen)  # (B, N)
+    theta = finger_angles(lm, cen)  # (B, N, 3); the first is the paper's relation
 
     tokens = n_max + 1
     objects = np.zeros((batch, tokens, 2), dtype=np.float32)
-    relation = np.zeros((batch, tokens, 1), dtype=np.float32)
+    angles = np.zeros((batch, tokens, 3), dtype=np.float32)
     if all_real:
         objects[:, :n_max] = cen_n
-        relation[:, :n_max, 0] = theta
+        angles[:, :n_max] = theta
     else:
         objects[:, :n_max] = np.where(real[..., None], cen_n, 0.0)
-        relation[:, :n_max, 0] = np.where(real, theta, 0.0)
+        angles[:, :n_max] = np.where(real[..., None], theta, 0.0)
     rows = np.arange(batch)
     objects[rows, counts] = NON_OBJECT_CENTROID
-    relation[rows, counts] = NON_RELATION
+    angles[rows, counts] = NON_RELATION
     mask = np.arange(tokens)[None, :] > counts[:, None]
-    return FeatureBatch(pose=pose.astype(np.float32), objects=objects, relation=relation, mask=mask)
+    relation = np.ascontiguousarray(angles[..., :1])
+    hand = hand_shape(lm).astype(np.float32)
+    return FeatureBatch(pose=pose.astype(np.float32), objects=objects, relation=relation,
+                        mask=mask, hand=hand, angles=angles)  # fmt: skip
 
 
 def encode_hand(
@@ -228,7 +287,8 @@ def encode_hand(
         np.asarray([image_size], dtype=np.float64),
         margin=margin,
     )
-    return HandFeatures(pose=out.pose[0], objects=out.objects[0], relation=out.relation[0])
+    return HandFeatures(pose=out.pose[0], objects=out.objects[0], relation=out.relation[0],
+                        hand=out.hand[0], angles=out.angles[0])  # fmt: skip
 
 
 def check_coordinates(
@@ -257,15 +317,17 @@ def collate(items: Sequence[HandFeatures]) -> FeatureBatch:
     tokens = max(item.num_tokens for item in items)
     batch = len(items)
     pose = np.stack([item.pose for item in items]).astype(np.float32, copy=False)
+    hand = np.stack([item.hand for item in items]).astype(np.float32, copy=False)
     objects = np.zeros((batch, tokens, 2), dtype=np.float32)
-    relation = np.zeros((batch, tokens, 1), dtype=np.float32)
+    angles = np.zeros((batch, tokens, 3), dtype=np.float32)
     mask = np.ones((batch, tokens), dtype=bool)
     for b, item in enumerate(items):
         t = item.num_tokens
         objects[b, :t] = item.objects
-        relation[b, :t] = item.relation
+        angles[b, :t] = item.angles
         mask[b, :t] = False
-    return FeatureBatch(pose=pose, objects=objects, relation=relation, mask=mask)
+    return FeatureBatch(pose=pose, objects=objects, relation=np.ascontiguousarray(angles[..., :1]),
+                        mask=mask, hand=hand, angles=angles)  # fmt: skip
 
 
 def _finite_array(value: npt.ArrayLike, what: str) -> npt.NDArray[np.float64]:

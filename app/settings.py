@@ -12,7 +12,8 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 from app.detectors.objects import DEFAULT_QUERIES
 from app.imaging import MAX_PIXELS_CAP
 
-ModelName = Literal["mmitf3", "mmitf2", "baseline"]
+# the models a manifest may ship (model_export/variants.py names and describes them)
+ModelName = Literal["mmitf3", "mmitf2", "mmitf3-hand", "mmitf2-hand", "mmitf3-hand-loc", "baseline"]
 DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "weights"
 
 

@@ -48,7 +48,10 @@ def random_batch(batch: int, tokens: int, rng: np.random.Generator) -> FeatureBa
 
 
 def _torch_inputs(batch: FeatureBatch) -> tuple[torch.Tensor, ...]:
-    return tuple(torch.from_numpy(v) for v in batch.as_inputs().values())
+    """MM-ITF's positional arguments: (pose, objects, relation, mask, hand, angles)."""
+    names = ("pose", "objects", "relation", "mask", "hand", "angles")
+    inputs = batch.as_inputs()
+    return tuple(torch.from_numpy(inputs[n]) for n in names)
 
 
 def export_mmitf(model: MMITF, path: Path) -> list[str]:
@@ -115,14 +118,14 @@ def padding_check(engine: MMITFEngine, seed: int = 1) -> Check:
     for b, t in ((1, 4), (7, 11), (64, 13)):
         batch = random_batch(b, t, rng)
         extra = 9
-        junk = rng.normal(size=(b, extra, 3)).astype(
-            np.float32
-        )  # what padding holds must not matter
+        junk = rng.normal(size=(b, extra, 6)).astype(np.float32)  # padding's values must not matter
         padded = FeatureBatch(
             pose=batch.pose,
             objects=np.concatenate([batch.objects, junk[..., :2]], 1),
-            relation=np.concatenate([batch.relation, junk[..., 2:]], 1),
+            relation=np.concatenate([batch.relation, junk[..., 2:3]], 1),
             mask=np.concatenate([batch.mask, np.ones((b, extra), dtype=bool)], 1),
+            hand=batch.hand,
+            angles=np.concatenate([batch.angles, junk[..., 3:]], 1),
         )
         a = engine.scores(batch)
         p = engine.scores(padded)[:, :t]
@@ -160,10 +163,15 @@ def io_spec(kind: str, input_names: list[str]) -> dict[str, Any]:
         "objects": (["B", "T", 2], "float32"),
         "relation": (["B", "T", 1], "float32"),
         "mask": (["B", "T"], "bool"),
+        "hand": (["B", 21, 2], "float32"),
+        "angles": (["B", "T", 3], "float32"),
     }
     return {
         "inputs": [{"name": n, "shape": shapes[n][0], "dtype": shapes[n][1]} for n in input_names],
-        "outputs": [{"name": "scores", "shape": ["B", "T"], "dtype": "float32"}],
+        "outputs": [
+            {"name": "scores", "shape": ["B", "T"], "dtype": "float32"},
+            {"name": "logits", "shape": ["B", "T"], "dtype": "float32"},
+        ],
     }
 
 

@@ -15,6 +15,10 @@ the same function with fewer and cheaper nodes:
 - a location embedding is one ``Gemm`` (the per-axis projections as one block matrix) plus one
   Sin and one Cos over both axes.
 
+Outputs: ``scores`` (the sigmoid of each token's logit, the ranking the paper uses) and ``logits``
+themselves, from which the service computes calibrated probabilities (a softmax at the manifest's
+temperature) without losing the precision that a float32 sigmoid has lost near 1.
+
 ``model_export.export`` checks it against PyTorch's own forward on every (B, T) of its parity
 grid, with the same tolerance as before; it is the only MM-ITF graph the project writes.
 """
@@ -161,6 +165,7 @@ class _Builder:
         batch = g.op("Shape", "pose", start=0, end=1)  # (1,) = [B]
         self.shape_heads = g.op("Concat", batch, g.const([-1, self.nh, self.hs], dtype=np.int64),
                                 axis=0)  # fmt: skip
+        self.shape_tokens = g.op("Concat", batch, g.const([-1, d], dtype=np.int64), axis=0)
         # the padding mask as an additive bias over the keys, (B, 1, 1, T)
         bias = g.op("Where", "mask", g.const(NEG), g.const(0.0))
         self.mask_bias = g.op("Unsqueeze", bias, g.const([1, 2], dtype=np.int64))
@@ -171,6 +176,9 @@ class _Builder:
                     g.const([-1, NUM_LANDMARKS, d], dtype=np.int64))  # fmt: skip
         pose = g.op("Add", pose, g.const(_np(m.landmark_embed)))
         p = g.op("Reshape", pose, g.const([-1, d], dtype=np.int64))  # (B·21, d)
+        if m.hand_embed is not None:  # each pose token also embeds its landmark's hand shape
+            hand_rows = g.op("Reshape", "hand", g.const([-1, 2], dtype=np.int64))
+            p = g.op("Add", p, self.linear(hand_rows, m.hand_embed))
         o = self.location(object_rows, m.object_embed)  # (B·T, d)
 
         for block in m.encoder:
@@ -178,12 +186,20 @@ class _Builder:
                              masked=True)  # fmt: skip
             p = g.op("Add", p, att)
             p = g.op("Add", p, self.feed_forward(self.norm(p, block.norm_ff), block.ff))
+        if m.hand_token is not None:  # one more memory token: an MLP over the whole hand shape
+            first, _, second = m.hand_token
+            flat = g.op("Reshape", "hand", g.const([-1, 2 * NUM_LANDMARKS], dtype=np.int64))
+            token = self.linear(g.op("Gelu", self.linear(flat, first)), second)  # (B, d)
+            p = g.op("Concat", g.op("Reshape", p, self.shape_tokens),  # (B, 21, d)
+                     g.op("Unsqueeze", token, g.const([1], dtype=np.int64)), axis=1)  # fmt: skip
+            p = g.op("Reshape", p, g.const([-1, d], dtype=np.int64))  # (B·22, d)
         memory = self.norm(p, m.memory_norm)
 
         if m.relation_embed is None:
             tokens = o
         else:
-            relation = g.op("Reshape", "relation", g.const([-1, 1], dtype=np.int64))
+            name, width = ("angles", 3) if self.cfg.finger_angles else ("relation", 1)
+            relation = g.op("Reshape", name, g.const([-1, width], dtype=np.int64))
             tokens = self.linear(relation, m.relation_embed)
             if self.cfg.relation_location:
                 tokens = g.op("Add", tokens, o)
@@ -198,8 +214,9 @@ class _Builder:
         norm, first, _, second = m.head
         logit = self.linear(g.op("Gelu", self.linear(self.norm(tokens, norm), first)), second)
         shape_scores = g.op("Concat", batch, g.const([-1], dtype=np.int64), axis=0)
-        scores = g.op("Sigmoid", g.op("Reshape", logit, shape_scores))
-        g.nodes.append(helper.make_node("Identity", [scores], ["scores"]))
+        logits = g.op("Reshape", logit, shape_scores)
+        g.nodes.append(helper.make_node("Identity", [logits], ["logits"]))
+        g.nodes.append(helper.make_node("Sigmoid", [logits], ["scores"]))
         return self._model()
 
     def _model(self) -> onnx.ModelProto:
@@ -208,16 +225,18 @@ class _Builder:
             helper.make_tensor_value_info("pose", f, ["B", NUM_LANDMARKS, 2]),
             helper.make_tensor_value_info("objects", f, ["B", "T", 2]),
         ]
-        if self.model.relation_embed is not None:
+        if self.model.relation_embed is not None and self.cfg.finger_angles:
+            inputs.append(helper.make_tensor_value_info("angles", f, ["B", "T", 3]))
+        elif self.model.relation_embed is not None:
             inputs.append(helper.make_tensor_value_info("relation", f, ["B", "T", 1]))
         inputs.append(helper.make_tensor_value_info("mask", TensorProto.BOOL, ["B", "T"]))
-        graph = helper.make_graph(
-            self.g.nodes,
-            "mmitf",
-            inputs,
-            [helper.make_tensor_value_info("scores", f, ["B", "T"])],
-            initializer=self.g.inits,
-        )
+        if self.cfg.reads_hand:
+            inputs.append(helper.make_tensor_value_info("hand", f, ["B", NUM_LANDMARKS, 2]))
+        outputs = [
+            helper.make_tensor_value_info("scores", f, ["B", "T"]),
+            helper.make_tensor_value_info("logits", f, ["B", "T"]),
+        ]
+        graph = helper.make_graph(self.g.nodes, "mmitf", inputs, outputs, initializer=self.g.inits)
         model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)],
                                   producer_name="mmitf")  # fmt: skip
         model.ir_version = 10

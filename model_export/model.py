@@ -2,8 +2,10 @@
 
 Inputs (``app/features.py`` makes them): ``pose`` (B, 21, 2) normalised landmarks, ``objects``
 (B, T, 2) normalised centroids with the non-object token last among the real ones, ``relation``
-(B, T, 1) finger-to-object angles, ``mask`` (B, T) true at padding. Output: ``scores`` (B, T) in
-[0, 1], one per object token and the non-object token.
+(B, T, 1) finger-to-object angles, ``mask`` (B, T) true at padding; for the variants that are not
+the paper's (``MMITFConfig.hand_shape``, ``finger_angles``; ``model_export/variants.py``) also
+``hand`` (B, 21, 2), the hand's shape, and ``angles`` (B, T, 3), three finger-to-object angles.
+Output: ``scores`` (B, T) in [0, 1], one per object token and the non-object token.
 
 - Embedding: x and y are projected to d/2 each and concatenated; sinusoidal encodings of x and y
   (d/2 each) are added, for pose and object tokens; angles are projected straight to d.
@@ -32,6 +34,7 @@ import torch
 from torch import Tensor, nn
 
 NUM_LANDMARKS = 21
+HAND_SHAPES = ("none", "channel", "token", "both")
 NEG = -1e9  # added to attention logits of padded keys; exp() underflows to exactly 0
 
 
@@ -51,12 +54,26 @@ class MMITFConfig:
     # not in the paper: add each object's location embedding to its relationship token, so the
     # decoder can tell apart two objects at the same angle (an ablation; off = the paper's model)
     relation_location: bool = False
+    # not in the paper: how the model reads the hand's shape, the ``hand`` feature (landmarks
+    # relative to the wrist, scaled by the hand's size): "none" (the paper's model), "channel"
+    # (each pose token also embeds its own landmark's relative position), "token" (one more
+    # memory token, an MLP over the whole shape), "both"
+    hand_shape: str = "none"
+    # not in the paper: the relationship tokens read three angles per object, from the finger's
+    # DIP -> TIP (the paper's), PIP -> TIP and MCP -> TIP lines (the ``angles`` feature)
+    finger_angles: bool = False
 
     def __post_init__(self) -> None:
         if self.d_model % 4 or self.d_model % self.heads:
             raise ValueError("d_model must be divisible by 4 and by heads")
         if self.modalities not in (2, 3):
             raise ValueError("modalities must be 2 or 3")
+        if self.hand_shape not in HAND_SHAPES:
+            raise ValueError(f"hand_shape must be one of {HAND_SHAPES}")
+
+    @property
+    def reads_hand(self) -> bool:
+        return self.hand_shape != "none"
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -184,20 +201,52 @@ class MMITF(nn.Module):
         self.pose_embed = LocationEmbedding(d, cfg.pe_scale)
         self.landmark_embed = nn.Parameter(torch.zeros(NUM_LANDMARKS, d))
         self.object_embed = LocationEmbedding(d, cfg.pe_scale)
-        self.relation_embed = nn.Linear(1, d) if cfg.modalities == 3 else None
+        angles = 3 if cfg.finger_angles else 1
+        self.relation_embed = nn.Linear(angles, d) if cfg.modalities == 3 else None
+        channel = cfg.hand_shape in ("channel", "both")
+        token = cfg.hand_shape in ("token", "both")
+        self.hand_embed = nn.Linear(2, d) if channel else None
+        self.hand_token = (
+            nn.Sequential(nn.Linear(2 * NUM_LANDMARKS, cfg.ffn), nn.GELU(), nn.Linear(cfg.ffn, d))
+            if token
+            else None
+        )
         self.encoder = nn.ModuleList(EncoderBlock(cfg) for _ in range(cfg.encoder_layers))
         self.memory_norm = nn.LayerNorm(d)
         self.decoder = nn.ModuleList(DecoderBlock(cfg) for _ in range(cfg.decoder_layers))
         self.head = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, d), nn.GELU(), nn.Linear(d, 1))
         nn.init.normal_(self.landmark_embed, std=0.02)
 
-    def logits(self, pose: Tensor, objects: Tensor, relation: Tensor, mask: Tensor) -> Tensor:
-        """Raw scores (B, T), before the sigmoid."""
+    def logits(
+        self,
+        pose: Tensor,
+        objects: Tensor,
+        relation: Tensor,
+        mask: Tensor,
+        hand: Tensor | None = None,
+        angles: Tensor | None = None,
+    ) -> Tensor:
+        """Raw scores (B, T), before the sigmoid. ``hand`` (B, 21, 2) is needed when the config
+        reads the hand's shape and ``angles`` (B, T, 3) when it reads the finger's three angles
+        (then instead of ``relation``); each is ignored otherwise."""
+        if self.cfg.reads_hand and hand is None:
+            raise ValueError(f"this model reads the hand's shape ({self.cfg.hand_shape}): pass it")
+        if self.cfg.finger_angles:
+            if angles is None:
+                raise ValueError("this model reads the finger's three angles: pass angles")
+            relation = angles
         p = self.pose_embed(pose) + self.landmark_embed  # (B, 21, d)
+        if self.hand_embed is not None:
+            assert hand is not None
+            p = p + self.hand_embed(hand)
         o = self.object_embed(objects)  # (B, T, d)
         for block in self.encoder:
             p = block(p, o, mask)
-        memory = self.memory_norm(p)  # (B, 21, d) the pose-object memory
+        if self.hand_token is not None:
+            assert hand is not None
+            h = self.hand_token(hand.flatten(1))  # (B, d)
+            p = torch.cat([p, h[:, None]], dim=1)  # (B, 22, d)
+        memory = self.memory_norm(p)  # (B, 21, d) the pose-object memory (22 with the hand token)
         if self.relation_embed is None:  # two modalities: the object-location tokens
             tokens = o  # (B, T, d)
         elif self.cfg.relation_location:
@@ -209,8 +258,16 @@ class MMITF(nn.Module):
         out: Tensor = self.head(tokens).squeeze(-1)  # (B, T)
         return out
 
-    def forward(self, pose: Tensor, objects: Tensor, relation: Tensor, mask: Tensor) -> Tensor:
-        return torch.sigmoid(self.logits(pose, objects, relation, mask))
+    def forward(
+        self,
+        pose: Tensor,
+        objects: Tensor,
+        relation: Tensor,
+        mask: Tensor,
+        hand: Tensor | None = None,
+        angles: Tensor | None = None,
+    ) -> Tensor:
+        return torch.sigmoid(self.logits(pose, objects, relation, mask, hand, angles))
 
 
 class PointingMLP(nn.Module):

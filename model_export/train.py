@@ -62,16 +62,15 @@ class History:
     best_val_loss: float = float("inf")
     best_val_accuracy: float = -1.0  # at the best epoch
     seconds: float = 0.0
+    # the temperature fitted on the validation scenes after training (model_export/calibrate.py)
+    calibration: dict[str, Any] = field(default_factory=dict)
 
 
-def _batch_tensors(batch: TrainingBatch) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+def _batch_tensors(batch: TrainingBatch) -> tuple[Tensor, ...]:
+    """(pose, objects, relation, mask, hand, angles): MM-ITF's positional arguments."""
     f = batch.features
-    return (
-        torch.from_numpy(f.pose),
-        torch.from_numpy(f.objects),
-        torch.from_numpy(f.relation),
-        torch.from_numpy(f.mask),
-    )
+    return tuple(torch.from_numpy(x) for x in (f.pose, f.objects, f.relation, f.mask, f.hand,
+                                               f.angles))  # fmt: skip
 
 
 def mmitf_scores(
@@ -181,8 +180,8 @@ def train_mmitf(
     bce = nn.BCEWithLogitsLoss(reduction="none")
 
     def step_loss(batch: TrainingBatch) -> Tensor:
-        pose, objects, relation, mask = _batch_tensors(batch)
-        logits = model.logits(pose, objects, relation, mask)
+        logits = model.logits(*_batch_tensors(batch))
+        mask = torch.from_numpy(batch.features.mask)
         per_token = bce(logits, torch.from_numpy(batch.target))
         real = ~mask
         # each hand weighs the same, whatever its number of objects
@@ -202,7 +201,71 @@ def train_mmitf(
 
     label = f"mmitf{model_cfg.modalities}"
     history = _fit(model, step_loss, validate, train_items, cfg, progress, label)
+    history.calibration = calibrate(mmitf_logits_of(model), val_items, seed=cfg.seed)
     return model, history
+
+
+LogitsOf = Callable[[Any, npt.NDArray[np.float64]], npt.NDArray[np.float64]]
+
+
+def mmitf_logits_of(model: MMITF) -> LogitsOf:
+    """(feature batch, image sizes) -> (B, T) logits, for calibration."""
+    model.eval()
+
+    def logits_of(features: Any, sizes: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        names = ("pose", "objects", "relation", "mask", "hand", "angles")
+        inputs = features.as_inputs()
+        with torch.no_grad():
+            out = model.logits(*(torch.from_numpy(inputs[n]) for n in names))
+        return out.numpy().astype(np.float64)
+
+    return logits_of
+
+
+def baseline_logits_of(mlp: PointingMLP) -> LogitsOf:
+    """(feature batch, image sizes) -> (B, T) log scores of the baseline: its MLP and the line
+    geometry in pixels, which the normalised features give back with the image sizes."""
+    from app.baseline import baseline_scores
+    from app.calibration import baseline_logits
+
+    mlp.eval()
+
+    def logits_of(features: Any, sizes: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        landmarks = features.pose.astype(np.float64) * sizes[:, None, :]
+        with torch.no_grad():
+            p = mlp(torch.from_numpy(hand_vector(landmarks))).numpy()
+        out = np.zeros(features.mask.shape)
+        for b in range(len(landmarks)):
+            n = int((~features.mask[b]).sum()) - 1
+            centroids = features.objects[b, :n].astype(np.float64) * sizes[b]
+            out[b, : n + 1] = baseline_logits(baseline_scores(landmarks[b], centroids, float(p[b])))
+        return out
+
+    return logits_of
+
+
+def calibrate(logits_of: LogitsOf, val_items: HandItems, *, seed: int) -> dict[str, Any]:
+    """Fit the temperature on the validation hands (``model_export/calibrate.py``)."""
+    from model_export.calibrate import (
+        VARIANTS_PER_HAND,
+        calibration_set,
+        fit_temperature,
+        nll,
+        set_logits,
+    )
+
+    cs = calibration_set(val_items, seed=seed)
+    logits = set_logits(cs, logits_of)
+    labels = cs.items.label_index()
+    t = fit_temperature(logits, labels)
+    return {
+        "temperature": round(t, 4),
+        "fitted_on": f"the validation scenes' {len(val_items)} hands, each as it is and in "
+        f"{VARIANTS_PER_HAND} augmented variants (seed {seed})",
+        "hands": len(labels),
+        "nll_t1": round(nll(logits, labels, 1.0), 4),
+        "nll": round(nll(logits, labels, t), 4),
+    }
 
 
 def baseline_pointing(mlp: PointingMLP, items: HandItems) -> npt.NDArray[np.float32]:
@@ -239,6 +302,7 @@ def train_baseline(
         return float(np.mean((p >= 0.5) == truth)), float(loss)
 
     history = _fit(mlp, step_loss, validate, train_items, cfg, progress, "baseline")
+    history.calibration = calibrate(baseline_logits_of(mlp), val_items, seed=cfg.seed)
     return mlp, history
 
 

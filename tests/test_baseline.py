@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from app.baseline import baseline_scores, hand_vector, line_distances
-from app.features import FeatureError
+from app.features import FeatureError, hand_shape
 
 
 def hand_along_x() -> np.ndarray:
@@ -46,7 +46,9 @@ def test_hand_vector_drops_position_and_scale() -> None:
     v = hand_vector(lm)
     assert v.shape == (42,) and v.dtype == np.float32
     np.testing.assert_allclose(hand_vector(lm * 3 + [40, -7]), v, rtol=1e-6, atol=1e-6)
-    assert np.abs(v).max() == pytest.approx(1.0)
+    # the hand feature of MM-ITF's models, flattened: the farthest landmark is 1 from the wrist
+    np.testing.assert_allclose(v, hand_shape(lm).reshape(42), rtol=1e-6)
+    assert np.linalg.norm(v.reshape(21, 2), axis=1).max() == pytest.approx(1.0)
     assert hand_vector(np.stack([lm, lm])).shape == (2, 42)
     with pytest.raises(FeatureError):
         hand_vector(np.zeros((20, 2)))

@@ -139,3 +139,18 @@ def test_every_setting_can_be_given_as_its_environment_variable(monkeypatch) -> 
     monkeypatch.setenv("MMITF_HAND_MODEL_COMPLEXITY", "2")
     with pytest.raises(ValueError, match="hand_model_complexity"):
         Settings()
+
+
+def test_the_service_takes_the_names_of_every_model_the_training_side_makes() -> None:
+    from typing import get_args
+
+    from app.settings import ModelName
+    from model_export.variants import FILE_NAMES, KINDS, MODELS, TITLES
+
+    assert set(get_args(ModelName)) == set(KINDS)
+    assert set(FILE_NAMES) == set(TITLES) == set(KINDS) and "baseline" not in MODELS
+    # every variant is a configuration the model accepts
+    from model_export.model import MMITFConfig
+
+    for fields in MODELS.values():
+        MMITFConfig(**fields)

@@ -11,6 +11,8 @@ from app.features import (
     collate,
     encode_batch,
     encode_hand,
+    finger_angles,
+    hand_shape,
     relation_angles,
 )
 
@@ -136,7 +138,8 @@ def test_collate_pads_and_masks() -> None:
     np.testing.assert_array_equal(batch.objects[0, :2], a.objects)
     np.testing.assert_array_equal(batch.objects[0, 2:], 0.0)
     np.testing.assert_array_equal(batch.relation[1], b.relation)
-    assert set(batch.as_inputs()) == {"pose", "objects", "relation", "mask"}
+    assert set(batch.as_inputs()) == {"pose", "objects", "relation", "mask", "hand", "angles"}
+    np.testing.assert_array_equal(batch.hand, np.stack([a.hand, b.hand]))
     with pytest.raises(FeatureError):
         collate([])
 
@@ -169,3 +172,54 @@ def test_encode_batch_checks_counts() -> None:
         encode_batch(np.zeros((1, 21, 2)), np.zeros((1, 2, 2)), np.array([3]), np.ones((1, 2)))
     with pytest.raises(FeatureError, match="integers"):
         encode_batch(np.zeros((1, 21, 2)), np.zeros((1, 2, 2)), np.array([1.5]), np.ones((1, 2)))
+
+
+def test_hand_shape_worked_out_by_hand() -> None:
+    lm = np.tile([110.0, 200.0], (21, 1))  # every joint 10 px right of the wrist ...
+    lm[0] = (100, 200)  # the wrist
+    lm[8] = (100, 160)  # the index tip, 40 px above it: the farthest landmark
+    lm[4] = (130, 200)  # the thumb tip, 30 px to its right
+    expected = np.tile([0.25, 0.0], (21, 1))
+    expected[0], expected[8], expected[4] = (0, 0), (0, -1), (0.75, 0)
+    np.testing.assert_allclose(hand_shape(lm), expected, atol=1e-12)
+    feats = encode_hand(lm, [[300, 300]], (640, 480))
+    np.testing.assert_allclose(feats.hand, expected, atol=1e-6)  # float32 in the features
+    assert feats.hand.dtype == np.float32
+
+
+def test_hand_shape_drops_position_and_size_and_keeps_orientation() -> None:
+    rng = np.random.default_rng(0)
+    lm = rng.uniform(0, 100, size=(21, 2))
+    shape = hand_shape(lm)
+    np.testing.assert_allclose(hand_shape(lm * 2.5 + [300, -40]), shape, atol=1e-12)
+    turn = np.array([[0.0, -1.0], [1.0, 0.0]])  # a quarter turn in the image turns the shape too
+    np.testing.assert_allclose(hand_shape(lm @ turn.T), shape @ turn.T, atol=1e-12)
+    assert np.linalg.norm(shape, axis=1).max() == pytest.approx(1.0)
+    assert np.array_equal(hand_shape(np.full((21, 2), 7.0)), np.zeros((21, 2)))  # no size at all
+    both = hand_shape(np.stack([lm, lm * 3]))
+    np.testing.assert_allclose(both[1], shape, atol=1e-12)
+
+
+def test_finger_angles_worked_out_by_hand() -> None:
+    # a finger bent at its DIP: MCP (0, 0) -> PIP (10, 0) -> DIP (20, 0) -> TIP (20 + 10/√2, 10/√2)
+    lm = np.full((21, 2), -50.0)
+    lm[5], lm[6], lm[7] = (0, 0), (10, 0), (20, 0)
+    tip = np.array([20 + 10 / math.sqrt(2), 10 / math.sqrt(2)])
+    lm[8] = tip
+    ahead = tip + [10, 0]  # straight on along +x from the tip
+    theta = finger_angles(lm, [ahead])[0]
+    # DIP -> TIP points 45° down from +x; PIP -> TIP and MCP -> TIP less, as worked out below
+    expected = [math.pi / 4, math.atan2(10 / math.sqrt(2), 10 + 10 / math.sqrt(2)),
+                math.atan2(10 / math.sqrt(2), 20 + 10 / math.sqrt(2))]  # fmt: skip
+    np.testing.assert_allclose(theta, expected, atol=1e-12)
+    np.testing.assert_allclose(finger_angles(lm, [ahead])[:, 0], relation_angles(lm, [ahead]))
+    feats = encode_hand(lm, [ahead, tip + [0, 30]], (640, 480), margin=None)
+    np.testing.assert_allclose(feats.angles[0], expected, atol=1e-6)
+    np.testing.assert_array_equal(feats.angles[2], [-1.0, -1.0, -1.0])  # the non-relation token
+    np.testing.assert_array_equal(feats.relation[:, 0], feats.angles[:, 0])
+    # a PIP on the tip falls back to the MCP; a finger that is one point has no direction
+    lm[6] = tip
+    assert finger_angles(lm, [ahead])[0, 1] == pytest.approx(expected[2])
+    np.testing.assert_array_equal(
+        finger_angles(np.full((21, 2), 5.0), [[9.0, 9.0]]), [[math.pi / 2] * 3]
+    )

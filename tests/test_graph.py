@@ -13,6 +13,7 @@ from app.engine import MMITFEngine
 from model_export.export import padding_check, parity_mmitf
 from model_export.graph import OPSET, build_graph, write_graph
 from model_export.model import MMITF, MMITFConfig
+from model_export.variants import MODELS
 
 CONFIGS = {
     "mmitf3": MMITFConfig(),
@@ -21,6 +22,11 @@ CONFIGS = {
     "other_shape": MMITFConfig(
         d_model=32, heads=2, encoder_layers=1, decoder_layers=3, ffn=40, pe_scale=250.0
     ),
+    "hand_channel": MMITFConfig(hand_shape="channel"),
+    "hand_token": MMITFConfig(hand_shape="token"),
+    "hand_both_2": MMITFConfig(modalities=2, hand_shape="both"),
+    "finger_angles": MMITFConfig(finger_angles=True),
+    **{name: MMITFConfig(**fields) for name, fields in MODELS.items()},  # the shipped variants
 }
 
 
@@ -41,10 +47,14 @@ def test_the_graph_agrees_with_pytorch(name: str, tmp_path) -> None:
     path = tmp_path / f"{name}.onnx"
     write_graph(model, path)
     engine = MMITFEngine(path)
-    expected = ["pose", "objects", "relation", "mask"]
-    if name == "mmitf2":  # two modalities: no relationship tokens
-        expected.remove("relation")
+    cfg = CONFIGS[name]
+    expected = ["pose", "objects", "angles" if cfg.finger_angles else "relation", "mask"]
+    if cfg.modalities == 2:  # two modalities: no relationship tokens
+        expected.pop(2)
+    if cfg.reads_hand:
+        expected.append("hand")
     assert engine.input_names == expected
+    assert engine.has_logits
     assert parity_mmitf(model, engine).max_abs_diff <= 1e-4  # B in {1, 7, 64}, T in {2, 5, 13, 65}
     assert padding_check(engine).max_abs_diff <= 1e-5
 
@@ -58,3 +68,16 @@ def test_the_graph_reads_the_batch_size_once_and_the_mask_once() -> None:
     # (the self-attention's queries, keys and values in one), 2 in the head, 3 embeddings
     assert ops["Gemm"] == 2 * 5 + 2 * 7 + 2 + 3
     onnx.checker.check_model(graph, full_check=True)
+
+
+def test_the_graph_outputs_the_logits_behind_the_scores(tmp_path) -> None:
+    import numpy as np
+
+    from model_export.export import random_batch
+
+    model = _model(CONFIGS["mmitf3-hand-loc"])
+    write_graph(model, tmp_path / "m.onnx")
+    scores, logits = MMITFEngine(tmp_path / "m.onnx").run(
+        random_batch(5, 7, np.random.default_rng(0))
+    )
+    np.testing.assert_allclose(scores, 1 / (1 + np.exp(-logits)), rtol=1e-6, atol=1e-7)

@@ -24,11 +24,13 @@ def batch(b: int, n: int, seed: int = 0) -> tuple[torch.Tensor, ...]:
     return tuple(torch.from_numpy(v) for v in f.as_inputs().values())
 
 
-@pytest.mark.parametrize("modalities", [2, 3])
-def test_padding_never_changes_real_scores(modalities: int) -> None:
+@pytest.mark.parametrize(
+    ("modalities", "hand_shape"), [(2, "none"), (3, "none"), (2, "channel"), (3, "channel")]
+)
+def test_padding_never_changes_real_scores(modalities: int, hand_shape: str) -> None:
     torch.manual_seed(0)
-    model = MMITF(MMITFConfig(modalities=modalities)).eval()
-    pose, objects, relation, mask = batch(5, 6)
+    model = MMITF(MMITFConfig(modalities=modalities, hand_shape=hand_shape)).eval()
+    pose, objects, relation, mask, hand, angles = batch(5, 6)
     extra = 7
     junk = torch.randn(5, extra, 3)
     padded = (
@@ -36,9 +38,11 @@ def test_padding_never_changes_real_scores(modalities: int) -> None:
         torch.cat([objects, junk[..., :2]], 1),
         torch.cat([relation, junk[..., 2:]], 1),
         torch.cat([mask, torch.ones(5, extra, dtype=torch.bool)], 1),
+        hand,
+        torch.cat([angles, junk], 1),
     )
     with torch.no_grad():
-        a = model(pose, objects, relation, mask)
+        a = model(pose, objects, relation, mask, hand, angles)
         b = model(*padded)[:, : objects.shape[1]]
     real = ~mask
     torch.testing.assert_close(b[real], a[real], rtol=0, atol=ATOL)
@@ -48,7 +52,7 @@ def test_padding_never_changes_real_scores(modalities: int) -> None:
 def test_the_two_modality_model_ignores_the_angles() -> None:
     torch.manual_seed(0)
     model = MMITF(MMITFConfig(modalities=2)).eval()
-    pose, objects, relation, mask = batch(3, 4)
+    pose, objects, relation, mask, *_ = batch(3, 4)
     with torch.no_grad():
         torch.testing.assert_close(
             model(pose, objects, -relation, mask),
@@ -61,6 +65,47 @@ def test_the_two_modality_model_ignores_the_angles() -> None:
         moved = three(pose, objects, relation, mask) - three(pose, objects, -relation, mask)
     # the three-modality model reads them: far more than rounding apart
     assert moved.abs().max() > 1000 * ATOL
+
+
+def test_only_the_hand_shape_models_read_the_hand() -> None:
+    pose, objects, relation, mask, hand, _ = batch(3, 4)
+    other = torch.flip(hand, dims=[1])  # another shape at the same landmarks' positions
+    torch.manual_seed(0)
+    paper = MMITF(MMITFConfig(modalities=3)).eval()
+    with torch.no_grad():
+        torch.testing.assert_close(
+            paper(pose, objects, relation, mask, other),
+            paper(pose, objects, relation, mask, hand),
+            rtol=0,
+            atol=ATOL,
+        )
+        assert torch.equal(
+            paper(pose, objects, relation, mask), paper(pose, objects, relation, mask, hand)
+        )  # the same computation: None and a tensor it never reads
+    for mode in ("channel", "token", "both"):
+        model = MMITF(MMITFConfig(modalities=3, hand_shape=mode)).eval()
+        with torch.no_grad():
+            moved = model(pose, objects, relation, mask, hand) - model(
+                pose, objects, relation, mask, other
+            )
+        assert moved.abs().max() > 100 * ATOL, mode  # untrained: small, yet far above rounding
+        with pytest.raises(ValueError, match="hand's shape"):
+            model(pose, objects, relation, mask)
+
+
+def test_the_three_angle_model_reads_angles_instead_of_relation() -> None:
+    pose, objects, relation, mask, hand, angles = batch(3, 4)
+    torch.manual_seed(0)
+    model = MMITF(MMITFConfig(finger_angles=True)).eval()
+    with torch.no_grad():
+        a = model(pose, objects, relation, mask, hand, angles)
+        torch.testing.assert_close(
+            model(pose, objects, -relation, mask, hand, angles), a, rtol=0, atol=ATOL
+        )
+        moved = model(pose, objects, relation, mask, hand, angles.flip(-1)) - a
+    assert moved.abs().max() > 100 * ATOL  # the two other lines matter
+    with pytest.raises(ValueError, match="three angles"):
+        model(pose, objects, relation, mask, hand)
 
 
 def fanned_batch(b: int, n: int, seed: int) -> tuple[torch.Tensor, ...]:
@@ -82,7 +127,7 @@ def fanned_batch(b: int, n: int, seed: int) -> tuple[torch.Tensor, ...]:
 def test_the_model_overfits_a_tiny_batch() -> None:
     torch.manual_seed(0)
     model = MMITF(MMITFConfig(dropout=0.0))
-    pose, objects, relation, mask = fanned_batch(8, 5, seed=3)
+    pose, objects, relation, mask, *_ = fanned_batch(8, 5, seed=3)
     # arbitrary labels: an object for six hands, the non-object token (index 5) for two
     labels = torch.tensor([0, 1, 2, 3, 4, 0, 5, 5])
     target = torch.zeros(mask.shape)
@@ -106,6 +151,8 @@ def test_config_is_checked_and_round_trips() -> None:
         MMITFConfig(d_model=30)
     with pytest.raises(ValueError):
         MMITFConfig(modalities=4)
+    with pytest.raises(ValueError, match="hand_shape"):
+        MMITFConfig(hand_shape="wrist")
     cfg = MMITFConfig(d_model=32, heads=2, ffn=64)
     assert MMITFConfig().d_model == 48
     assert MMITFConfig(**cfg.to_dict()) == cfg

@@ -1,0 +1,91 @@
+"""Calibrated probabilities: the service's softmax at a temperature, the fit, the ECE, and the
+shipped temperatures against a fit on the regenerated validation scenes."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from app.calibration import baseline_logits, probabilities, score_logits
+from model_export.calibrate import fit_temperature, nll, reliability, top_confidence
+
+from .conftest import HAND_SHAPES, ROOT, need
+
+
+def test_probabilities_sum_to_one_and_keep_the_ranking() -> None:
+    logits = np.array([[2.0, -1.0, 0.5, 4.0], [0.0, 0.0, 0.0, 0.0]])
+    for t in (0.3, 1.0, 2.5):
+        p = probabilities(logits, t)
+        np.testing.assert_allclose(p.sum(-1), 1.0)
+        assert (np.argsort(p[0]) == np.argsort(logits[0])).all()
+    np.testing.assert_allclose(probabilities(logits, 1.0)[1], 0.25)
+    # a higher temperature softens, a lower one sharpens
+    assert probabilities(logits, 2.5)[0].max() < probabilities(logits, 1.0)[0].max()
+    assert probabilities(logits, 0.3)[0].max() > probabilities(logits, 1.0)[0].max()
+    # worked by hand: softmax([ln 3, 0]) = (3/4, 1/4)
+    np.testing.assert_allclose(probabilities([np.log(3.0), 0.0], 1.0), [0.75, 0.25])
+    np.testing.assert_allclose(probabilities([np.log(9.0), 0.0], 2.0), [0.75, 0.25])
+    with pytest.raises(ValueError, match="positive"):
+        probabilities(logits, 0.0)
+    assert np.isfinite(probabilities([1e6, -1e6, 0.0], 0.05)).all()
+
+
+def test_logits_of_scores() -> None:
+    np.testing.assert_allclose(score_logits([0.5, 0.75]), [0.0, np.log(3.0)])
+    assert np.isfinite(score_logits([0.0, 1.0])).all()  # clipped
+    np.testing.assert_allclose(baseline_logits([1.0, 0.25]), [0.0, np.log(0.25)])
+    assert np.isfinite(baseline_logits([0.0])).all()
+
+
+def test_fit_recovers_a_known_temperature() -> None:
+    rng = np.random.default_rng(0)
+    true_t = 2.5
+    logits = [rng.normal(0, 3, size=int(rng.integers(2, 8))) for _ in range(4000)]
+    labels = [int(rng.choice(len(z), p=probabilities(z, true_t))) for z in logits]
+    t = fit_temperature(logits, labels)
+    assert t == pytest.approx(true_t, rel=0.08)
+    # it is the minimum: nearby temperatures fit worse
+    assert nll(logits, labels, t) < min(nll(logits, labels, t * 0.8), nll(logits, labels, t * 1.25))
+
+
+def test_expected_calibration_error_worked_by_hand() -> None:
+    # two hands at 0.95 of which one is right, two at 0.55 both right: |0.5 - 0.95| and |1 - 0.55|
+    rel = reliability([0.95, 0.95, 0.55, 0.55], [True, False, True, True])
+    assert rel.ece == pytest.approx(0.45)
+    assert [(b["n"], b["accuracy"]) for b in rel.bins] == [(2, 1.0), (2, 0.5)]
+    assert reliability([0.8, 0.8], [True, False]).ece == pytest.approx(0.3)
+    conf, right = top_confidence([np.array([0.1, 0.7, 0.2]), np.array([0.6, 0.4])], [1, 1])
+    np.testing.assert_allclose(conf, [0.7, 0.6])
+    assert right.tolist() == [True, False]
+
+
+MANIFEST = json.loads((ROOT / "weights" / "manifest.json").read_text())
+
+
+@pytest.mark.parametrize("name", sorted(MANIFEST["files"]))
+def test_the_shipped_temperature_is_the_fit_on_the_validation_scenes(name: str) -> None:
+    """Regenerate the shipped models' validation scenes from the manifest's data configuration
+    and fit again, on the ONNX file's own logits: the temperature the service applies is that
+    fit (training fitted it on the PyTorch model, which agrees with the file to 1e-4)."""
+    need(HAND_SHAPES)
+    from model_export.calibrate import calibration_set, onnx_logits_of, set_logits
+    from model_export.dataset import Sample, hand_items
+    from model_export.shapes import HandShapes
+    from model_export.synth import SimConfig, generate
+
+    entry = MANIFEST["files"][name]
+    calibration = entry["calibration"]
+    config = dict(entry["training"]["data_config"])
+    config["jitter_px"] = tuple(config["jitter_px"])
+    cfg = SimConfig(**config)
+    _, _, split = generate(cfg, None, only=[])
+    val_ids = split.folds[entry["training"]["fold"]][1]
+    _, val, _ = generate(cfg, HandShapes.load(HAND_SHAPES), only=val_ids)
+    val = [Sample.from_json(s.to_json()) for s in val]  # as written to disk: 0.01 px
+    cs = calibration_set(hand_items(val), seed=entry["training"]["seed"])
+    assert len(cs.items) == calibration["hands"]
+    logits = set_logits(cs, onnx_logits_of(entry["kind"], ROOT / "weights" / name))
+    t = fit_temperature(logits, cs.items.label_index())
+    assert t == pytest.approx(calibration["temperature"], rel=2e-3)
