@@ -19,6 +19,7 @@ import numpy as np
 import numpy.typing as npt
 
 from app import batcher as queue
+from app.calibration import baseline_logits, probabilities
 from app.detectors.hands import DetectedHand, HandDetector
 from app.detectors.objects import OnnxObjectDetector
 from app.engine import BaselineEngine, LoadedModel, MMITFEngine
@@ -147,38 +148,43 @@ def build_scene(
     return Scene(width, height, objects, centroids, checked)
 
 
-def rank(scene: Scene, scores: Sequence[FloatArray], top_k: int | None) -> list[dict[str, Any]]:
+@dataclass(frozen=True)
+class HandScores:
+    """One hand's answer from a model: per token (its objects, then the non-object token) the
+    model's score and the calibrated probability (``app/calibration.py``; they sum to 1)."""
+
+    scores: FloatArray  # (N + 1,)
+    probabilities: FloatArray  # (N + 1,)
+
+
+def rank(scene: Scene, scored: Sequence[HandScores], top_k: int | None) -> list[dict[str, Any]]:
     """The response's hands: objects ranked by score, the top token as the answer."""
     n = len(scene.objects)
     objects = scene.objects
     out = []
-    for i, (hand, s) in enumerate(zip(scene.hands, scores, strict=True)):
-        values = [float(v) for v in s]
+    for i, (hand, s) in enumerate(zip(scene.hands, scored, strict=True)):
+        values = [float(v) for v in s.scores]
+        probs = [float(v) for v in s.probabilities]
+        entries = [{"index": o.index, "label": o.label, "score": values[j],
+                    "probability": probs[j], "centroid": o.centroid}
+                   for j, o in enumerate(objects)]  # fmt: skip
         order = sorted(range(n), key=lambda j: -values[j])
-        ranking = [
-            {"index": objects[j].index, "label": objects[j].label, "score": values[j],
-             "centroid": objects[j].centroid}
-            for j in order[: top_k if top_k is not None else n]
-        ]  # fmt: skip
+        ranking = [entries[j] for j in order[: top_k if top_k is not None else n]]
         pointing = n > 0 and values[order[0]] > values[n]
-        target = None
-        if pointing:
-            j = order[0]
-            target = {"index": objects[j].index, "label": objects[j].label, "score": values[j],
-                      "centroid": objects[j].centroid}  # fmt: skip
         out.append({
             "index": i,
             "handedness": hand.handedness,
             "landmarks": hand.landmarks.tolist(),
             "pointing": pointing,
-            "target": target,
+            "target": entries[order[0]] if pointing else None,
             "no_object_score": values[n],
+            "no_object_probability": probs[n],
             "ranking": ranking,
         })  # fmt: skip
     return out
 
 
-Scored = tuple[list[FloatArray], float]  # each hand's scores, and the batch's inference seconds
+Scored = tuple[list[HandScores], float]  # each hand's answer, and the batch's inference seconds
 
 
 def batch_features(jobs: Sequence[Job]) -> FeatureBatch:
@@ -197,16 +203,23 @@ def batch_features(jobs: Sequence[Job]) -> FeatureBatch:
     return encode_batch(landmarks, centroids, counts, sizes, margin=None)  # checked already
 
 
-def _mmitf_batch(engine: MMITFEngine) -> Callable[[list[Job]], list[Scored]]:
+def _mmitf_batch(engine: MMITFEngine, temperature: float) -> Callable[[list[Job]], list[Scored]]:
     def run(jobs: list[Job]) -> list[Scored]:
         t = time.perf_counter()
-        scores = engine.scores(batch_features(jobs))
+        scores, logits = engine.run(batch_features(jobs))
         took = time.perf_counter() - t
         out: list[Scored] = []
         k = 0
         for job in jobs:
             tokens = len(job.scene.objects) + 1
-            per = [scores[k + i, :tokens].astype(np.float64) for i in range(len(job.scene.hands))]
+            rows = range(k, k + len(job.scene.hands))
+            per = [
+                HandScores(
+                    scores[r, :tokens].astype(np.float64),
+                    probabilities(logits[r, :tokens], temperature),
+                )
+                for r in rows
+            ]
             k += len(job.scene.hands)
             out.append((per, took))
         return out
@@ -214,7 +227,9 @@ def _mmitf_batch(engine: MMITFEngine) -> Callable[[list[Job]], list[Scored]]:
     return run
 
 
-def _baseline_batch(engine: BaselineEngine) -> Callable[[list[Job]], list[Scored]]:
+def _baseline_batch(
+    engine: BaselineEngine, temperature: float
+) -> Callable[[list[Job]], list[Scored]]:
     def run(jobs: list[Job]) -> list[Scored]:
         t = time.perf_counter()
         landmarks = [h.landmarks for job in jobs for h in job.scene.hands]
@@ -224,17 +239,21 @@ def _baseline_batch(engine: BaselineEngine) -> Callable[[list[Job]], list[Scored
         out: list[Scored] = []
         k = 0
         for job in jobs:
-            out.append((scores[k : k + len(job.scene.hands)], took))
+            per = [HandScores(s, probabilities(baseline_logits(s), temperature))
+                   for s in scores[k : k + len(job.scene.hands)]]  # fmt: skip
+            out.append((per, took))
             k += len(job.scene.hands)
         return out
 
     return run
 
 
-def batch_function(engine: MMITFEngine | BaselineEngine) -> Callable[[list[Job]], list[Scored]]:
-    if isinstance(engine, BaselineEngine):
-        return _baseline_batch(engine)
-    return _mmitf_batch(engine)
+def batch_function(model: LoadedModel) -> Callable[[list[Job]], list[Scored]]:
+    """The batching queue's function for ``model``: jobs in, each hand's scores and
+    probabilities out (one model run for the whole batch)."""
+    if isinstance(model.engine, BaselineEngine):
+        return _baseline_batch(model.engine, model.temperature)
+    return _mmitf_batch(model.engine, model.temperature)
 
 
 class Predictor:
@@ -252,7 +271,7 @@ class Predictor:
         self._worker = queue.Worker("inference")  # one thread: one batch at a time, any model
         for name, m in models.items():
             self.queues[name] = queue.Batcher(
-                batch_function(m.engine),
+                batch_function(m),
                 max_batch_size=settings.max_batch_size,
                 max_wait_ms=settings.max_wait_ms,
                 max_queue=settings.max_queue,
@@ -280,7 +299,7 @@ class Predictor:
             self.settings,
         )
         for m in self.models.values():
-            batch_function(m.engine)([Job(scene)])
+            batch_function(m)([Job(scene)])
 
     def model(self, name: str | None) -> LoadedModel:
         key = name or self.settings.default_model
@@ -753,7 +772,7 @@ class Pipeline:
 def response(
     scene: Scene,
     chosen: LoadedModel,
-    scores: Sequence[FloatArray],
+    scores: Sequence[HandScores],
     top_k: int | None,
     start: float,
     timings: dict[str, float],

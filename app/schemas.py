@@ -48,7 +48,11 @@ class PredictRequest(_Strict):
     hands: list[HandIn]
     objects: list[ObjectIn]
     top_k: int | None = Field(None, ge=1, description="ranking length (all objects when absent)")
-    model: ModelName | None = Field(None, description="mmitf3 (default), mmitf2 or baseline")
+    model: ModelName | None = Field(
+        None,
+        description="the model to answer with (GET /info lists those served; default: its "
+        "default_model)",
+    )
 
 
 class PredictParams(BaseModel):
@@ -92,7 +96,13 @@ class ObjectOut(BaseModel):
 class RankedObject(BaseModel):
     index: int
     label: str | None
-    score: float
+    score: float = Field(description="the model's score for this object (ranks the objects)")
+    probability: float = Field(
+        ge=0,
+        le=1,
+        description="calibrated probability that the hand points at this object; over all "
+        "objects and no_object_probability they sum to 1",
+    )
     centroid: tuple[float, float]
 
 
@@ -103,6 +113,9 @@ class HandOut(BaseModel):
     pointing: bool = Field(description="true when an object outranks the non-object token")
     target: RankedObject | None
     no_object_score: float
+    no_object_probability: float = Field(
+        ge=0, le=1, description="calibrated probability that the hand points at no object"
+    )
     ranking: list[RankedObject]
 
 
@@ -132,8 +145,15 @@ class ServedModel(BaseModel):
     file: str
     version: str
     sha256: str
+    inputs: list[str] = Field(default_factory=list, description="the model file's input tensors")
     config: dict[str, Any] | None = None
     parameters: int | None = None
+    temperature: float = Field(
+        description="the calibration's temperature: probability = softmax(logits / temperature)"
+    )
+    calibration: dict[str, Any] | None = Field(
+        None, description="how the temperature was fitted (null: not calibrated, temperature 1)"
+    )
     evaluation: dict[str, Any] | None = None
 
 

@@ -158,7 +158,7 @@ def one_hand_job() -> tuple[Any, Any]:
     objects = [SceneObject(i, None, (50.0 + 50 * i, 300.0), None, None, "client")
                for i in range(10)]  # fmt: skip
     scene = build_scene(640, 480, objects, [(landmarks, None)], settings)
-    return batch_function(models["mmitf3"].engine), [Job(scene)]
+    return batch_function(models["mmitf3"]), [Job(scene)]
 
 
 def thread_hop() -> dict[str, float]:

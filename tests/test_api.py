@@ -94,6 +94,38 @@ def test_keypoints_json_answers_the_contract(client) -> None:  # type: ignore[no
     assert set(out["timings_ms"]) == {"decode", "hands", "objects", "queue", "inference", "total"}
 
 
+def test_every_model_answers_calibrated_probabilities(client) -> None:  # type: ignore[no-untyped-def]
+    """probability per object and no_object_probability sum to 1 and are the manifest's
+    temperature applied to the model's own logits (recomputed here from the ONNX file)."""
+    from app.calibration import baseline_logits, probabilities
+    from app.engine import BaselineEngine, MMITFEngine
+    from app.features import encode_batch
+
+    manifest = json.loads((ROOT / "weights" / "manifest.json").read_text())
+    req = body()
+    lm = np.array([req["hands"][0]["landmarks"]])
+    centroids = np.array([[[300.0, 420.0], [530.0, 130.0]]])
+    for name, entry in manifest["files"].items():
+        out = client.post("/predict", json=body(model=entry["kind"])).json()
+        hand = out["hands"][0]
+        probs = {o["index"]: o["probability"] for o in hand["ranking"]}
+        assert sum(probs.values()) + hand["no_object_probability"] == pytest.approx(1.0)
+        ranked = [o["probability"] for o in hand["ranking"]]
+        assert ranked == sorted(ranked, reverse=True)  # the same order as the scores
+        if hand["target"] is not None:
+            assert hand["target"]["probability"] == max(ranked) > hand["no_object_probability"]
+        t = entry["calibration"]["temperature"]
+        if entry["kind"] == "baseline":
+            scores = BaselineEngine(ROOT / "weights" / name).scores(lm, [centroids[0]])[0]
+            expected = probabilities(baseline_logits(scores), t)
+        else:
+            feats = encode_batch(lm, centroids, np.array([2]), np.array([[640.0, 480.0]]))
+            _, logits = MMITFEngine(ROOT / "weights" / name).run(feats)
+            expected = probabilities(logits[0], t)
+        got = [probs[0], probs[1], hand["no_object_probability"]]
+        np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-7)
+
+
 def test_top_k_and_model_selection(client) -> None:  # type: ignore[no-untyped-def]
     out = client.post("/predict", json=body(top_k=1)).json()
     assert len(out["hands"][0]["ranking"]) == 1

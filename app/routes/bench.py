@@ -54,6 +54,6 @@ async def direct(request: Request) -> Response:
     state, pipeline = serving(request)
     req, scene = await _scene(request, state)
     model = pipeline.predictor.model(req.model)
-    ((scores, took),) = batch_function(model.engine)([Job(scene)])
+    ((scores, took),) = batch_function(model)([Job(scene)])
     out = response(scene, model, scores, req.top_k, start, new_timings(inference=took * 1e3))
     return Response(orjson.dumps(out), media_type="application/json")

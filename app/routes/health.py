@@ -63,8 +63,11 @@ async def info(state: StateDep) -> InfoResponse:
                 file=m.file,
                 version=m.version,
                 sha256=m.entry["sha256"],
+                inputs=[i["name"] for i in m.entry.get("inputs", [])],
                 config=m.entry.get("config"),
                 parameters=m.entry.get("parameters"),
+                temperature=m.temperature,
+                calibration=m.entry.get("calibration"),
                 evaluation=m.entry.get("evaluation"),
             )
     return InfoResponse(
