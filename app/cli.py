@@ -8,7 +8,8 @@
     mmitf export CKPT... --out DIR export checkpoints to ONNX, check parity, write the manifest
     mmitf evaluate --data DIR      the paper's protocol on the shipped weights (and --cv)
 
-The training-side commands import ``model_export`` (and its dependencies) only when they run.
+The training-side commands import ``model_export`` (and its dependencies) only when they run;
+the names of the models come from ``model_export.variants``, which imports nothing.
 """
 
 from __future__ import annotations
@@ -21,6 +22,8 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
+
+from model_export.variants import KINDS  # the model names (no torch)
 
 if TYPE_CHECKING:
     from app.settings import Settings
@@ -50,6 +53,13 @@ def _add_sim_args(p: argparse.ArgumentParser) -> None:
         help="share of hands given a real MediaPipe hand configuration (default 0.25; 0: off)",
     )
     p.add_argument(
+        "--hard-negatives",
+        type=float,
+        default=0.5,
+        help="share of non-pointing hands held up, reaching or grasping instead of resting "
+        "(default 0.5)",
+    )
+    p.add_argument(
         "--hand-shapes",
         type=Path,
         default=None,
@@ -69,6 +79,7 @@ def _simulate(args: argparse.Namespace) -> tuple[SimConfig, list[Scene], list[Sa
         n_folds=args.folds,
         extra_train_scenes=args.extra_train_scenes,
         real_shapes=args.real_shapes,
+        hard_negatives=args.hard_negatives,
     )
     shapes = None
     if cfg.real_shapes > 0:
@@ -139,6 +150,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     from model_export.dataset import load_dataset
     from model_export.model import MMITFConfig, count_parameters
     from model_export.train import QUICK, TrainConfig, save_checkpoint, train_baseline, train_mmitf
+    from model_export.variants import MODELS
 
     ds = load_dataset(args.data)
     train_ids = ds.split.train(args.fold, extra=not args.no_extra)
@@ -160,11 +172,14 @@ def cmd_train(args: argparse.Namespace) -> int:
         model: nn.Module
         model, history = train_baseline(train, val, cfg, progress=not args.no_progress)
     else:
+        variant = dict(MODELS[args.model])  # what sets the model apart; flags add to it
+        if args.relation_location:
+            variant["relation_location"] = True
+        if args.hand_shape:
+            variant["hand_shape"] = args.hand_shape
         model_cfg = MMITFConfig(
             d_model=args.d_model, heads=args.heads, encoder_layers=args.layers,
-            decoder_layers=args.layers, ffn=args.ffn, dropout=args.dropout,
-            modalities=3 if args.model == "mmitf3" else 2,
-            relation_location=args.relation_location,
+            decoder_layers=args.layers, ffn=args.ffn, dropout=args.dropout, **variant,
         )  # fmt: skip
         model, history = train_mmitf(train, val, model_cfg, cfg, progress=not args.no_progress)
     extra = {
@@ -209,6 +224,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         update_manifest=args.update_manifest,
         cv_epochs=args.cv_epochs,
         cv_samples_per_epoch=args.cv_samples_per_epoch,
+        hand_shapes=args.hand_shapes,
+        photos=args.photos,
+        reliability_png=args.reliability,
+        cv_jobs=args.cv_jobs,
     )
     print(report["markdown"])
     print(f"wrote {Path(args.out) / 'evaluation.json'} and {Path(args.out) / 'evaluation.md'}")
@@ -379,7 +398,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("predict", help="run the image pipeline on one frame, print the JSON")
     p.add_argument("image", type=Path, help="a JPEG or PNG frame")
     p.add_argument("--objects", type=Path, help="JSON list of {label, centroid | box}")
-    p.add_argument("--model", choices=["mmitf3", "mmitf2", "baseline"])
+    p.add_argument("--model", choices=KINDS)
     p.add_argument("--top-k", type=int, dest="top_k")
     p.add_argument("--weights", type=Path, help="weights folder ($MMITF_WEIGHTS_DIR)")
     p.add_argument("--queries", nargs="+", help="without --objects: what the detector looks for")
@@ -420,7 +439,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("train", help="train MM-ITF or the baseline's pointing MLP")
     p.add_argument("--data", type=Path, required=True, help="a dataset written by `mmitf data`")
-    p.add_argument("--model", choices=["mmitf3", "mmitf2", "baseline"], default="mmitf3")
+    p.add_argument("--model", choices=KINDS, default="mmitf3",
+                   help="which model (model_export/variants.py)")  # fmt: skip
     p.add_argument("--fold", type=int, default=0, help="train / validation scenes of this fold")
     p.add_argument("--no-extra", action="store_true", help="leave out the extra training scenes")
     p.add_argument("--out", type=Path, required=True, help="checkpoint to write (.pt)")
@@ -439,6 +459,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dropout", type=float, default=0.1)
     p.add_argument("--relation-location", action="store_true",
                    help="ablation: add object locations to the relationship tokens")  # fmt: skip
+    p.add_argument("--hand-shape", choices=["none", "channel", "token", "both"],
+                   help="ablation: how it reads the hand (default: the model's own)")  # fmt: skip
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_train)
 
@@ -459,8 +481,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="tiny cross-validation runs, for tests")
     p.add_argument("--cv-epochs", type=int, help="epochs per fold (default: the shipped models')")
     p.add_argument("--cv-samples-per-epoch", type=int, help="samples per fold epoch")
+    p.add_argument("--cv-jobs", type=int, default=1,
+                   help="trainings at once, a process of one thread each (default 1)")  # fmt: skip
     p.add_argument("--update-manifest", action="store_true",
                    help="write the figures into the weights' manifest.json")  # fmt: skip
+    p.add_argument("--hand-shapes", type=Path, default=_SHARED_DATA / "hand_shapes",
+                   help="real hand shapes (their test pool is checked)")  # fmt: skip
+    p.add_argument("--photos", type=Path, default=_SHARED_DATA / "images" / "hands",
+                   help="real photos of hands with labels.csv")  # fmt: skip
+    p.add_argument("--reliability", type=Path,
+                   help="the reliability diagram's PNG (default: OUT/reliability.png)")  # fmt: skip
     p.set_defaults(func=cmd_evaluate)
     return parser
 

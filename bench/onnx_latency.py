@@ -8,7 +8,9 @@ three interleaved rounds on this noisy 2-core machine.
 
 Beside the shipped files it times the same checkpoints traced by ``torch.onnx.export`` (what
 ``mmitf export`` wrote before ``model_export/graph.py``; rows ``mmitf3 (traced)``): what the
-hand-written graph buys.
+hand-written graph buys. ``--reference FILE`` times another MM-ITF file in the same interleaved
+rounds (for example the default model of an earlier commit, ``git show REV:weights/mmitf3.onnx >
+/tmp/before.onnx``) and prints each shipped model's median over the reference's, case by case.
 """
 
 from __future__ import annotations
@@ -62,6 +64,7 @@ def main() -> None:
     parser.add_argument("--weights", type=Path, default=ROOT / "weights")
     parser.add_argument("--repeats", type=int, default=500)
     parser.add_argument("--out", type=Path, default=ROOT / "bench/results/onnx_latency.json")
+    parser.add_argument("--reference", type=Path, help="another MM-ITF file to compare against")
     args = parser.parse_args()
     manifest = json.loads((args.weights / "manifest.json").read_text())
     rng = np.random.default_rng(0)
@@ -81,6 +84,9 @@ def main() -> None:
             for label, graph in graphs.items():
                 engines[label] = MMITFEngine(graph, threads=1)  # loaded: the file may go
                 nodes[label] = len(onnx.load(str(graph)).graph.node)
+    if args.reference is not None:
+        engines["reference"] = MMITFEngine(args.reference, threads=1)
+        nodes["reference"] = len(onnx.load(str(args.reference)).graph.node)
     print("graph nodes:", nodes)
     times: dict[tuple[str, tuple[int, int]], list[float]] = {}
     for _ in range(3):  # interleaved rounds
@@ -106,8 +112,20 @@ def main() -> None:
                      "p95_ms": round(p95, 3), "target_ms": target})  # fmt: skip
         shown = f"≤ {target:g}" if target else ""
         print(f"{name:22} {b:3d} {t:3d} {med:10.3f} {p95:8.3f} {shown:>8}")
+    ratios = []
+    if args.reference is not None:
+        ref = {(r["B"], r["T"]): r["median_ms"] for r in rows if r["model"] == "reference"}
+        print(f"\nmedian over the reference ({args.reference.name})")
+        for r in rows:
+            if r["model"] in ("reference",) or "traced" in r["model"] or "mmitf" not in r["model"]:
+                continue
+            ratio = r["median_ms"] / ref[(r["B"], r["T"])]
+            ratios.append({"model": r["model"], "B": r["B"], "T": r["T"], "ratio": round(ratio, 3)})
+            print(f"{r['model']:22} {r['B']:3d} {r['T']:3d} {ratio:10.2f}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"threads": 1, "nodes": nodes, "rows": rows}, indent=1) + "\n")
+    result = {"threads": 1, "nodes": nodes, "rows": rows, "reference": str(args.reference),
+              "ratios": ratios}  # fmt: skip
+    args.out.write_text(json.dumps(result, indent=1) + "\n")
     print(f"wrote {args.out}")
 
 

@@ -21,7 +21,7 @@ normalises each row.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -35,8 +35,9 @@ Scorer = Callable[[HandItems], Scores]
 
 METRICS = ("accuracy", "precision", "recall", "f1", "top2")
 BREAKDOWN_TAGS = (
-    "pointing", "resting", "aligned", "aligned_front", "aligned_behind", "bimanual",
-    "two_hands", "one_object", "many_objects", "real_shape", "outlier", "spurious_object",
+    "pointing", "resting", "hard_negative", "finger_on_object", "aligned", "aligned_front",
+    "aligned_behind", "bimanual", "two_hands", "one_object", "many_objects", "real_shape",
+    "outlier", "spurious_object",
 )  # fmt: skip
 OBJECT_BUCKETS = ((1, 1), (2, 5), (6, 9), (10, 12))
 
@@ -213,8 +214,29 @@ def torch_baseline_scorer(mlp: Any) -> Scorer:
     return score
 
 
-def onnx_scorer(kind: str, path: Any, threads: int = 1) -> Scorer:
-    """Score with a shipped ONNX file through the serving engine (what the service runs)."""
+def geometry_scorer() -> Scorer:
+    """The DIP -> TIP geometry rule: the object at the smallest angle θ to the finger vector (the
+    feature itself, no learning). It always names an object: it has no "not pointing"."""
+    from app.features import relation_angles
+
+    def score(items: HandItems) -> Scores:
+        out: Scores = []
+        for i in range(len(items)):
+            n = int(items.num_objects[i])
+            s = np.full(n + 1, -10.0)  # the non-object token never wins
+            if n:
+                s[:n] = -relation_angles(items.landmarks[i], items.centroids[i, :n])
+            out.append(s)
+        return out
+
+    return score
+
+
+def onnx_scorer(kind: str, path: Any, threads: int = 1, *, logits: bool = False) -> Scorer:
+    """Score with a shipped ONNX file through the serving engine (what the service runs);
+    ``logits``: the logits the service's probabilities come from (``app/calibration.py``), not
+    the scores."""
+    from app.calibration import baseline_logits
     from app.engine import BaselineEngine, MMITFEngine
     from model_export.augment import make_batch
 
@@ -223,7 +245,8 @@ def onnx_scorer(kind: str, path: Any, threads: int = 1) -> Scorer:
 
         def score_b(items: HandItems) -> Scores:
             cents = [items.centroids[i, : items.num_objects[i]] for i in range(len(items))]
-            return list(engine_b.scores(items.landmarks, cents))
+            scores = engine_b.scores(items.landmarks, cents)
+            return [baseline_logits(s) for s in scores] if logits else list(scores)
 
         return score_b
     engine = MMITFEngine(path, threads=threads)
@@ -233,7 +256,7 @@ def onnx_scorer(kind: str, path: Any, threads: int = 1) -> Scorer:
         for start in range(0, len(items), 256):
             idx = np.arange(start, min(start + 256, len(items)))
             batch = make_batch(items, idx, np.zeros_like(idx), None)
-            s = engine.scores(batch.features)
+            s = engine.run(batch.features)[1 if logits else 0]
             out.extend(s[r, : items.num_objects[i] + 1].copy() for r, i in enumerate(idx))
         return out
 
@@ -241,6 +264,26 @@ def onnx_scorer(kind: str, path: Any, threads: int = 1) -> Scorer:
 
 
 # --------------------------------------------------------------------------- protocol
+
+
+def _cv_run(dataset: Any, kind: str, fold: int, model_cfg: Any, train_cfg: Any) -> dict[str, Any]:
+    """Train ``kind`` on one fold and score the held-out test scenes (one cross-validation run;
+    a worker process runs it when ``cross_validate`` has several jobs)."""
+    from model_export.train import train_baseline, train_mmitf
+
+    test_items = hand_items(dataset.scenes(dataset.split.test))
+    train_ids, val_ids = dataset.split.train(fold), dataset.split.folds[fold][1]
+    train, val = dataset.scenes(train_ids), dataset.scenes(val_ids)
+    if kind == "baseline":
+        mlp, history = train_baseline(train, val, train_cfg, progress=False)
+        scorer = torch_baseline_scorer(mlp)
+    else:
+        model, history = train_mmitf(train, val, model_cfg, train_cfg, progress=False)
+        scorer = torch_mmitf_scorer(model)
+    m: dict[str, Any] = dict(metrics(scorer(test_items), test_items))
+    m.update(kind=kind, fold=fold, best_epoch=history.best_epoch,
+             val_accuracy=history.best_val_accuracy, seconds=round(history.seconds, 1))  # fmt: skip
+    return m
 
 
 def cross_validate(
@@ -251,35 +294,42 @@ def cross_validate(
     *,
     folds: Sequence[int] | None = None,
     progress: bool = True,
+    jobs: int = 1,
 ) -> dict[str, Any]:
-    """Train every kind on every fold, score the held-out test scenes; per fold and mean ± std."""
-    from model_export.train import train_baseline, train_mmitf
+    """Train every kind on every fold, score the held-out test scenes; per fold and mean ± std.
 
-    test = dataset.scenes(dataset.split.test)
-    test_items = hand_items(test)
-    out: dict[str, Any] = {}
+    ``jobs`` > 1 runs that many trainings at once, each in its own process on one thread (on
+    small models two single-threaded trainings get more done than one on two threads)."""
+    from dataclasses import replace
+
     chosen = list(range(len(dataset.split.folds))) if folds is None else list(folds)
+    runs = [(kind, k) for kind in kinds for k in chosen]
+    results: dict[tuple[str, int], dict[str, Any]] = {}
+
+    def report(m: dict[str, Any]) -> None:
+        results[(m["kind"], m["fold"])] = m
+        if progress:
+            print(f"{m['kind']} fold {m['fold']}: test accuracy {m['accuracy']:.3f}, top-2 "
+                  f"{m['top2']:.3f} ({m['seconds']:.0f} s)", flush=True)  # fmt: skip
+
+    if jobs <= 1:
+        for kind, k in runs:
+            report(_cv_run(dataset, kind, k, model_cfgs.get(kind), train_cfg))
+    else:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        single = replace(train_cfg, threads=1)
+        context = multiprocessing.get_context("spawn")  # no torch threads inherited by a fork
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=context) as pool:
+            futures = [pool.submit(_cv_run, dataset, kind, k, model_cfgs.get(kind), single)
+                       for kind, k in runs]  # fmt: skip
+            for future in futures:
+                report(future.result())
+    out: dict[str, Any] = {}
     for kind in kinds:
-        runs = []
-        for k in chosen:
-            train_ids, val_ids = dataset.split.train(k), dataset.split.folds[k][1]
-            train, val = dataset.scenes(train_ids), dataset.scenes(val_ids)
-            if kind == "baseline":
-                mlp, history = train_baseline(train, val, train_cfg, progress=False)
-                scorer = torch_baseline_scorer(mlp)
-            else:
-                model, history = train_mmitf(
-                    train, val, model_cfgs[kind], train_cfg, progress=False
-                )
-                scorer = torch_mmitf_scorer(model)
-            m = metrics(scorer(test_items), test_items)
-            m.update(fold=k, best_epoch=history.best_epoch, val_accuracy=history.best_val_accuracy,
-                     seconds=round(history.seconds, 1))  # fmt: skip
-            runs.append(m)
-            if progress:
-                print(f"{kind} fold {k}: test accuracy {m['accuracy']:.3f}, top-2 {m['top2']:.3f} "
-                      f"({history.seconds:.0f} s)", flush=True)  # fmt: skip
-        out[kind] = {"folds": runs, "mean_std": mean_std(runs)}
+        folds_of = [results[(kind, k)] for k in chosen]
+        out[kind] = {"folds": folds_of, "mean_std": mean_std(folds_of)}
     return out
 
 
@@ -311,3 +361,77 @@ def real_frame_check(scorers: dict[str, Scorer], folder: Any) -> dict[str, Any]:
         result["frames"].append(row)
     result["all_correct"] = all_ok
     return result
+
+
+# --------------------------------------------------------------------------- real-hand checks
+
+
+def case_rates(
+    scorers: dict[str, Scorer], samples: Sequence[Sample], groups: Mapping[str, Sequence[str]]
+) -> dict[str, dict[str, dict[str, float]]]:
+    """Per scorer and per group (hands with any of the group's tags): how many hands get their
+    true answer (the target, or "not pointing")."""
+    items = hand_items(samples)
+    tags = [samples[s].hands[h].tags for s, h in zip(items.sample, items.hand, strict=True)]
+    out: dict[str, dict[str, dict[str, float]]] = {}
+    for kind, scorer in scorers.items():
+        right = decide(scorer(items), items.num_objects) == items.target
+        out[kind] = {}
+        for name, wanted in groups.items():
+            sel = np.array([any(t in ts for t in wanted) for ts in tags], dtype=bool)
+            n = int(sel.sum())
+            k = int(right[sel].sum())
+            out[kind][name] = {"correct": k, "n": n, "rate": round(k / n, 4) if n else float("nan")}
+    return out
+
+
+SHAPE_GROUPS = {
+    "not_pointing": ("shape_close", "shape_open", "shape_ok"),
+    "pointing": ("shape_pointer",),
+    "close": ("shape_close",),
+    "open": ("shape_open",),
+    "ok": ("shape_ok",),
+}
+PHOTO_GROUPS = {"not_pointing": ("not_pointing",), "index_up": ("index_up",)}
+
+
+def real_shape_check(scorers: dict[str, Scorer], folder: Any) -> dict[str, Any]:
+    """The held-out real shapes in tabletop frames (``model_export/realchecks.py``)."""
+    from model_export.realchecks import shape_cases
+    from model_export.shapes import HandShapes
+
+    cases = shape_cases(HandShapes.load(folder))
+    return {"cases": len(cases), "rates": case_rates(scorers, cases, SHAPE_GROUPS)}
+
+
+def photo_check(scorers: dict[str, Scorer], folder: Any) -> dict[str, Any]:
+    """MediaPipe on the real photos of hands, objects laid around each hand
+    (``model_export/realchecks.py``). For ``index_up`` the rate is that of "not pointing"."""
+    from app.detectors.hands import HandDetector
+    from model_export.realchecks import photo_cases
+
+    with HandDetector() as detector:
+        cases, photos = photo_cases(folder, detector)
+    return {"cases": len(cases), "photos": photos,
+            "rates": case_rates(scorers, cases, PHOTO_GROUPS)}  # fmt: skip
+
+
+def calibration_check(
+    logit_scorer: Scorer, score_scorer: Scorer, items: HandItems, temperature: float
+) -> dict[str, Any]:
+    """Expected calibration error on ``items``: of the raw top score (what a controller had to
+    threshold before), of the softmax at T = 1, and of the calibrated probabilities."""
+    from app.calibration import probabilities
+    from model_export.calibrate import reliability, top_confidence
+
+    labels = items.label_index()
+    logits = logit_scorer(items)
+    raw = top_confidence(score_scorer(items), labels)
+    t1 = top_confidence([probabilities(z, 1.0) for z in logits], labels)
+    cal = top_confidence([probabilities(z, temperature) for z in logits], labels)
+    return {
+        "temperature": temperature,
+        "top_score": reliability(*raw).to_json(),
+        "softmax_t1": reliability(*t1).to_json(),
+        "calibrated": reliability(*cal).to_json(),
+    }

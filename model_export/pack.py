@@ -22,18 +22,15 @@ from model_export.evaluate import (
     patch_confusion,
     real_frame_check,
 )
+from model_export.variants import FILE_NAMES, ORDER, TITLES
 
 MANIFEST_FORMAT = 1
-FILE_NAMES = {"mmitf3": "mmitf3.onnx", "mmitf2": "mmitf2.onnx", "baseline": "baseline_mlp.onnx"}
-TITLES = {"baseline": "Baseline (Ali et al.)", "mmitf2": "MM-ITF, 2 modalities",
-          "mmitf3": "MM-ITF, 3 modalities"}  # fmt: skip
 # Table 1 of Müller et al. (their recordings); None where the paper gives no figure
 PAPER = {
     "baseline": {"accuracy": 0.89, "top2": 0.96},
     "mmitf2": {"accuracy": 0.71, "top2": 0.92},
     "mmitf3": {"accuracy": 0.90, "precision": 0.88, "recall": 0.92, "f1": 0.90, "top2": 0.96},
 }
-ORDER = ("baseline", "mmitf2", "mmitf3")
 
 
 def read_manifest(folder: Path) -> dict[str, Any]:
@@ -118,6 +115,8 @@ def export_checkpoints(checkpoints: Sequence[Path], out: Path) -> dict[str, Any]
             },
             "checkpoint": {"path": f"checkpoints/{kind}.pt", "sha256": kept_sha},
             "checks": checks,
+            # the service's probabilities: softmax(logits / temperature) (app/calibration.py)
+            "calibration": history.get("calibration") or None,
             "evaluation": evaluation,
         }
     manifest["format"] = MANIFEST_FORMAT
@@ -130,9 +129,66 @@ def _fmt(m: dict[str, Any], key: str) -> str:
     return f"{v['mean']:.3f} ± {v['std']:.3f}" if isinstance(v, dict) else f"{v:.3f}"
 
 
+def _title(kind: str) -> str:
+    return TITLES.get(kind, kind)
+
+
+def _ordered(kinds: Sequence[str]) -> list[str]:
+    return [k for k in ORDER if k in kinds] + sorted(k for k in kinds if k not in ORDER)
+
+
+# rows of the hard-case table, and the tags the manifest keeps for each model
+CASE_ROWS = ("pointing", "resting", "hard_negative", "finger_on_object", "aligned",
+             "aligned_front", "aligned_behind", "bimanual", "two_hands", "real_shape", "outlier",
+             "spurious_object")  # fmt: skip
+MANIFEST_TAGS = ("pointing", "resting", "hard_negative", "finger_on_object", "aligned",
+                 "aligned_front", "aligned_behind", "bimanual")  # fmt: skip
+
+
+def targets(report: dict[str, Any], kind: str) -> list[dict[str, Any]]:
+    """Issue 14's targets for the served model ``kind``: what it reached, the bar, met or not."""
+    rows: list[dict[str, Any]] = []
+
+    def add(name: str, value: float | None, bar: float | None) -> None:
+        if value is None or bar is None:
+            return
+        rows.append({"target": name, "value": round(value, 4), "bar": round(bar, 4),
+                     "met": bool(value >= bar)})  # fmt: skip
+
+    shapes = report.get("real_shapes", {}).get("rates", {})
+    photos = report.get("photos", {}).get("rates", {})
+    if kind in shapes:
+        add("held-out real shapes, not pointing -> 'not pointing'",
+            shapes[kind]["not_pointing"]["rate"], 0.97)  # fmt: skip
+        geometry = shapes.get("geometry", {}).get("pointing", {}).get("rate")
+        add("held-out real shapes, pointing -> the target", shapes[kind]["pointing"]["rate"], 0.95)
+        if geometry is not None:
+            add("... above the DIP -> TIP geometry rule", shapes[kind]["pointing"]["rate"],
+                geometry + 1e-9)  # fmt: skip
+    if kind in photos:
+        add("real photos, not_pointing -> 'not pointing'", photos[kind]["not_pointing"]["rate"],
+            0.97)  # fmt: skip
+    bd = report["breakdown"].get(kind, {})
+    add("simulated test scenes, top-1", report["test"][kind]["accuracy"], 0.95)
+    if "baseline" in report["breakdown"] and bd.get("aligned", {}).get("n"):
+        add("aligned-distractor cases (>= baseline + 0.15)", bd["aligned"]["accuracy"],
+            report["breakdown"]["baseline"]["aligned"]["accuracy"] + 0.15)  # fmt: skip
+    for tag in ("resting", "hard_negative"):
+        if bd.get(tag, {}).get("n"):
+            add(f"simulated {tag.replace('_', ' ')} -> 'not pointing'", bd[tag]["accuracy"], 0.97)
+    real = report.get("real", {}).get("all_correct", {})
+    if kind in real:
+        add("the three real tabletop frames right", float(real[kind]), 1.0)
+    return rows
+
+
+def _rate(cell: dict[str, Any]) -> str:
+    return f"{cell['rate']:.3f} ({cell['correct']}/{cell['n']})"
+
+
 def _markdown(report: dict[str, Any]) -> str:
     lines = []
-    kinds = [k for k in ORDER if k in report["test"]]
+    kinds = _ordered([k for k in report["test"]])
     if report.get("cv"):
         n_folds = len(next(iter(report["cv"].values()))["folds"])
         lines += [
@@ -142,13 +198,12 @@ def _markdown(report: dict[str, Any]) -> str:
             "| model | " + " | ".join(METRICS) + " | paper: accuracy | paper: top-2 |",
             "|---|" + "---|" * (len(METRICS) + 2),
         ]
-        for kind in ORDER:
-            if kind not in report["cv"]:
-                continue
+        for kind in _ordered(list(report["cv"])):
             ms = report["cv"][kind]["mean_std"]
-            paper = PAPER[kind]
-            lines.append(f"| {TITLES[kind]} | " + " | ".join(_fmt(ms, k) for k in METRICS)
-                         + f" | {paper['accuracy']:.2f} | {paper['top2']:.2f} |")  # fmt: skip
+            paper = PAPER.get(kind, {})
+            cells = [f"{paper[k]:.2f}" if k in paper else "–" for k in ("accuracy", "top2")]
+            lines.append(f"| {_title(kind)} | " + " | ".join(_fmt(ms, k) for k in METRICS)
+                         + " | " + " | ".join(cells) + " |")  # fmt: skip
         lines.append("")
     lines += [
         f"Shipped weights on the {report['test_hands']} hands of the held-out test scenes:",
@@ -158,28 +213,65 @@ def _markdown(report: dict[str, Any]) -> str:
     ]
     for kind in kinds:
         lines.append(
-            f"| {TITLES[kind]} | "
+            f"| {_title(kind)} | "
             + " | ".join(_fmt(report["test"][kind], k) for k in METRICS)
             + " |"
         )
-    lines += ["", "Hard cases (shipped weights, test scenes): accuracy (hands)", ""]
-    lines.append("| case | " + " | ".join(TITLES[k] for k in kinds) + " |")
-    lines.append("|---|" + "---|" * len(kinds))
+    cols = kinds + (["geometry"] if "geometry" in report["breakdown"] else [])
+    lines += ["", "Cases of the simulated test scenes (shipped weights): accuracy (hands)", ""]
+    lines.append("| case | " + " | ".join(_title(k) for k in cols) + " |")
+    lines.append("|---|" + "---|" * len(cols))
     first = report["breakdown"][kinds[0]]
-    for tag in first:
+    for tag in [t for t in CASE_ROWS if t in first] + [t for t in first if t.startswith("obj")]:
         n = first[tag]["n"]
         if n == 0:
             continue
-        cells = [f"{report['breakdown'][k][tag]['accuracy']:.3f}" for k in kinds]
+        cells = [f"{report['breakdown'][k][tag]['accuracy']:.3f}" for k in cols]
         lines.append(f"| {tag} ({n}) | " + " | ".join(cells) + " |")
+    for key, title, groups in (
+        ("real_shapes", "Held-out real hand shapes in tabletop frames (the test pool; "
+         "`model_export/realchecks.py`): rate of the right answer (hands)",
+         (("not_pointing", "not pointing (Open, Close, OK) -> 'not pointing'"),
+          ("close", "… Close (fists)"), ("open", "… Open (palms)"), ("ok", "… OK"),
+          ("pointing", "pointing (Pointer) -> the target"))),
+        ("photos", "Real photos (MediaPipe on `images/hands`, objects laid around each hand): "
+         "rate of 'not pointing' (hands x layouts)",
+         (("not_pointing", "not_pointing photos"),
+          ("index_up", "index_up photos (a finger raised at the camera: either answer)"))),
+    ):  # fmt: skip
+        if not report.get(key):
+            continue
+        rates = report[key]["rates"]
+        cols_k = [k for k in cols if k in rates]
+        lines += ["", title + ":", "", "| case | " + " | ".join(_title(k) for k in cols_k) + " |",
+                  "|---|" + "---|" * len(cols_k)]  # fmt: skip
+        for g, label in groups:
+            lines.append(f"| {label} | " + " | ".join(_rate(rates[k][g]) for k in cols_k) + " |")
+    if report.get("calibration"):
+        lines += ["", "Calibration on the test scenes: expected calibration error of the top "
+                  "token (10 bins)", "", "| model | temperature | raw top score | softmax, T = 1 "
+                  "| calibrated |", "|---|---|---|---|---|"]  # fmt: skip
+        for kind in kinds:
+            c = report["calibration"].get(kind)
+            if c:
+                lines.append(f"| {_title(kind)} | {c['temperature']:.3f} | "
+                             f"{c['top_score']['ece']:.3f} | {c['softmax_t1']['ece']:.3f} | "
+                             f"{c['calibrated']['ece']:.3f} |")  # fmt: skip
     if report.get("real"):
         lines += ["", "Real tabletop frames (MediaPipe hands, annotated cubes):", ""]
-        lines.append("| frame | hand | truth | " + " | ".join(TITLES[k] for k in kinds) + " |")
+        lines.append("| frame | hand | truth | " + " | ".join(_title(k) for k in kinds) + " |")
         lines.append("|---|---|---|" + "---|" * len(kinds))
         for row in report["real"]["frames"]:
             cells = [f"{row[k] or 'none'} {'✓' if row[f'{k}_ok'] else '✗'}" for k in kinds]
             lines.append(f"| {row['frame']} | {row['handedness']} | {row['truth'] or 'none'} | "
                          + " | ".join(cells) + " |")  # fmt: skip
+    if report.get("targets"):
+        default = report["default"]
+        lines += ["", f"Targets of issue 14 for the served default ({_title(default)}):", "",
+                  "| target | value | bar | met |", "|---|---|---|---|"]  # fmt: skip
+        for t in report["targets"]:
+            lines.append(f"| {t['target']} | {t['value']:.3f} | {t['bar']:.3f} | "
+                         f"{'yes' if t['met'] else '**no**'} |")  # fmt: skip
     return "\n".join(lines) + "\n"
 
 
@@ -195,7 +287,17 @@ def run_evaluation(
     update_manifest: bool,
     cv_epochs: int | None = None,
     cv_samples_per_epoch: int | None = None,
+    hand_shapes: Path | None = None,
+    photos: Path | None = None,
+    reliability_png: Path | None = None,
+    cv_jobs: int = 1,
 ) -> dict[str, Any]:
+    from model_export.evaluate import (
+        calibration_check,
+        geometry_scorer,
+        photo_check,
+        real_shape_check,
+    )
     from model_export.model import MMITFConfig
     from model_export.train import QUICK, TrainConfig
 
@@ -214,9 +316,11 @@ def run_evaluation(
         "data_config": ds.meta.get("config"),
         "test_scenes": list(ds.split.test),
         "test_hands": len(items),
+        "default": manifest.get("default", "mmitf3"),
         "test": {},
         "breakdown": {},
         "confusion": {},
+        "calibration": {},
     }
     scorers = {}
     for name, entry in manifest["files"].items():
@@ -228,8 +332,28 @@ def run_evaluation(
         report["breakdown"][kind] = breakdown(test, scores)
         conf = patch_confusion(scores, items)
         report["confusion"][kind] = conf.to_json()
-        title = f"{TITLES[kind]}: patch confusion, test scenes (rows: true patch)"
+        title = f"{_title(kind)}: patch confusion, test scenes (rows: true patch)"
         draw_confusion(conf, out / f"confusion_{kind}.png", title)
+        temperature = float((entry.get("calibration") or {}).get("temperature", 1.0))
+        cal = calibration_check(onnx_scorer(kind, Path(weights) / name, logits=True), scorer,
+                                items, temperature)  # fmt: skip
+        report["calibration"][kind] = cal
+    if report["calibration"]:
+        from model_export.calibrate import Reliability, draw_reliability
+
+        def rel(d: dict[str, Any]) -> Reliability:
+            return Reliability(ece=d["ece"], bins=d["bins"])
+
+        ordered = [(_title(k), rel(report["calibration"][k]["top_score"]),
+                    rel(report["calibration"][k]["calibrated"]))
+                   for k in _ordered(list(report["calibration"]))]  # fmt: skip
+        draw_reliability(ordered, reliability_png or out / "reliability.png")
+    checks = {**scorers, "geometry": geometry_scorer()}
+    report["breakdown"]["geometry"] = breakdown(test, checks["geometry"](items))
+    if hand_shapes is not None and Path(hand_shapes).exists():
+        report["real_shapes"] = real_shape_check(checks, hand_shapes)
+    if photos is not None and Path(photos).exists():
+        report["photos"] = photo_check(checks, photos)
     if real is not None and Path(real).exists():
         report["real"] = real_frame_check(scorers, real)
     if cv:
@@ -247,9 +371,11 @@ def run_evaluation(
                 train_cfg = replace(train_cfg, epochs=cv_epochs)
             if cv_samples_per_epoch:
                 train_cfg = replace(train_cfg, samples_per_epoch=cv_samples_per_epoch)
-        kinds = [k for k in ORDER if k in scorers]
-        report["cv"] = cross_validate(ds, kinds, cfgs, train_cfg, folds=folds)
+        kinds = _ordered(list(scorers))
+        report["cv"] = cross_validate(ds, kinds, cfgs, train_cfg, folds=folds, jobs=cv_jobs)
         report["cv_train_args"] = train_cfg.to_dict()
+    if report["default"] in scorers:
+        report["targets"] = targets(report, report["default"])
     report["markdown"] = _markdown(report)
     (out / "evaluation.json").write_text(json.dumps(report, indent=1, default=_json_default) + "\n")
     (out / "evaluation.md").write_text(report["markdown"])
@@ -261,15 +387,24 @@ def run_evaluation(
             cv_figures = report.get("cv", {}).get(kind, {}).get("mean_std")
             if not cv:  # not re-run: an evaluation there is of this checkpoint (export kept it)
                 cv_figures = (entry.get("evaluation") or {}).get("cv")
+            cal = report["calibration"][kind]
             entry["evaluation"] = {
                 "file_sha256": entry["sha256"],  # the file these figures were measured on
                 "data": ds.meta.get("command"),
                 "test_scenes": list(ds.split.test),
                 "test": {k: round(v, 4) for k, v in report["test"][kind].items() if k in METRICS},
                 "test_hands": len(items),
+                "cases": {t: {"accuracy": round(report["breakdown"][kind][t]["accuracy"], 4),
+                              "hands": report["breakdown"][kind][t]["n"]}
+                          for t in MANIFEST_TAGS if report["breakdown"][kind][t]["n"]},
+                "real_shapes": report.get("real_shapes", {}).get("rates", {}).get(kind),
+                "photos": report.get("photos", {}).get("rates", {}).get(kind),
+                "ece": {k: cal[k]["ece"] for k in ("top_score", "softmax_t1", "calibrated")},
                 "cv": cv_figures,
                 "real_frames_all_correct": report.get("real", {}).get("all_correct", {}).get(kind),
-            }
+            }  # fmt: skip
+            if kind == report["default"] and report.get("targets"):
+                entry["evaluation"]["targets"] = report["targets"]
         write_manifest(Path(weights) / "manifest.json", manifest)
     return report
 

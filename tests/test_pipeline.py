@@ -12,7 +12,8 @@ from app.engine import MMITFEngine, sha256
 from model_export.export import random_batch
 from model_export.train import load_checkpoint
 
-from .conftest import TABLETOP
+from .conftest import HAND_SHAPES, TABLETOP
+from .test_realchecks import STAND_IN
 
 
 @pytest.fixture(scope="module")
@@ -21,10 +22,13 @@ def trained(tmp_path_factory):
     data = root / "data"
     assert main(["data", str(data), "--scenes", "10", "--frames", "4", "--test", "2",
                  "--folds", "2", "--real-shapes", "0"]) == 0  # fmt: skip
-    for kind in ("mmitf3", "mmitf2", "baseline"):
+    for kind in KINDS:
         assert main(["train", "--data", str(data), "--model", kind, "--quick", "--no-progress",
                      "--out", str(root / f"{kind}.pt")]) == 0  # fmt: skip
     return root
+
+
+KINDS = ("mmitf3", "mmitf2", "baseline", "mmitf3-hand-loc")  # the paper's three and a variant
 
 
 def test_checkpoints_rebuild_from_their_stored_arguments(trained) -> None:
@@ -33,19 +37,31 @@ def test_checkpoints_rebuild_from_their_stored_arguments(trained) -> None:
     assert model.cfg.modalities == 2 and not model.training
     assert ckpt["train_args"]["epochs"] == 2 and ckpt["command"].startswith("mmitf train")
     assert len(ckpt["history"]["epochs"]) >= 1
+    calibration = ckpt["history"]["calibration"]
+    assert calibration["temperature"] > 0 and calibration["nll"] <= calibration["nll_t1"] + 1e-9
+    _, variant, ckpt = load_checkpoint(trained / "mmitf3-hand-loc.pt")
+    assert ckpt["model_args"]["hand_shape"] == "token" and variant.cfg.finger_angles
 
 
 def test_export_checks_parity_and_writes_the_manifest(trained, capsys) -> None:
     weights = trained / "weights"
-    ckpts = [str(trained / f"{k}.pt") for k in ("mmitf3", "mmitf2", "baseline")]
+    ckpts = [str(trained / f"{k}.pt") for k in KINDS]
     assert main(["export", *ckpts, "--out", str(weights)]) == 0
     manifest = json.loads((weights / "manifest.json").read_text())
-    assert set(manifest["files"]) == {"mmitf3.onnx", "mmitf2.onnx", "baseline_mlp.onnx"}
+    assert set(manifest["files"]) == {
+        "mmitf3.onnx", "mmitf2.onnx", "baseline_mlp.onnx", "mmitf3-hand-loc.onnx"
+    }  # fmt: skip
     for name, entry in manifest["files"].items():
         assert entry["sha256"] == sha256(weights / name)
         assert entry["checks"]["parity"]["max_abs_diff"] <= 1e-4
         assert entry["training"]["seed"] == 0
         assert entry["checkpoint"]["sha256"] == sha256(weights / entry["checkpoint"]["path"])
+        # the temperature the training fitted, for the service
+        ckpt = load_checkpoint(trained / f"{entry['kind']}.pt")[2]
+        assert entry["calibration"] == ckpt["history"]["calibration"]
+    variant = manifest["files"]["mmitf3-hand-loc.onnx"]
+    assert [i["name"] for i in variant["inputs"]] == ["pose", "objects", "angles", "mask", "hand"]
+    assert [o["name"] for o in variant["outputs"]] == ["scores", "logits"]
     m3 = manifest["files"]["mmitf3.onnx"]
     assert [i["name"] for i in m3["inputs"]] == ["pose", "objects", "relation", "mask"]
     assert m3["checks"]["padding"]["max_abs_diff"] <= 1e-5
@@ -65,14 +81,27 @@ def test_export_checks_parity_and_writes_the_manifest(trained, capsys) -> None:
 def test_evaluate_writes_the_report_and_fills_the_manifest(trained) -> None:
     weights = trained / "weights"
     if not (weights / "manifest.json").exists():
-        ckpts = [str(trained / f"{k}.pt") for k in ("mmitf3", "mmitf2", "baseline")]
+        ckpts = [str(trained / f"{k}.pt") for k in KINDS]
         main(["export", *ckpts, "--out", str(weights)])
     out = trained / "eval"
     args = ["evaluate", "--data", str(trained / "data"), "--weights", str(weights), "--out",
-            str(out), "--cv", "--quick", "--update-manifest", "--real", str(TABLETOP)]  # fmt: skip
+            str(out), "--cv", "--quick", "--update-manifest", "--real", str(TABLETOP),
+            "--photos", str(STAND_IN), "--hand-shapes", str(HAND_SHAPES), "--cv-jobs", "2",
+            "--folds-only", "0", "1"]  # fmt: skip
     assert main(args) == 0
     report = json.loads((out / "evaluation.json").read_text())
-    assert set(report["test"]) == {"mmitf3", "mmitf2", "baseline"}
+    assert set(report["test"]) == set(KINDS)
+    # the real-hand checks, beside the DIP -> TIP rule; calibration; the default's targets
+    photos = report["photos"]["rates"]
+    assert set(photos) == {*KINDS, "geometry"} and photos["geometry"]["not_pointing"]["n"] == 10
+    if HAND_SHAPES.exists():
+        assert report["real_shapes"]["rates"]["geometry"]["not_pointing"]["rate"] == 0.0
+        assert report["real_shapes"]["rates"]["mmitf3"]["pointing"]["n"] > 100
+    for kind in KINDS:
+        cal = report["calibration"][kind]
+        assert {"top_score", "softmax_t1", "calibrated"} <= set(cal) and cal["temperature"] > 0
+    assert (out / "reliability.png").read_bytes()[:4] == b"\x89PNG"
+    assert [t["target"] for t in report["targets"]][:1] and report["default"] == "mmitf3"
     for kind in report["test"]:
         assert 0 <= report["test"][kind]["accuracy"] <= 1
         assert len(report["cv"][kind]["folds"]) == 2
@@ -92,6 +121,8 @@ def test_evaluate_writes_the_report_and_fills_the_manifest(trained) -> None:
     assert evaluation["cv"]["accuracy"]["mean"] == pytest.approx(
         report["cv"]["mmitf3"]["mean_std"]["accuracy"]["mean"]
     )
+    assert evaluation["photos"] == photos["mmitf3"] and "ece" in evaluation
+    assert evaluation["targets"] == report["targets"]  # the served default's
 
     # re-exporting the same checkpoint keeps its evaluation; evaluating again without --cv
     # measures the file again and keeps the cross-validation, which is the training's

@@ -1,0 +1,60 @@
+"""Make the synthetic stand-in for ``shared/data/images/hands``: hands drawn from the simulator's
+kinematic skeleton (``model_export/hand.py``), skin-coloured on a plain background, which
+MediaPipe's real hand model finds as it finds a photographed hand. ``labels.csv`` has the real
+folder's columns. Run from the repository root: ``python tests/data/hand_photos/make.py``."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from model_export.hand import sample_pose, skeleton
+
+HERE = Path(__file__).resolve().parent
+SIZE = (800, 600)  # the real photos' size
+FINGERS = [(1, 2), (2, 3), (3, 4), (5, 6), (6, 7), (7, 8), (9, 10), (10, 11), (11, 12),
+           (13, 14), (14, 15), (15, 16), (17, 18), (18, 19), (19, 20)]  # fmt: skip
+PHOTOS = (  # file, shape drawn, seed, the label a person gives it
+    ("open_palm.png", "open", 0, "not_pointing"),
+    ("fist.png", "fist", 0, "not_pointing"),
+    ("index_up.png", "point", 0, "index_up"),
+)
+
+
+def draw(kind: str, seed: int) -> np.ndarray:
+    """A right hand's palm seen from the front, fingers up, a forearm below it."""
+    local = skeleton(sample_pose(kind, np.random.default_rng(seed)))
+    palm = 120.0
+    pts = np.stack([local[:, 0], -local[:, 1]], 1) * palm + [SIZE[0] / 2, SIZE[1] * 0.72]
+    depth = local[:, 2]
+    img = np.full((SIZE[1], SIZE[0], 3), (200, 205, 210), np.uint8)
+    skin = np.array([120, 160, 215], dtype=np.float64)  # BGR
+    cv2.line(img, tuple(pts[0].astype(int)), (int(pts[0, 0]), SIZE[1]), tuple(skin.tolist()),
+             int(palm * 0.55), cv2.LINE_AA)  # fmt: skip
+    hull = cv2.convexHull(pts[[0, 1, 2, 5, 9, 13, 17]].astype(np.int32))
+    cv2.fillConvexPoly(img, hull, tuple(skin.tolist()), cv2.LINE_AA)
+    width = int(palm * 0.2)
+    for a, b in sorted(FINGERS, key=lambda ab: -(depth[ab[0]] + depth[ab[1]])):  # far ones first
+        shade = tuple((skin * (0.85 + 0.15 * np.clip(1 - depth[b], 0, 1))).tolist())
+        cv2.line(img, tuple(pts[a].astype(int)), tuple(pts[b].astype(int)), shade, width,
+                 cv2.LINE_AA)  # fmt: skip
+        cv2.circle(img, tuple(pts[b].astype(int)), width // 2, shade, -1, cv2.LINE_AA)
+    return cv2.GaussianBlur(img, (5, 5), 1.5)
+
+
+def main() -> None:
+    rows = []
+    for name, kind, seed, label in PHOTOS:
+        cv2.imwrite(str(HERE / name), draw(kind, seed))
+        rows.append({"file": name, "dataset_class": f"synthetic-{kind}", "shape": label})
+    with (HERE / "labels.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=["file", "dataset_class", "shape"])
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+if __name__ == "__main__":
+    main()
