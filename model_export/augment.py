@@ -137,14 +137,40 @@ class TrainingBatch:
         return len(self.features)
 
 
+def turn_hands(
+    landmarks: FloatArray, size: FloatArray, which: npt.NDArray[np.bool_], rng: np.random.Generator
+) -> FloatArray:
+    """Rows ``which`` of landmarks (B, 21, 2) turned about their wrist by a uniform random angle,
+    then moved back inside the image (B, 2) by the least shift, clipped where the turned hand is
+    larger than the image; the other rows as they are. For hands that point at nothing, whose
+    label no turn changes: every shape, whatever its finger line crosses, is still no pointing."""
+    angle = rng.uniform(-np.pi, np.pi, size=len(landmarks))
+    if not which.any():
+        return landmarks
+    cos, sin = np.cos(angle)[:, None], np.sin(angle)[:, None]
+    d = landmarks - landmarks[:, :1]
+    turned = landmarks[:, :1] + np.stack(
+        [cos * d[..., 0] - sin * d[..., 1], sin * d[..., 0] + cos * d[..., 1]], -1
+    )
+    lo, hi = turned.min(axis=1), turned.max(axis=1)  # (B, 2)
+    move = np.maximum(0.0, -lo) - np.maximum(0.0, hi - size)
+    turned = np.clip(turned + move[:, None, :], 0.0, size[:, None, :])
+    out: FloatArray = np.where(which[:, None, None], turned, landmarks)
+    return out
+
+
 def make_batch(
     items: HandItems,
     item: npt.ArrayLike,
     variant: npt.ArrayLike,
     rng: np.random.Generator | None,
+    *,
+    turn_negatives: float = 0.0,
 ) -> TrainingBatch:
     """The given (hand, variant) pairs as a training batch. ``rng=None``: no augmentation at all
-    (the base samples as they are; ``variant`` is then ignored)."""
+    (the base samples as they are; ``variant`` is then ignored). ``turn_negatives``: besides the
+    paper's augmentation, that share of the hands that point at nothing is turned about its
+    wrist by any angle (``turn_hands``)."""
     idx = np.asarray(item, dtype=np.int64)
     var = np.asarray(variant, dtype=np.int64)
     counts = items.num_objects[idx]
@@ -154,6 +180,9 @@ def make_batch(
     size = items.image_size[idx]
     if rng is not None:
         lm, cen = augment_points(lm, cen, counts, size, var, rng)
+        if turn_negatives > 0:
+            which = (items.target[idx] < 0) & (rng.random(len(idx)) < turn_negatives)
+            lm = turn_hands(lm, size, which, rng)
     features = encode_batch(lm, cen, counts, size)
     label = items.label_index()[idx]
     target = np.zeros(features.mask.shape, dtype=np.float32)
@@ -175,12 +204,14 @@ class AugmentedStream:
         batch_size: int = 256,
         seed: int = 0,
         per_epoch: int | None = None,
+        turn_negatives: float = 0.0,
     ) -> None:
         if len(items) == 0:
             raise ValueError("no hands to train on")
         self.items = items
         self.batch_size = batch_size
         self.seed = seed
+        self.turn_negatives = turn_negatives
         total = len(items) * VARIANTS
         self.per_epoch = total if per_epoch is None else min(per_epoch, total)
 
@@ -197,7 +228,8 @@ class AugmentedStream:
         for b, start in enumerate(range(0, self.per_epoch, self.batch_size)):
             pairs = order[start : start + self.batch_size]
             noise_rng = np.random.default_rng([self.seed, epoch, b])
-            yield make_batch(self.items, pairs // VARIANTS, pairs % VARIANTS, noise_rng)
+            yield make_batch(self.items, pairs // VARIANTS, pairs % VARIANTS, noise_rng,
+                             turn_negatives=self.turn_negatives)  # fmt: skip
 
 
 def all_variants(

@@ -37,7 +37,7 @@ KINDS = ("mmitf3", "mmitf2", "baseline")
 
 @dataclass(frozen=True)
 class TrainConfig:
-    # 24 x 100k = 2.4M augmented samples at most, about the paper's 2.3M; ~15 min here for d = 48
+    # 24 x 100k = 2.4M augmented samples at most, about the paper's 2.3M; an hour here (d = 48)
     epochs: int = 24
     samples_per_epoch: int = 100_000  # (hand, variant) pairs per epoch
     batch_size: int = 256
@@ -47,6 +47,9 @@ class TrainConfig:
     patience: int = 6
     seed: int = 0
     threads: int = 2
+    # not the paper's, and off unless asked for (--turn-negatives): this share of the hands that
+    # point at nothing is also turned about its wrist by any angle (augment.turn_hands)
+    turn_negatives: float = 0.0
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -114,7 +117,11 @@ def _fit(
     """The loop both models share: AdamW, warm-up then cosine decay, early stopping."""
     torch.manual_seed(cfg.seed)
     stream = AugmentedStream(
-        items, batch_size=cfg.batch_size, seed=cfg.seed, per_epoch=cfg.samples_per_epoch
+        items,
+        batch_size=cfg.batch_size,
+        seed=cfg.seed,
+        per_epoch=cfg.samples_per_epoch,
+        turn_negatives=cfg.turn_negatives,
     )
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     total = cfg.epochs * len(stream)

@@ -175,3 +175,39 @@ def test_make_batch_without_rng_is_the_base_sample() -> None:
     items = pointing_case()
     batch = make_batch(items, [0], [123], None)
     np.testing.assert_allclose(batch.features.pose[0], items.landmarks[0] / [640, 480], rtol=1e-6)
+
+
+def test_turning_a_hand_keeps_its_shape_and_only_turns_those_asked() -> None:
+    from model_export.augment import turn_hands
+
+    rng = np.random.default_rng(0)
+    lm = rng.uniform(200, 300, size=(4, 21, 2))
+    size = np.tile([640.0, 480.0], (4, 1))
+    which = np.array([True, False, True, False])
+    out = turn_hands(lm, size, which, rng)
+    np.testing.assert_array_equal(out[~which], lm[~which])  # the others stay exactly as they were
+    for b in np.flatnonzero(which):
+        # a rigid turn about the wrist: every distance within the hand is kept
+        before = np.linalg.norm(lm[b][:, None] - lm[b][None], axis=-1)
+        np.testing.assert_allclose(np.linalg.norm(out[b][:, None] - out[b][None], axis=-1), before)
+        np.testing.assert_allclose(out[b, 0], lm[b, 0])  # small hands mid-frame: no shift
+        assert not np.allclose(out[b], lm[b])
+    edge = np.tile([[630.0, 240.0]], (1, 21, 1)) + np.linspace(0, 60, 21)[None, :, None] * [1, 0]
+    moved = turn_hands(edge, size[:1], np.array([True]), np.random.default_rng(3))
+    assert (moved >= 0).all() and (moved[..., 0] <= 640).all() and (moved[..., 1] <= 480).all()
+
+
+def test_a_batch_turns_only_hands_that_point_at_nothing() -> None:
+    rng = np.random.default_rng(1)
+    lm = rng.uniform(250, 350, size=(6, 21, 2))
+    cen = rng.uniform(0, 400, size=(6, 3, 2))
+    items = items_of(lm, cen, [3] * 6, [[640, 480]] * 6, [0, -1, 2, -1, -1, 1])
+    idx = np.arange(len(items))
+    plain = make_batch(items, idx, np.zeros_like(idx), np.random.default_rng(5))
+    turned = make_batch(
+        items, idx, np.zeros_like(idx), np.random.default_rng(5), turn_negatives=1.0
+    )
+    pointing = items.target >= 0
+    np.testing.assert_array_equal(turned.features.pose[pointing], plain.features.pose[pointing])
+    np.testing.assert_array_equal(turned.label, plain.label)
+    assert not np.allclose(turned.features.hand[~pointing], plain.features.hand[~pointing])
