@@ -160,7 +160,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     overrides = {k: v for k, v in {
         "epochs": args.epochs, "samples_per_epoch": args.samples_per_epoch,
         "batch_size": args.batch_size, "lr": args.lr, "seed": args.seed, "threads": args.threads,
-        "patience": args.patience,
+        "patience": args.patience, "turn_negatives": args.turn_negatives,
     }.items() if v is not None}  # fmt: skip
     cfg = replace(cfg, **overrides)
     print(
@@ -199,7 +199,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 def cmd_export(args: argparse.Namespace) -> int:
     from model_export.pack import export_checkpoints
 
-    manifest = export_checkpoints(args.checkpoints, args.out)
+    manifest = export_checkpoints(args.checkpoints, args.out, default=args.default,
+                                  keep=not args.only)  # fmt: skip
     for name, entry in manifest["files"].items():
         checks = entry["checks"]
         print(f"{name}: sha256 {entry['sha256'][:12]}..., parity max |Δ| "
@@ -228,6 +229,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         photos=args.photos,
         reliability_png=args.reliability,
         cv_jobs=args.cv_jobs,
+        cv_models=args.cv_models,
     )
     print(report["markdown"])
     print(f"wrote {Path(args.out) / 'evaluation.json'} and {Path(args.out) / 'evaluation.md'}")
@@ -452,6 +454,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--patience", type=int)
     p.add_argument("--seed", type=int)
     p.add_argument("--threads", type=int)
+    p.add_argument("--turn-negatives", type=float, metavar="SHARE",
+                   help="also turn this share of the non-pointing hands about the wrist by any "
+                        "angle (not the paper's; default 0)")  # fmt: skip
     p.add_argument("--d-model", type=int, default=48)
     p.add_argument("--heads", type=int, default=4)
     p.add_argument("--layers", type=int, default=2, help="encoder and decoder layers each")
@@ -467,6 +472,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("export", help="export checkpoints to ONNX with parity checks and manifest")
     p.add_argument("checkpoints", type=Path, nargs="+", help="checkpoints from `mmitf train`")
     p.add_argument("--out", type=Path, default=Path("weights"))
+    p.add_argument("--default", choices=KINDS, help="the model of requests that name none")
+    p.add_argument("--only", action="store_true",
+                   help="keep only these models in the folder (delete the others)")  # fmt: skip
     p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("evaluate", help="the paper's evaluation on simulated and real frames")
@@ -481,6 +489,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="tiny cross-validation runs, for tests")
     p.add_argument("--cv-epochs", type=int, help="epochs per fold (default: the shipped models')")
     p.add_argument("--cv-samples-per-epoch", type=int, help="samples per fold epoch")
+    p.add_argument("--cv-models", nargs="+", choices=KINDS,
+                   help="cross-validate these only (default: every shipped model)")  # fmt: skip
     p.add_argument("--cv-jobs", type=int, default=1,
                    help="trainings at once, a process of one thread each (default 1)")  # fmt: skip
     p.add_argument("--update-manifest", action="store_true",

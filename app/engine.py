@@ -139,6 +139,15 @@ def check_files(
             )
 
 
+def manifest_default(weights_dir: Path) -> str | None:
+    """The model a weights folder's manifest names as its default (``"default"``), if any."""
+    path = Path(weights_dir) / "manifest.json"
+    if not path.is_file():
+        return None
+    default = json.loads(path.read_text()).get("default")
+    return str(default) if default else None
+
+
 def load_models(
     weights_dir: Path, *, threads: int = 1, optimize: bool = True
 ) -> dict[str, LoadedModel]:

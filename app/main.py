@@ -22,7 +22,7 @@ from fastapi.routing import APIRoute
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.detectors.objects import OnnxObjectDetector, load_detector
-from app.engine import load_models
+from app.engine import load_models, manifest_default
 from app.errors import install_handlers
 from app.keepawake import KeepAwake
 from app.pipeline import HandFinder, ObjectFinder, Pipeline, Predictor
@@ -62,11 +62,15 @@ async def start_service(state: ServiceState) -> None:
             optimize=settings.graph_optimization,
         ),
     )
-    if settings.default_model not in models:
+    default = settings.default_model or manifest_default(settings.weights_dir)
+    if default not in models:
+        given = "MMITF_DEFAULT_MODEL" if settings.default_model else "the manifest's default"
         raise RuntimeError(
-            f"MMITF_DEFAULT_MODEL={settings.default_model} is not among the weights "
-            f"({', '.join(models)})"
+            f"{given} {default} is not among the weights ({', '.join(models)}); set "
+            "MMITF_DEFAULT_MODEL to one of them"
         )
+    # from here on every part reads the resolved default
+    state.settings = settings = settings.model_copy(update={"default_model": default})
     # a detector folder that exists but cannot be loaded stops the start here (DetectorError)
     detector, detector_status = await loop.run_in_executor(
         None, lambda: load_object_finder(settings)

@@ -22,7 +22,7 @@ from app import batcher as queue
 from app.calibration import baseline_logits, probabilities
 from app.detectors.hands import DetectedHand, HandDetector
 from app.detectors.objects import OnnxObjectDetector
-from app.engine import BaselineEngine, LoadedModel, MMITFEngine
+from app.engine import BaselineEngine, LoadedModel, MMITFEngine, manifest_default
 from app.errors import (
     ClientGone,
     DeadlineExceeded,
@@ -267,6 +267,8 @@ class Predictor:
     ) -> None:
         self.models = models
         self.settings = settings
+        # the model of requests that name none: the setting, else the weights' manifest's
+        self.default = settings.default_model or manifest_default(settings.weights_dir)
         self.queues: dict[str, queue.Batcher[Job, Scored]] = {}
         self._worker = queue.Worker("inference")  # one thread: one batch at a time, any model
         for name, m in models.items():
@@ -302,8 +304,8 @@ class Predictor:
             batch_function(m)([Job(scene)])
 
     def model(self, name: str | None) -> LoadedModel:
-        key = name or self.settings.default_model
-        if key not in self.models:
+        key = name or self.default
+        if key is None or key not in self.models:
             raise InvalidInput(
                 f"no model {key!r}; served: {', '.join(sorted(self.models))}", code="unknown_model"
             )

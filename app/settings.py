@@ -22,7 +22,11 @@ class Settings(BaseSettings):
 
     # models
     weights_dir: Path = Field(DEFAULT_WEIGHTS, description="folder of the ONNX files and manifest")
-    default_model: ModelName = "mmitf3"
+    default_model: ModelName | None = Field(
+        None,
+        description="the model of requests that name none (default: the weights' manifest's "
+        "default)",
+    )
     intra_op_threads: int = Field(1, ge=1, description="ONNX Runtime threads per session")
     graph_optimization: bool = True
 

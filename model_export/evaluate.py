@@ -21,6 +21,7 @@ normalises each row.
 
 from __future__ import annotations
 
+import textwrap
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -169,7 +170,7 @@ def draw_confusion(conf: PatchConfusion, path: Any, title: str) -> None:
             if v >= 0.005:
                 ax.text(j, i, f"{v:.2f}"[1:] if v < 1 else "1", ha="center", va="center",
                         fontsize=5.5, color="white" if v > 0.6 else "black")  # fmt: skip
-    ax.set_title(title, fontsize=9)
+    ax.set_title(textwrap.fill(title, 48), fontsize=9)
     fig.colorbar(im, ax=ax, fraction=0.046)
     fig.tight_layout()
     fig.savefig(path, dpi=150)
@@ -214,10 +215,14 @@ def torch_baseline_scorer(mlp: Any) -> Scorer:
     return score
 
 
-def geometry_scorer() -> Scorer:
-    """The DIP -> TIP geometry rule: the object at the smallest angle θ to the finger vector (the
-    feature itself, no learning). It always names an object: it has no "not pointing"."""
-    from app.features import relation_angles
+GEOMETRY_LINES = {"geometry": 0, "geometry_pip": 1, "geometry_mcp": 2}  # column of ``angles``
+
+
+def geometry_scorer(line: int = 0) -> Scorer:
+    """A geometry rule: the object at the smallest angle θ to a line of the index finger (the
+    ``angles`` feature's column ``line``: 0 DIP -> TIP, the paper's relation; 1 PIP -> TIP; 2
+    MCP -> TIP), no learning. It always names an object: it has no "not pointing"."""
+    from app.features import finger_angles
 
     def score(items: HandItems) -> Scores:
         out: Scores = []
@@ -225,11 +230,24 @@ def geometry_scorer() -> Scorer:
             n = int(items.num_objects[i])
             s = np.full(n + 1, -10.0)  # the non-object token never wins
             if n:
-                s[:n] = -relation_angles(items.landmarks[i], items.centroids[i, :n])
+                s[:n] = -finger_angles(items.landmarks[i], items.centroids[i, :n])[:, line]
             out.append(s)
         return out
 
     return score
+
+
+def feature_scale(items: HandItems) -> dict[str, dict[str, float]]:
+    """How large a hand is in ``pose`` (landmarks over the image size): the largest
+    wrist-to-landmark distance and the DIP -> TIP length, 10th / 50th / 90th percentile."""
+    pose = items.landmarks / items.image_size[:, None, :]
+    extent = np.linalg.norm(pose - pose[:, :1], axis=-1).max(axis=1)
+    dip_tip = np.linalg.norm(pose[:, 8] - pose[:, 7], axis=-1)
+    out = {}
+    for name, v in (("hand_extent", extent), ("dip_tip", dip_tip)):
+        p10, p50, p90 = (float(x) for x in np.percentile(v, [10, 50, 90]))
+        out[name] = {"p10": round(p10, 4), "p50": round(p50, 4), "p90": round(p90, 4)}
+    return out
 
 
 def onnx_scorer(kind: str, path: Any, threads: int = 1, *, logits: bool = False) -> Scorer:

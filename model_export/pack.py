@@ -41,10 +41,14 @@ def read_manifest(folder: Path) -> dict[str, Any]:
     return manifest
 
 
-def export_checkpoints(checkpoints: Sequence[Path], out: Path) -> dict[str, Any]:
+def export_checkpoints(
+    checkpoints: Sequence[Path], out: Path, *, default: str | None = None, keep: bool = True
+) -> dict[str, Any]:
     """Export each checkpoint to ``out``, check it, and (re)write ``out/manifest.json``; entries of
-    files not exported now are kept. The checkpoint itself is copied to ``out/checkpoints/`` so the
-    ONNX files can be checked against the model rebuilt from its stored arguments."""
+    files not exported now are kept (``keep=False``: dropped, their files deleted). The checkpoint
+    itself is copied to ``out/checkpoints/`` so the ONNX files can be checked against the model
+    rebuilt from its stored arguments. ``default`` sets the model the service answers with when a
+    request names none."""
     import shutil
 
     from app.engine import BaselineEngine, MMITFEngine, sha256
@@ -64,9 +68,11 @@ def export_checkpoints(checkpoints: Sequence[Path], out: Path) -> dict[str, Any]
 
     out = Path(out)
     manifest = read_manifest(out)
+    exported = set()
     for ckpt_path in checkpoints:
         kind, model, ckpt = load_checkpoint(ckpt_path)
         name = FILE_NAMES[kind]
+        exported.add(name)
         path = out / name
         checks: dict[str, Any] = {}
         if kind == "baseline":
@@ -119,6 +125,16 @@ def export_checkpoints(checkpoints: Sequence[Path], out: Path) -> dict[str, Any]
             "calibration": history.get("calibration") or None,
             "evaluation": evaluation,
         }
+    if not keep:
+        for name in set(manifest["files"]) - exported:
+            entry = manifest["files"].pop(name)
+            (out / name).unlink(missing_ok=True)
+            (out / entry["checkpoint"]["path"]).unlink(missing_ok=True)
+    if default is not None:
+        kinds = {e["kind"] for e in manifest["files"].values()}
+        if default not in kinds:
+            raise ValueError(f"the default {default} is not among the models {sorted(kinds)}")
+        manifest["default"] = default
     manifest["format"] = MANIFEST_FORMAT
     write_manifest(out / "manifest.json", manifest)
     return manifest
@@ -129,8 +145,12 @@ def _fmt(m: dict[str, Any], key: str) -> str:
     return f"{v['mean']:.3f} ± {v['std']:.3f}" if isinstance(v, dict) else f"{v:.3f}"
 
 
+RULE_TITLES = {"geometry": "DIP → TIP rule", "geometry_pip": "PIP → TIP rule",
+               "geometry_mcp": "MCP → TIP rule"}  # fmt: skip
+
+
 def _title(kind: str) -> str:
-    return TITLES.get(kind, kind)
+    return TITLES.get(kind, RULE_TITLES.get(kind, kind))
 
 
 def _ordered(kinds: Sequence[str]) -> list[str]:
@@ -217,7 +237,8 @@ def _markdown(report: dict[str, Any]) -> str:
             + " | ".join(_fmt(report["test"][kind], k) for k in METRICS)
             + " |"
         )
-    cols = kinds + (["geometry"] if "geometry" in report["breakdown"] else [])
+    cols = kinds + [k for k in ("geometry", "geometry_pip", "geometry_mcp")
+                    if k in report["breakdown"]]  # fmt: skip
     lines += ["", "Cases of the simulated test scenes (shipped weights): accuracy (hands)", ""]
     lines.append("| case | " + " | ".join(_title(k) for k in cols) + " |")
     lines.append("|---|" + "---|" * len(cols))
@@ -228,6 +249,12 @@ def _markdown(report: dict[str, Any]) -> str:
             continue
         cells = [f"{report['breakdown'][k][tag]['accuracy']:.3f}" for k in cols]
         lines.append(f"| {tag} ({n}) | " + " | ".join(cells) + " |")
+    if report.get("feature_scale"):
+        ext, dip = report["feature_scale"]["hand_extent"], report["feature_scale"]["dip_tip"]
+        lines += ["", f"In `pose` (landmarks over the image size) the test scenes' hands span "
+                  f"{ext['p50']:.3f} of the frame from the wrist (10th / 90th percentile "
+                  f"{ext['p10']:.3f} / {ext['p90']:.3f}); their DIP -> TIP segment is "
+                  f"{dip['p50']:.4f} ({dip['p10']:.4f} / {dip['p90']:.4f})."]  # fmt: skip
     for key, title, groups in (
         ("real_shapes", "Held-out real hand shapes in tabletop frames (the test pool; "
          "`model_export/realchecks.py`): rate of the right answer (hands)",
@@ -291,9 +318,12 @@ def run_evaluation(
     photos: Path | None = None,
     reliability_png: Path | None = None,
     cv_jobs: int = 1,
+    cv_models: Sequence[str] | None = None,
 ) -> dict[str, Any]:
     from model_export.evaluate import (
+        GEOMETRY_LINES,
         calibration_check,
+        feature_scale,
         geometry_scorer,
         photo_check,
         real_shape_check,
@@ -348,8 +378,11 @@ def run_evaluation(
                     rel(report["calibration"][k]["calibrated"]))
                    for k in _ordered(list(report["calibration"]))]  # fmt: skip
         draw_reliability(ordered, reliability_png or out / "reliability.png")
-    checks = {**scorers, "geometry": geometry_scorer()}
-    report["breakdown"]["geometry"] = breakdown(test, checks["geometry"](items))
+    rules = {name: geometry_scorer(line) for name, line in GEOMETRY_LINES.items()}
+    for name, rule in rules.items():
+        report["breakdown"][name] = breakdown(test, rule(items))
+    report["feature_scale"] = feature_scale(items)
+    checks = {**scorers, **rules}
     if hand_shapes is not None and Path(hand_shapes).exists():
         report["real_shapes"] = real_shape_check(checks, hand_shapes)
     if photos is not None and Path(photos).exists():
@@ -371,7 +404,7 @@ def run_evaluation(
                 train_cfg = replace(train_cfg, epochs=cv_epochs)
             if cv_samples_per_epoch:
                 train_cfg = replace(train_cfg, samples_per_epoch=cv_samples_per_epoch)
-        kinds = _ordered(list(scorers))
+        kinds = _ordered([k for k in scorers if cv_models is None or k in cv_models])
         report["cv"] = cross_validate(ds, kinds, cfgs, train_cfg, folds=folds, jobs=cv_jobs)
         report["cv_train_args"] = train_cfg.to_dict()
     if report["default"] in scorers:
@@ -384,9 +417,11 @@ def run_evaluation(
 
         for entry in manifest["files"].values():
             kind = entry["kind"]
-            cv_figures = report.get("cv", {}).get(kind, {}).get("mean_std")
-            if not cv:  # not re-run: an evaluation there is of this checkpoint (export kept it)
-                cv_figures = (entry.get("evaluation") or {}).get("cv")
+            # not re-run for this model: an evaluation there is of this checkpoint's training
+            # recipe (export keeps it only for the same checkpoint)
+            cv_figures = report.get("cv", {}).get(kind, {}).get("mean_std") or (
+                entry.get("evaluation") or {}
+            ).get("cv")
             cal = report["calibration"][kind]
             entry["evaluation"] = {
                 "file_sha256": entry["sha256"],  # the file these figures were measured on

@@ -20,6 +20,7 @@ from app.settings import Settings
 from .conftest import HAND_PHOTOS, ROOT, TABLETOP, need
 
 WEIGHTS = ROOT / "weights"
+DEFAULT = json.loads((WEIGHTS / "manifest.json").read_text())["default"]  # the served default
 
 
 def settings(**kw) -> Settings:  # type: ignore[no-untyped-def]
@@ -90,7 +91,7 @@ def test_keypoints_json_answers_the_contract(client) -> None:  # type: ignore[no
     scores = [o["score"] for o in hand["ranking"]]
     assert scores == sorted(scores, reverse=True) and len(scores) == 2
     assert 0 <= hand["no_object_score"] <= 1
-    assert out["model"]["name"] == "mmitf3" and len(out["model"]["version"]) == 12
+    assert out["model"]["name"] == DEFAULT and len(out["model"]["version"]) == 12
     assert set(out["timings_ms"]) == {"decode", "hands", "objects", "queue", "inference", "total"}
 
 
@@ -486,8 +487,12 @@ def test_health_ready_info_and_metrics(client) -> None:  # type: ignore[no-untyp
     assert client.get("/healthz").json() == {"status": "ok"}
     assert client.get("/readyz").json() == {"status": "ready"}
     info = client.get("/info").json()
-    assert set(info["models"]) == {"mmitf3", "mmitf2", "baseline"}
-    assert info["models"]["mmitf3"]["evaluation"]["test"]["accuracy"] > 0.5
+    manifest = json.loads((WEIGHTS / "manifest.json").read_text())
+    assert set(info["models"]) == {e["kind"] for e in manifest["files"].values()}
+    assert info["default_model"] == DEFAULT == manifest["default"]
+    served = info["models"][DEFAULT]
+    assert served["evaluation"]["test"]["accuracy"] > 0.5 and served["temperature"] > 0
+    assert "hand" in served["inputs"] and info["models"]["mmitf3"]["calibration"]["hands"] > 0
     assert info["limits"]["max_objects"] == 63 and info["objects"]["detector"] is None
     assert info["stream"] == {"max_streams": 16, "tracking": True, "backlog": 3, "palm_every": 3}
     assert info["batching"]["max_image_queue"] == 64
@@ -541,7 +546,7 @@ def test_not_ready_before_startup() -> None:
 
 def test_queue_full_is_503_with_retry_after() -> None:
     with TestClient(create_app(settings(max_queue=1))) as c:
-        queue = c.app.state.service.predictor.queues["mmitf3"]
+        queue = c.app.state.service.predictor.queues[DEFAULT]
         gate = threading.Event()
         run = queue._fn
 
@@ -647,3 +652,28 @@ def test_annotate_returns_the_frame_with_the_answer_drawn(client, annotations) -
     assert error_of(r) == (422, "objects_required")
     r = client.post("/predict?annotate=true", json=body())
     assert error_of(r) == (422, "annotate_needs_image")
+
+
+def test_the_default_model_is_the_manifest_s_unless_set(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    import shutil
+
+    assert DEFAULT != "mmitf2"
+    with TestClient(create_app(settings(default_model="mmitf2"))) as c:
+        assert c.get("/info").json()["default_model"] == "mmitf2"
+        assert c.post("/predict", json=body()).json()["model"]["name"] == "mmitf2"
+        named = c.post("/predict", json=body(model=DEFAULT)).json()
+        assert named["model"]["name"] == DEFAULT
+    # a manifest whose default is not among its files: the start fails and says what to set
+    for f in WEIGHTS.iterdir():
+        if f.is_file():
+            shutil.copy(f, tmp_path / f.name)
+    manifest = json.loads((tmp_path / "manifest.json").read_text())
+    manifest["default"] = "mmitf3-hand"
+    (tmp_path / "manifest.json").write_text(json.dumps(manifest))
+    with (
+        pytest.raises(RuntimeError, match="MMITF_DEFAULT_MODEL"),
+        TestClient(create_app(Settings(weights_dir=tmp_path))),
+    ):
+        pass
+    with TestClient(create_app(Settings(weights_dir=tmp_path, default_model="mmitf2"))) as c:
+        assert c.get("/info").json()["default_model"] == "mmitf2"

@@ -7,7 +7,7 @@ import pytest
 from app.cli import main
 from model_export.dataset import load_dataset
 
-from .conftest import HAND_SHAPES, TABLETOP, need
+from .conftest import HAND_SHAPES, ROOT, TABLETOP, need
 
 
 def test_data_writes_the_dataset_and_the_split(tmp_path, capsys) -> None:
@@ -84,7 +84,8 @@ def test_predict_runs_the_image_pipeline_in_process(tmp_path, capsys) -> None:
     assert main(["predict", str(TABLETOP / "frame1.jpg"), "--objects", str(objects),
                  "--out", str(drawn)]) == 0  # fmt: skip
     out = json.loads(capsys.readouterr().out)
-    assert out["hands"][0]["target"]["label"] == "red" and out["model"]["name"] == "mmitf3"
+    default = json.loads((ROOT / "weights" / "manifest.json").read_text())["default"]
+    assert out["hands"][0]["target"]["label"] == "red" and out["model"]["name"] == default
     from PIL import Image
 
     with Image.open(drawn) as img:

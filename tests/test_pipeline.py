@@ -93,7 +93,9 @@ def test_evaluate_writes_the_report_and_fills_the_manifest(trained) -> None:
     assert set(report["test"]) == set(KINDS)
     # the real-hand checks, beside the DIP -> TIP rule; calibration; the default's targets
     photos = report["photos"]["rates"]
-    assert set(photos) == {*KINDS, "geometry"} and photos["geometry"]["not_pointing"]["n"] == 10
+    rules = {"geometry", "geometry_pip", "geometry_mcp"}
+    assert set(photos) == {*KINDS, *rules} and photos["geometry"]["not_pointing"]["n"] == 10
+    assert set(report["feature_scale"]) == {"hand_extent", "dip_tip"}
     if HAND_SHAPES.exists():
         assert report["real_shapes"]["rates"]["geometry"]["not_pointing"]["rate"] == 0.0
         assert report["real_shapes"]["rates"]["mmitf3"]["pointing"]["n"] > 100
