@@ -289,8 +289,10 @@ def cmd_predict(args: argparse.Namespace) -> int:
     from app.detectors.objects import DetectorError
     from app.engine import load_models
     from app.errors import ServiceError, _describe
+    from app.frames import HandFinder, ObjectFinder
+    from app.inference import Predictor
     from app.main import load_object_finder
-    from app.pipeline import HandFinder, ObjectFinder, Pipeline, Predictor
+    from app.pipeline import Pipeline
     from app.schemas import ObjectIn
 
     settings = _settings(args)

@@ -8,8 +8,8 @@
     ├── Unavailable         503       not ready, draining, or the queue is full (Retry-After)
     └── DeadlineExceeded    504       the request's deadline passed before it was served
 
-Library errors (``FeatureError``, the batcher's) are translated into these at one boundary, in
-``app/pipeline.py``.
+Library errors are translated into these where they arise: ``FeatureError`` in
+``app/scene.py``, the batcher's in ``app/inference.py``.
 """
 
 from __future__ import annotations

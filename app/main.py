@@ -24,8 +24,10 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from app.detectors.objects import OnnxObjectDetector, load_detector
 from app.engine import load_models, manifest_default
 from app.errors import install_handlers
+from app.frames import HandFinder, ObjectFinder
+from app.inference import Predictor
 from app.keepawake import KeepAwake
-from app.pipeline import HandFinder, ObjectFinder, Pipeline, Predictor
+from app.pipeline import Pipeline
 from app.routes import api_router
 from app.settings import Settings, get_settings
 from app.state import ServiceState

@@ -31,8 +31,9 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import numpy.typing as npt
 
-if TYPE_CHECKING:  # the pipeline owns a SceneCache; only its types are needed here
-    from app.pipeline import FloatArray, ObjectFinder, SceneObject
+if TYPE_CHECKING:  # the pipeline owns a SceneCache; only these types are needed here
+    from app.frames import ObjectFinder
+    from app.scene import FloatArray, SceneObject
 
 THUMB = (64, 48)  # width, height of the change-detection thumbnail
 MATCH_IOU = 0.3

@@ -11,7 +11,9 @@ from app.metrics import Metrics
 from app.settings import Settings
 
 if TYPE_CHECKING:
-    from app.pipeline import HandFinder, ObjectFinder, Pipeline, Predictor
+    from app.frames import HandFinder, ObjectFinder
+    from app.inference import Predictor
+    from app.pipeline import Pipeline
 
 
 @dataclass

@@ -343,7 +343,7 @@ def mediapipe_ms(jpeg: bytes, repeats: int = 30) -> float:
 
 def photo_detector() -> Any:
     """MediaPipe with the server's settings, as its photo detector is made
-    (``app.pipeline.HandFinder``)."""
+    (``app.frames.HandFinder``)."""
     from app.detectors.hands import HandDetector
     from app.settings import Settings
 

@@ -149,7 +149,8 @@ def fastapi_overheads() -> dict[str, dict[str, float]]:
 
 def one_hand_job() -> tuple[Any, Any]:
     from app.engine import load_models
-    from app.pipeline import Job, SceneObject, batch_function, build_scene
+    from app.inference import Job, batch_function
+    from app.scene import SceneObject, build_scene
     from app.settings import Settings
 
     settings = Settings()
@@ -215,7 +216,7 @@ def mediapipe_start_and_cold_onnx() -> dict[str, float]:
                 t = time.perf_counter()
                 d.detect(rgb)
                 later.append(time.perf_counter() - t)
-    from app.pipeline import HandFinder
+    from app.frames import HandFinder
     from app.settings import Settings
 
     hands = HandFinder(Settings(stream_spare_detectors=0))

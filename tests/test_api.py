@@ -305,7 +305,7 @@ def test_a_hand_reaching_past_a_close_crop_is_still_answered(client) -> None:  #
 
 
 def busy(line: Any) -> threading.Event:
-    """Hold an ``app.pipeline.ImageLine``'s thread until the returned event is set."""
+    """Hold an ``app.frames.ImageLine``'s thread until the returned event is set."""
     free = threading.Event()
     line.executor.submit(free.wait)
     return free

@@ -263,7 +263,8 @@ def test_submit_before_start_is_refused() -> None:
 def test_a_client_that_disconnects_is_withdrawn_before_inference() -> None:
     """Predictor.score with a `gone` signal: the request leaves the queue unrun."""
     from app.errors import ClientGone
-    from app.pipeline import Predictor, Scene
+    from app.inference import Predictor
+    from app.scene import Scene
 
     async def main() -> None:
         rec = Recorder(fn=lambda _job: ([], 0.0))  # type: ignore[arg-type,return-value]

@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
+from app.frames import ObjectFinder
 from app.main import create_app
-from app.pipeline import ObjectFinder, SceneObject
+from app.scene import SceneObject
 from app.scenes import SceneObjects, change, hand_mask, match, thumbnail
 from app.settings import Settings
 

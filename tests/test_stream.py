@@ -163,7 +163,7 @@ def test_a_detector_being_taken_when_the_client_goes_away_is_released(monkeypatc
     import time
 
     from app.detectors.hands import HandDetector
-    from app.pipeline import HandFinder
+    from app.frames import HandFinder
 
     taking, go = threading.Event(), threading.Event()
     taken: list[HandDetector] = []
@@ -207,7 +207,7 @@ def test_making_a_streams_detector_does_not_count_against_its_first_frames_deadl
     passed in the queue": its clock ran while its MediaPipe instance was made."""
     import time
 
-    from app.pipeline import HandFinder
+    from app.frames import HandFinder
 
     real_take = HandFinder.take_stream_detector
 
@@ -227,7 +227,7 @@ def test_making_a_streams_detector_does_not_count_against_its_first_frames_deadl
 
 def test_a_stream_that_connects_while_the_spare_is_made_waits_for_it(monkeypatch) -> None:  # type: ignore[no-untyped-def]
     """One MediaPipe start-up, not two side by side, when a stream comes right after another."""
-    from app.pipeline import HandFinder
+    from app.frames import HandFinder
 
     hands = HandFinder(Settings(weights_dir=WEIGHTS))
     made = []
@@ -252,7 +252,7 @@ def test_a_stream_that_connects_while_the_spare_is_made_waits_for_it(monkeypatch
 def test_streams_detectors_look_for_more_hands_as_often_as_set() -> None:
     """``MMITF_STREAM_PALM_EVERY`` reaches every stream's MediaPipe, the spares and those made
     for another ``max_hands``; the photo detector runs its palm detector on every image."""
-    from app.pipeline import HandFinder
+    from app.frames import HandFinder
 
     hands = HandFinder(Settings(weights_dir=WEIGHTS, stream_palm_every=3))
     try:

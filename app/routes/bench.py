@@ -14,18 +14,10 @@ import time
 import orjson
 from fastapi import APIRouter, Request, Response
 
-from app.pipeline import (
-    Job,
-    Scene,
-    batch_features,
-    batch_function,
-    build_scene,
-    new_timings,
-    objects_from_request,
-    response,
-)
+from app.inference import Job, batch_features, batch_function
 from app.routes.deps import serving
 from app.routes.predict import _loads
+from app.scene import Scene, build_scene, new_timings, objects_from_request, response
 from app.schemas import PredictRequest
 from app.state import ServiceState
 

@@ -58,15 +58,9 @@ from pydantic import TypeAdapter, ValidationError
 
 from app.detectors.hands import HandDetector
 from app.errors import InvalidInput, PayloadTooLarge, ServiceError, _describe
-from app.pipeline import (
-    HandFinder,
-    Pipeline,
-    build_scene,
-    decode_and_detect,
-    ms,
-    new_timings,
-    objects_from_request,
-)
+from app.frames import HandFinder, decode_and_detect
+from app.pipeline import Pipeline
+from app.scene import build_scene, ms, new_timings, objects_from_request
 from app.scenes import SceneObjects
 from app.schemas import ObjectIn, PredictRequest
 from app.state import ServiceState

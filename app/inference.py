@@ -1,0 +1,183 @@
+"""The model side: a request's hands as one job of a model's batching queue, the batch
+functions that run an engine on many jobs at once, and :class:`Predictor`, which owns the models
+and their queues.
+
+The queue's own errors become the service's here: a full queue or a draining service is a 503,
+a passed deadline a 504."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from app import batcher as queue
+from app.calibration import baseline_logits, probabilities
+from app.engine import BaselineEngine, LoadedModel, MMITFEngine, manifest_default
+from app.errors import DeadlineExceeded, InvalidInput, Unavailable
+from app.features import FeatureBatch, encode_batch
+from app.gone import Gone, unless_gone
+from app.scene import HandScores, Scene, SceneObject, build_scene
+from app.settings import Settings
+
+
+@dataclass
+class Job:
+    """One request's hands for one model: the batching queue's item (its size: the hands)."""
+
+    scene: Scene
+
+
+Scored = tuple[list[HandScores], float]  # each hand's answer, and the batch's inference seconds
+
+
+def batch_features(jobs: Sequence[Job]) -> FeatureBatch:
+    """Every hand of the jobs as one padded batch: ``encode_batch`` once for all of them."""
+    pairs = [(job.scene, h) for job in jobs for h in job.scene.hands]
+    n_max = max(len(scene.objects) for scene, _ in pairs)
+    landmarks = np.stack([h.landmarks for _, h in pairs])
+    centroids = np.zeros((len(pairs), n_max, 2))
+    counts = np.zeros(len(pairs), dtype=np.int64)
+    sizes = np.empty((len(pairs), 2))
+    for k, (scene, _) in enumerate(pairs):
+        n = len(scene.objects)
+        centroids[k, :n] = scene.centroids
+        counts[k] = n
+        sizes[k] = (scene.width, scene.height)
+    return encode_batch(landmarks, centroids, counts, sizes, margin=None)  # checked already
+
+
+def _mmitf_batch(engine: MMITFEngine, temperature: float) -> Callable[[list[Job]], list[Scored]]:
+    def run(jobs: list[Job]) -> list[Scored]:
+        t = time.perf_counter()
+        scores, logits = engine.run(batch_features(jobs))
+        took = time.perf_counter() - t
+        out: list[Scored] = []
+        k = 0
+        for job in jobs:
+            tokens = len(job.scene.objects) + 1
+            rows = range(k, k + len(job.scene.hands))
+            per = [
+                HandScores(
+                    scores[r, :tokens].astype(np.float64),
+                    probabilities(logits[r, :tokens], temperature),
+                )
+                for r in rows
+            ]
+            k += len(job.scene.hands)
+            out.append((per, took))
+        return out
+
+    return run
+
+
+def _baseline_batch(
+    engine: BaselineEngine, temperature: float
+) -> Callable[[list[Job]], list[Scored]]:
+    def run(jobs: list[Job]) -> list[Scored]:
+        t = time.perf_counter()
+        landmarks = [h.landmarks for job in jobs for h in job.scene.hands]
+        centroids = [job.scene.centroids for job in jobs for _ in job.scene.hands]
+        scores = engine.scores(np.stack(landmarks), centroids)
+        took = time.perf_counter() - t
+        out: list[Scored] = []
+        k = 0
+        for job in jobs:
+            per = [HandScores(s, probabilities(baseline_logits(s), temperature))
+                   for s in scores[k : k + len(job.scene.hands)]]  # fmt: skip
+            out.append((per, took))
+            k += len(job.scene.hands)
+        return out
+
+    return run
+
+
+def batch_function(model: LoadedModel) -> Callable[[list[Job]], list[Scored]]:
+    """The batching queue's function for ``model``: jobs in, each hand's scores and
+    probabilities out (one model run for the whole batch)."""
+    if isinstance(model.engine, BaselineEngine):
+        return _baseline_batch(model.engine, model.temperature)
+    return _mmitf_batch(model.engine, model.temperature)
+
+
+class Predictor:
+    """The models and their batching queues (one per model, so a batch runs one model)."""
+
+    def __init__(
+        self,
+        models: dict[str, LoadedModel],
+        settings: Settings,
+        observer: Callable[[str], queue.BatchObserver] | None = None,
+    ) -> None:
+        self.models = models
+        self.settings = settings
+        # the model of requests that name none: the setting, else the weights' manifest's
+        self.default = settings.default_model or manifest_default(settings.weights_dir)
+        self.queues: dict[str, queue.Batcher[Job, Scored]] = {}
+        self._worker = queue.Worker("inference")  # one thread: one batch at a time, any model
+        for name, m in models.items():
+            self.queues[name] = queue.Batcher(
+                batch_function(m),
+                max_batch_size=settings.max_batch_size,
+                max_wait_ms=settings.max_wait_ms,
+                max_queue=settings.max_queue,
+                size_of=lambda job: max(1, len(job.scene.hands)),
+                worker=self._worker,
+                observer=observer(name) if observer else None,
+            )
+
+    async def start(self) -> None:
+        for q in self.queues.values():
+            await q.start()
+
+    async def stop(self, drain_s: float) -> None:
+        await asyncio.gather(*(q.stop(drain_s) for q in self.queues.values()))
+        self._worker.close()
+
+    def warm_up(self) -> None:
+        """One inference per model, so the first request does not pay for lazy initialisation."""
+        lm = np.tile([[100.0, 100.0]], (21, 1)) + np.arange(21)[:, None]
+        scene = build_scene(
+            640,
+            480,
+            [SceneObject(0, None, (320.0, 240.0), None, None, "client")],
+            [(lm, None)],
+            self.settings,
+        )
+        for m in self.models.values():
+            batch_function(m)([Job(scene)])
+
+    def model(self, name: str | None) -> LoadedModel:
+        key = name or self.default
+        if key is None or key not in self.models:
+            raise InvalidInput(
+                f"no model {key!r}; served: {', '.join(sorted(self.models))}", code="unknown_model"
+            )
+        return self.models[key]
+
+    async def score(
+        self, name: str, scene: Scene, deadline: float, gone: Gone | None = None
+    ) -> Scored:
+        """Every hand's scores (objects, then the non-object token), and the inference time.
+
+        ``gone`` resolves when the client disconnects: the request is then withdrawn from the
+        queue (never run) and :class:`ClientGone` raised, for there is nobody to answer."""
+        if not scene.hands:
+            return [], 0.0
+        try:
+            q = self.queues[name]
+            waits = q.busy or q.queued_units > 0  # an idle queue runs it at once: nothing to watch
+            future = q.submit(Job(scene), deadline=deadline)
+            if gone is None or not waits:
+                return await future
+            # the client going away cancels the future, and the queue drops it before inference
+            return await unless_gone(future, gone, "while its request waited")
+        except queue.QueueFull as exc:
+            raise Unavailable(f"overloaded: {exc}; retry shortly", code="queue_full") from exc
+        except queue.Draining as exc:
+            raise Unavailable(str(exc), code="draining") from exc
+        except queue.DeadlineExceeded as exc:
+            raise DeadlineExceeded(str(exc)) from exc

@@ -1,0 +1,185 @@
+"""The scene model: a frame's objects and hands, checked, and the answer built from a model's
+scores (the ranked objects, the target, ``POST /predict``'s response).
+
+Owns the request-side checks that need the limits (too many hands or objects, landmark shapes,
+coordinates outside the image: 422s) and nothing that runs a model."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import numpy.typing as npt
+
+from app.errors import InvalidInput
+from app.features import NUM_LANDMARKS, FeatureError, check_coordinates
+from app.schemas import ObjectIn
+from app.settings import Settings
+
+if TYPE_CHECKING:
+    from app.engine import LoadedModel
+
+FloatArray = npt.NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class SceneObject:
+    """An object of the frame as the response reports it."""
+
+    index: int
+    label: str | None
+    centroid: tuple[float, float]
+    box: tuple[float, float, float, float] | None
+    score: float | None  # a detector's confidence; None for the client's objects
+    source: str  # "client" or "detector"
+
+    def as_json(self) -> dict[str, Any]:
+        return {"index": self.index, "label": self.label, "centroid": self.centroid,
+                "box": self.box, "score": self.score, "source": self.source}  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Hand:
+    """A hand to score: its landmarks (pixels) and handedness (the person's own hand)."""
+
+    landmarks: FloatArray  # (21, 2)
+    handedness: str | None
+
+
+@dataclass(frozen=True)
+class Scene:
+    """What a frame holds, checked and ready for the model."""
+
+    width: int
+    height: int
+    objects: list[SceneObject]
+    centroids: FloatArray  # (N, 2)
+    hands: list[Hand]
+
+
+def objects_from_request(objects: Sequence[ObjectIn], settings: Settings) -> list[SceneObject]:
+    if len(objects) > settings.max_objects:
+        raise InvalidInput(
+            f"{len(objects)} objects sent; at most {settings.max_objects} are served "
+            "(MMITF_MAX_OBJECTS)",
+            code="too_many_objects",
+        )
+    out = []
+    for i, o in enumerate(objects):
+        if o.box is not None:
+            x0, y0, x1, y1 = o.box
+            centroid = ((x0 + x1) / 2.0, (y0 + y1) / 2.0)
+        else:
+            assert o.centroid is not None
+            centroid = o.centroid
+        out.append(SceneObject(i, o.label, centroid, o.box, None, "client"))
+    return out
+
+
+def build_scene(
+    width: int,
+    height: int,
+    objects: list[SceneObject],
+    hands: Sequence[tuple[Sequence[Sequence[float]] | FloatArray, str | None]],
+    settings: Settings,
+    *,
+    detected: bool = False,
+) -> Scene:
+    """Check a frame's hands and objects (422 on anything unusable); the features themselves are
+    computed for a whole batch at once, in the batch function. ``detected``: the hands are
+    MediaPipe's, found in the frame, so only the objects are checked against the image: a hand
+    partly out of the frame has landmarks beyond its edge, further than the margin a client's
+    may lie when the frame is a close crop, and the request must not fail on it."""
+    if len(hands) > settings.max_hands:
+        raise InvalidInput(
+            f"{len(hands)} hands sent; at most {settings.max_hands} are served (MMITF_MAX_HANDS)",
+            code="too_many_hands",
+        )
+    centroids = np.array([o.centroid for o in objects], dtype=np.float64).reshape(-1, 2)
+    checked = []
+    for i, (landmarks, handedness) in enumerate(hands):
+        lm = np.asarray(landmarks, dtype=np.float64)
+        if lm.shape != (NUM_LANDMARKS, 2):
+            raise InvalidInput(
+                f"hand {i} has {len(lm)} landmarks; MediaPipe's 21 (x, y) points are expected",
+                code="invalid_landmarks",
+            )
+        checked.append(Hand(lm, handedness))
+    try:
+        check_coordinates(
+            [] if detected else [h.landmarks for h in checked],
+            centroids,
+            (width, height),
+            settings.coordinate_margin,
+        )
+    except FeatureError as exc:
+        raise InvalidInput(str(exc), code="invalid_coordinates") from exc
+    return Scene(width, height, objects, centroids, checked)
+
+
+@dataclass(frozen=True)
+class HandScores:
+    """One hand's answer from a model: per token (its objects, then the non-object token) the
+    model's score and the calibrated probability (``app/calibration.py``; they sum to 1)."""
+
+    scores: FloatArray  # (N + 1,)
+    probabilities: FloatArray  # (N + 1,)
+
+
+def rank(scene: Scene, scored: Sequence[HandScores], top_k: int | None) -> list[dict[str, Any]]:
+    """The response's hands: objects ranked by score, the top token as the answer."""
+    n = len(scene.objects)
+    objects = scene.objects
+    out = []
+    for i, (hand, s) in enumerate(zip(scene.hands, scored, strict=True)):
+        values = [float(v) for v in s.scores]
+        probs = [float(v) for v in s.probabilities]
+        entries = [{"index": o.index, "label": o.label, "score": values[j],
+                    "probability": probs[j], "centroid": o.centroid}
+                   for j, o in enumerate(objects)]  # fmt: skip
+        order = sorted(range(n), key=lambda j: -values[j])
+        ranking = [entries[j] for j in order[: top_k if top_k is not None else n]]
+        pointing = n > 0 and values[order[0]] > values[n]
+        out.append({
+            "index": i,
+            "handedness": hand.handedness,
+            "landmarks": hand.landmarks.tolist(),
+            "pointing": pointing,
+            "target": entries[order[0]] if pointing else None,
+            "no_object_score": values[n],
+            "no_object_probability": probs[n],
+            "ranking": ranking,
+        })  # fmt: skip
+    return out
+
+
+def ms(seconds: float) -> float:
+    return round(seconds * 1000.0, 3)
+
+
+def new_timings(**given: float) -> dict[str, float]:
+    """The response's ``timings_ms``, in milliseconds."""
+    return {"decode": 0.0, "hands": 0.0, "objects": 0.0, "queue": 0.0, "inference": 0.0,
+            "total": 0.0, **given}  # fmt: skip
+
+
+def response(
+    scene: Scene,
+    chosen: LoadedModel,
+    scores: Sequence[HandScores],
+    top_k: int | None,
+    start: float,
+    timings: dict[str, float],
+) -> dict[str, Any]:
+    """The ``POST /predict`` response for a scored scene."""
+    timings["total"] = ms(time.perf_counter() - start)
+    return {
+        "image": {"width": scene.width, "height": scene.height},
+        "objects": [o.as_json() for o in scene.objects],
+        "hands": rank(scene, scores, top_k),
+        "model": {"name": chosen.name, "version": chosen.version},
+        "timings_ms": timings,
+    }
