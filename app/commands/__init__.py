@@ -1,0 +1,1 @@
+"""The ``mmitf`` subcommands, by side (``app/cli.py`` is the entry point)."""

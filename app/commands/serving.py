@@ -1,0 +1,202 @@
+"""The serving side of the ``mmitf`` command line: ``serve``, ``predict`` and ``detector``.
+
+Nothing here imports torch or ``model_export``: a machine that only serves installs neither."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from model_export.variants import KINDS  # the model names (no torch)
+
+if TYPE_CHECKING:
+    from app.settings import Settings
+
+
+def register(sub: Any) -> None:
+    """Add the serving commands to the ``mmitf`` parser's subcommands."""
+    p = sub.add_parser("serve", help="run the service on the shipped weights")
+    p.add_argument("--host", help="default 0.0.0.0 ($MMITF_HOST)")
+    p.add_argument("--port", type=int, help="default 8000 ($MMITF_PORT)")
+    p.add_argument("--workers", type=int, help="processes, default 1 ($MMITF_WORKERS)")
+    p.add_argument("--weights", type=Path, help="weights folder ($MMITF_WEIGHTS_DIR)")
+    p.set_defaults(func=cmd_serve)
+
+    p = sub.add_parser("predict", help="run the image pipeline on one frame, print the JSON")
+    p.add_argument("image", type=Path, help="a JPEG or PNG frame")
+    p.add_argument("--objects", type=Path, help="JSON list of {label, centroid | box}")
+    p.add_argument("--model", choices=KINDS)
+    p.add_argument("--top-k", type=int, dest="top_k")
+    p.add_argument("--weights", type=Path, help="weights folder ($MMITF_WEIGHTS_DIR)")
+    p.add_argument("--queries", nargs="+", help="without --objects: what the detector looks for")
+    p.add_argument("--out", type=Path, help="also write the frame with the answer drawn (JPEG)")
+    p.set_defaults(func=cmd_predict)
+
+    p = sub.add_parser("detector", help="the object detector: export, fetch, or a tiny stand-in")
+    p.add_argument("action", choices=["export", "fetch", "tiny"],
+                   help="export: a local checkpoint (folder or cached model id) to ONNX; "
+                   "fetch: download it (needs internet), then export; tiny: write a tiny random "
+                   "OWLv2 checkpoint, to try the plumbing offline")  # fmt: skip
+    p.add_argument("--model", help="checkpoint (default $MMITF_DETECTOR_MODEL)")
+    p.add_argument("--out", type=Path, help="default $MMITF_DETECTOR_DIR (weights/detector)")
+    p.add_argument("--queries", nargs="+", help="the default queries to embed")
+    p.add_argument("--int8", action="store_true", help="also write the int8 image graph")
+    p.add_argument("--check-images", nargs="+", type=Path, metavar="IMAGE",
+                   help="with --int8: photos (or folders of them) on which to compare int8's "
+                   "detections with fp32's; the figures go to detector.json")  # fmt: skip
+    p.set_defaults(func=cmd_detector)
+
+
+def _settings(args: argparse.Namespace) -> Settings:
+    from app.settings import Settings
+
+    overrides = {
+        k: v
+        for k, v in {
+            "host": getattr(args, "host", None),
+            "port": getattr(args, "port", None),
+            "workers": getattr(args, "workers", None),
+            "weights_dir": getattr(args, "weights", None),
+        }.items()
+        if v is not None
+    }
+    return Settings(**overrides)
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    from app.detectors.objects import DetectorError, verify
+    from app.engine import WeightsError, load_models
+    from app.server import serve
+
+    settings = _settings(args)
+    try:  # the checks the lifespan makes, so a bad weights or detector folder fails with its reason
+        load_models(settings.weights_dir)
+        if settings.detector_dir.exists():
+            verify(settings.detector_dir)
+    except (WeightsError, DetectorError) as exc:
+        print(f"mmitf serve: refusing to start: {exc}", file=sys.stderr)
+        return 2
+    serve(settings)
+    return 0
+
+
+def _read_objects(path: Path) -> list[Any]:
+    try:
+        data = json.loads(Path(path).read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path} is not valid JSON: {exc}") from exc
+    if isinstance(data, dict):
+        data = data.get("objects", data)
+    if not isinstance(data, list):
+        raise ValueError(f'{path}: expected a JSON list of objects, or {{"objects": [...]}}')
+    return data
+
+
+def cmd_predict(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from pydantic import TypeAdapter, ValidationError
+
+    from app.detectors.objects import DetectorError
+    from app.engine import load_models
+    from app.errors import ServiceError, _describe
+    from app.frames import HandFinder, ObjectFinder
+    from app.inference import Predictor
+    from app.main import load_object_finder
+    from app.pipeline import Pipeline
+    from app.schemas import ObjectIn
+
+    settings = _settings(args)
+    objects = None
+    if args.objects:
+        try:
+            objects = TypeAdapter(list[ObjectIn]).validate_python(_read_objects(args.objects))
+        except ValidationError as exc:
+            raise ValueError(f"{args.objects}: {_describe(exc.errors())}") from exc
+    finder = None
+    if objects is None:
+        finder = ObjectFinder(*load_object_finder(settings), max_waiting=settings.max_image_queue)
+        if not finder.available:
+            finder.close()
+            raise ValueError(
+                f"{finder.status}; or pass the frame's objects with --objects objects.json "
+                "(the JSON list of {label, centroid | box})"
+            )
+
+    async def run() -> str:
+        predictor = Predictor(load_models(settings.weights_dir), settings)
+        hands = HandFinder(settings)
+        await predictor.start()
+        try:
+            pipeline = Pipeline(predictor, hands, settings, objects=finder)
+            image_args = (Path(args.image).read_bytes(), objects, args.top_k, args.model,
+                          pipeline.deadline(600_000))  # fmt: skip
+            if args.out is None:
+                result = await pipeline.predict_image(*image_args, queries=args.queries)
+            else:
+                result, jpeg = await pipeline.predict_image_annotated(
+                    *image_args, queries=args.queries
+                )
+                Path(args.out).write_bytes(jpeg)
+            return json.dumps(result, indent=2)
+        finally:
+            await predictor.stop(1.0)
+            hands.close()
+            if finder is not None:
+                finder.close()
+
+    try:
+        print(asyncio.run(run()))
+    except (ServiceError, DetectorError) as exc:
+        print(f"mmitf predict: {getattr(exc, 'message', exc)}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def _image_files(paths: list[Path]) -> list[Path]:
+    """Files as given, and the JPEG / PNG files of folders, sorted."""
+    from app.detectors.objects import DetectorError
+
+    files: list[Path] = []
+    for path in paths:
+        if path.is_dir():
+            files += sorted(p for p in path.iterdir()
+                            if p.suffix.lower() in {".jpg", ".jpeg", ".png"})  # fmt: skip
+        elif path.is_file():
+            files.append(path)
+        else:
+            raise DetectorError(f"{path}: no such file or folder")
+    return files
+
+
+def cmd_detector(args: argparse.Namespace) -> int:
+    from app.detectors.objects import DEFAULT_QUERIES, DetectorError
+
+    settings = _settings(args)
+    out = args.out or settings.detector_dir
+    try:
+        if args.action == "tiny":
+            from model_export.detector import build_tiny_checkpoint
+
+            print(build_tiny_checkpoint(args.out or Path("runs/owlv2-tiny")))
+            return 0
+        from model_export.detector import export, fetch
+
+        model = args.model or settings.detector_model
+        queries = args.queries or settings.detector_queries or DEFAULT_QUERIES
+        images = _image_files(args.check_images or [])
+        if images and not args.int8:
+            raise DetectorError("--check-images compares int8 with fp32: add --int8")
+        if args.action == "fetch":
+            manifest = fetch(model, out, queries=queries, int8=args.int8, check_images=images)
+        else:
+            manifest = export(model, out, queries=queries, int8=args.int8, check_images=images)
+    except DetectorError as exc:
+        print(f"mmitf detector {args.action}: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps({"out": str(out), "parity": manifest["parity"], "int8": manifest["int8"]},
+                     indent=1))  # fmt: skip
+    return 0

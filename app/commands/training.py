@@ -1,0 +1,309 @@
+"""The training side of the ``mmitf`` command line: ``data``, ``synth``, ``train``, ``export``
+and ``evaluate``.
+
+Each command imports ``model_export`` (torch and the rest of the training dependencies) only
+when it runs, so ``mmitf serve`` starts without them."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from model_export.variants import KINDS  # the model names (no torch)
+
+if TYPE_CHECKING:
+    from model_export.dataset import Sample, Split
+    from model_export.synth import Scene, SimConfig
+
+# ../shared/data beside a source checkout; elsewhere pass the paths explicitly
+_SHARED_DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
+
+
+def register(sub: Any) -> None:
+    """Add the data and training commands to the ``mmitf`` parser's subcommands."""
+    p = sub.add_parser("data", help="write simulated base samples and the paper's scene split")
+    p.add_argument("out", type=Path, help="output folder")
+    _add_sim_args(p)
+    p.set_defaults(func=cmd_data)
+
+    p = sub.add_parser("synth", help="draw simulated samples, or real frames, to a PNG")
+    p.add_argument("--preview", type=Path, required=True, help="PNG to write")
+    p.add_argument("--n", type=int, default=16, help="samples to draw (default 16)")
+    p.add_argument("--data", type=Path, help="draw from this dataset instead of simulating")
+    p.add_argument(
+        "--real",
+        type=Path,
+        action="append",
+        help="a real frame (or a folder of them) with annotations.json beside it; repeatable",
+    )
+    _add_sim_args(p)
+    p.set_defaults(func=cmd_synth)
+
+    p = sub.add_parser("train", help="train MM-ITF or the baseline's pointing MLP")
+    p.add_argument("--data", type=Path, required=True, help="a dataset written by `mmitf data`")
+    p.add_argument("--model", choices=KINDS, default="mmitf3",
+                   help="which model (model_export/variants.py)")  # fmt: skip
+    p.add_argument("--fold", type=int, default=0, help="train / validation scenes of this fold")
+    p.add_argument("--no-extra", action="store_true", help="leave out the extra training scenes")
+    p.add_argument("--out", type=Path, required=True, help="checkpoint to write (.pt)")
+    p.add_argument("--quick", action="store_true", help="a tiny run, for tests")
+    p.add_argument("--epochs", type=int)
+    p.add_argument("--samples-per-epoch", type=int)
+    p.add_argument("--batch-size", type=int)
+    p.add_argument("--lr", type=float)
+    p.add_argument("--patience", type=int)
+    p.add_argument("--seed", type=int)
+    p.add_argument("--threads", type=int)
+    p.add_argument("--turn-negatives", type=float, metavar="SHARE",
+                   help="also turn this share of the non-pointing hands about the wrist by any "
+                        "angle (not the paper's; default 0)")  # fmt: skip
+    p.add_argument("--d-model", type=int, default=48)
+    p.add_argument("--heads", type=int, default=4)
+    p.add_argument("--layers", type=int, default=2, help="encoder and decoder layers each")
+    p.add_argument("--ffn", type=int, default=96)
+    p.add_argument("--dropout", type=float, default=0.1)
+    p.add_argument("--relation-location", action="store_true",
+                   help="ablation: add object locations to the relationship tokens")  # fmt: skip
+    p.add_argument("--hand-shape", choices=["none", "channel", "token", "both"],
+                   help="ablation: how it reads the hand (default: the model's own)")  # fmt: skip
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("export", help="export checkpoints to ONNX with parity checks and manifest")
+    p.add_argument("checkpoints", type=Path, nargs="+", help="checkpoints from `mmitf train`")
+    p.add_argument("--out", type=Path, default=Path("weights"))
+    p.add_argument("--default", choices=KINDS, help="the model of requests that name none")
+    p.add_argument("--only", action="store_true",
+                   help="keep only these models in the folder (delete the others)")  # fmt: skip
+    p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("evaluate", help="the paper's evaluation on simulated and real frames")
+    p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--weights", type=Path, default=Path("weights"))
+    p.add_argument("--out", type=Path, default=Path("runs/evaluation"))
+    p.add_argument("--real", type=Path, default=_SHARED_DATA / "images" / "tabletop",
+                   help="real tabletop frames with annotations.json")  # fmt: skip
+    p.add_argument("--cv", action="store_true", help="also run the 8-fold cross-validation")
+    p.add_argument("--folds-only", type=int, nargs="*", dest="folds_only",
+                   help="cross-validate on these folds only")  # fmt: skip
+    p.add_argument("--quick", action="store_true", help="tiny cross-validation runs, for tests")
+    p.add_argument("--cv-epochs", type=int, help="epochs per fold (default: the shipped models')")
+    p.add_argument("--cv-samples-per-epoch", type=int, help="samples per fold epoch")
+    p.add_argument("--cv-models", nargs="+", choices=KINDS,
+                   help="cross-validate these only (default: every shipped model)")  # fmt: skip
+    p.add_argument("--cv-jobs", type=int, default=1,
+                   help="trainings at once, a process of one thread each (default 1)")  # fmt: skip
+    p.add_argument("--update-manifest", action="store_true",
+                   help="write the figures into the weights' manifest.json")  # fmt: skip
+    p.add_argument("--hand-shapes", type=Path, default=_SHARED_DATA / "hand_shapes",
+                   help="real hand shapes (their test pool is checked)")  # fmt: skip
+    p.add_argument("--photos", type=Path, default=_SHARED_DATA / "images" / "hands",
+                   help="real photos of hands with labels.csv")  # fmt: skip
+    p.add_argument("--reliability", type=Path,
+                   help="the reliability diagram's PNG (default: OUT/reliability.png)")  # fmt: skip
+    p.set_defaults(func=cmd_evaluate)
+
+
+def _default_hand_shapes() -> Path:
+    return Path(os.environ.get("MMITF_HAND_SHAPES", _SHARED_DATA / "hand_shapes"))
+
+
+def _add_sim_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenes", type=int, default=30, help="number of scenes (default 30)")
+    p.add_argument("--frames", type=int, default=20, help="frames per scene (default 20)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--test", type=int, default=6, help="held-out test scenes (default 6)")
+    p.add_argument("--folds", type=int, default=8, help="cross-validation folds (default 8)")
+    p.add_argument("--extra-train-scenes", type=int, default=0,
+                   help="more scenes, for training only (default 0)")  # fmt: skip
+    p.add_argument(
+        "--real-shapes",
+        type=float,
+        default=0.25,
+        help="share of hands given a real MediaPipe hand configuration (default 0.25; 0: off)",
+    )
+    p.add_argument(
+        "--hard-negatives",
+        type=float,
+        default=0.5,
+        help="share of non-pointing hands held up, reaching or grasping instead of resting "
+        "(default 0.5)",
+    )
+    p.add_argument(
+        "--hand-shapes",
+        type=Path,
+        default=None,
+        help="folder of keypoint.csv (default: $MMITF_HAND_SHAPES or ../shared/data/hand_shapes)",
+    )
+
+
+def _simulate(args: argparse.Namespace) -> tuple[SimConfig, list[Scene], list[Sample], Split]:
+    from model_export.shapes import HandShapes
+    from model_export.synth import SimConfig, generate
+
+    cfg = SimConfig(
+        n_scenes=args.scenes,
+        frames_per_scene=args.frames,
+        seed=args.seed,
+        n_test=args.test,
+        n_folds=args.folds,
+        extra_train_scenes=args.extra_train_scenes,
+        real_shapes=args.real_shapes,
+        hard_negatives=args.hard_negatives,
+    )
+    shapes = None
+    if cfg.real_shapes > 0:
+        shapes = HandShapes.load(args.hand_shapes or _default_hand_shapes())
+    scenes, samples, split = generate(cfg, shapes)
+    return cfg, scenes, samples, split
+
+
+def cmd_data(args: argparse.Namespace) -> int:
+    from model_export.dataset import save_dataset
+    from model_export.synth import GENERATOR_VERSION
+
+    start = time.perf_counter()
+    cfg, scenes, samples, split = _simulate(args)
+    meta = {
+        "generator": GENERATOR_VERSION,
+        "config": cfg.to_json(),
+        "command": args.invocation,
+        "hand_shapes": str(args.hand_shapes or _default_hand_shapes())
+        if args.real_shapes
+        else None,
+    }
+    save_dataset(args.out, samples, [s.to_json() for s in scenes], split, meta)
+    hands = sum(len(s.hands) for s in samples)
+    print(
+        f"wrote {len(samples)} base samples ({hands} hands) of {len(scenes)} scenes to {args.out} "
+        f"in {time.perf_counter() - start:.1f} s; split: {len(split.test)} test scenes, "
+        f"{len(split.folds)} folds of {len(split.folds[0][0])} train / "
+        f"{len(split.folds[0][1])} validation scenes, {len(split.extra_train)} extra for training"
+    )
+    return 0
+
+
+def cmd_synth(args: argparse.Namespace) -> int:
+    from model_export.preview import draw_grid, pick_for_preview
+
+    if args.real:
+        from app.detectors.hands import HandDetector
+        from model_export.realframes import real_frame_paths, real_sample
+
+        paths = [p for path in args.real for p in real_frame_paths(path)]
+        with HandDetector() as detector:
+            real = [real_sample(p, detector) for p in paths]
+        out = draw_grid(real, args.preview, cols=min(4, len(real)), title="real frames: MediaPipe")
+        print(f"drew {len(real)} real frames to {out}")
+        return 0
+
+    if args.data:
+        from model_export.dataset import load_dataset, read_jsonl
+
+        samples = load_dataset(args.data).samples
+        scene_rows = read_jsonl(Path(args.data) / "scenes.jsonl")
+    else:
+        _, scenes, samples, _ = _simulate(args)
+        scene_rows = [s.to_json() for s in scenes]
+    outlines = {int(r["scene"]): r["table_outline_px"] for r in scene_rows}
+    chosen = pick_for_preview(samples, args.n, seed=args.seed)
+    out = draw_grid(chosen, args.preview, outlines=outlines, title="simulated frames")
+    print(f"drew {len(chosen)} simulated frames to {out}")
+    return 0
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from torch import nn
+
+    from model_export.dataset import load_dataset
+    from model_export.model import MMITFConfig, count_parameters
+    from model_export.train import QUICK, TrainConfig, save_checkpoint, train_baseline, train_mmitf
+    from model_export.variants import MODELS
+
+    ds = load_dataset(args.data)
+    train_ids = ds.split.train(args.fold, extra=not args.no_extra)
+    val_ids = ds.split.folds[args.fold][1]
+    train, val = ds.scenes(train_ids), ds.scenes(val_ids)
+    cfg = QUICK if args.quick else TrainConfig()
+    overrides = {k: v for k, v in {
+        "epochs": args.epochs, "samples_per_epoch": args.samples_per_epoch,
+        "batch_size": args.batch_size, "lr": args.lr, "seed": args.seed, "threads": args.threads,
+        "patience": args.patience, "turn_negatives": args.turn_negatives,
+    }.items() if v is not None}  # fmt: skip
+    cfg = replace(cfg, **overrides)
+    print(
+        f"training {args.model} on fold {args.fold}: {len(train)} frames of {len(train_ids)} "
+        f"scenes, validating on {len(val)} frames of {len(val_ids)} scenes",
+        flush=True,
+    )
+    if args.model == "baseline":
+        model: nn.Module
+        model, history = train_baseline(train, val, cfg, progress=not args.no_progress)
+    else:
+        variant = dict(MODELS[args.model])  # what sets the model apart; flags add to it
+        if args.relation_location:
+            variant["relation_location"] = True
+        if args.hand_shape:
+            variant["hand_shape"] = args.hand_shape
+        model_cfg = MMITFConfig(
+            d_model=args.d_model, heads=args.heads, encoder_layers=args.layers,
+            decoder_layers=args.layers, ffn=args.ffn, dropout=args.dropout, **variant,
+        )  # fmt: skip
+        model, history = train_mmitf(train, val, model_cfg, cfg, progress=not args.no_progress)
+    extra = {
+        "command": args.invocation,
+        "data": str(args.data),
+        "data_meta": ds.meta,
+        "fold": args.fold,
+        "parameters": count_parameters(model),
+    }
+    save_checkpoint(args.out, args.model, model, cfg, history, extra)
+    print(f"best epoch {history.best_epoch}: validation loss {history.best_val_loss:.4f}, "
+          f"accuracy {history.best_val_accuracy:.4f} ({history.seconds:.0f} s); "
+          f"wrote {args.out}")  # fmt: skip
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from model_export.pack import export_checkpoints
+
+    manifest = export_checkpoints(args.checkpoints, args.out, default=args.default,
+                                  keep=not args.only)  # fmt: skip
+    for name, entry in manifest["files"].items():
+        checks = entry["checks"]
+        print(f"{name}: sha256 {entry['sha256'][:12]}..., parity max |Δ| "
+              f"{checks['parity']['max_abs_diff']:.1e}"
+              + (f", padding max |Δ| {checks['padding']['max_abs_diff']:.1e}"
+                 if "padding" in checks else ""))  # fmt: skip
+    print(f"wrote {Path(args.out) / 'manifest.json'}")
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from model_export.pack import run_evaluation
+
+    report = run_evaluation(
+        data=args.data,
+        weights=args.weights,
+        out=args.out,
+        real=args.real,
+        cv=args.cv,
+        folds=args.folds_only,
+        quick=args.quick,
+        update_manifest=args.update_manifest,
+        cv_epochs=args.cv_epochs,
+        cv_samples_per_epoch=args.cv_samples_per_epoch,
+        hand_shapes=args.hand_shapes,
+        photos=args.photos,
+        reliability_png=args.reliability,
+        cv_jobs=args.cv_jobs,
+        cv_models=args.cv_models,
+    )
+    print(report["markdown"])
+    print(f"wrote {Path(args.out) / 'evaluation.json'} and {Path(args.out) / 'evaluation.md'}")
+    return 0
