@@ -1,10 +1,10 @@
 """Keep the service's cores from halting in the short gaps between a busy client's requests.
 
-On this VM a core that halts, even for a millisecond, comes back slow: MediaPipe's 20 ms on a
-640 x 480 frame become 23–26 ms when the core slept while the client read the last answer and
-sent the next frame, and a keypoints request's 1.1–1.2 ms become 1.5 (``bench/idle_spin.py``).
-Bare metal pays the same way for its deep idle states, less. ONNX Runtime's and XNNPACK's thread
-pools spin for a while after their work for the same reason; this does it for the whole service.
+Opt-in (``MMITF_IDLE_SPIN_MS``, default 0: off), for a machine that runs the service alone and
+needs its latency more than its power: a core that halts, even for a millisecond, runs the next
+request slower, the more so on a VM (gain and cost: ``docs/operations.md``). ONNX Runtime's and
+XNNPACK's thread pools spin for a while after their work for the same reason; this does it for
+the whole service.
 
 When the service goes idle (no request in flight, or a stream has sent its answer) and its last
 idle gap was shorter than ``MMITF_IDLE_SPIN_MS`` (its client comes back that quickly), a process
@@ -83,7 +83,7 @@ class KeepAwake:
 
     def start(self) -> None:
         if self.window <= 0:
-            self.why_off = "MMITF_IDLE_SPIN_MS is 0"
+            self.why_off = "off by default; MMITF_IDLE_SPIN_MS=40 turns it on"
         elif not (hasattr(os, "SCHED_IDLE") and hasattr(os, "memfd_create")):
             self.why_off = "it needs Linux (SCHED_IDLE)"
         elif len(self.cpus) > MAX_CPUS:

@@ -28,7 +28,7 @@ class Settings(BaseSettings):
         "default)",
     )
     intra_op_threads: int = Field(1, ge=1, description="ONNX Runtime threads per session")
-    graph_optimization: bool = True
+    graph_optimization: bool = Field(True, description="ONNX Runtime's graph optimisations")
 
     # the batching queue
     max_batch_size: int = Field(64, ge=1, description="hands per batch")
@@ -51,11 +51,13 @@ class Settings(BaseSettings):
     drain_s: float = Field(10.0, ge=0, description="how long queued work may take on shutdown")
 
     # input limits
-    max_body_bytes: int = Field(10 * 1024 * 1024, ge=1024)
+    max_body_bytes: int = Field(
+        10 * 1024 * 1024, ge=1024, description="bytes per request body or stream message"
+    )
     max_image_pixels: int = Field(
         4096 * 4096, ge=1, le=MAX_PIXELS_CAP, description="pixels per image (width x height)"
     )
-    max_image_side: int = Field(8192, ge=16)
+    max_image_side: int = Field(8192, ge=16, description="pixels per image side")
     max_hands: int = Field(4, ge=1, le=16, description="hands per frame, found or sent")
     max_objects: int = Field(63, ge=1, le=255, description="objects per frame (T = objects + 1)")
     coordinate_margin: float = Field(
@@ -67,15 +69,15 @@ class Settings(BaseSettings):
     )
 
     # hands in images (MediaPipe)
-    hand_min_confidence: float = Field(0.3, ge=0, le=1)
+    hand_min_confidence: float = Field(
+        0.3, ge=0, le=1, description="MediaPipe's lowest hand detection confidence kept"
+    )
     hand_model_complexity: int = Field(
         1,
         ge=0,
         le=1,
-        description="MediaPipe's hand models: 1 full, 0 lite (≈13–15 ms a 640 x 480 frame "
-        "against ≈19–20 ms on one core here; its index-finger direction differs from the full "
-        "model's by a median 1.9°, 6.5° at the 90th percentile, on the real photos: "
-        "bench/overheads.py)",
+        description="MediaPipe's hand models: 1 full, 0 lite (faster, its finger direction a "
+        "few degrees off the full model's; docs/benchmarks.md)",
     )
     stream_tracking: bool = Field(True, description="video-mode MediaPipe per websocket")
     stream_palm_every: int = Field(
@@ -84,16 +86,15 @@ class Settings(BaseSettings):
         le=30,
         description="while a stream tracks a hand, MediaPipe's palm detector looks for more on "
         "every this-many-th frame only, and with none tracked on every frame (1: every frame, "
-        "MediaPipe's own way): one hand tracked, 4 looked for, 22.3 against 34.0 ms a 640 x 480 "
-        "frame on one core in a slow stretch; a hand that joins a tracked one is found up to "
-        "this minus one frames late (bench/overheads.py)",
+        "MediaPipe's own way); a hand that joins a tracked one is found up to this minus one "
+        "frames late",
     )
     max_streams: int = Field(
         16,
         ge=1,
         le=1024,
         description="websocket streams open at once; more are closed with 1013 (try again "
-        "later): each holds a MediaPipe instance, ≈55 MB, and one core answers ≈40 frames/s in all",
+        "later): each holds a MediaPipe instance of its own",
     )
     stream_backlog: int = Field(
         3,
@@ -108,7 +109,7 @@ class Settings(BaseSettings):
         ge=0,
         le=16,
         description="MediaPipe instances kept initialised for streams that connect next (a "
-        "fresh one spends 45–57 ms on its first frame against ≈20 ms later: bench/overheads.py)",
+        "fresh one is slow on its first frame)",
     )
 
     # objects in images (OWLv2 exported to ONNX: `mmitf detector export` / `fetch`)
@@ -143,22 +144,22 @@ class Settings(BaseSettings):
     )
 
     # serving
-    host: str = "0.0.0.0"
-    port: int = Field(8000, ge=0, le=65535)
-    workers: int = Field(1, ge=1)
+    host: str = Field("0.0.0.0", description="address to listen on")
+    port: int = Field(8000, ge=0, le=65535, description="port to listen on")
+    workers: int = Field(1, ge=1, description="processes (uvicorn's supervisor above 1)")
     idle_spin_ms: float = Field(
-        40.0,
+        0.0,
         ge=0,
         le=1000,
-        description="while a client keeps the service busy at least this often (its requests, "
-        "or a stream's messages, less than this apart), keep the CPUs the service may run on "
-        "from halting in the gaps, this long after each, with a lowest-priority (SCHED_IDLE) "
-        "spinner per CPU that any other work takes over at once: a core that halted between "
-        "requests runs the next one slower (a 640 x 480 image at one client 24.4 against "
-        "28.8 ms, a 30 frames/s stream's lag 19.4 against 23.8 ms; app/keepawake.py, "
-        "bench/idle_spin.py). Linux, at most 8 CPUs (pin the service); 0: off",
+        description="opt-in, for a machine that runs this service alone and needs its latency: "
+        "while a client keeps the service busy at least this often (its requests, or a "
+        "stream's messages, less than this apart), keep the CPUs the service may run on from "
+        "halting in the gaps, this long after each, with a lowest-priority (SCHED_IDLE) "
+        "spinner per CPU that any other work takes over at once (app/keepawake.py; gain and "
+        "cost in docs/operations.md). It costs power and shows as busy CPU. Linux, at most 8 "
+        "CPUs (pin the service). 0, the default: off",
     )
-    log_level: str = "info"
+    log_level: str = Field("info", description="uvicorn's and the service's log level")
     bench_routes: bool = Field(False, description="the load benchmark's extra routes")
 
 

@@ -2,10 +2,10 @@
 
     python bench/idle_spin.py [--pairs 8] [--slice 1.5] [--out bench/results/idle_spin.json]
 
-Two ``mmitf serve`` processes, both pinned to core 0 (``bench/load.py``'s server): one with the
-default window (10 ms), one with ``MMITF_IDLE_SPIN_MS=0``. From core 1, in alternating slices of
-``--slice`` seconds (``--pairs`` of each, the order swapped every other pair, so that both meet
-the same stretches of this noisy VM), each is sent
+Two ``mmitf serve`` processes, both pinned to core 0 (``bench/load.py``'s server): one with
+``MMITF_IDLE_SPIN_MS=40``, one with ``MMITF_IDLE_SPIN_MS=0`` (off, the default). From core 1,
+in alternating slices of ``--slice`` seconds (``--pairs`` of each, the order swapped every
+other pair, so that both meet the same stretches of this noisy VM), each is sent
 
 - the 640 x 480 JPEG with its objects as multipart, one client (``timings_ms.hands`` kept: the
   MediaPipe time inside the requests);
@@ -118,8 +118,8 @@ def main() -> None:
     keypoints = load.http_request("/predict", load.keypoints_body(), "application/json")
     stalls_before = load.stalls(load.SERVER_CORE)
     print(f"server core, a busy loop for 3 s: {stalls_before}", flush=True)
-    servers = {"on": load.Server(load.BATCHING_ON), "off": load.Server(
-        {**load.BATCHING_ON, "MMITF_IDLE_SPIN_MS": "0"})}  # fmt: skip
+    servers = {"on": load.Server({**load.BATCHING_ON, "MMITF_IDLE_SPIN_MS": "40"}),
+               "off": load.Server({**load.BATCHING_ON, "MMITF_IDLE_SPIN_MS": "0"})}  # fmt: skip
     kinds = ("image", "keypoints_c1", "keypoints_c32", "stream")
     lat: dict[str, dict[str, list[float]]] = {s: {k: [] for k in kinds} for s in servers}
     hands: dict[str, list[float]] = {s: [] for s in servers}

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import mmap
 import os
 import signal
@@ -169,7 +170,7 @@ def test_only_idle_gaps_shorter_than_the_window_open_it_and_work_closes_it(
 def test_it_is_off_with_a_clear_reason_when_it_cannot_or_should_not_spin() -> None:
     off = KeepAwake(0.0)
     off.start()
-    assert not off.running and off.why_off == "MMITF_IDLE_SPIN_MS is 0"
+    assert not off.running and off.why_off == OFF_BY_DEFAULT
     many = KeepAwake(40.0, set(range(MAX_CPUS + 1)))
     many.start()
     assert not many.running and many.why_off is not None and "pin it" in many.why_off
@@ -228,7 +229,21 @@ def test_the_service_starts_its_spinners_reports_them_and_stops_them() -> None:
     assert not any(alive(p) for p in pids)
     with TestClient(create_app(Settings(weights_dir=weights, idle_spin_ms=0))) as client:
         info = client.get("/info").json()["idle_spin"]
-        assert info == {"window_ms": 0.0, "cpus": [], "off": "MMITF_IDLE_SPIN_MS is 0"}
+        assert info == {"window_ms": 0.0, "cpus": [], "off": OFF_BY_DEFAULT}
+
+
+OFF_BY_DEFAULT = "off by default; MMITF_IDLE_SPIN_MS=40 turns it on"
+
+
+def test_idle_spinning_is_off_unless_asked_for(caplog) -> None:  # type: ignore[no-untyped-def]
+    """A service started with no setting spins nowhere, and says so in the log and in /info."""
+    assert Settings.model_fields["idle_spin_ms"].default == 0
+    app = create_app(Settings(weights_dir=ROOT / "weights"))
+    with caplog.at_level(logging.INFO, logger="mmitf"), TestClient(app) as client:
+        info = client.get("/info").json()["idle_spin"]
+        assert info == {"window_ms": 0.0, "cpus": [], "off": OFF_BY_DEFAULT}
+        assert app.state.service.keep_awake.procs == []
+    assert any(f"idle spinning is off: {OFF_BY_DEFAULT}" in r.getMessage() for r in caplog.records)
 
 
 def cgroup_tree(tmp: Path, cgroup: str, mount: str, files: dict[str, str]) -> Path:
