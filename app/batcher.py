@@ -43,10 +43,10 @@ class Worker:
     """One thread that runs functions for the event loop: ``await worker.run(fn, *args)``.
 
     Lighter than ``loop.run_in_executor`` on a ``ThreadPoolExecutor``: a queue put on the way in
-    and one ``call_soon_threadsafe`` on the way out, no ``concurrent.futures`` future to wrap (a
-    round trip 27 µs on one core against 75 µs, the batch function's own time taken out:
-    ``bench/overheads.py``). Jobs run in order; one whose future was cancelled before it started
-    is skipped; a result for a future that is done by then (its caller gave up) is dropped.
+    and one ``call_soon_threadsafe`` on the way out, no ``concurrent.futures`` future to wrap
+    (``bench/overheads.py`` times both). Jobs run in order; one whose future was cancelled
+    before it started is skipped; a result for a future that is done by then (its caller gave
+    up) is dropped.
     ``close`` lets queued jobs finish and ends the thread.
     """
 

@@ -157,9 +157,8 @@ class HandFinder:
 
     def stream_detector(self, max_hands: int | None = None) -> HandDetector:
         """A new detector for one stream (video mode unless ``stream_tracking`` is off), run once
-        on a blank frame: a fresh MediaPipe graph spends 45–57 ms on its first frame, ≈20 ms after
-        (``bench/overheads.py``).
-        A blank frame has no hand, so nothing is tracked from it."""
+        on a blank frame, since a fresh MediaPipe graph is slow on its first frame. A blank frame
+        has no hand, so nothing is tracked from it."""
         detector = self._new(tracking=self.settings.stream_tracking, max_hands=max_hands)
         detector.detect(np.zeros((480, 640, 3), dtype=np.uint8))
         return detector

@@ -1,8 +1,8 @@
 """Encoded frames (JPEG or PNG) -> RGB arrays, with the limits checked before anything is decoded.
 
 The header gives the format and the size, read here without decoding the pixels (a JPEG's frame
-header, a PNG's IHDR chunk; Pillow, whose JPEG header parse costs ≈0.2 ms of an image request on
-one core, only names the other formats it knows, for the 415), so an image that is too large, or
+header, a PNG's IHDR chunk; Pillow, slower at it, only names the other formats it knows, for
+the 415), so an image that is too large, or
 has too many pixels, is refused before it costs memory; a file cut short is recognised by its
 missing end marker (JPEG EOI, PNG IEND), since OpenCV decodes a truncated JPEG into a half-grey
 frame without complaint.

@@ -9,9 +9,8 @@ name their own hand. Checked on a real frame (``shared/data/images/tabletop/fram
 faces the camera and points with their right hand, on the image's left; legacy ``solutions.hands``
 calls it "Left"; we report "Right").
 
-Palm detector: in tracking mode MediaPipe's graph runs its palm detector (about half of a frame:
-one hand in a 640 x 480 frame takes 34.0 ms tracking up to 4 hands, 16.6 tracking 1, on one core
-in a slow stretch; ``bench/overheads.py``) on every frame on which it tracks fewer hands than
+Palm detector: in tracking mode MediaPipe's graph runs its palm detector (about half of a
+frame's cost, ``docs/benchmarks.md``) on every frame on which it tracks fewer hands than
 ``max_hands``, to look for more. Its graph is loaded here with one more gate in front of the
 palm detector, fed a flag per frame: while at least one hand is tracked the detector looks for
 more on every ``palm_every``-th frame only, and with none tracked on every frame, so a first hand

@@ -31,7 +31,6 @@ def ready_pipeline(state: ServiceState) -> Pipeline:
 def serving(request: Request) -> tuple[ServiceState, Pipeline]:
     """The state and the ready pipeline, called directly rather than declared as dependencies:
     for ``POST /predict`` (and the benchmark routes measured against it), where FastAPI's
-    dependency resolution costs ≈26 µs a request (``bench/overheads.py``: a bare ASGI call
-    70.3 µs with the two declared, 44.6 µs with this call)."""
+    dependency resolution is a measurable share of a request (``bench/overheads.py``)."""
     state: ServiceState = request.app.state.service
     return state, ready_pipeline(state)

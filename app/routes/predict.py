@@ -56,8 +56,8 @@ def _params(request: Request) -> tuple[PredictParams, float | None]:
     """The query parameters and the deadline header, checked (422 naming the parameter).
 
     Parsed here rather than declared to FastAPI, which validates each declared parameter on its
-    own: ≈50 µs a request for these six (``bench/overheads.py``), against ≈1 µs here when a
-    request sends none, as robots mostly do."""
+    own even when a request sends none, as robots mostly do (``bench/overheads.py`` times
+    both)."""
     params = _NO_PARAMS
     if request.scope.get("query_string"):
         try:

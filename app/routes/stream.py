@@ -5,17 +5,13 @@ Messages from the client:
 - binary: one encoded frame (JPEG or PNG);
 - text, a keypoints request (the body of ``POST /predict``);
 - text, ``{"type": "objects", "objects": [...]}``: the scene's objects for the frames that follow
-  (without it, and with a detector installed, the detector finds them in the background: on the
-  first frame and again when the scene changes, see :mod:`app.scenes`; frames never wait for it,
-  the first ones are answered with no objects, and each answer's ``"detection"`` says how old
-  its objects are and whether a re-detection runs);
+  (without it, and with a detector installed, the detector finds them in the background,
+  :mod:`app.scenes`; frames never wait for it, and each answer's ``"detection"`` says how old its
+  objects are and whether a re-detection runs);
 - text, ``{"type": "config", "model": ..., "top_k": ..., "max_hands": ...}`` (each message sets
   all three; one left out takes its default). ``max_hands`` (1 to ``MMITF_MAX_HANDS``) is how
-  many hands the connection's MediaPipe tracks: with as many in view as that, MediaPipe follows
-  them without its palm detector (one hand tracked, tracking 1: 16.6 against 22.3 ms a
-  640 x 480 frame tracking 4; two hands in view, tracking 2: 27.5 against 35.9 ms; means on one
-  core in a slow stretch, ``bench/overheads.py``), but with one, a second hand in view is not
-  seen while the first is tracked.
+  many hands the connection's MediaPipe tracks: fewer is faster, but a hand beyond them in view
+  is not seen while the others are tracked.
 
 Every processed frame is answered with the ``POST /predict`` response plus ``"type":
 "prediction"``, ``"seq"`` (the frame's number on this connection, from 0) and ``"dropped"`` (frames
@@ -23,21 +19,17 @@ skipped since the previous answer). When a client sends faster than the server a
 frame wins: while one is processed, a newer one replaces any that waits, so memory and lag stay
 bounded. A connection that keeps up on average (its last second's frames took less than 0.9 of
 the time between them) keeps up to ``stream_backlog`` frames waiting instead, oldest answered
-first: a burst from the client or a stall of the machine then costs no frame, only the time to
-catch up (on one core a 640 x 480 frame takes up to two thirds of the 33 ms a 30 fps camera
-leaves on a slow stretch, and this machine's stalls reach 50–100 ms: ``bench/load.py``). A bad
-message (an ``objects`` or ``config`` message with a key it does not take, anything over
-``MMITF_MAX_BODY_BYTES``) gets ``{"type": "error", "error": {...}}`` and the connection stays
-open, as it does when a frame fails on the server's side (code ``internal``, that frame's
-``seq``, logged). On shutdown the server closes streams with code 1001 (going away); a stream
-beyond ``max_streams`` open at once is closed with 1013 (try again later) as soon as it connects.
+first, so a burst from the client or a stall of the machine costs no frame, only the time to
+catch up. A bad message (an ``objects`` or ``config`` message with a key it does not take,
+anything over ``MMITF_MAX_BODY_BYTES``) gets ``{"type": "error", "error": {...}}`` and the
+connection stays open, as it does when a frame fails on the server's side (code ``internal``,
+that frame's ``seq``, logged). On shutdown the server closes streams with code 1001 (going away);
+a stream beyond ``max_streams`` open at once is closed with 1013 (try again later).
 
-Each connection has its own MediaPipe instance in tracking (video) mode, which follows hands from
-frame to frame. While it tracks fewer than ``max_hands``, its palm detector looks for more on
-every ``stream_palm_every``-th frame (3), and on every frame while none is tracked
-(:mod:`app.detectors.hands`): one pointing hand costs 22.3 ms a frame against 34.0 with the palm
-detector on every frame, MediaPipe's own way. It is taken from a few kept initialised
-(``stream_spare_detectors``), so a new stream's first frames cost what later ones do.
+Each connection has its own MediaPipe instance in tracking (video) mode, taken from a few kept
+initialised (``stream_spare_detectors``); while it tracks fewer than ``max_hands`` its palm
+detector looks for more on every ``stream_palm_every``-th frame only (:mod:`app.detectors.hands`).
+The costs of these choices: ``docs/benchmarks.md``.
 """
 
 from __future__ import annotations
