@@ -123,7 +123,10 @@ def install_handlers(app: FastAPI) -> None:
         # 404, 405 and the like, in the same shape as every other error
         err = ServiceError(str(exc.detail), code=_HTTP_CODES.get(exc.status_code, "http_error"))
         err.status = exc.status_code
-        return error_response(err)
+        response = error_response(err)
+        # the router's own headers: a 405's Allow (RFC 9110 requires it)
+        response.headers.update(exc.headers or {})
+        return response
 
     @app.exception_handler(ClientGone)
     async def _client_gone(_request: Request, exc: ClientGone) -> Response:

@@ -55,6 +55,14 @@ class PredictRequest(_Strict):
     )
 
 
+MAX_QUERIES, MAX_QUERY_CHARS = 32, 64
+# one query: 1 to MAX_QUERY_CHARS characters, no comma, no space or tab at either end; between
+# queries a comma with spaces or tabs around it. What this matches is exactly what the route's
+# split-and-strip accepts, so the document and the service agree on every string.
+_QUERY = f"[^, \\t](?:[^,]{{0,{MAX_QUERY_CHARS - 2}}}[^, \\t])?"
+QUERIES_PATTERN = f"^[ \\t]*{_QUERY}(?:[ \\t]*,[ \\t]*{_QUERY}){{0,{MAX_QUERIES - 1}}}[ \\t]*$"
+
+
 class PredictParams(BaseModel):
     """The query parameters of ``POST /predict`` (``app/routes/predict.py`` parses them from the
     query string with this model and documents them in the OpenAPI spec from it)."""
@@ -66,8 +74,10 @@ class PredictParams(BaseModel):
     queries: str | None = Field(
         None,
         max_length=2000,
-        description="for images without objects: what the detector looks for, "
-        "comma-separated (default: the configured list)",
+        pattern=QUERIES_PATTERN,
+        description=f"for images without objects: what the detector looks for, comma-separated "
+        f"(default: the configured list): at most {MAX_QUERIES} queries of 1 to "
+        f"{MAX_QUERY_CHARS} characters each, spaces and tabs around them ignored",
     )
     annotate: bool = Field(
         False,

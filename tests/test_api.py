@@ -208,6 +208,9 @@ def test_a_passed_deadline_is_504(client) -> None:  # type: ignore[no-untyped-de
         ("annotate=perhaps", {}, "query.annotate"),
         ("scene=" + "s" * 129, {}, "query.scene"),
         ("queries=" + "q" * 2001, {}, "query.queries"),
+        ("queries=mug,,bowl", {}, "query.queries"),
+        ("queries=" + "q" * 65, {}, "query.queries"),
+        ("queries=" + ",".join("q" * 33), {}, "query.queries"),
         ("", {"X-Request-Deadline-Ms": "-5"}, "header.x-request-deadline-ms"),
         ("", {"X-Request-Deadline-Ms": "soon"}, "header.x-request-deadline-ms"),
         ("", {"X-Request-Deadline-Ms": "inf"}, "header.x-request-deadline-ms"),
@@ -231,6 +234,11 @@ def test_query_parameters_are_read_and_unknown_ones_ignored(client) -> None:  # 
 def test_unknown_routes_answer_in_the_error_shape(client) -> None:  # type: ignore[no-untyped-def]
     assert error_of(client.get("/nope")) == (404, "not_found")
     assert error_of(client.get("/predict")) == (405, "method_not_allowed")
+    # a 405 names the methods the route takes (RFC 9110)
+    assert client.get("/predict").headers["allow"] == "POST"
+    r = client.request("TRACE", "/healthz")
+    assert error_of(r) == (405, "method_not_allowed")
+    assert r.headers["allow"] == "GET"
 
 
 # ----------------------------------------------------------------------------- images
@@ -677,3 +685,26 @@ def test_the_default_model_is_the_manifest_s_unless_set(tmp_path) -> None:  # ty
         pass
     with TestClient(create_app(Settings(weights_dir=tmp_path, default_model="mmitf2"))) as c:
         assert c.get("/info").json()["default_model"] == "mmitf2"
+
+
+@pytest.mark.parametrize(
+    "raw",
+    ["mug", "mug, red cube", "\tmug ,bowl\t", "a" * 64, ",".join("q" * 32), "mug\n", "x,\u00a0",
+     "", " ", "mug,", ",mug", "mug,,bowl", "a" * 65, ",".join("q" * 33), "a, \t ,b"],
+)  # fmt: skip
+def test_the_queries_pattern_is_exactly_what_the_route_accepts(raw: str) -> None:
+    """The OpenAPI document's pattern for ``queries`` and the route's split agree on every
+    string, so a fuzzer that follows the document meets no surprise either way."""
+    import re
+
+    from app.errors import InvalidInput
+    from app.routes.predict import _queries
+    from app.schemas import QUERIES_PATTERN
+
+    by_pattern = re.fullmatch(QUERIES_PATTERN, raw) is not None
+    try:
+        _queries(raw)
+        by_route = True
+    except InvalidInput:
+        by_route = False
+    assert by_pattern == by_route

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Awaitable, Callable
-from typing import Annotated, Any
+from typing import Annotated, Any, get_args
 
 import orjson
 from fastapi import APIRouter, Request, Response
@@ -13,7 +13,16 @@ from starlette.datastructures import FormData, UploadFile
 
 from app.errors import BadRequest, InvalidInput, PayloadTooLarge, UnsupportedMedia, _describe
 from app.routes.deps import serving
-from app.schemas import ErrorResponse, ObjectIn, PredictParams, PredictRequest, PredictResponse
+from app.schemas import (
+    MAX_QUERIES,
+    MAX_QUERY_CHARS,
+    ErrorResponse,
+    ObjectIn,
+    PredictParams,
+    PredictRequest,
+    PredictResponse,
+)
+from app.settings import ModelName
 
 router = APIRouter(tags=["predict"])
 
@@ -94,10 +103,16 @@ _BODY = {
                         },
                         "objects": {
                             "type": "string",
-                            "description": "JSON list of {label, centroid | box}",
+                            "description": "JSON list of {label, centroid | box}, as in the "
+                            "JSON body's `objects`",
+                            "contentMediaType": "application/json",
+                            "contentSchema": {
+                                "type": "array",
+                                "items": {"$ref": "#/components/schemas/ObjectIn"},
+                            },
                         },
                         "top_k": {"type": "integer", "minimum": 1},
-                        "model": {"type": "string", "enum": ["mmitf3", "mmitf2", "baseline"]},
+                        "model": {"type": "string", "enum": list(get_args(ModelName))},
                     },
                 }
             },
@@ -220,19 +235,16 @@ async def _read_form(
     return data, objects, chosen, _int_field(form.get("top_k"), "top_k")
 
 
-MAX_QUERIES, MAX_QUERY_CHARS = 32, 64
-
-
 def _queries(raw: str | None) -> list[str] | None:
-    """``?queries=mug,red cube`` as a list, checked (422 with the limit named)."""
+    """``?queries=mug,red cube`` as a list. ``PredictParams`` has checked it against
+    ``QUERIES_PATTERN`` (a 422 naming the limits); this splits it the way the pattern reads it."""
     if raw is None:
         return None
-    out = [q.strip() for q in raw.split(",")]
-    if not all(out):
-        raise InvalidInput("queries: an empty query; send comma-separated names, e.g. mug,bowl")
-    if len(out) > MAX_QUERIES or any(len(q) > MAX_QUERY_CHARS for q in out):
-        raise InvalidInput(
-            f"queries: at most {MAX_QUERIES} queries of at most {MAX_QUERY_CHARS} characters each"
+    out = [q.strip(" \t") for q in raw.split(",")]
+    if not all(out) or len(out) > MAX_QUERIES or any(len(q) > MAX_QUERY_CHARS for q in out):
+        raise InvalidInput(  # only when called without the model's check
+            f"queries: at most {MAX_QUERIES} comma-separated queries of 1 to {MAX_QUERY_CHARS} "
+            "characters each"
         )
     return out
 
