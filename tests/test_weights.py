@@ -18,16 +18,35 @@ from model_export.export import (
 )
 from model_export.train import load_checkpoint
 
-from .conftest import HAND_SHAPES, ROOT, need
+from .conftest import HAND_PHOTOS, HAND_SHAPES, ROOT, need
 
 WEIGHTS = ROOT / "weights"
 MANIFEST = json.loads((WEIGHTS / "manifest.json").read_text())
 FILES = sorted(MANIFEST["files"])
 
 
-def test_the_three_models_are_shipped_and_mmitf3_is_the_default() -> None:
-    assert set(FILES) == {"mmitf3.onnx", "mmitf2.onnx", "baseline_mlp.onnx"}
-    assert MANIFEST["default"] == "mmitf3"
+SHIPPED = {"mmitf3.onnx", "mmitf2.onnx", "mmitf3-hand-loc.onnx", "mmitf2-hand.onnx",
+           "baseline_mlp.onnx"}  # fmt: skip
+
+
+def test_the_paper_s_models_and_the_variants_are_shipped_with_the_default() -> None:
+    assert set(FILES) == SHIPPED
+    assert MANIFEST["default"] == "mmitf3-hand-loc"
+    # the paper's models read what the paper gives them, and only that
+    paper = MANIFEST["files"]["mmitf3.onnx"]
+    assert [i["name"] for i in paper["inputs"]] == ["pose", "objects", "relation", "mask"]
+    assert paper["config"]["hand_shape"] == "none" and not paper["config"]["finger_angles"]
+
+
+@pytest.mark.parametrize("name", FILES)
+def test_every_model_is_calibrated_and_evaluated_on_real_hands(name: str) -> None:
+    entry = MANIFEST["files"][name]
+    assert entry["calibration"]["temperature"] > 0
+    evaluation = entry["evaluation"]
+    assert evaluation["real_shapes"]["not_pointing"]["n"] > 600
+    assert evaluation["photos"]["not_pointing"]["n"] > 0
+    assert evaluation["ece"]["calibrated"] <= evaluation["ece"]["softmax_t1"] + 0.01
+    assert {"resting", "hard_negative", "aligned"} <= set(evaluation["cases"])
 
 
 @pytest.mark.parametrize("name", FILES)
@@ -66,7 +85,7 @@ def test_the_manifest_figures_on_the_regenerated_test_scenes() -> None:
     from model_export.shapes import HandShapes
     from model_export.synth import SimConfig, generate
 
-    entry = MANIFEST["files"]["mmitf3.onnx"]
+    entry = MANIFEST["files"][f"{MANIFEST['default']}.onnx"]
     config = dict(entry["training"]["data_config"])
     config["jitter_px"] = tuple(config["jitter_px"])
     test_ids = entry["evaluation"]["test_scenes"]
@@ -79,3 +98,23 @@ def test_the_manifest_figures_on_the_regenerated_test_scenes() -> None:
         assert got["n"] == e["evaluation"]["test_hands"]
         for key in ("accuracy", "top2"):
             assert got[key] == pytest.approx(e["evaluation"]["test"][key], abs=1e-3)
+
+
+def test_the_manifest_real_hand_figures_reproduce() -> None:
+    """The held-out real shapes and the real photos, scored again with the shipped files, give
+    the manifest's rates (what docs/model.md quotes)."""
+    need(HAND_SHAPES)
+    need(HAND_PHOTOS)
+    from model_export.evaluate import onnx_scorer, photo_check, real_shape_check
+
+    scorers = {e["kind"]: onnx_scorer(e["kind"], WEIGHTS / n) for n, e in MANIFEST["files"].items()}
+    shapes = real_shape_check(scorers, HAND_SHAPES)["rates"]
+    photos = photo_check(scorers, HAND_PHOTOS)["rates"]
+    for e in MANIFEST["files"].values():
+        for got, shipped in ((shapes, e["evaluation"]["real_shapes"]),
+                             (photos, e["evaluation"]["photos"])):  # fmt: skip
+            for group, cell in shipped.items():
+                assert got[e["kind"]][group]["n"] == cell["n"]
+                # MediaPipe and ONNX Runtime on another CPU round a little differently: a hand
+                # on the edge of a decision may tip, no more
+                assert abs(got[e["kind"]][group]["correct"] - cell["correct"]) <= 1, group
