@@ -38,7 +38,8 @@ def children(pid: int) -> list[int]:
 def test_sigterm_drains_and_every_request_gets_one_answer(tmp_path) -> None:  # type: ignore[no-untyped-def]
     port = free_port()
     # idle spinning asked for (it is off by default), so that its processes' exit is checked too
-    env = {**os.environ, "MMITF_DRAIN_S": "5", "MMITF_LOG_LEVEL": "info", "MMITF_IDLE_SPIN_MS": "40"}
+    env = {**os.environ, "MMITF_DRAIN_S": "5", "MMITF_LOG_LEVEL": "info",
+           "MMITF_IDLE_SPIN_MS": "40"}  # fmt: skip
     mmitf = [sys.executable, "-m", "app.cli", "serve", "--host", "127.0.0.1", "--port", str(port)]
     log = (tmp_path / "serve.log").open("wb")
     proc = subprocess.Popen(mmitf, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
