@@ -1,0 +1,65 @@
+"""The running service fuzzed from its own contract: schemathesis generates requests from
+``openapi/openapi.json`` for every operation, valid and invalid by the schema, and checks every
+answer (no 5xx, responses that match their documented schemas, invalid data refused, 405s with
+``Allow``); the service must still be healthy afterwards.
+
+``positive_data_acceptance`` is left out: ``annotate=true`` on a keypoints body is refused by
+design (there is no image to draw on), a rule across the query and the body that OpenAPI cannot
+state, so that check would flag it."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+
+import httpx
+
+from .conftest import ROOT
+from .test_serve import free_port
+
+RUN = ("from schemathesis.cli import schemathesis; import sys; "
+       "sys.argv[0] = 'schemathesis'; sys.exit(schemathesis())")  # fmt: skip
+
+
+def test_schemathesis_finds_nothing_and_the_service_stays_healthy(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    port = free_port()
+    env = {**os.environ, "MMITF_LOG_LEVEL": "warning"}
+    serve = [sys.executable, "-m", "app.cli", "serve", "--host", "127.0.0.1", "--port", str(port)]
+    log = (tmp_path / "serve.log").open("wb")
+    proc = subprocess.Popen(serve, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            assert proc.poll() is None, (tmp_path / "serve.log").read_text()
+            assert time.monotonic() < deadline, "the service did not become ready"
+            time.sleep(0.2)
+        fuzz = subprocess.run(
+            [sys.executable, "-c", RUN, "run", str(ROOT / "openapi" / "openapi.json"),
+             "--url", url, "--checks", "all", "--exclude-checks", "positive_data_acceptance",
+             "--max-examples", "40", "--seed", "1", "--generation-deterministic",
+             "--no-color"],
+            cwd=tmp_path, capture_output=True, text=True, timeout=300,
+        )  # fmt: skip
+        assert fuzz.returncode == 0, fuzz.stdout[-6000:] + fuzz.stderr[-2000:]
+        assert " passed" in fuzz.stdout and "generated" in fuzz.stdout
+        assert proc.poll() is None, "the service died under the fuzzer"
+        assert httpx.get(f"{url}/readyz", timeout=5).status_code == 200
+        empty = {"image": {"width": 640, "height": 480}, "hands": [], "objects": []}
+        ok = httpx.post(f"{url}/predict", json=empty, timeout=10)
+        assert ok.status_code == 200
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(10)
+        log.close()
