@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -267,6 +267,11 @@ class HandItems:
 
     def __len__(self) -> int:
         return int(self.landmarks.shape[0])
+
+    def take(self, idx: npt.ArrayLike) -> HandItems:
+        """These rows (an index array: a subset, a reordering or repeats)."""
+        rows = np.asarray(idx, dtype=np.int64)
+        return HandItems(*(getattr(self, f.name)[rows] for f in fields(self)))
 
     def label_index(self) -> npt.NDArray[np.int64]:
         """The token that should score highest: the target, or the non-object token."""
