@@ -55,16 +55,7 @@ def calibration_set(
     rows = np.repeat(np.arange(len(items)), variants + 1)
     var = rng.integers(0, VARIANTS, size=rows.shape)
     var[:: variants + 1] = -1  # the first copy of each hand is the base sample
-    picked = HandItems(
-        landmarks=items.landmarks[rows],
-        centroids=items.centroids[rows],
-        num_objects=items.num_objects[rows],
-        image_size=items.image_size[rows],
-        target=items.target[rows],
-        sample=items.sample[rows],
-        hand=items.hand[rows],
-    )
-    return CalibrationSet(items=picked, variants=var, seed=seed)
+    return CalibrationSet(items=items.take(rows), variants=var, seed=seed)
 
 
 def set_features(cs: CalibrationSet, start: int, stop: int) -> Any:
@@ -107,8 +98,6 @@ def onnx_logits_of(kind: str, path: Path) -> Callable[[Any, FloatArray], FloatAr
     """What :func:`set_logits` takes, from a shipped ONNX file through the serving engines:
     MM-ITF's ``logits`` output, or the baseline's log scores (its line geometry in pixels, which
     the normalised features give back with the image sizes)."""
-    from app.baseline import baseline_scores
-    from app.calibration import baseline_logits
     from app.engine import BaselineEngine, MMITFEngine
 
     if kind != "baseline":
@@ -119,18 +108,26 @@ def onnx_logits_of(kind: str, path: Path) -> Callable[[Any, FloatArray], FloatAr
 
         return mmitf
     engine_b = BaselineEngine(path)
+    return lambda features, sizes: baseline_feature_logits(features, sizes, engine_b.pointing)
 
-    def baseline(features: Any, sizes: FloatArray) -> FloatArray:
-        landmarks = features.pose.astype(np.float64) * sizes[:, None, :]
-        p = engine_b.pointing(landmarks)
-        out = np.zeros(features.mask.shape)
-        for b in range(len(landmarks)):
-            n = int((~features.mask[b]).sum()) - 1
-            centroids = features.objects[b, :n].astype(np.float64) * sizes[b]
-            out[b, : n + 1] = baseline_logits(baseline_scores(landmarks[b], centroids, float(p[b])))
-        return out
 
-    return baseline
+def baseline_feature_logits(
+    features: Any, sizes: FloatArray, pointing: Callable[[FloatArray], npt.ArrayLike]
+) -> FloatArray:
+    """(B, T) log scores of the baseline for a feature batch: ``pointing`` (its MLP, in PyTorch
+    or ONNX Runtime) on the landmarks, and the line geometry in pixels, which the normalised
+    features give back with the image sizes (B, 2); padded tokens stay 0."""
+    from app.baseline import baseline_scores
+    from app.calibration import baseline_logits
+
+    landmarks = features.pose.astype(np.float64) * sizes[:, None, :]
+    p = np.asarray(pointing(landmarks), dtype=np.float64).reshape(-1)
+    out = np.zeros(features.mask.shape)
+    for b in range(len(landmarks)):
+        n = int((~features.mask[b]).sum()) - 1
+        centroids = features.objects[b, :n].astype(np.float64) * sizes[b]
+        out[b, : n + 1] = baseline_logits(baseline_scores(landmarks[b], centroids, float(p[b])))
+    return out
 
 
 def nll(logits: Logits, labels: npt.ArrayLike, temperature: float) -> float:

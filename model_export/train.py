@@ -232,23 +232,16 @@ def mmitf_logits_of(model: MMITF) -> LogitsOf:
 def baseline_logits_of(mlp: PointingMLP) -> LogitsOf:
     """(feature batch, image sizes) -> (B, T) log scores of the baseline: its MLP and the line
     geometry in pixels, which the normalised features give back with the image sizes."""
-    from app.baseline import baseline_scores
-    from app.calibration import baseline_logits
+    from model_export.calibrate import baseline_feature_logits
 
     mlp.eval()
 
-    def logits_of(features: Any, sizes: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
-        landmarks = features.pose.astype(np.float64) * sizes[:, None, :]
+    def pointing(landmarks: npt.NDArray[np.float64]) -> npt.NDArray[np.float32]:
         with torch.no_grad():
-            p = mlp(torch.from_numpy(hand_vector(landmarks))).numpy()
-        out = np.zeros(features.mask.shape)
-        for b in range(len(landmarks)):
-            n = int((~features.mask[b]).sum()) - 1
-            centroids = features.objects[b, :n].astype(np.float64) * sizes[b]
-            out[b, : n + 1] = baseline_logits(baseline_scores(landmarks[b], centroids, float(p[b])))
-        return out
+            p: npt.NDArray[np.float32] = mlp(torch.from_numpy(hand_vector(landmarks))).numpy()
+        return p
 
-    return logits_of
+    return lambda features, sizes: baseline_feature_logits(features, sizes, pointing)
 
 
 def calibrate(logits_of: LogitsOf, val_items: HandItems, *, seed: int) -> dict[str, Any]:
