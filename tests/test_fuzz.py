@@ -9,38 +9,21 @@ state, so that check would flag it."""
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
-import time
 
 import httpx
 
 from .conftest import ROOT
-from .test_serve import free_port
+from .test_serve import running_service
 
 RUN = ("from schemathesis.cli import schemathesis; import sys; "
        "sys.argv[0] = 'schemathesis'; sys.exit(schemathesis())")  # fmt: skip
 
 
 def test_schemathesis_finds_nothing_and_the_service_stays_healthy(tmp_path) -> None:  # type: ignore[no-untyped-def]
-    port = free_port()
-    env = {**os.environ, "MMITF_LOG_LEVEL": "warning"}
-    serve = [sys.executable, "-m", "app.cli", "serve", "--host", "127.0.0.1", "--port", str(port)]
-    log = (tmp_path / "serve.log").open("wb")
-    proc = subprocess.Popen(serve, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
-    url = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            assert proc.poll() is None, (tmp_path / "serve.log").read_text()
-            assert time.monotonic() < deadline, "the service did not become ready"
-            time.sleep(0.2)
+    with running_service(tmp_path, MMITF_LOG_LEVEL="warning") as (proc, port):
+        url = f"http://127.0.0.1:{port}"
         fuzz = subprocess.run(
             [sys.executable, "-c", RUN, "run", str(ROOT / "openapi" / "openapi.json"),
              "--url", url, "--checks", "all", "--exclude-checks", "positive_data_acceptance",
@@ -53,13 +36,4 @@ def test_schemathesis_finds_nothing_and_the_service_stays_healthy(tmp_path) -> N
         assert proc.poll() is None, "the service died under the fuzzer"
         assert httpx.get(f"{url}/readyz", timeout=5).status_code == 200
         empty = {"image": {"width": 640, "height": 480}, "hands": [], "objects": []}
-        ok = httpx.post(f"{url}/predict", json=empty, timeout=10)
-        assert ok.status_code == 200
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(10)
-        log.close()
+        assert httpx.post(f"{url}/predict", json=empty, timeout=10).status_code == 200

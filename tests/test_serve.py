@@ -11,6 +11,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
@@ -35,27 +36,40 @@ def children(pid: int) -> list[int]:
     return found
 
 
-def test_sigterm_drains_and_every_request_gets_one_answer(tmp_path) -> None:  # type: ignore[no-untyped-def]
+@contextlib.contextmanager
+def running_service(tmp_path: Path, **env: str) -> Iterator[tuple[subprocess.Popen[bytes], int]]:
+    """``mmitf serve`` on a free loopback port with these MMITF_ settings, once ready: the
+    process and its port. Its log is ``tmp_path / "serve.log"``; it is killed if still running
+    at the end."""
     port = free_port()
-    # idle spinning asked for (it is off by default), so that its processes' exit is checked too
-    env = {**os.environ, "MMITF_DRAIN_S": "5", "MMITF_LOG_LEVEL": "info",
-           "MMITF_IDLE_SPIN_MS": "40"}  # fmt: skip
-    mmitf = [sys.executable, "-m", "app.cli", "serve", "--host", "127.0.0.1", "--port", str(port)]
+    serve = [sys.executable, "-m", "app.cli", "serve", "--host", "127.0.0.1", "--port", str(port)]
     log = (tmp_path / "serve.log").open("wb")
-    proc = subprocess.Popen(mmitf, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
-    url = f"http://127.0.0.1:{port}"
+    proc = subprocess.Popen(serve, cwd=ROOT, env={**os.environ, **env}, stdout=log,
+                            stderr=subprocess.STDOUT)  # fmt: skip
     try:
         deadline = time.monotonic() + 60
         while True:
             try:
-                if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
+                if httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=1).status_code == 200:
                     break
             except httpx.TransportError:
                 pass
             assert proc.poll() is None, (tmp_path / "serve.log").read_text()
             assert time.monotonic() < deadline, "the service did not become ready"
             time.sleep(0.2)
+        yield proc, port
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+        log.close()
 
+
+def test_sigterm_drains_and_every_request_gets_one_answer(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    # idle spinning asked for (it is off by default), so that its processes' exit is checked too
+    settings = {"MMITF_DRAIN_S": "5", "MMITF_LOG_LEVEL": "info", "MMITF_IDLE_SPIN_MS": "40"}
+    with running_service(tmp_path, **settings) as (proc, port):
+        url = f"http://127.0.0.1:{port}"
         outcomes: list[str] = []
         lock = threading.Lock()
         stop = threading.Event()
@@ -118,8 +132,3 @@ def test_sigterm_drains_and_every_request_gets_one_answer(tmp_path) -> None:  # 
         assert "mmitf ready: mmitf3" in text  # the service's own log lines are shown
         if len(os.sched_getaffinity(0)) <= MAX_CPUS and cpu_quota() is None:  # else it is off
             assert spinners and "idle spinning on CPU" in text
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(10)
-        log.close()
