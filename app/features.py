@@ -121,20 +121,25 @@ def box_centroids(boxes: npt.ArrayLike) -> npt.NDArray[np.float64]:
     return np.stack([(b[:, 0] + b[:, 2]) / 2.0, (b[:, 1] + b[:, 3]) / 2.0], axis=1)
 
 
+def _finger_lines(lm: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """The index finger's lines through its tip, (..., 21, 2) -> (..., 3, 2) pixels: TIP − DIP,
+    TIP − PIP, TIP − MCP; a line of (numerically) zero length takes the next longer one's."""
+    lines = lm[..., INDEX_TIP : INDEX_TIP + 1, :] - lm[..., [INDEX_DIP, INDEX_PIP, INDEX_MCP], :]
+    short = (lines[..., :2, 0] ** 2 + lines[..., :2, 1] ** 2) < _EPS_PX**2  # (..., 2)
+    if short.any():  # rare: keep the common path to a few array operations
+        for k in (1, 0):  # PIP first, so that a DIP on the tip falls through to the MCP
+            lines[..., k, :] = np.where(short[..., k, None], lines[..., k + 1, :], lines[..., k, :])
+    return lines
+
+
 def finger_vectors(landmarks: npt.ArrayLike) -> npt.NDArray[np.float64]:
     """The pointing direction per hand, (..., 21, 2) -> (..., 2), in pixels.
 
     TIP − DIP as in the paper; where that is (numerically) zero, TIP − PIP, then TIP − MCP. The
     result is zero only when the whole index finger is one point.
     """
-    lm = np.asarray(landmarks, dtype=np.float64)
-    tip = lm[..., INDEX_TIP, :]
-    vec = tip - lm[..., INDEX_DIP, :]
-    for joint in (INDEX_PIP, INDEX_MCP):
-        short = (vec[..., 0] ** 2 + vec[..., 1] ** 2)[..., None] < _EPS_PX**2
-        if short.any():  # rare: keep the common path to a few array operations
-            vec = np.where(short, tip - lm[..., joint, :], vec)
-    return vec
+    out: npt.NDArray[np.float64] = _finger_lines(np.asarray(landmarks, dtype=np.float64))[..., 0, :]
+    return out
 
 
 def hand_shape(landmarks: npt.ArrayLike) -> npt.NDArray[np.float64]:
@@ -150,13 +155,13 @@ def hand_shape(landmarks: npt.ArrayLike) -> npt.NDArray[np.float64]:
 
 
 def _angles_to(finger: npt.NDArray[np.float64], to_obj: npt.NDArray[np.float64]) -> Any:
-    """θ between finger vectors (..., 1, 2) and tip -> centroid vectors (..., N, 2): atan2(|f × v|,
-    f · v), exact near 0 and π where arccos of a normalised dot product is not, and 0 (not NaN)
-    when v is zero; π/2 where the finger has no direction."""
+    """θ between finger vectors and tip -> centroid vectors (shapes that broadcast, last axis
+    (x, y)): atan2(|f × v|, f · v), exact near 0 and π where arccos of a normalised dot product
+    is not, and 0 (not NaN) when v is zero; π/2 where the finger has no direction."""
     cross = finger[..., 0] * to_obj[..., 1] - finger[..., 1] * to_obj[..., 0]
     dot = finger[..., 0] * to_obj[..., 0] + finger[..., 1] * to_obj[..., 1]
     theta = np.arctan2(np.abs(cross), dot)
-    no_direction = (finger[..., 0] ** 2 + finger[..., 1] ** 2) < _EPS_PX**2  # (..., 1)
+    no_direction = (finger[..., 0] ** 2 + finger[..., 1] ** 2) < _EPS_PX**2
     if no_direction.any():
         theta = np.where(no_direction, np.pi / 2.0, theta)
     return theta
@@ -174,21 +179,15 @@ def relation_angles(landmarks: npt.ArrayLike, centroids: npt.ArrayLike) -> npt.N
 def finger_angles(landmarks: npt.ArrayLike, centroids: npt.ArrayLike) -> npt.NDArray[np.float64]:
     """The ``angles`` feature, (..., 21, 2) and (..., N, 2) -> (..., N, 3): θ of each object from
     the index finger's lines through its tip: DIP -> TIP (the paper's ``relation``), PIP -> TIP and
-    MCP -> TIP. The longer lines are steadier: MediaPipe's DIP and TIP lie a few pixels apart."""
+    MCP -> TIP, each falling back to the next when it has no length. The longer lines are
+    steadier: MediaPipe's DIP and TIP lie a few pixels apart."""
     lm = np.asarray(landmarks, dtype=np.float64)
     c = np.asarray(centroids, dtype=np.float64)
-    tip = lm[..., INDEX_TIP, :]
-    to_obj = c - tip[..., None, :]  # (..., N, 2)
-    out = np.empty((*to_obj.shape[:-1], 3))
-    out[..., 0] = _angles_to(finger_vectors(lm)[..., None, :], to_obj)
-    for k, joint in ((1, INDEX_PIP), (2, INDEX_MCP)):
-        vec = tip - lm[..., joint, :]
-        if joint == INDEX_PIP:  # a PIP on the tip falls back to the MCP, as finger_vectors does
-            short = (vec[..., 0] ** 2 + vec[..., 1] ** 2)[..., None] < _EPS_PX**2
-            if short.any():
-                vec = np.where(short, tip - lm[..., INDEX_MCP, :], vec)
-        out[..., k] = _angles_to(vec[..., None, :], to_obj)
-    return out
+    to_obj = c - lm[..., None, INDEX_TIP, :]  # (..., N, 2)
+    theta: npt.NDArray[np.float64] = _angles_to(
+        _finger_lines(lm)[..., None, :, :], to_obj[..., :, None, :]
+    )  # (..., N, 3)
+    return theta
 
 
 def encode_batch(
