@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from collections import Counter
 
+import numpy as np
 import onnx
 import pytest
 import torch
@@ -81,3 +82,28 @@ def test_the_graph_outputs_the_logits_behind_the_scores(tmp_path) -> None:
         random_batch(5, 7, np.random.default_rng(0))
     )
     np.testing.assert_allclose(scores, 1 / (1 + np.exp(-logits)), rtol=1e-6, atol=1e-7)
+
+
+def test_a_graph_without_a_logits_output_still_gets_its_logits(tmp_path) -> None:
+    """A file exported before graphs had their ``logits`` output (the previous release's) is
+    still served: ``MMITFEngine.run`` takes the logits from the scores, the same to within the
+    scores' float32 rounding."""
+    from model_export.export import random_batch
+
+    model = _model(CONFIGS["mmitf3"])
+    graph = build_graph(model)
+    with_logits = tmp_path / "new.onnx"
+    onnx.save(graph, str(with_logits))
+    kept = [o for o in graph.graph.output if o.name != "logits"]
+    del graph.graph.output[:]
+    graph.graph.output.extend(kept)
+    without = tmp_path / "old.onnx"
+    onnx.save(graph, str(without))
+    old, new = MMITFEngine(without), MMITFEngine(with_logits)
+    assert not old.has_logits and new.has_logits
+    batch = random_batch(7, 5, np.random.default_rng(0))
+    scores_old, logits_old = old.run(batch)
+    scores_new, logits_new = new.run(batch)
+    np.testing.assert_allclose(scores_old, scores_new, atol=1e-6)
+    real = ~batch.mask
+    np.testing.assert_allclose(logits_old[real], logits_new[real], atol=2e-3, rtol=1e-3)
