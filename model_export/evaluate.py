@@ -22,6 +22,7 @@ normalises each row.
 from __future__ import annotations
 
 import textwrap
+from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -94,20 +95,8 @@ def breakdown(samples: Sequence[Sample], scores: Scores) -> dict[str, dict[str, 
     out = {}
     for name, sel in groups.items():
         idx = np.flatnonzero(sel)
-        out[name] = metrics([scores[i] for i in idx], _subset(items, idx))
+        out[name] = metrics([scores[i] for i in idx], items.take(idx))
     return out
-
-
-def _subset(items: HandItems, idx: npt.NDArray[Any]) -> HandItems:
-    return HandItems(
-        landmarks=items.landmarks[idx],
-        centroids=items.centroids[idx],
-        num_objects=items.num_objects[idx],
-        image_size=items.image_size[idx],
-        target=items.target[idx],
-        sample=items.sample[idx],
-        hand=items.hand[idx],
-    )
 
 
 @dataclass(frozen=True)
@@ -384,21 +373,34 @@ def real_frame_check(scorers: dict[str, Scorer], folder: Any) -> dict[str, Any]:
 # --------------------------------------------------------------------------- real-hand checks
 
 
-def case_rates(
-    scorers: dict[str, Scorer], samples: Sequence[Sample], groups: Mapping[str, Sequence[str]]
-) -> dict[str, dict[str, dict[str, float]]]:
-    """Per scorer and per group (hands with any of the group's tags): how many hands get their
-    true answer (the target, or "not pointing")."""
+def answers_right(
+    scorers: dict[str, Scorer], samples: Sequence[Sample]
+) -> tuple[HandItems, list[list[str]], dict[str, npt.NDArray[np.bool_]]]:
+    """Every hand of ``samples`` scored once by each scorer: the hands, their tags, and per
+    scorer whether each hand got its true answer (the target, or "not pointing")."""
     items = hand_items(samples)
     tags = [samples[s].hands[h].tags for s, h in zip(items.sample, items.hand, strict=True)]
+    right = {kind: decide(scorer(items), items.num_objects) == items.target
+             for kind, scorer in scorers.items()}  # fmt: skip
+    return items, tags, right
+
+
+def case_rates(
+    scorers: dict[str, Scorer],
+    samples: Sequence[Sample],
+    groups: Mapping[str, Sequence[str]],
+    answered: tuple[HandItems, list[list[str]], dict[str, npt.NDArray[np.bool_]]] | None = None,
+) -> dict[str, dict[str, dict[str, float]]]:
+    """Per scorer and per group (hands with any of the group's tags): how many hands get their
+    true answer. ``answered``: :func:`answers_right` of these samples, if already made."""
+    _, tags, right = answered or answers_right(scorers, samples)
     out: dict[str, dict[str, dict[str, float]]] = {}
-    for kind, scorer in scorers.items():
-        right = decide(scorer(items), items.num_objects) == items.target
+    for kind, ok in right.items():
         out[kind] = {}
         for name, wanted in groups.items():
             sel = np.array([any(t in ts for t in wanted) for ts in tags], dtype=bool)
             n = int(sel.sum())
-            k = int(right[sel].sum())
+            k = int(ok[sel].sum())
             out[kind][name] = {"correct": k, "n": n, "rate": round(k / n, 4) if n else float("nan")}
     return out
 
@@ -430,8 +432,16 @@ def photo_check(scorers: dict[str, Scorer], folder: Any) -> dict[str, Any]:
 
     with HandDetector() as detector:
         cases, photos = photo_cases(folder, detector)
-    return {"cases": len(cases), "photos": photos,
-            "rates": case_rates(scorers, cases, PHOTO_GROUPS)}  # fmt: skip
+    answered = answers_right(scorers, cases)
+    items, tags, right = answered
+    # which not_pointing hands each scorer took for pointing, in how many of their layouts
+    misses: dict[str, dict[str, int]] = {}
+    for kind, ok in right.items():
+        wrong = [cases[items.sample[i]].id.rsplit("-", 1)[0] for i in np.flatnonzero(~ok)
+                 if "not_pointing" in tags[i]]  # fmt: skip
+        misses[kind] = dict(sorted(Counter(wrong).items()))
+    return {"cases": len(cases), "photos": photos, "misses": misses,
+            "rates": case_rates(scorers, cases, PHOTO_GROUPS, answered)}  # fmt: skip
 
 
 def calibration_check(

@@ -274,6 +274,12 @@ def _markdown(report: dict[str, Any]) -> str:
                   "|---|" + "---|" * len(cols_k)]  # fmt: skip
         for g, label in groups:
             lines.append(f"| {label} | " + " | ".join(_rate(rates[k][g]) for k in cols_k) + " |")
+        misses = report[key].get("misses", {})
+        named = [k for k in kinds if misses.get(k)]  # the models; the rules miss every one
+        if named:
+            lines += ["", "not_pointing photo hands taken for pointing (photo-hand: layouts):", ""]
+            lines += [f"- {_title(k)}: " + ", ".join(f"{h} {n}" for h, n in misses[k].items())
+                      for k in named]  # fmt: skip
     if report.get("calibration"):
         lines += ["", "Calibration on the test scenes: expected calibration error of the top "
                   "token (10 bins)", "", "| model | temperature | raw top score | softmax, T = 1 "

@@ -95,6 +95,12 @@ def test_evaluate_writes_the_report_and_fills_the_manifest(trained) -> None:
     photos = report["photos"]["rates"]
     rules = {"geometry", "geometry_pip", "geometry_mcp"}
     assert set(photos) == {*KINDS, *rules} and photos["geometry"]["not_pointing"]["n"] == 10
+    # which not_pointing hands were taken for pointing: the rule misses all 10 cases
+    misses = report["photos"]["misses"]
+    assert set(misses) == set(photos) and sum(misses["geometry"].values()) == 10
+    for kind in photos:
+        wrong = photos[kind]["not_pointing"]["n"] - photos[kind]["not_pointing"]["correct"]
+        assert sum(misses[kind].values()) == wrong
     assert set(report["feature_scale"]) == {"hand_extent", "dip_tip"}
     if HAND_SHAPES.exists():
         assert report["real_shapes"]["rates"]["geometry"]["not_pointing"]["rate"] == 0.0
