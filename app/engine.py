@@ -13,7 +13,7 @@ import json
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, get_args
 
 import numpy as np
 import numpy.typing as npt
@@ -148,10 +148,65 @@ def manifest_default(weights_dir: Path) -> str | None:
     return str(default) if default else None
 
 
+def resolve_default(
+    models: Mapping[str, LoadedModel], setting: str | None, weights_dir: Path
+) -> str:
+    """The model of requests that name none: ``MMITF_DEFAULT_MODEL``, else the manifest's
+    default, else the first model; :class:`WeightsError` when it is not among ``models``."""
+    default = setting or manifest_default(weights_dir) or next(iter(models))
+    if default not in models:
+        given = "MMITF_DEFAULT_MODEL" if setting else "the manifest's default"
+        raise WeightsError(
+            f"{given} {default} is not among the weights ({', '.join(models)}); set "
+            "MMITF_DEFAULT_MODEL to one of them"
+        )
+    return default
+
+
+def _read_manifest(manifest_path: Path) -> dict[str, Any]:
+    from app.settings import ModelName  # the model kinds a manifest may list (app.settings
+    # imports the detector, which imports this module)
+
+    kinds = get_args(ModelName)
+    try:
+        manifest = json.loads(manifest_path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise WeightsError(
+            f"{manifest_path} cannot be read ({exc}); restore it or re-export with `mmitf export`"
+        ) from exc
+    files = manifest.get("files") if isinstance(manifest, dict) else None
+    if not isinstance(files, dict) or not all(
+        isinstance(e, dict) and isinstance(e.get("sha256"), str) and e.get("kind") in kinds
+        for e in files.values()
+    ):
+        raise WeightsError(
+            f'{manifest_path} is not a weights manifest: it needs "files", each with a '
+            f'"sha256" and a "kind" among {", ".join(kinds)}; re-export with `mmitf export`'
+        )
+    return manifest
+
+
+def _check_graph(
+    path: Path, entry: Mapping[str, Any], engine: MMITFEngine | BaselineEngine
+) -> None:
+    """The graph's inputs are the ones its manifest entry lists (a file of another model, or of
+    another export, under the right name and sha256 would otherwise fail on the first request)."""
+    listed = [i.get("name") for i in entry.get("inputs", []) if isinstance(i, dict)]
+    actual = [i.name for i in engine.session.get_inputs()]
+    if listed and sorted(listed) != sorted(actual):
+        raise WeightsError(
+            f"{path} takes inputs {', '.join(actual)}, but its manifest entry "
+            f"({entry['kind']}) lists {', '.join(map(str, listed))}: the file is not the model "
+            "the manifest describes; re-export with `mmitf export`"
+        )
+
+
 def load_models(
     weights_dir: Path, *, threads: int = 1, optimize: bool = True
 ) -> dict[str, LoadedModel]:
-    """Every model of ``weights_dir/manifest.json``, each file checked against its sha256."""
+    """Every model of ``weights_dir/manifest.json``, each file checked against its sha256 and its
+    graph against the manifest's inputs; anything wrong is a :class:`WeightsError` that names
+    the file and what to do."""
     weights_dir = Path(weights_dir)
     manifest_path = weights_dir / "manifest.json"
     if not manifest_path.is_file():
@@ -159,19 +214,27 @@ def load_models(
             f"no manifest.json in {weights_dir}: point MMITF_WEIGHTS_DIR at the shipped weights/ "
             "folder, or export models there with `mmitf export`"
         )
-    manifest = json.loads(manifest_path.read_text())
-    files = manifest.get("files", {})
+    manifest = _read_manifest(manifest_path)
+    files = manifest["files"]
     check_files(weights_dir, files, WeightsError, "manifest.json",
                 "restore it or re-export with `mmitf export`")  # fmt: skip
     models: dict[str, LoadedModel] = {}
     for name, entry in files.items():
         path = weights_dir / name
         kind = entry["kind"]
-        engine: MMITFEngine | BaselineEngine = (
-            BaselineEngine(path, threads=threads, optimize=optimize)
-            if kind == "baseline"
-            else MMITFEngine(path, threads=threads, optimize=optimize)
-        )
+        try:
+            engine: MMITFEngine | BaselineEngine = (
+                BaselineEngine(path, threads=threads, optimize=optimize)
+                if kind == "baseline"
+                else MMITFEngine(path, threads=threads, optimize=optimize)
+            )
+        except Exception as exc:  # ONNX Runtime's load errors, or MMITFEngine's input check
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise WeightsError(
+                f"{path} cannot be loaded as the {kind} model ({first}); re-export with "
+                "`mmitf export`"
+            ) from exc
+        _check_graph(path, entry, engine)
         models[kind] = LoadedModel(kind, name, entry["sha256"][:12], entry, engine)
     if not models:
         raise WeightsError(f"{manifest_path} lists no model files")

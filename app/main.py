@@ -22,7 +22,7 @@ from fastapi.routing import APIRoute
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.detectors.objects import OnnxObjectDetector, load_detector
-from app.engine import load_models, manifest_default
+from app.engine import load_models, resolve_default
 from app.errors import install_handlers
 from app.frames import HandFinder, ObjectFinder
 from app.inference import Predictor
@@ -64,13 +64,7 @@ async def start_service(state: ServiceState) -> None:
             optimize=settings.graph_optimization,
         ),
     )
-    default = settings.default_model or manifest_default(settings.weights_dir)
-    if default not in models:
-        given = "MMITF_DEFAULT_MODEL" if settings.default_model else "the manifest's default"
-        raise RuntimeError(
-            f"{given} {default} is not among the weights ({', '.join(models)}); set "
-            "MMITF_DEFAULT_MODEL to one of them"
-        )
+    default = resolve_default(models, settings.default_model, settings.weights_dir)
     # from here on every part reads the resolved default
     state.settings = settings = settings.model_copy(update={"default_model": default})
     # a detector folder that exists but cannot be loaded stops the start here (DetectorError)

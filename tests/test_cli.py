@@ -122,6 +122,64 @@ def test_serve_refuses_a_broken_weights_or_detector_folder(tmp_path, monkeypatch
     assert "manifest.json" in capsys.readouterr().err
 
 
+def _weights_copy(folder):  # type: ignore[no-untyped-def]
+    import shutil
+
+    shutil.copytree(ROOT / "weights", folder, ignore=shutil.ignore_patterns("checkpoints"))
+    return folder
+
+
+def _reseal(folder, name: str) -> None:  # type: ignore[no-untyped-def]
+    """Write the file's new sha256 into the manifest, as a hand-edited folder would have it."""
+    from app.engine import sha256
+
+    manifest = json.loads((folder / "manifest.json").read_text())
+    manifest["files"][name]["sha256"] = sha256(folder / name)
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+
+
+@pytest.mark.parametrize(
+    ("damage", "says"),
+    [
+        ("missing", "is named in manifest.json but missing"),
+        ("truncated", "sha256"),
+        ("corrupt", "cannot be loaded as the mmitf2 model"),
+        ("swapped", "its manifest entry (mmitf2) lists pose, objects, mask"),
+        ("manifest", "manifest.json cannot be read"),
+        ("kind", "is not a weights manifest"),
+        ("default", "the manifest's default mmitf9"),
+    ],
+)
+def test_serve_refuses_broken_weights_with_one_line(tmp_path, capsys, damage, says) -> None:  # type: ignore[no-untyped-def]
+    """A missing, corrupt or mismatched weights file, or a broken manifest: ``mmitf serve``
+    exits 2 with one line that names the file, before it listens (never a half-ready service)."""
+    weights = _weights_copy(tmp_path / "weights")
+    target = weights / "mmitf2.onnx"
+    manifest = json.loads((weights / "manifest.json").read_text())
+    if damage == "missing":
+        target.unlink()
+    elif damage == "truncated":
+        target.write_bytes(target.read_bytes()[:1000])
+    elif damage == "corrupt":  # not ONNX at all, yet the manifest agrees with its bytes
+        target.write_bytes(b"\x08\x07garbage" * 100)
+        _reseal(weights, "mmitf2.onnx")
+    elif damage == "swapped":  # another model's graph under this name, manifest updated
+        target.write_bytes((weights / "mmitf3-hand-loc.onnx").read_bytes())
+        _reseal(weights, "mmitf2.onnx")
+    elif damage == "manifest":
+        (weights / "manifest.json").write_text('{"files": {')
+    elif damage == "kind":
+        manifest["files"]["mmitf2.onnx"]["kind"] = "mmitf9"
+        (weights / "manifest.json").write_text(json.dumps(manifest))
+    elif damage == "default":
+        manifest["default"] = "mmitf9"
+        (weights / "manifest.json").write_text(json.dumps(manifest))
+    assert main(["serve", "--port", "0", "--weights", str(weights)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("mmitf serve: refusing to start: ") and says in err, err
+    assert len(err.strip().splitlines()) == 1, err
+
+
 def test_every_setting_can_be_given_as_its_environment_variable(monkeypatch) -> None:  # type: ignore[no-untyped-def]
     """Environment values are strings: each setting takes its own default spelled as one (an
     int Literal refused MMITF_HAND_MODEL_COMPLEXITY=0)."""

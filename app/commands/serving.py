@@ -68,12 +68,13 @@ def _settings(args: argparse.Namespace) -> Settings:
 
 def cmd_serve(args: argparse.Namespace) -> int:
     from app.detectors.objects import DetectorError, verify
-    from app.engine import WeightsError, load_models
+    from app.engine import WeightsError, load_models, resolve_default
     from app.server import serve
 
     settings = _settings(args)
     try:  # the checks the lifespan makes, so a bad weights or detector folder fails with its reason
-        load_models(settings.weights_dir)
+        models = load_models(settings.weights_dir)
+        resolve_default(models, settings.default_model, settings.weights_dir)
         if settings.detector_dir.exists():
             verify(settings.detector_dir)
     except (WeightsError, DetectorError) as exc:
