@@ -9,8 +9,15 @@ thread so the event loop keeps serving). Its promises (``shared/DESIGN.md``):
 - a batch forms when the engine is free: it takes what is waiting, up to ``max_batch_size`` units,
   and waits up to ``max_wait_ms`` for more only when that pays, i.e. when items were arriving while
   the previous batch ran (under load); at low load a lone request goes straight in;
-- a request whose deadline passed before its batch formed gets :class:`DeadlineExceeded` and is
-  never run; one whose caller has gone (its future cancelled) is dropped before inference;
+- admission by the expected wait: the queue measures what it costs to serve a unit (the time
+  from one batch's start to the next's, per unit, while batches run back to back: everything
+  the process does per request, not the model alone) and refuses at once with
+  :class:`Overloaded` a request whose expected wait (the units ahead of it times that cost)
+  exceeds its deadline or ``max_queue_wait_ms``, so that a caller learns in a millisecond that
+  it should retry elsewhere instead of in a second;
+- a request gets :class:`DeadlineExceeded` when its deadline passes, whether it still waits
+  (it is then never run) or its batch runs too long (its result is dropped); one whose caller
+  has gone (its future cancelled) is dropped before inference;
 - results are set only on futures still waiting; an exception in the batch function fails every
   request of that batch and no other; every accepted request gets exactly one answer;
 - ``start`` and ``stop`` are explicit (the service's lifespan calls them); ``stop`` refuses new work
@@ -48,6 +55,10 @@ class Worker:
     before it started is skipped; a result for a future that is done by then (its caller gave
     up) is dropped.
     ``close`` lets queued jobs finish and ends the thread.
+
+    It also measures the event loop's lag: how long a finished job's callback waits before the
+    loop runs it (the time a request that has arrived waits before its handler runs, when the
+    loop is saturated), as :attr:`lag_s`, smoothed over the last jobs.
     """
 
     def __init__(self, name: str) -> None:
@@ -56,6 +67,7 @@ class Worker:
         self._thread: threading.Thread | None = None
         self._closed = False
         self._lock = threading.Lock()
+        self.lag_s = 0.0
 
     def run(
         self,
@@ -95,7 +107,18 @@ class Worker:
             except Exception as exc:  # the caller's to handle
                 outcome, ok = exc, False
             with contextlib.suppress(RuntimeError):  # the loop has closed: nobody to tell
-                loop.call_soon_threadsafe(_settle, future, outcome, ok, then)
+                loop.call_soon_threadsafe(self._settle, future, outcome, ok, then, time.monotonic())
+
+    def _settle(
+        self,
+        future: asyncio.Future[Any],
+        outcome: Any,
+        ok: bool,
+        then: Callable[[Any, bool], None] | None,
+        finished: float,
+    ) -> None:
+        self.lag_s += _LAG_WEIGHT * (time.monotonic() - finished - self.lag_s)
+        _settle(future, outcome, ok, then)
 
 
 def _deliver(batch: Sequence[_Entry[Any, Any]], outcome: Any, ok: bool) -> None:
@@ -108,6 +131,9 @@ def _deliver(batch: Sequence[_Entry[Any, Any]], outcome: Any, ok: bool) -> None:
         if count != len(batch):
             outcome = RuntimeError(f"batch function gave {count} results for {len(batch)}")
             ok = False
+    for e in batch:
+        if e.timer is not None:
+            e.timer.cancel()
     if not ok:
         for e in batch:
             if not e.future.done():
@@ -151,6 +177,18 @@ class DeadlineExceeded(BatcherError):
     """The request's deadline passed before it could be served (504)."""
 
 
+class Overloaded(QueueFull):
+    """The expected wait is longer than the request may wait: shed at once (503, Retry-After)."""
+
+    def __init__(self, message: str, expected_wait_s: float) -> None:
+        super().__init__(message)
+        self.expected_wait_s = expected_wait_s
+
+
+class Stalled(BatcherError):
+    """A batch has run for longer than ``stall_s``: nothing queued would run in time (503)."""
+
+
 class BatchObserver(Protocol):
     """What the queue reports, for metrics; every method is optional to act on."""
 
@@ -177,6 +215,26 @@ class _Entry(Generic[T, R]):
     future: asyncio.Future[R]
     deadline: float | None  # time.monotonic()
     enqueued: float = field(default_factory=time.monotonic)
+    timer: asyncio.TimerHandle | None = None  # fails the future when the deadline passes
+    expired: bool = False
+    queued: bool = True  # counted in the queue's units
+
+
+def _expire(entry: _Entry[Any, Any], observer: BatchObserver) -> None:
+    """The deadline has passed: the caller gets its 504 now, queued or running."""
+    if not entry.future.done():
+        entry.expired = True
+        entry.future.set_exception(DeadlineExceeded("the request's deadline passed"))
+        observer.dropped("deadline", 1)
+
+
+# the cost per unit starts here (a batch of one on this machine takes ≈0.5 ms), then is what the
+# last this-many batches measured: their seconds over their units (a ratio of sums, not a mean of
+# ratios: a batch of one whose cycle also parsed a burst of arrivals would otherwise count as
+# the cost of each)
+_FIRST_UNIT_COST_S = 0.001
+_COST_WINDOW = 32
+_LAG_WEIGHT = 0.3  # EWMA weight of each job's loop lag
 
 
 class Batcher(Generic[T, R]):
@@ -187,16 +245,24 @@ class Batcher(Generic[T, R]):
         max_batch_size: int = 64,
         max_wait_ms: float = 0.0,
         max_queue: int = 1024,
+        max_queue_wait_ms: float | None = None,
+        stall_s: float | None = None,
         size_of: Callable[[T], int] = lambda _item: 1,
         worker: Worker | None = None,
         observer: BatchObserver | None = None,
     ) -> None:
         if max_batch_size < 1 or max_queue < 1 or max_wait_ms < 0:
             raise ValueError("max_batch_size and max_queue must be >= 1, max_wait_ms >= 0")
+        if (max_queue_wait_ms is not None and max_queue_wait_ms <= 0) or (
+            stall_s is not None and stall_s <= 0
+        ):
+            raise ValueError("max_queue_wait_ms and stall_s must be > 0 (None: no limit)")
         self._fn = fn
         self.max_batch_size = max_batch_size
         self.max_wait_s = max_wait_ms / 1000.0
         self.max_queue = max_queue
+        self.max_queue_wait_s = None if max_queue_wait_ms is None else max_queue_wait_ms / 1000
+        self.stall_s = stall_s
         self._size_of = size_of
         self._worker = worker or Worker("batcher")
         self._own_worker = worker is None
@@ -208,6 +274,12 @@ class Batcher(Generic[T, R]):
         self._accepting = False
         self._arrived_while_running = 0
         self._inflight: list[_Entry[T, R]] = []
+        self._started = 0.0  # when the batch in flight started
+        self._unit_cost_s = _FIRST_UNIT_COST_S
+        self._costs: deque[tuple[float, int]] = deque(maxlen=_COST_WINDOW)  # (seconds, units)
+        self._cost_sums = [0.0, 0]
+        self._previous: tuple[float, int] | None = None  # the last batch's start and units
+        self.failures_in_row = 0  # batches whose function raised, since the last that did not
 
     # -- state
 
@@ -223,6 +295,60 @@ class Batcher(Generic[T, R]):
     def busy(self) -> bool:
         """A batch is running."""
         return bool(self._inflight)
+
+    @property
+    def running_for_s(self) -> float:
+        """How long the batch in flight has run (0 when none does)."""
+        return time.monotonic() - self._started if self._inflight else 0.0
+
+    @property
+    def stalled(self) -> bool:
+        return self.stall_s is not None and self.running_for_s > self.stall_s
+
+    @property
+    def unit_cost_s(self) -> float:
+        """The measured seconds it takes to serve one unit, queue to answer, under load."""
+        return self._unit_cost_s
+
+    def expected_wait_s(self, units: int = 1) -> float:
+        """How long ``units`` submitted now would wait before their batch ends: the event
+        loop's lag (a request waits that long before its handler even runs), and, beyond what
+        the next batch takes, the units ahead (and the batch in flight) times the measured
+        cost per unit. An idle queue expects no wait: it runs what comes at once."""
+        if not self._queue and not self._inflight:
+            return 0.0
+        ahead = self._units + units
+        queued = 0.0 if ahead <= self.max_batch_size else (
+            ahead + sum(e.units for e in self._inflight)) * self._unit_cost_s  # fmt: skip
+        return self._worker.lag_s + queued
+
+    def admit(self, units: int = 1, deadline: float | None = None) -> None:
+        """Raise what ``submit`` would for ``units`` arriving now (:class:`Draining`,
+        :class:`Stalled`, :class:`QueueFull`, :class:`DeadlineExceeded`, :class:`Overloaded`):
+        a caller may ask before it spends work on a request that would be refused."""
+        if not self._accepting:
+            raise Draining("the service is shutting down" if self._task else "not started")
+        if self.stalled:
+            raise Stalled(f"a batch has run for {self.running_for_s:.1f} s, over {self.stall_s} s")
+        if self._units + units > self.max_queue:
+            raise QueueFull(f"the queue holds {self._units} of {self.max_queue}")
+        budget = self.max_queue_wait_s
+        if deadline is not None:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise DeadlineExceeded("the request's deadline had passed when it arrived")
+            budget = left if budget is None else min(budget, left)
+        if budget is None:
+            return
+        wait = self.expected_wait_s(units)
+        if wait > budget:
+            raise Overloaded(
+                f"the expected wait is {wait * 1e3:.0f} ms ({self._units} units queued at "
+                f"{self._unit_cost_s * 1e3:.2f} ms each, the event loop "
+                f"{self._worker.lag_s * 1e3:.0f} ms behind), over the {budget * 1e3:.0f} ms "
+                "this request may wait",
+                wait,
+            )
 
     # -- lifecycle
 
@@ -251,14 +377,18 @@ class Batcher(Generic[T, R]):
 
     def submit(self, item: T, *, deadline: float | None = None) -> asyncio.Future[R]:
         """Queue ``item``; its future gets the result or a :class:`BatcherError`. ``deadline`` is
-        a ``time.monotonic()`` instant. Raises :class:`QueueFull` or :class:`Draining` at once."""
-        if not self._accepting:
-            raise Draining("the service is shutting down" if self._task else "not started")
+        a ``time.monotonic()`` instant. Raises what :meth:`admit` raises, at once."""
         units = max(1, int(self._size_of(item)))
-        if self._units + units > self.max_queue:
-            raise QueueFull(f"the queue holds {self._units} of {self.max_queue}")
-        future: asyncio.Future[R] = asyncio.get_running_loop().create_future()
-        self._queue.append(_Entry(item, units, future, deadline))
+        self.admit(units, deadline)
+        loop = asyncio.get_running_loop()
+        future: asyncio.Future[R] = loop.create_future()
+        entry = _Entry(item, units, future, deadline)
+        if deadline is not None:
+            entry.timer = loop.call_later(
+                max(0.0, deadline - time.monotonic()), _expire, entry, self._observer
+            )
+        future.add_done_callback(functools.partial(self._settled_early, entry))
+        self._queue.append(entry)
         self._units += units
         if self._inflight:  # arriving while a batch runs: the sign of load
             self._arrived_while_running += 1
@@ -278,6 +408,7 @@ class Batcher(Generic[T, R]):
             if not self._queue:
                 if not self._accepting:
                     return
+                self._previous = None  # idle: the next batch's cycle is not a cost
                 self._wake.clear()
                 await self._wake.wait()
                 continue
@@ -297,21 +428,59 @@ class Batcher(Generic[T, R]):
             self._arrived_while_running = 0
             self._inflight = batch
             items = [e.item for e in batch]
-            started = time.monotonic()
+            self._started = started = time.monotonic()
             waits = [started - e.enqueued for e in batch]
+            units = sum(e.units for e in batch)
+            if self._previous is not None:  # back to back: the whole cycle is the cost
+                self._learn(started - self._previous[0], self._previous[1])
 
             # the callers get their results in the worker's own callback, so they answer a loop
             # step before this task goes on (≈30 µs of a request at one request a batch)
             try:
-                done = self._worker.run(self._fn, items, then=functools.partial(_deliver, batch))
+                done = self._worker.run(self._fn, items, then=functools.partial(self._done, batch))
             except Exception as exc:  # the worker is closed
                 _deliver(batch, exc, False)
             else:
                 with contextlib.suppress(Exception):  # delivered to the callers already
                     await done
             self._inflight = []
-            self._observer.batch(len(batch), sum(e.units for e in batch), waits,
-                                 time.monotonic() - started)  # fmt: skip
+            ended = time.monotonic()
+            self._observer.batch(len(batch), units, waits, ended - started)
+            # with more waiting, the next batch starts back to back and measures the whole
+            # cycle; else this batch's own run is what a unit cost
+            self._previous = (started, units) if self._queue else None
+            if not self._queue:
+                self._learn(ended - started, units)
+
+    def _settled_early(self, entry: _Entry[T, R], _future: asyncio.Future[R]) -> None:
+        """An entry answered while it still waits (its caller gone, or its deadline passed)
+        leaves the count at once: the units ahead of a new request, and the depth metric, are
+        what will run."""
+        if entry.queued:
+            entry.queued = False
+            self._units -= entry.units
+            self._observer.queue_depth(self._units)
+
+    def _done(self, batch: Sequence[_Entry[T, R]], outcome: Any, ok: bool) -> None:
+        """A batch's outcome: counted, then delivered to its callers."""
+        self.failures_in_row = 0 if ok else self.failures_in_row + 1
+        _deliver(batch, outcome, ok)
+
+    def _learn(self, seconds: float, units: int) -> None:
+        sums = self._cost_sums
+        if len(self._costs) == self._costs.maxlen:
+            old_s, old_u = self._costs[0]
+            sums[0] -= old_s
+            sums[1] -= old_u
+        self._costs.append((seconds, units))
+        sums[0] += seconds
+        sums[1] += units
+        self._unit_cost_s = sums[0] / max(1, sums[1])
+
+    def _dequeued(self, e: _Entry[T, R]) -> None:
+        if e.queued:
+            e.queued = False
+            self._units -= e.units
 
     def _take(self) -> list[_Entry[T, R]]:
         """Entries from the head of the queue, whole, up to ``max_batch_size`` units (a single
@@ -323,7 +492,7 @@ class Batcher(Generic[T, R]):
             if batch and units + e.units > self.max_batch_size:
                 break
             self._queue.popleft()
-            self._units -= e.units
+            self._dequeued(e)
             batch.append(e)
             units += e.units
         self._observer.queue_depth(self._units)
@@ -345,7 +514,7 @@ class Batcher(Generic[T, R]):
             if units + self._queue[0].units > self.max_batch_size:
                 break
             e = self._queue.popleft()
-            self._units -= e.units
+            self._dequeued(e)
             units += e.units
             more.append(e)
         self._observer.queue_depth(self._units)
@@ -357,9 +526,12 @@ class Batcher(Generic[T, R]):
         kept = []
         gone = late = 0
         for e in batch:
-            if e.future.done():  # cancelled by a caller that went away
-                gone += 1
+            if e.future.done():  # cancelled by a caller that went away, or expired
+                gone += not e.expired
             elif e.deadline is not None and now > e.deadline:
+                if e.timer is not None:
+                    e.timer.cancel()
+                e.expired = True
                 e.future.set_exception(
                     DeadlineExceeded("the request's deadline passed in the queue")
                 )
@@ -374,11 +546,16 @@ class Batcher(Generic[T, R]):
 
     def _fail_all(self, exc: BatcherError) -> None:
         for e in self._inflight:  # a batch still running when the drain ran out of time
+            if e.timer is not None:
+                e.timer.cancel()
             if not e.future.done():
                 e.future.set_exception(exc)
         self._inflight = []
         while self._queue:
             e = self._queue.popleft()
+            e.queued = False
+            if e.timer is not None:
+                e.timer.cancel()
             if not e.future.done():
                 e.future.set_exception(exc)
         self._units = 0

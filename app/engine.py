@@ -183,7 +183,7 @@ def _read_manifest(manifest_path: Path) -> dict[str, Any]:
             f'{manifest_path} is not a weights manifest: it needs "files", each with a '
             f'"sha256" and a "kind" among {", ".join(kinds)}; re-export with `mmitf export`'
         )
-    return manifest
+    return dict(manifest)
 
 
 def _check_graph(
@@ -191,12 +191,12 @@ def _check_graph(
 ) -> None:
     """The graph's inputs are the ones its manifest entry lists (a file of another model, or of
     another export, under the right name and sha256 would otherwise fail on the first request)."""
-    listed = [i.get("name") for i in entry.get("inputs", []) if isinstance(i, dict)]
+    listed = [str(i.get("name")) for i in entry.get("inputs", []) if isinstance(i, dict)]
     actual = [i.name for i in engine.session.get_inputs()]
     if listed and sorted(listed) != sorted(actual):
         raise WeightsError(
             f"{path} takes inputs {', '.join(actual)}, but its manifest entry "
-            f"({entry['kind']}) lists {', '.join(map(str, listed))}: the file is not the model "
+            f"({entry['kind']}) lists {', '.join(listed)}: the file is not the model "
             "the manifest describes; re-export with `mmitf export`"
         )
 

@@ -21,6 +21,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.responses import Response
+from starlette.types import Send
 
 
 class ClientGone(Exception):
@@ -100,6 +101,19 @@ def error_response(err: ServiceError) -> Response:
         headers=err.headers(),
         media_type="application/json",
     )
+
+
+async def send_error(send: Send, err: ServiceError) -> None:
+    """``err`` as a whole response, straight onto the ASGI connection (for refusals made before
+    routing: the same bytes ``error_response`` would give)."""
+    payload = orjson.dumps(err.body())
+    headers = [
+        (b"content-type", b"application/json"),
+        (b"content-length", str(len(payload)).encode()),
+        *((k.lower().encode(), v.encode()) for k, v in err.headers().items()),
+    ]
+    await send({"type": "http.response.start", "status": err.status, "headers": headers})
+    await send({"type": "http.response.body", "body": payload})
 
 
 def install_handlers(app: FastAPI) -> None:

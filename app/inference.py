@@ -8,6 +8,8 @@ a passed deadline a 504."""
 from __future__ import annotations
 
 import asyncio
+import logging
+import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -17,11 +19,14 @@ import numpy as np
 from app import batcher as queue
 from app.calibration import baseline_logits, probabilities
 from app.engine import BaselineEngine, LoadedModel, MMITFEngine, manifest_default
-from app.errors import DeadlineExceeded, InvalidInput, Unavailable
+from app.errors import ClientGone, DeadlineExceeded, InvalidInput, ServiceError, Unavailable
+from app.faults import with_faults
 from app.features import FeatureBatch, encode_batch
 from app.gone import Gone, unless_gone
 from app.scene import HandScores, Scene, SceneObject, build_scene
 from app.settings import Settings
+
+log = logging.getLogger("mmitf")
 
 
 @dataclass
@@ -103,6 +108,21 @@ def batch_function(model: LoadedModel) -> Callable[[list[Job]], list[Scored]]:
     return _mmitf_batch(model.engine, model.temperature)
 
 
+def _logged(
+    name: str, fn: Callable[[list[Job]], Sequence[Scored]]
+) -> Callable[[list[Job]], Sequence[Scored]]:
+    """``fn``, its exceptions logged once per batch (its callers each get a 503)."""
+
+    def run(jobs: list[Job]) -> Sequence[Scored]:
+        try:
+            return fn(jobs)
+        except Exception:
+            log.exception("inference failed: %s, a batch of %d requests", name, len(jobs))
+            raise
+
+    return run
+
+
 class Predictor:
     """The models and their batching queues (one per model, so a batch runs one model)."""
 
@@ -120,10 +140,12 @@ class Predictor:
         self._worker = queue.Worker("inference")  # one thread: one batch at a time, any model
         for name, m in models.items():
             self.queues[name] = queue.Batcher(
-                batch_function(m),
+                _logged(name, with_faults(name, batch_function(m))),
                 max_batch_size=settings.max_batch_size,
                 max_wait_ms=settings.max_wait_ms,
                 max_queue=settings.max_queue,
+                max_queue_wait_ms=settings.max_queue_wait_ms or None,
+                stall_s=settings.stall_s,
                 size_of=lambda job: max(1, len(job.scene.hands)),
                 worker=self._worker,
                 observer=observer(name) if observer else None,
@@ -137,18 +159,64 @@ class Predictor:
         await asyncio.gather(*(q.stop(drain_s) for q in self.queues.values()))
         self._worker.close()
 
-    def warm_up(self) -> None:
-        """One inference per model, so the first request does not pay for lazy initialisation."""
+    def _probe_scene(self) -> Scene:
         lm = np.tile([[100.0, 100.0]], (21, 1)) + np.arange(21)[:, None]
-        scene = build_scene(
+        return build_scene(
             640,
             480,
             [SceneObject(0, None, (320.0, 240.0), None, None, "client")],
             [(lm, None)],
             self.settings,
         )
+
+    def warm_up(self) -> None:
+        """One inference per model, so the first request does not pay for lazy initialisation."""
+        scene = self._probe_scene()
         for m in self.models.values():
             batch_function(m)([Job(scene)])
+
+    async def recheck(self, timeout_s: float = 1.0) -> None:
+        """Run one small batch through each model whose last batch raised, so that a service
+        taken out of rotation for it (no requests come) sees when it can serve again."""
+        failing = [q for q in self.queues.values() if q.failures_in_row]
+        if not failing:
+            return
+        scene = self._probe_scene()
+        deadline = time.monotonic() + timeout_s
+        for q in failing:
+            try:
+                await q.submit(Job(scene), deadline=deadline)
+            except Exception:  # still failing (or refused): the trouble stays
+                continue
+
+    @property
+    def trouble(self) -> str | None:
+        """Why inference cannot serve now, if it cannot: a batch that has run for longer than
+        ``stall_s`` (every model shares the one inference thread), or a model whose last batch
+        raised. ``/readyz`` answers 503 with it."""
+        for name, q in self.queues.items():
+            if q.stalled:
+                return f"inference stalled: a batch of {name} has run for {q.running_for_s:.1f} s"
+        failing = [n for n, q in self.queues.items() if q.failures_in_row]
+        if failing:
+            return f"inference failing: the last batch of {', '.join(failing)} raised"
+        return None
+
+    def admit(self, name: str | None, units: int, deadline: float) -> None:
+        """Refuse at once (503) what the queue would refuse, before any work is spent on it
+        (an unknown model is left to the request's own check, which names the models)."""
+        q = self.queues.get(name or self.default or "")
+        if q is not None:
+            self._admit(q, units, deadline)
+
+    def _admit(self, q: queue.Batcher[Job, Scored], units: int, deadline: float | None) -> None:
+        try:
+            for other in self.queues.values():  # one thread runs every model's batches
+                if other is not q and other.stalled:
+                    raise queue.Stalled(f"a batch has run for {other.running_for_s:.1f} s")
+            q.admit(units, deadline)
+        except queue.BatcherError as exc:
+            raise _unavailable(exc) from exc
 
     def model(self, name: str | None) -> LoadedModel:
         key = name or self.default
@@ -167,17 +235,37 @@ class Predictor:
         queue (never run) and :class:`ClientGone` raised, for there is nobody to answer."""
         if not scene.hands:
             return [], 0.0
+        q = self.queues[name]
+        self._admit(q, len(scene.hands), deadline)
         try:
-            q = self.queues[name]
             waits = q.busy or q.queued_units > 0  # an idle queue runs it at once: nothing to watch
             future = q.submit(Job(scene), deadline=deadline)
             if gone is None or not waits:
                 return await future
             # the client going away cancels the future, and the queue drops it before inference
             return await unless_gone(future, gone, "while its request waited")
-        except queue.QueueFull as exc:
-            raise Unavailable(f"overloaded: {exc}; retry shortly", code="queue_full") from exc
-        except queue.Draining as exc:
-            raise Unavailable(str(exc), code="draining") from exc
-        except queue.DeadlineExceeded as exc:
-            raise DeadlineExceeded(str(exc)) from exc
+        except queue.BatcherError as exc:
+            raise _unavailable(exc) from exc
+        except (ServiceError, ClientGone, asyncio.CancelledError):
+            raise
+        except Exception as exc:  # the batch function raised (logged once, by _logged)
+            raise Unavailable(
+                f"inference failed ({type(exc).__name__}); retry shortly", code="inference_failed"
+            ) from exc
+
+
+def _unavailable(exc: queue.BatcherError) -> ServiceError:
+    """The queue's refusals as the service's errors."""
+    if isinstance(exc, queue.DeadlineExceeded):
+        return DeadlineExceeded(str(exc))
+    if isinstance(exc, queue.Overloaded):
+        return Unavailable(
+            f"overloaded: {exc}; retry shortly or elsewhere",
+            code="overloaded",
+            retry_after_s=max(1, math.ceil(exc.expected_wait_s)),
+        )
+    if isinstance(exc, queue.QueueFull):
+        return Unavailable(f"overloaded: {exc}; retry shortly", code="queue_full")
+    if isinstance(exc, queue.Stalled):
+        return Unavailable(f"inference stalled: {exc}; retry elsewhere", code="inference_stalled")
+    return Unavailable(str(exc), code="draining")

@@ -23,12 +23,13 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.detectors.objects import OnnxObjectDetector, load_detector
 from app.engine import load_models, resolve_default
-from app.errors import install_handlers
+from app.errors import install_handlers, send_error
 from app.frames import HandFinder, ObjectFinder
 from app.inference import Predictor
 from app.keepawake import KeepAwake
 from app.pipeline import Pipeline
 from app.routes import api_router
+from app.routes.predict import shed_early
 from app.settings import Settings, get_settings
 from app.state import ServiceState
 
@@ -155,6 +156,12 @@ class RequestMetrics:
         if spin is not None:
             spin.busy()
         start = time.perf_counter()
+        if scope["path"] == "/predict" and (refused := shed_early(scope, self.state)):
+            await send_error(send, refused)
+            self.state.metrics.request("/predict", refused.status, time.perf_counter() - start)
+            if spin is not None:
+                spin.idle()
+            return
         status = 500
 
         async def capture(message: Message) -> None:

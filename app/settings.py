@@ -39,6 +39,20 @@ class Settings(BaseSettings):
         "is whatever waits when the engine frees)",
     )
     max_queue: int = Field(1024, ge=1, description="hands waiting; beyond this: 503")
+    max_queue_wait_ms: float = Field(
+        250,
+        ge=0,
+        description="admission: a request whose expected wait (the event loop's measured lag, "
+        "and beyond one batch the hands ahead of it times the measured cost per hand) is longer "
+        "than this, or than its own deadline, is refused at once with 503 and Retry-After, so "
+        "that it can go elsewhere instead of waiting (0: only the deadline counts)",
+    )
+    stall_s: float = Field(
+        5.0,
+        gt=0,
+        description="a model batch running longer than this makes /readyz answer 503 and new "
+        "requests get 503 at once, until it ends",
+    )
     max_image_queue: int = Field(
         64,
         ge=1,

@@ -37,7 +37,16 @@ class ServiceState:
                 await ws.close(code=1001, reason="the service is shutting down")
 
     @property
+    def trouble(self) -> str | None:
+        """Why a started service cannot serve now (inference stalled or failing), if so."""
+        return self.predictor.trouble if self.ready and self.predictor is not None else None
+
+    @property
     def status(self) -> str:
+        """``starting``, ``ready``, ``degraded`` (started, but inference stalls or fails: see
+        :attr:`trouble`) or ``draining``."""
         if self.draining:
             return "draining"
-        return "ready" if self.ready else "starting"
+        if not self.ready:
+            return "starting"
+        return "degraded" if self.trouble else "ready"

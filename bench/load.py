@@ -112,14 +112,15 @@ def multipart(jpeg: bytes, objects: list[dict[str, Any]]) -> tuple[bytes, str]:
 # ----------------------------------------------------------------------------- client
 
 
-async def _response(reader: asyncio.StreamReader) -> tuple[int, bytes]:
+async def response(reader: asyncio.StreamReader) -> tuple[int, bytes, bytes]:
+    """One HTTP/1.1 response: its status, body and head (status line and headers)."""
     head = await reader.readuntil(b"\r\n\r\n")
     status = int(head.split(b" ", 2)[1])
     length = 0
     for line in head.split(b"\r\n"):
         if line[:15].lower() == b"content-length:":
             length = int(line[15:])
-    return status, await reader.readexactly(length)
+    return status, await reader.readexactly(length), head
 
 
 async def closed_loop(
@@ -144,7 +145,7 @@ async def closed_loop(
             while time.perf_counter() < end:
                 t = time.perf_counter()
                 writer.write(request)
-                status, body = await _response(reader)
+                status, body, _ = await response(reader)
                 latencies.append(time.perf_counter() - t)
                 if status != 200:
                     errors += 1
@@ -158,11 +159,20 @@ async def closed_loop(
     return _summary(latencies[first:], time.perf_counter() - start, errors)
 
 
-async def open_loop(port: int, request: bytes, rate: float, seconds: float) -> dict[str, Any]:
+async def open_loop(
+    port: int,
+    request: bytes,
+    rate: float,
+    seconds: float,
+    *,
+    connections: int = 64,
+    answers: list[tuple[int, float, bytes]] | None = None,
+) -> dict[str, Any]:
     """Requests scheduled at a constant rate over a pool of connections; a request's latency runs
-    from its scheduled time, so a stall counts against every request it delays."""
+    from its scheduled time, so a stall counts against every request it delays. Each answer's
+    status, latency and head go to ``answers`` when given."""
     pool: asyncio.Queue[tuple[asyncio.StreamReader, asyncio.StreamWriter]] = asyncio.Queue()
-    for _ in range(64):
+    for _ in range(connections):
         pool.put_nowait(await asyncio.open_connection("127.0.0.1", port))
     latencies: list[float] = []
     errors = 0
@@ -173,9 +183,12 @@ async def open_loop(port: int, request: bytes, rate: float, seconds: float) -> d
         nonlocal errors
         reader, writer = await pool.get()
         writer.write(request)
-        if (await _response(reader))[0] != 200:
+        status, _, head = await response(reader)
+        if status != 200:
             errors += 1
         latencies.append(time.perf_counter() - at)
+        if answers is not None:
+            answers.append((status, latencies[-1], head))
         pool.put_nowait((reader, writer))
 
     tasks = []

@@ -404,3 +404,84 @@ def test_callers_get_their_results_before_the_batcher_goes_on() -> None:
         await b.stop()
 
     run(main())
+
+
+def test_a_request_whose_batch_runs_past_its_deadline_is_answered_then() -> None:
+    """A batch that hangs does not hang its callers: each gets DeadlineExceeded at its deadline,
+    and the result that comes later is dropped."""
+
+    async def main() -> None:
+        rec = Recorder()
+        b: Batcher[int, int] = Batcher(rec, max_batch_size=8, stall_s=0.05)
+        await b.start()
+        rec.hold()
+        running = b.submit(1, deadline=time.monotonic() + 0.1)
+        await until(lambda: len(rec.batches) == 1)
+        with pytest.raises(DeadlineExceeded):
+            await running
+        assert b.busy and b.stalled  # still held, past stall_s
+        rec.release()
+        await until(lambda: not b.busy)
+        assert not b.stalled and await b(2) == 4
+        await b.stop()
+
+    run(main())
+
+
+def test_admission_sheds_what_would_wait_too_long_at_once() -> None:
+    """The queue learns what a unit costs from back-to-back batches and refuses, at submit, a
+    request whose expected wait is over ``max_queue_wait_ms`` or its own deadline."""
+    from app.batcher import Overloaded
+
+    async def main() -> None:
+        def slow(items: list[int]) -> list[int]:
+            time.sleep(0.004 * len(items))  # 4 ms a unit
+            return items
+
+        b: Batcher[int, int] = Batcher(slow, max_batch_size=4, max_queue=1000,
+                                       max_queue_wait_ms=100)  # fmt: skip
+        await b.start()
+        assert await b(0) == 0  # nothing ahead: always admitted
+        futures = [b.submit(k) for k in range(1, 13)]  # 12 units at 4 ms: batches back to back
+        await asyncio.gather(*futures)
+        assert 0.0035 < b.unit_cost_s < 0.05, b.unit_cost_s  # a sleep is never shorter
+        accepted, refused = [], []
+        for k in range(60):  # 60 units ≈ 240 ms: the tail would wait longer than 100 ms
+            try:
+                accepted.append(b.submit(k))
+            except Overloaded as exc:
+                refused.append(exc)
+        # admitted: as many as fit in 100 ms at the learned cost (no batch ran meanwhile)
+        assert abs(len(accepted) - 0.1 / b.unit_cost_s) <= 2 and refused, len(accepted)
+        assert all(exc.expected_wait_s > 0.1 for exc in refused)
+        # a tighter deadline than max_queue_wait refuses sooner
+        with pytest.raises(Overloaded, match="over the"):
+            b.submit(99, deadline=time.monotonic() + 0.01)
+        assert len(await asyncio.gather(*accepted)) == len(accepted)  # every admitted one served
+        assert await b(100) == 100  # drained: admitted again
+        await b.stop()
+
+    run(main())
+
+
+def test_failures_in_a_row_are_counted_until_a_batch_succeeds() -> None:
+    async def main() -> None:
+        broken = threading.Event()
+        broken.set()
+
+        def fn(items: list[int]) -> list[int]:
+            if broken.is_set():
+                raise RuntimeError("session failed")
+            return items
+
+        b: Batcher[int, int] = Batcher(fn)
+        await b.start()
+        for _ in range(2):
+            with pytest.raises(RuntimeError):
+                await b(1)
+        assert b.failures_in_row == 2
+        broken.clear()
+        assert await b(3) == 3 and b.failures_in_row == 0
+        await b.stop()
+
+    run(main())

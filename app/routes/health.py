@@ -26,13 +26,20 @@ async def healthz() -> dict[str, str]:
     return {"status": "ok"}
 
 
-@router.get("/readyz", responses={503: {"description": "starting or draining"}})
+@router.get(
+    "/readyz", responses={503: {"description": "starting, degraded (see reason) or draining"}}
+)
 async def readyz(state: StateDep, response: Response) -> dict[str, str]:
-    """Ready: 200 once the models are loaded and the queues run; 503 before and while draining."""
-    if state.status != "ready":
+    """Ready: 200 once the models are loaded and the queues run; 503 before, while draining,
+    and while inference stalls or fails (``degraded``, with the ``reason``)."""
+    if state.status == "degraded" and state.predictor is not None:
+        await state.predictor.recheck()  # it may serve again
+    status = state.status
+    if status != "ready":
         response.status_code = 503
         response.headers["Retry-After"] = "1"
-    return {"status": state.status}
+    trouble = state.trouble if status == "degraded" else None
+    return {"status": status, "reason": trouble} if trouble else {"status": status}
 
 
 def _objects(state: ServiceState) -> ObjectsInfo:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import time
 from collections.abc import Awaitable, Callable
 from typing import Annotated, Any, get_args
 
@@ -10,8 +11,19 @@ import orjson
 from fastapi import APIRouter, Request, Response
 from pydantic import Field, TypeAdapter, ValidationError
 from starlette.datastructures import FormData, UploadFile
+from starlette.requests import ClientDisconnect
 
-from app.errors import BadRequest, InvalidInput, PayloadTooLarge, UnsupportedMedia, _describe
+from app.errors import (
+    BadRequest,
+    ClientGone,
+    DeadlineExceeded,
+    InvalidInput,
+    PayloadTooLarge,
+    ServiceError,
+    Unavailable,
+    UnsupportedMedia,
+    _describe,
+)
 from app.routes.deps import serving
 from app.schemas import (
     MAX_QUERIES,
@@ -130,11 +142,14 @@ async def _read_body(request: Request, limit: int) -> bytes:
             f"the body is {declared} bytes; at most {limit} are taken (MMITF_MAX_BODY_BYTES)"
         )
     chunks, size = [], 0
-    async for chunk in request.stream():
-        size += len(chunk)
-        if size > limit:
-            raise PayloadTooLarge(f"the body is over {limit} bytes (MMITF_MAX_BODY_BYTES)")
-        chunks.append(chunk)
+    try:
+        async for chunk in request.stream():
+            size += len(chunk)
+            if size > limit:
+                raise PayloadTooLarge(f"the body is over {limit} bytes (MMITF_MAX_BODY_BYTES)")
+            chunks.append(chunk)
+    except ClientDisconnect as exc:
+        raise ClientGone("the client disconnected while it sent the body") from exc
     return b"".join(chunks)
 
 
@@ -249,6 +264,41 @@ def _queries(raw: str | None) -> list[str] | None:
     return out
 
 
+_DEADLINE_KEY = DEADLINE_HEADER.encode()
+
+
+def shed_early(scope: Any, state: Any) -> ServiceError | None:
+    """The 503 a ``POST /predict`` would get from the batching queue's admission, decided from
+    the request's head alone, before routing, body or validation: under overload most requests
+    are refused, and a refusal must cost a fraction of a served request, or refusing them
+    would itself take the CPU the admitted ones need (``tests/test_faults.py``). ``None``: let
+    the route decide (not started, draining, another model asked for by name, a malformed
+    deadline: the route answers those with their own errors)."""
+    predictor = state.predictor
+    if (
+        predictor is None
+        or not state.ready
+        or state.draining
+        or scope["method"] != "POST"
+        or b"model=" in scope.get("query_string", b"")
+    ):
+        return None
+    ms = state.settings.deadline_ms
+    for key, value in scope["headers"]:
+        if key == _DEADLINE_KEY:
+            try:
+                ms = float(value)
+            except ValueError:
+                return None
+            if not 0 < ms < float("inf"):
+                return None
+    try:
+        predictor.admit(None, 1, time.monotonic() + ms / 1000.0)
+    except (Unavailable, DeadlineExceeded) as err:
+        return err
+    return None
+
+
 @router.post(
     "/predict",
     response_model=PredictResponse,
@@ -277,6 +327,8 @@ async def predict(request: Request) -> Response:
                 "annotate draws on an image: send a JPEG or PNG frame, or leave annotate out",
                 code="annotate_needs_image",
             )
+        # shed before the body is read when the queue would refuse a hand now
+        pipeline.predictor.admit(model, 1, deadline)
         body = await _read_body(request, settings.max_body_bytes)
         try:
             req = PredictRequest.model_validate(_loads(body, "the body"))
@@ -295,6 +347,8 @@ async def predict(request: Request) -> Response:
             form = await request.form(
                 max_files=2, max_fields=8, max_part_size=settings.max_body_bytes
             )
+        except ClientDisconnect as exc:
+            raise ClientGone("the client disconnected while it sent the body") from exc
         except Exception as exc:  # python-multipart's and Starlette's parse errors
             raise BadRequest(f"the multipart body cannot be read: {exc}") from exc
         try:  # the form's files are closed however this ends

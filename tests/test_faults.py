@@ -1,0 +1,217 @@
+"""Overload and faults, on a real ``mmitf serve`` over loopback: four times the measured capacity,
+clients that vanish mid-request, a model session that raises or hangs (``app/faults.py``), and
+what ``/readyz`` says meanwhile. Bounded in time and count; the figures the overload run prints
+are the ones ``docs/operations.md`` quotes."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import os
+import re
+import time
+from collections.abc import Iterator
+
+import httpx
+import numpy as np
+
+from bench.load import closed_loop, http_request, open_loop
+
+from .test_api import body
+from .test_serve import running_service
+
+KEYPOINTS = http_request("/predict", json.dumps(body()).encode(), "application/json")
+
+
+def metric(url: str, name: str) -> float:
+    """One sample of the service's metrics (the first series of that name)."""
+    text = httpx.get(f"{url}/metrics", timeout=10).text
+    match = re.search(rf"^{name}(?:{{[^}}]*}})? (\S+)$", text, re.M)
+    assert match, f"{name} not in /metrics"
+    return float(match.group(1))
+
+
+@contextlib.contextmanager
+def apart() -> Iterator[int | None]:
+    """The CPU to pin the service to, this process (the load) running on the others meanwhile;
+    ``None`` on a single CPU."""
+    cpus = sorted(os.sched_getaffinity(0))
+    if len(cpus) < 2:
+        yield None
+        return
+    os.sched_setaffinity(0, cpus[1:])
+    try:
+        yield cpus[0]
+    finally:
+        os.sched_setaffinity(0, cpus)
+
+
+def test_four_times_capacity_is_shed_at_once_and_every_request_answered(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """Open-loop load at four times the capacity measured at 32 connections, for 10 s, over 1024
+    connections: admission refuses what would wait longer than MMITF_MAX_QUEUE_WAIT_MS (250 ms)
+    at once, the admitted are served within their deadline, nothing is lost."""
+    with (
+        apart() as cpu,
+        running_service(tmp_path, cpu=cpu, MMITF_LOG_LEVEL="warning") as (
+            proc,
+            port,
+        ),
+    ):
+        url = f"http://127.0.0.1:{port}"
+
+        async def main() -> tuple[dict[str, float], list[tuple[int, float, bytes]], list[float]]:
+            await closed_loop(port, KEYPOINTS, 16, 1.0)  # warm
+            capacity = (await closed_loop(port, KEYPOINTS, 32, 3.0))["rps"]
+            answers: list[tuple[int, float, bytes]] = []
+            depths: list[float] = []
+            stop = asyncio.Event()
+
+            async def watch() -> None:  # the queue depth gauge, twice a second
+                async with httpx.AsyncClient(base_url=url, timeout=10) as c:
+                    while not stop.is_set():
+                        text = (await c.get("/metrics")).text
+                        depths.extend(float(v) for v in re.findall(
+                            r"^mmitf_queue_depth_hands\{[^}]*\} (\S+)$", text, re.M))  # fmt: skip
+                        await asyncio.sleep(0.5)
+
+            watcher = asyncio.create_task(watch())
+            rate = 4 * capacity
+            load = open_loop(port, KEYPOINTS, rate, 10.0, connections=1024, answers=answers)
+            summary = await asyncio.wait_for(load, 120)  # a hung request fails the test here
+            stop.set()
+            await watcher
+            return {"capacity": capacity, "rate": rate, **summary}, answers, depths
+
+        figures, answers, depths = asyncio.run(main())
+        statuses = [a[0] for a in answers]
+        admitted = [a[1] for a in answers if a[0] == 200]
+        shed = [a for a in answers if a[0] == 503]
+        report = {
+            **figures,
+            "answered": len(answers),
+            "200": len(admitted),
+            "503": len(shed),
+            "504": statuses.count(504),
+            "admitted_p50_ms": round(float(np.quantile(admitted, 0.5)) * 1e3, 1),
+            "admitted_p99_ms": round(float(np.quantile(admitted, 0.99)) * 1e3, 1),
+            "shed_p50_ms": round(float(np.quantile([a[1] for a in shed], 0.5)) * 1e3, 1)
+            if shed
+            else None,
+            "max_queue_depth": max(depths),
+        }
+        print("overload:", json.dumps(report))
+        # every scheduled request answered, each with 200, 503 + Retry-After, or 504
+        assert len(answers) == int(figures["rate"] * 10.0)
+        assert set(statuses) <= {200, 503, 504}, sorted(set(statuses))
+        assert shed and all(b"retry-after: " in head.lower() for _, _, head in shed)
+        # the service kept serving: the refusals cost a fraction of a served request (measured:
+        # 0.5 to 0.6 of the capacity still served at 4x, on one core shared with the refusals)
+        assert len(admitted) > figures["capacity"] * 10 * 0.25, report
+        # the admitted were served within their deadline (2 s; + the load's own scheduling)
+        assert report["admitted_p99_ms"] < 2500, report
+        # the queue depth gauge is honest: bounded while loaded, zero once idle
+        assert depths and max(depths) <= 1024
+        time.sleep(0.5)
+        assert metric(url, "mmitf_queue_depth_hands") == 0
+        assert metric(url, 'mmitf_rejected_total{reason="unavailable"}') >= len(shed)
+        assert httpx.get(f"{url}/readyz", timeout=5).status_code == 200
+        assert httpx.post(f"{url}/predict", json=body(), timeout=10).status_code == 200
+        assert proc.poll() is None
+
+
+def test_clients_that_vanish_mid_request_cost_nobody_else(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """Hundreds of clients send a request and close the socket at once, or half-way through
+    the body, while others wait for their answers: those get every answer, the queue empties,
+    and the vanished clients' requests are counted as gone, not served."""
+    with running_service(tmp_path, MMITF_LOG_LEVEL="warning") as (proc, port):
+        url = f"http://127.0.0.1:{port}"
+
+        async def main() -> dict[str, int]:
+            async def vanish(half: bool) -> None:
+                _, writer = await asyncio.open_connection("127.0.0.1", port)
+                writer.write(KEYPOINTS[: len(KEYPOINTS) // 2] if half else KEYPOINTS)
+                await writer.drain()
+                writer.transport.abort()  # RST: gone without reading anything
+
+            async def vanishers() -> None:
+                for _ in range(20):
+                    await asyncio.gather(*(vanish(k % 3 == 0) for k in range(30)))
+
+            results = await asyncio.gather(
+                closed_loop(port, KEYPOINTS, 8, 4.0), vanishers(), return_exceptions=False
+            )
+            return results[0]
+
+        steady = asyncio.run(main())
+        assert steady["requests"] > 0 and steady["errors"] == 0, steady
+        time.sleep(0.5)
+        assert metric(url, "mmitf_queue_depth_hands") == 0
+        assert httpx.get(f"{url}/readyz", timeout=5).status_code == 200
+        assert proc.poll() is None
+
+
+def _predict(url: str, deadline_ms: float = 2000) -> httpx.Response:
+    return httpx.post(f"{url}/predict", json=body(), timeout=30,
+                      headers={"X-Request-Deadline-Ms": str(deadline_ms)})  # fmt: skip
+
+
+def test_a_model_session_that_raises_fails_its_batch_and_the_service_recovers(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    faults = tmp_path / "faults.json"
+    with running_service(tmp_path, MMITF_LOG_LEVEL="warning", MMITF_TEST_FAULTS=str(faults)) as (
+        proc,
+        port,
+    ):
+        url = f"http://127.0.0.1:{port}"
+        assert _predict(url).status_code == 200
+        faults.write_text(json.dumps({"mode": "raise"}))
+        r = _predict(url)
+        assert r.status_code == 503 and r.headers["retry-after"], r.text
+        assert r.json()["error"]["code"] == "inference_failed"
+        ready = httpx.get(f"{url}/readyz", timeout=5)
+        assert ready.status_code == 503 and ready.json()["status"] == "degraded"
+        assert "inference failing" in ready.json()["reason"]
+        # a fault in one model's session leaves the others serving
+        faults.write_text(json.dumps({"mode": "raise", "model": "mmitf3-hand-loc"}))
+        assert _predict(url).status_code == 503
+        assert httpx.post(f"{url}/predict?model=mmitf3", json=body(), timeout=10).status_code == 200
+        faults.write_text("")
+        # readiness recovers by itself: out of rotation, no request comes, /readyz rechecks
+        assert httpx.get(f"{url}/readyz", timeout=5).status_code == 200
+        assert _predict(url).status_code == 200
+        log = (tmp_path / "serve.log").read_text()
+        assert "inference failed: mmitf3-hand-loc" in log and "InjectedFault" in log
+        assert proc.poll() is None
+
+
+def test_a_model_session_that_hangs_answers_504_then_readiness_says_stalled(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    faults = tmp_path / "faults.json"
+    env = {"MMITF_LOG_LEVEL": "warning", "MMITF_TEST_FAULTS": str(faults), "MMITF_STALL_S": "1"}
+    with running_service(tmp_path, **env) as (proc, port):
+        url = f"http://127.0.0.1:{port}"
+        assert _predict(url).status_code == 200
+        faults.write_text(json.dumps({"mode": "hang", "seconds": 4}))
+
+        async def main() -> list[httpx.Response]:
+            async with httpx.AsyncClient(base_url=url, timeout=30) as c:
+                return list(await asyncio.gather(*(
+                    c.post("/predict", json=body(), headers={"X-Request-Deadline-Ms": "500"})
+                    for _ in range(4)
+                )))  # fmt: skip
+
+        hung = asyncio.run(main())
+        faults.write_text("")  # the next batch is well; the hung one sleeps on
+        # every caller answered at its deadline, not when the batch came back
+        assert [r.status_code for r in hung] == [504] * 4, [r.text for r in hung]
+        assert {r.json()["error"]["code"] for r in hung} == {"deadline_exceeded"}
+        time.sleep(0.8)  # past MMITF_STALL_S: the batch has run for > 1 s
+        ready = httpx.get(f"{url}/readyz", timeout=5)
+        assert ready.status_code == 503 and "inference stalled" in ready.json()["reason"]
+        r = _predict(url)  # refused at once, not queued behind the hung batch
+        assert r.status_code == 503 and r.json()["error"]["code"] == "inference_stalled"
+        deadline = time.monotonic() + 10
+        while httpx.get(f"{url}/readyz", timeout=5).status_code != 200:
+            assert time.monotonic() < deadline, "never recovered from the hang"
+            time.sleep(0.2)
+        assert _predict(url).status_code == 200
+        assert proc.poll() is None
