@@ -14,6 +14,7 @@ import asyncio
 import copy
 import logging
 import os
+import signal
 import time
 from types import FrameType
 from typing import Any
@@ -58,6 +59,14 @@ class DrainingServer(uvicorn.Server):
         until = time.monotonic() + self.state.settings.drain_s
         while time.monotonic() < until and not self._drained():
             await asyncio.sleep(0.02)
+        # stop accepting, then give the connections already accepted their last answers (each
+        # says Connection: close) before uvicorn's shutdown closes whatever is left: a request
+        # already read or in flight is answered, not reset
+        for server in self.servers:
+            server.close()
+        until = min(until, time.monotonic() + 0.2) + 1.0
+        while time.monotonic() < until and not self._drained():
+            await asyncio.sleep(0.02)
         # streams get 1001 (going away) here: uvicorn's own shutdown, before the lifespan's,
         # would close them with 1012 (service restart)
         await self.state.close_streams()
@@ -83,13 +92,42 @@ def log_config(settings: Settings) -> dict[str, Any]:
     return config
 
 
+_PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def die_with_parent(sig: int = signal.SIGTERM) -> None:
+    """Have the kernel send this process ``sig`` when its parent dies (Linux): a worker whose
+    supervisor is killed outright (SIGKILL: it cannot stop its workers) then drains and exits
+    instead of serving on as an orphan. Elsewhere a no-op."""
+    import ctypes
+    import ctypes.util
+
+    parent = os.getppid()
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        libc.prctl(_PR_SET_PDEATHSIG, sig, 0, 0, 0)
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != parent:  # it died before the request took hold
+        os.kill(os.getpid(), sig)
+
+
+def worker_app() -> Any:
+    """The app of one of uvicorn's worker processes (``--workers`` above 1), bound to the life of
+    its supervisor."""
+    from app.main import create_app
+
+    die_with_parent()
+    return create_app()
+
+
 def serve(settings: Settings) -> None:
     if settings.workers > 1:
         # each worker process builds its own app from the MMITF_* environment
         for key, value in {"HOST": settings.host, "PORT": settings.port}.items():
             os.environ[f"MMITF_{key}"] = str(value)
         uvicorn.run(
-            "app.main:create_app", factory=True, host=settings.host, port=settings.port,
+            "app.server:worker_app", factory=True, host=settings.host, port=settings.port,
             workers=settings.workers, log_level=settings.log_level, log_config=log_config(settings),
             timeout_graceful_shutdown=int(settings.drain_s) + 5, ws_max_size=ws_max_size(settings),
         )  # fmt: skip

@@ -12,6 +12,7 @@ import os
 import re
 import time
 from collections.abc import Iterator
+from pathlib import Path
 
 import httpx
 import numpy as np
@@ -215,3 +216,126 @@ def test_a_model_session_that_hangs_answers_504_then_readiness_says_stalled(tmp_
             time.sleep(0.2)
         assert _predict(url).status_code == 200
         assert proc.poll() is None
+
+
+def _descendants(pid: int) -> list[int]:
+    from .test_serve import children
+
+    found, todo = [], [pid]
+    while todo:
+        for child in children(todo.pop()):
+            found.append(child)
+            todo.append(child)
+    return found
+
+
+def _gone(pids: list[int], within_s: float) -> bool:
+    deadline = time.monotonic() + within_s
+    while time.monotonic() < deadline:
+        alive = []
+        for p in pids:
+            with contextlib.suppress(FileNotFoundError):
+                state = Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()[0]
+                if state != "Z":  # a zombie has exited; its parent (here: init) reaps it
+                    alive.append(p)
+        if not alive:
+            return True
+        time.sleep(0.1)
+    return False
+
+
+def test_sigkill_leaves_no_process_behind(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """Killed outright, with its idle spinners running or as uvicorn's supervisor of two
+    workers, the service leaves no process of its own behind."""
+    for env in ({"MMITF_IDLE_SPIN_MS": "40"}, {"MMITF_WORKERS": "2"}):
+        with running_service(tmp_path, MMITF_LOG_LEVEL="warning", **env) as (proc, port):
+            url = f"http://127.0.0.1:{port}"
+            for _ in range(20):  # busy: the spinners spin, both workers have served
+                assert _predict(url).status_code == 200
+            family = _descendants(proc.pid)
+            assert family, f"no child processes with {env}"
+            proc.kill()
+            proc.wait(10)
+            assert _gone(family, 10.0), f"left behind with {env}: {family}"
+
+
+def test_sigterm_during_overload_and_streams_answers_every_accepted_request(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """256 clients keep the service overloaded and three streams run when SIGTERM comes: every
+    request sent is answered (200, 503 with Retry-After, or 504) or its connection refused
+    before it was sent, the streams are closed with 1001, and the process exits 0 within the
+    drain time. The clients do what a draining answer asks (503, Retry-After: 2, Connection:
+    close): wait, then connect again. (Clients that reconnect at once, ignoring it, keep the
+    listen backlog full; when the listener closes, the kernel resets the connections in it,
+    whose requests the service never read: measured, 254 of 256 such clients ended so, and none
+    lost a request on a connection the service had accepted.)"""
+    import signal
+
+    import websockets
+
+    from bench.load import response
+
+    drain_s = 5.0
+    env = {"MMITF_LOG_LEVEL": "warning", "MMITF_DRAIN_S": str(drain_s)}
+    with apart() as cpu, running_service(tmp_path, cpu=cpu, **env) as (proc, port):
+        outcomes: list[str] = []
+        closes: list[int | None] = []
+
+        async def client() -> None:
+            while True:
+                try:
+                    reader, writer = await asyncio.open_connection("127.0.0.1", port)
+                except OSError:
+                    outcomes.append("refused")  # the listener has closed: nothing was sent
+                    return
+                try:
+                    first = True
+                    while True:
+                        writer.write(KEYPOINTS)
+                        try:
+                            status, _, head = await response(reader)
+                        except (asyncio.IncompleteReadError, ConnectionError) as exc:
+                            # reset on a new connection's first request: the kernel had taken
+                            # the connection, the service never accepted it (its listener
+                            # closed); on one it had served, the request was lost
+                            outcomes.append("reset" if first else f"lost: {exc!r}")
+                            return
+                        first = False
+                        outcomes.append(str(status))
+                        if status == 503:
+                            assert b"retry-after: " in head.lower()
+                        if b"connection: close" in head.lower():
+                            # draining: this connection ends; a new one after Retry-After
+                            retry = re.search(rb"retry-after: (\d+)", head.lower())
+                            await asyncio.sleep(int(retry.group(1)) if retry else 0)
+                            break
+                finally:
+                    writer.close()
+
+        async def stream() -> None:
+            async with websockets.connect(f"ws://127.0.0.1:{port}/stream") as ws:
+                try:
+                    while True:
+                        await ws.send(json.dumps(body()))
+                        await asyncio.wait_for(ws.recv(), 10)
+                        await asyncio.sleep(0.03)
+                except websockets.ConnectionClosed as exc:
+                    closes.append(exc.rcvd.code if exc.rcvd else None)
+
+        async def main() -> float:
+            tasks = [asyncio.create_task(client()) for _ in range(256)]
+            tasks += [asyncio.create_task(stream()) for _ in range(3)]
+            await asyncio.sleep(3.0)
+            proc.send_signal(signal.SIGTERM)
+            signalled = time.monotonic()
+            await asyncio.wait_for(asyncio.gather(*tasks), drain_s + 30)
+            return signalled
+
+        signalled = asyncio.run(main())
+        code = proc.wait(drain_s + 30)
+        took = time.monotonic() - signalled
+        counts = {o: outcomes.count(o) for o in set(outcomes)}
+        assert code == 0, (tmp_path / "serve.log").read_text()[-3000:]
+        assert set(counts) <= {"200", "503", "504", "refused"}, counts
+        assert counts.get("200", 0) > 0 and counts.get("503", 0) > 0, counts
+        assert closes == [1001, 1001, 1001]
+        assert took < drain_s + 10, took  # the drain's time and the process's own shutdown
