@@ -130,6 +130,7 @@ def serve(settings: Settings) -> None:
             "app.server:worker_app", factory=True, host=settings.host, port=settings.port,
             workers=settings.workers, log_level=settings.log_level, log_config=log_config(settings),
             timeout_graceful_shutdown=int(settings.drain_s) + 5, ws_max_size=ws_max_size(settings),
+            ws_ping_interval=settings.stream_ping_s, ws_ping_timeout=settings.stream_ping_s,
         )  # fmt: skip
         return
     from app.main import create_app
@@ -144,5 +145,7 @@ def serve(settings: Settings) -> None:
         lifespan="on",
         timeout_graceful_shutdown=int(settings.drain_s) + 5,
         ws_max_size=ws_max_size(settings),
+        ws_ping_interval=settings.stream_ping_s,
+        ws_ping_timeout=settings.stream_ping_s,
     )
     DrainingServer(config, app.state.service).run()

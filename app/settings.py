@@ -118,6 +118,21 @@ class Settings(BaseSettings):
         "so that a burst or a stall of the machine costs no frame (1: only the newest ever waits; "
         "a stream that falls behind always keeps only the newest)",
     )
+    stream_max_rate: float = Field(
+        240.0,
+        gt=0,
+        description="messages a second a stream may send, in bursts of a quarter second's; "
+        "those beyond are dropped unread (counted in the next answer's `dropped`), and a "
+        "stream that sends over twice this for a second is closed with 1008: one client cannot "
+        "take the event loop from the others",
+    )
+    stream_ping_s: float = Field(
+        20.0,
+        gt=0,
+        description="a stream is pinged this often, and closed (1011) when its pong takes longer "
+        "than this: a half-open connection (a client gone without a close) gives back its "
+        "MediaPipe instance and its place among MMITF_MAX_STREAMS",
+    )
     stream_spare_detectors: int = Field(
         1,
         ge=0,

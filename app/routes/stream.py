@@ -24,7 +24,11 @@ catch up. A bad message (an ``objects`` or ``config`` message with a key it does
 anything over ``MMITF_MAX_BODY_BYTES``) gets ``{"type": "error", "error": {...}}`` and the
 connection stays open, as it does when a frame fails on the server's side (code ``internal``,
 that frame's ``seq``, logged). On shutdown the server closes streams with code 1001 (going away);
-a stream beyond ``max_streams`` open at once is closed with 1013 (try again later).
+a stream beyond ``max_streams`` open at once is closed with 1013 (try again later). A stream's
+messages beyond ``stream_max_rate`` a second (in bursts of a quarter second's) are dropped
+unread, counted in the next answer's ``dropped``; a client that keeps sending at over twice that
+for a second is closed with 1008 (policy violation): one client cannot take the event loop from
+the others.
 
 Each connection has its own MediaPipe instance in tracking (video) mode, taken from a few kept
 initialised (``stream_spare_detectors``); while it tracks fewer than ``max_hands`` its palm
@@ -177,7 +181,31 @@ async def stream(ws: WebSocket) -> None:
         conn.executor.shutdown(wait=False)
 
 
+class _Pace:
+    """A stream's message rate: a token bucket of ``rate`` messages a second in bursts of
+    ``rate / 4``. :meth:`take` says whether the next message is within it; :attr:`excess`
+    counts the messages beyond it, draining at ``rate`` a second (a client that sends over twice
+    the rate for a second fills it past ``rate``)."""
+
+    def __init__(self, rate: float) -> None:
+        self.rate, self.burst = rate, max(1.0, rate / 4)
+        self.tokens, self.excess, self.at = self.burst, 0.0, time.monotonic()
+
+    def take(self) -> bool:
+        now = time.monotonic()
+        elapsed, self.at = now - self.at, now
+        self.tokens = min(self.burst, self.tokens + elapsed * self.rate)
+        self.excess = max(0.0, self.excess - elapsed * self.rate)
+        if self.tokens >= 1:
+            self.tokens -= 1
+            return True
+        self.excess += 1
+        return False
+
+
 async def _read(conn: _Connection) -> None:
+    rate = conn.state.settings.stream_max_rate
+    pace = _Pace(rate)
     while True:
         try:
             message = await conn.ws.receive()
@@ -185,6 +213,15 @@ async def _read(conn: _Connection) -> None:
             return
         if message["type"] == "websocket.disconnect":
             return
+        if not pace.take():  # over the rate: dropped unread, as cheaply as it can be
+            conn.dropped += 1
+            conn.state.metrics.stream_dropped.inc()
+            if pace.excess > rate:
+                conn.state.metrics.rejected.labels("stream_flood").inc()
+                await conn.ws.close(code=1008, reason=f"more than {rate:g} messages a second "
+                                    "(MMITF_STREAM_MAX_RATE)")  # fmt: skip
+                return
+            continue
         data, text = message.get("bytes"), message.get("text")
         limit = conn.state.settings.max_body_bytes
         # a text's characters: at most its UTF-8 bytes
