@@ -1,10 +1,12 @@
 """The service's errors, each with its HTTP status and a stable code; one handler renders them.
 
-    ServiceError                      (JSON body {"error": {"code", "message"}})
+    ServiceError                      (JSON body {"error": {"code", "message", "request_id"}})
     ├── BadRequest          400       the body is not JSON, or not the JSON it should be
+    ├── Unauthorized        401       no valid API key (app/security.py)
     ├── PayloadTooLarge     413       body, image or pixel count over a limit
     ├── UnsupportedMedia    415       a content type the route does not take
     ├── InvalidInput        422       well-formed but unusable: wrong landmark count, NaN, ...
+    ├── TooManyRequests     429       over a rate limit (app/security.py; Retry-After)
     ├── Unavailable         503       not ready, draining, or the queue is full (Retry-After)
     └── DeadlineExceeded    504       the request's deadline passed before it was served
 
@@ -14,6 +16,7 @@ Library errors are translated into these where they arise: ``FeatureError`` in
 
 from __future__ import annotations
 
+import contextvars
 from typing import Any
 
 import orjson
@@ -22,6 +25,9 @@ from fastapi.exceptions import RequestValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.responses import Response
 from starlette.types import Send
+
+# the running request's id (app/security.py sets it): in every error body and log line
+request_id: contextvars.ContextVar[str | None] = contextvars.ContextVar("request_id", default=None)
 
 
 class ClientGone(Exception):
@@ -43,7 +49,11 @@ class ServiceError(Exception):
         return {}
 
     def body(self) -> dict[str, Any]:
-        return {"error": {"code": self.code, "message": self.message}}
+        error = {"code": self.code, "message": self.message}
+        rid = request_id.get()
+        if rid is not None:
+            error["request_id"] = rid
+        return {"error": error}
 
 
 class BadRequest(ServiceError):

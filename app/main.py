@@ -18,7 +18,8 @@ from contextlib import asynccontextmanager
 from typing import Any
 
 from fastapi import FastAPI
-from fastapi.routing import APIRoute
+from fastapi.middleware.cors import CORSMiddleware
+from fastapi.routing import APIRoute, iter_route_contexts
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.detectors.objects import OnnxObjectDetector, load_detector
@@ -29,7 +30,8 @@ from app.inference import Predictor
 from app.keepawake import KeepAwake
 from app.pipeline import Pipeline
 from app.routes import api_router
-from app.routes.predict import shed_early
+from app.routes.predict import DEADLINE_HEADER, shed_early
+from app.security import Guard
 from app.settings import Settings, get_settings
 from app.state import ServiceState
 
@@ -123,14 +125,35 @@ async def stop_service(state: ServiceState) -> None:
 CLOSE = (b"connection", b"close")
 
 
+class EarlyShed:
+    """``POST /predict`` refused from its head when the batching queue would refuse it
+    (``app.routes.predict.shed_early``), behind the keys and rate limits: a refusal costs a
+    fraction of a served request only when it skips the routing and the body."""
+
+    def __init__(self, app: ASGIApp, state: ServiceState) -> None:
+        self.app = app
+        self.state = state
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if (
+            scope["type"] == "http"
+            and scope["path"] == "/predict"
+            and (refused := shed_early(scope, self.state))
+        ):
+            await send_error(send, refused)
+            return
+        await self.app(scope, receive, send)
+
+
 class RequestMetrics:
     """Counts and times every HTTP request by route and status; no keep-alive while draining.
     Every request, and every message a stream gets or sends, tells the idle spinners when the
     service is busy and when it is idle again (``app/keepawake.py``)."""
 
-    def __init__(self, app: ASGIApp, state: ServiceState) -> None:
+    def __init__(self, app: ASGIApp, state: ServiceState, paths: frozenset[str]) -> None:
         self.app = app
         self.state = state
+        self.paths = paths
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         spin = self.state.keep_awake
@@ -156,12 +179,6 @@ class RequestMetrics:
         if spin is not None:
             spin.busy()
         start = time.perf_counter()
-        if scope["path"] == "/predict" and (refused := shed_early(scope, self.state)):
-            await send_error(send, refused)
-            self.state.metrics.request("/predict", refused.status, time.perf_counter() - start)
-            if spin is not None:
-                spin.idle()
-            return
         status = 500
 
         async def capture(message: Message) -> None:
@@ -179,7 +196,10 @@ class RequestMetrics:
             await self.app(scope, receive, capture)
         finally:
             route = scope.get("route")
-            path = getattr(route, "path", None) or "unmatched"
+            # refused before routing (401, 429, an early 503): the path, when it is a route's
+            path = getattr(route, "path", None) or (
+                scope["path"] if scope["path"] in self.paths else "unmatched"
+            )
             self.state.metrics.request(path, status, time.perf_counter() - start)
             if spin is not None:
                 spin.idle()
@@ -211,14 +231,34 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         from app.routes import bench
 
         app.include_router(bench.router)
-    app.add_middleware(RequestMetrics, state=state)
+    # outermost last: metrics and keep-awake see everything, CORS answers a browser's
+    # preflight (which carries no key) before the keys are asked for, the early shed comes
+    # after the keys and limits
+    app.add_middleware(EarlyShed, state=state)
+    app.add_middleware(Guard, state=state)
+    if settings.cors_origins:
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=settings.cors_origins,
+            allow_methods=["GET", "POST"],
+            allow_headers=[
+                "Authorization",
+                "X-API-Key",
+                "Content-Type",
+                "X-Request-ID",
+                DEADLINE_HEADER,
+            ],
+            expose_headers=["X-Request-ID", "Retry-After", "X-MMITF-Hands"],
+        )
+    paths = frozenset(rc.path for rc in iter_route_contexts(app.routes) if rc.path)
+    app.add_middleware(RequestMetrics, state=state, paths=paths)
     _document_request_bodies(app)
     return app
 
 
 def _document_request_bodies(app: FastAPI) -> None:
     """/predict reads its body itself (three content types); put the JSON body's schema, which
-    its openapi_extra refers to, among the components."""
+    its openapi_extra refers to, among the components; and the optional API keys' schemes."""
     from app.schemas import PredictRequest
 
     build = app.openapi
@@ -231,6 +271,14 @@ def _document_request_bodies(app: FastAPI) -> None:
         components = spec.setdefault("components", {}).setdefault("schemas", {})
         components.update(schema.pop("$defs", {}))
         components["PredictRequest"] = schema
+        # optional API keys (app/security.py): none needed unless the service sets some
+        spec["components"]["securitySchemes"] = {
+            "bearer": {"type": "http", "scheme": "bearer",
+                       "description": "an API key, when MMITF_API_KEYS is set"},
+            "apiKey": {"type": "apiKey", "in": "header", "name": "X-API-Key",
+                       "description": "the same key, as a header of its own"},
+        }  # fmt: skip
+        spec["security"] = [{}, {"bearer": []}, {"apiKey": []}]
         app.openapi_schema = spec
         return spec
 

@@ -236,6 +236,9 @@ class InfoResponse(BaseModel):
 class ErrorBody(BaseModel):
     code: str
     message: str
+    request_id: str | None = Field(
+        None, description="the request's X-Request-ID (sent, or made by the service)"
+    )
 
 
 class ErrorResponse(BaseModel):

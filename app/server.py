@@ -84,11 +84,24 @@ def ws_max_size(settings: Settings) -> int:
 
 def log_config(settings: Settings) -> dict[str, Any]:
     """uvicorn's logging, with the service's own logger (``mmitf``: start-up, idle spinning,
-    the detector) on its handler at ``MMITF_LOG_LEVEL``: without one, Python drops its info
-    lines."""
+    the detector, failed batches) on its handler at ``MMITF_LOG_LEVEL`` (without one, Python
+    drops its info lines); every line carries the running request's id, and
+    ``MMITF_LOG_FORMAT=json`` makes each line one JSON object (``app/logs.py``)."""
+    from app.logs import ACCESS_FORMAT, TEXT_FORMAT
+
     config = copy.deepcopy(uvicorn.config.LOGGING_CONFIG)
     level = uvicorn.config.LOG_LEVELS.get(settings.log_level.lower(), logging.INFO)
     config["loggers"]["mmitf"] = {"handlers": ["default"], "level": level, "propagate": False}
+    config["filters"] = {"request_id": {"()": "app.logs.RequestIdFilter"}}
+    for handler in config["handlers"].values():
+        handler["filters"] = ["request_id"]
+    if settings.log_format == "json":
+        config["formatters"] = {"json": {"()": "app.logs.JsonFormatter"}}
+        for handler in config["handlers"].values():
+            handler["formatter"] = "json"
+    else:
+        config["formatters"]["default"]["fmt"] = TEXT_FORMAT
+        config["formatters"]["access"]["fmt"] = ACCESS_FORMAT
     return config
 
 

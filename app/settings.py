@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import json
 from functools import lru_cache
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
-from pydantic import Field
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from app.detectors.objects import DEFAULT_QUERIES
 from app.imaging import MAX_PIXELS_CAP
@@ -189,6 +190,56 @@ class Settings(BaseSettings):
         "CPUs (pin the service). 0, the default: off",
     )
     log_level: str = Field("info", description="uvicorn's and the service's log level")
+    log_format: Literal["text", "json"] = Field(
+        "text",
+        description="text, or json: one JSON object a line (time, level, logger, message, "
+        "request_id), for log shippers",
+    )
+
+    # who may call it (app/security.py)
+    api_keys: Annotated[list[str], NoDecode] = Field(
+        default_factory=list,
+        description="API keys, comma-separated or a JSON list (set, every path but the open "
+        "ones needs one: `Authorization: Bearer <key>` or `X-API-Key`); empty: no keys",
+    )
+    api_keys_file: Path | None = Field(
+        None,
+        description="a file of accepted keys' sha256 digests, one a line as `name:hex` or "
+        "`hex` (`printf %s KEY | sha256sum`), beside or instead of MMITF_API_KEYS",
+    )
+    open_probes: bool = Field(True, description="with keys set, /healthz and /readyz need none")
+    open_metrics: bool = Field(True, description="with keys set, /metrics needs none")
+    rate_limit: float = Field(
+        0.0,
+        ge=0,
+        description="requests a second per key (per client address without keys), websocket "
+        "handshakes included; beyond it: 429 with Retry-After (0: no limit)",
+    )
+    rate_burst: float = Field(
+        20.0, ge=1, description="requests a key may send at once above MMITF_RATE_LIMIT"
+    )
+    streams_per_key: int = Field(
+        0,
+        ge=0,
+        description="streams open at once per key (per client address without keys); one more "
+        "is refused with 429 (0: only MMITF_MAX_STREAMS)",
+    )
+    cors_origins: Annotated[list[str], NoDecode] = Field(
+        default_factory=list,
+        description="origins a browser page may call the service from (comma-separated or a "
+        "JSON list; `*` any); empty, the default: no CORS headers",
+    )
+
+    @field_validator("api_keys", "cors_origins", mode="before")
+    @classmethod
+    def _comma_separated(cls, value: object) -> object:
+        if isinstance(value, str):
+            text = value.strip()
+            if text.startswith("["):
+                return json.loads(text)
+            return [v.strip() for v in text.split(",") if v.strip()]
+        return value
+
     bench_routes: bool = Field(False, description="the load benchmark's extra routes")
 
 

@@ -69,7 +69,8 @@ def body(**kw):  # type: ignore[no-untyped-def]
 
 def error_of(r) -> tuple[int, str]:  # type: ignore[no-untyped-def]
     payload = r.json()
-    assert set(payload) == {"error"} and set(payload["error"]) == {"code", "message"}
+    assert set(payload) == {"error"}
+    assert set(payload["error"]) == {"code", "message", "request_id"}
     return r.status_code, payload["error"]["code"]
 
 

@@ -21,11 +21,23 @@ RUN = ("from schemathesis.cli import schemathesis; import sys; "
        "sys.argv[0] = 'schemathesis'; sys.exit(schemathesis())")  # fmt: skip
 
 
+# a 504 is the documented answer to a deadline that cannot be met (``X-Request-Deadline-Ms:
+# 5e-324`` has passed when the request arrives), and a 503 the documented answer to overload:
+# answers by design, not server errors
+CONFIG = """
+[[operations]]
+include-name = "POST /predict"
+checks.not_a_server_error.expected-statuses = ["2xx", "3xx", "4xx", "503", "504"]
+"""
+
+
 def test_schemathesis_finds_nothing_and_the_service_stays_healthy(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    (tmp_path / "schemathesis.toml").write_text(CONFIG)
     with running_service(tmp_path, MMITF_LOG_LEVEL="warning") as (proc, port):
         url = f"http://127.0.0.1:{port}"
         fuzz = subprocess.run(
-            [sys.executable, "-c", RUN, "run", str(ROOT / "openapi" / "openapi.json"),
+            [sys.executable, "-c", RUN, "--config-file", str(tmp_path / "schemathesis.toml"),
+             "run", str(ROOT / "openapi" / "openapi.json"),
              "--url", url, "--checks", "all", "--exclude-checks", "positive_data_acceptance",
              "--max-examples", "40", "--seed", "1", "--generation-deterministic",
              "--no-color"],

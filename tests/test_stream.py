@@ -414,7 +414,8 @@ def test_an_unexpected_failure_fails_its_frame_only(client, monkeypatch) -> None
         ws.send_text(json.dumps(body()))
         err = ws.receive_json()
         assert err["type"] == "error" and err["seq"] == 0, err
-        assert err["error"] == {"code": "internal", "message": "internal error: RuntimeError"}
+        assert err["error"]["code"] == "internal", err
+        assert err["error"]["message"] == "internal error: RuntimeError"
         ws.send_text(json.dumps(body()))
         msg = ws.receive_json()
         assert msg["type"] == "prediction" and msg["seq"] == 1

@@ -117,7 +117,7 @@ def _check(message: dict[str, Any]) -> None:
     assert message["type"] in ("prediction", "error"), message
     if message["type"] == "error":
         err = message["error"]
-        assert set(err) == {"code", "message"} and err["code"] in CODES, message
+        assert set(err) == {"code", "message", "request_id"} and err["code"] in CODES, message
         assert err["message"]
 
 

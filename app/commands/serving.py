@@ -69,6 +69,7 @@ def _settings(args: argparse.Namespace) -> Settings:
 def cmd_serve(args: argparse.Namespace) -> int:
     from app.detectors.objects import DetectorError, verify
     from app.engine import WeightsError, load_models, resolve_default
+    from app.security import KeyRing, KeysError
     from app.server import serve
 
     settings = _settings(args)
@@ -77,7 +78,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
         resolve_default(models, settings.default_model, settings.weights_dir)
         if settings.detector_dir.exists():
             verify(settings.detector_dir)
-    except (WeightsError, DetectorError) as exc:
+        KeyRing.load(settings.api_keys, settings.api_keys_file)
+    except (WeightsError, DetectorError, KeysError) as exc:
         print(f"mmitf serve: refusing to start: {exc}", file=sys.stderr)
         return 2
     serve(settings)

@@ -8,6 +8,9 @@ Messages from the client:
   (without it, and with a detector installed, the detector finds them in the background,
   :mod:`app.scenes`; frames never wait for it, and each answer's ``"detection"`` says how old its
   objects are and whether a re-detection runs);
+- text, ``{"type": "auth", "key": ...}``, as the first message, when API keys are set and the
+  handshake carried none (a browser cannot send headers on a websocket); without it, or with a
+  wrong key, the stream is closed with 1008;
 - text, ``{"type": "config", "model": ..., "top_k": ..., "max_hands": ...}`` (each message sets
   all three; one left out takes its default). ``max_hands`` (1 to ``MMITF_MAX_HANDS``) is how
   many hands the connection's MediaPipe tracks: fewer is faster, but a hand beyond them in view
@@ -59,6 +62,7 @@ from app.pipeline import Pipeline
 from app.scene import build_scene, ms, new_timings, objects_from_request
 from app.scenes import SceneObjects
 from app.schemas import ObjectIn, PredictRequest
+from app.security import AUTH_SCOPE_KEY
 from app.state import ServiceState
 
 router = APIRouter(tags=["stream"])
@@ -152,6 +156,12 @@ async def stream(ws: WebSocket) -> None:
     """A camera's frames in, a prediction per processed frame out (see the module's doc)."""
     state: ServiceState = ws.app.state.service
     await ws.accept()
+    guard = ws.scope.get(AUTH_SCOPE_KEY)
+    if guard is not None and not await _authenticated(ws, guard):
+        state.metrics.rejected.labels("unauthorized").inc()
+        await ws.close(code=1008, reason="unauthorized: send the API key in a header, or as "
+                       'the first message {"type": "auth", "key": ...}')  # fmt: skip
+        return
     if state.draining or not state.ready or state.pipeline is None:
         await ws.close(code=1013, reason="the service is not ready")  # try again later
         return
@@ -201,6 +211,28 @@ class _Pace:
             return True
         self.excess += 1
         return False
+
+
+AUTH_WAIT_S = 10.0
+
+
+async def _authenticated(ws: WebSocket, guard: Any) -> bool:
+    """Whether the stream's first message, within ``AUTH_WAIT_S``, is ``{"type": "auth",
+    "key": ...}`` with an accepted key (for a client that cannot send headers: a browser)."""
+    try:
+        message = await asyncio.wait_for(ws.receive(), AUTH_WAIT_S)
+    except (TimeoutError, WebSocketDisconnect, RuntimeError):
+        return False
+    try:
+        payload = orjson.loads(message.get("text") or b"")
+    except orjson.JSONDecodeError:
+        return False
+    return (
+        isinstance(payload, dict)
+        and set(payload) == {"type", "key"}
+        and payload["type"] == "auth"
+        and bool(guard.authenticate(payload["key"]))
+    )
 
 
 async def _read(conn: _Connection) -> None:

@@ -1,0 +1,274 @@
+"""Who may call the service, how often, and the id each request carries.
+
+- **API keys** (off unless set): ``MMITF_API_KEYS`` (keys, comma-separated or a JSON list) and/or
+  ``MMITF_API_KEYS_FILE`` (one key per line as ``name:sha256-hex`` or ``sha256-hex``, so that the
+  keys themselves need not be on the machine; ``#`` starts a comment). A request presents its
+  key as ``Authorization: Bearer <key>`` or ``X-API-Key: <key>``; a websocket may instead send
+  ``{"type": "auth", "key": ...}`` as its first message (a browser cannot set headers on one).
+  The presented key is hashed and compared with every stored digest in constant time; a missing,
+  malformed or wrong key gets the same 401, with ``WWW-Authenticate: Bearer``, in the same time.
+  ``/healthz`` and ``/readyz`` (``MMITF_OPEN_PROBES``) and ``/metrics``
+  (``MMITF_OPEN_METRICS``) stay open unless those settings say otherwise; every other path,
+  the unknown ones included, needs a key.
+- **Rate limits** (off unless set): ``MMITF_RATE_LIMIT`` requests a second per key (per client
+  address without keys), in bursts of ``MMITF_RATE_BURST``, and ``MMITF_STREAMS_PER_KEY``
+  streams open at once per key; beyond either a 429 with ``Retry-After``.
+- **Request ids**: ``X-Request-ID`` is taken when the client sends a sane one (1 to 128 of
+  ``A-Za-z0-9._:-``), else made; it is echoed on the response, put in every error body and in
+  every log line written while the request runs.
+
+One pure ASGI middleware, :class:`Guard`, does all three in front of the routes (FastAPI's own
+dependencies would run after routing, and would have to be remembered on every new route).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import math
+import re
+import time
+import uuid
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from app.errors import ServiceError, request_id, send_error
+
+REQUEST_ID_HEADER = b"x-request-id"
+_SANE_ID = re.compile(rb"[A-Za-z0-9._:-]{1,128}")
+OPEN_PROBES = ("/healthz", "/readyz")
+OPEN_METRICS = ("/metrics",)
+AUTH_SCOPE_KEY = "mmitf.auth"  # the websocket route reads the outcome here
+
+
+class Unauthorized(ServiceError):
+    status = 401
+    code = "unauthorized"
+
+    def __init__(self) -> None:
+        # one message for a missing, malformed or wrong key: nothing says which it was
+        super().__init__(
+            "a valid API key is needed: send it as `Authorization: Bearer <key>` or "
+            "`X-API-Key: <key>`"
+        )
+
+    def headers(self) -> dict[str, str]:
+        return {"WWW-Authenticate": 'Bearer realm="mmitf"'}
+
+
+class TooManyRequests(ServiceError):
+    status = 429
+    code = "rate_limited"
+
+    def __init__(self, message: str, retry_after_s: float) -> None:
+        super().__init__(message)
+        self.retry_after_s = max(1, math.ceil(retry_after_s))
+
+    def headers(self) -> dict[str, str]:
+        return {"Retry-After": str(self.retry_after_s)}
+
+
+class KeysError(ValueError):
+    """The keys file cannot be read or holds a line that is not a key digest."""
+
+
+def _digest(key: str | bytes) -> bytes:
+    return hashlib.sha256(key.encode() if isinstance(key, str) else key).digest()
+
+
+@dataclass
+class KeyRing:
+    """The accepted keys' sha256 digests, each with a name for logs and limits."""
+
+    digests: list[tuple[bytes, str]] = field(default_factory=list)
+
+    @classmethod
+    def load(cls, keys: Iterable[str], file: Path | None) -> KeyRing:
+        ring = cls()
+        for key in keys:
+            if key:
+                d = _digest(key)
+                ring.digests.append((d, f"key-{d.hex()[:8]}"))
+        if file is not None:
+            try:
+                lines = Path(file).read_text().splitlines()
+            except OSError as exc:
+                raise KeysError(f"MMITF_API_KEYS_FILE {file} cannot be read: {exc}") from exc
+            for n, raw in enumerate(lines, 1):
+                line = raw.split("#", 1)[0].strip()
+                if not line:
+                    continue
+                name, _, hexed = line.rpartition(":")
+                if not re.fullmatch(r"[0-9a-fA-F]{64}", hexed):
+                    raise KeysError(
+                        f"{file}:{n}: expected `name:sha256-hex` or `sha256-hex` (64 hex digits; "
+                        "make one with `printf %s KEY | sha256sum`)"
+                    )
+                ring.digests.append((bytes.fromhex(hexed), name or f"key-{hexed[:8].lower()}"))
+        return ring
+
+    @property
+    def enabled(self) -> bool:
+        return bool(self.digests)
+
+    def check(self, presented: bytes | None) -> str | None:
+        """The name of the key ``presented`` is, or None; every digest is compared, in
+        constant time, whatever matches."""
+        candidate = _digest(presented or b"\0no key")
+        found = None
+        for digest, name in self.digests:
+            if hmac.compare_digest(candidate, digest) and presented:
+                found = name
+        return found
+
+
+def presented_key(headers: Iterable[tuple[bytes, bytes]]) -> bytes | None:
+    """The key a request's headers carry (Bearer or X-API-Key), if any."""
+    for k, v in headers:
+        if k == b"authorization":
+            scheme, _, token = v.partition(b" ")
+            if scheme.lower() == b"bearer" and token.strip():
+                return token.strip()
+        elif k == b"x-api-key" and v.strip():
+            return v.strip()
+    return None
+
+
+class Bucket:
+    """Token buckets by identity: ``rate`` a second, ``burst`` at most."""
+
+    def __init__(self, rate: float, burst: float) -> None:
+        self.rate, self.burst = rate, max(1.0, burst)
+        self._state: dict[str, tuple[float, float]] = {}
+
+    def take(self, who: str) -> float:
+        """0 when ``who`` may go now (a token taken), else the seconds until one is there."""
+        now = time.monotonic()
+        tokens, at = self._state.get(who, (self.burst, now))
+        tokens = min(self.burst, tokens + (now - at) * self.rate)
+        if tokens >= 1:
+            self._state[who] = (tokens - 1, now)
+            if len(self._state) > 10_000:  # forget the full ones (a scan of many addresses)
+                self._state = {k: s for k, s in self._state.items() if s[0] < self.burst - 1}
+            return 0.0
+        self._state[who] = (tokens, now)
+        return (1 - tokens) / self.rate
+
+
+class Guard:
+    """API keys, rate limits and request ids, for HTTP and websocket scopes (see the module)."""
+
+    def __init__(self, app: ASGIApp, state: Any) -> None:
+        self.app = app
+        self.state = state
+        s = state.settings
+        self.keys = KeyRing.load(s.api_keys or [], s.api_keys_file)
+        self.open = (OPEN_PROBES if s.open_probes else ()) + (
+            OPEN_METRICS if s.open_metrics else ()
+        )
+        self.bucket = Bucket(s.rate_limit, s.rate_burst) if s.rate_limit > 0 else None
+        self.streams_per_key = s.streams_per_key
+        self.streams: dict[str, int] = {}
+
+    def identity(self, scope: Scope, key_name: str | None) -> str:
+        if key_name is not None:
+            return key_name
+        client = scope.get("client")
+        return f"addr-{client[0]}" if client else "addr-unknown"
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        kind = scope["type"]
+        if kind not in ("http", "websocket"):
+            await self.app(scope, receive, send)
+            return
+        rid = None
+        for k, v in scope["headers"]:
+            if k == REQUEST_ID_HEADER:
+                if _SANE_ID.fullmatch(v):
+                    rid = v.decode()
+                break
+        rid = rid or uuid.uuid4().hex
+        token = request_id.set(rid)
+        try:
+            await self._guarded(scope, receive, send, rid.encode())
+        finally:
+            request_id.reset(token)
+
+    async def _guarded(self, scope: Scope, receive: Receive, send: Send, rid: bytes) -> None:
+        kind = scope["type"]
+
+        async def send_with_id(message: Message) -> None:
+            if message["type"] in ("http.response.start", "websocket.http.response.start"):
+                message = {**message, "headers": [*message.get("headers", []),
+                                                  (REQUEST_ID_HEADER, rid)]}  # fmt: skip
+            await send(message)
+
+        path = scope["path"]
+        key_name = None
+        if self.keys.enabled and path not in self.open:
+            key_name = self.keys.check(presented_key(scope["headers"]))
+            if key_name is None:
+                if kind != "websocket" or presented_key(scope["headers"]) is not None:
+                    if kind == "websocket":
+                        await _deny_websocket(receive, send_with_id, Unauthorized())
+                    else:
+                        await send_error(send_with_id, Unauthorized())
+                    return
+                # a browser cannot send headers on a websocket: the stream asks for an auth
+                # message first (app/routes/stream.py)
+                scope[AUTH_SCOPE_KEY] = self
+        if self.bucket is not None and path not in self.open:
+            wait = self.bucket.take(self.identity(scope, key_name))
+            if wait > 0:
+                err = TooManyRequests(
+                    f"over {self.bucket.rate:g} requests a second for this "
+                    f"{'key' if key_name else 'client'} (MMITF_RATE_LIMIT)",
+                    wait,
+                )
+                if kind == "websocket":
+                    await _deny_websocket(receive, send_with_id, err)
+                else:
+                    await send_error(send_with_id, err)
+                return
+        if kind != "websocket" or not self.streams_per_key:
+            await self.app(scope, receive, send_with_id)
+            return
+        who = self.identity(scope, key_name)
+        if self.streams.get(who, 0) >= self.streams_per_key:
+            err = TooManyRequests(
+                f"{self.streams_per_key} streams are open for this "
+                f"{'key' if key_name else 'client'} (MMITF_STREAMS_PER_KEY)",
+                1,
+            )
+            await _deny_websocket(receive, send_with_id, err)
+            return
+        self.streams[who] = self.streams.get(who, 0) + 1
+        try:
+            await self.app(scope, receive, send_with_id)
+        finally:
+            self.streams[who] -= 1
+
+    def authenticate(self, key: object) -> bool:
+        """A websocket's auth message's key (see :class:`Guard`)."""
+        raw = key.encode() if isinstance(key, str) else None
+        return self.keys.check(raw) is not None
+
+
+async def _deny_websocket(receive: Receive, send: Send, err: ServiceError) -> None:
+    """Refuse a websocket handshake with ``err`` as an HTTP response (the ASGI websocket denial
+    response extension, which uvicorn implements)."""
+    import orjson
+
+    message = await receive()
+    assert message["type"] == "websocket.connect"
+    payload = orjson.dumps(err.body())
+    headers = [(b"content-type", b"application/json"),
+               (b"content-length", str(len(payload)).encode()),
+               *((k.lower().encode(), v.encode()) for k, v in err.headers().items())]  # fmt: skip
+    await send({"type": "websocket.http.response.start", "status": err.status,
+                "headers": headers})  # fmt: skip
+    await send({"type": "websocket.http.response.body", "body": payload})
