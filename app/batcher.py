@@ -9,12 +9,9 @@ thread so the event loop keeps serving). Its promises (``shared/DESIGN.md``):
 - a batch forms when the engine is free: it takes what is waiting, up to ``max_batch_size`` units,
   and waits up to ``max_wait_ms`` for more only when that pays, i.e. when items were arriving while
   the previous batch ran (under load); at low load a lone request goes straight in;
-- admission by the expected wait: the queue measures what it costs to serve a unit (the time
-  from one batch's start to the next's, per unit, while batches run back to back: everything
-  the process does per request, not the model alone) and refuses at once with
-  :class:`Overloaded` a request whose expected wait (the units ahead of it times that cost)
-  exceeds its deadline or ``max_queue_wait_ms``, so that a caller learns in a millisecond that
-  it should retry elsewhere instead of in a second;
+- admission by the expected wait (the units ahead times the measured cost of one,
+  :class:`~app.worker.UnitCost`, and the event loop's lag): over the request's deadline or
+  ``max_queue_wait_ms``, :class:`Overloaded` at once, so the caller can retry elsewhere now;
 - a request gets :class:`DeadlineExceeded` when its deadline passes, whether it still waits
   (it is then never run) or its batch runs too long (its result is dropped); one whose caller
   has gone (its future cancelled) is dropped before inference;
@@ -25,8 +22,8 @@ thread so the event loop keeps serving). Its promises (``shared/DESIGN.md``):
   left with :class:`Draining`.
 
 The submitting side is synchronous (``put_nowait`` plus an event), as in Ray Serve's batching; the
-wait timer starts at a batch's first item. Batches run on a :class:`Worker`, a thread of its own
-(shared by several queues when they should not run at once).
+wait timer starts at a batch's first item. Batches run on a :class:`~app.worker.Worker`, a
+thread of its own (shared by several queues when they should not run at once).
 """
 
 from __future__ import annotations
@@ -34,91 +31,26 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import functools
-import queue
-import threading
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Generic, Protocol, TypeVar
+from typing import Any, Generic, TypeVar
+
+from app.queue_contract import (
+    BatcherError,
+    BatchObserver,
+    DeadlineExceeded,
+    Draining,
+    Overloaded,
+    QueueFull,
+    Stalled,
+    _NoObserver,
+)
+from app.worker import UnitCost, Worker
 
 T = TypeVar("T")
 R = TypeVar("R")
-
-
-class Worker:
-    """One thread that runs functions for the event loop: ``await worker.run(fn, *args)``.
-
-    Lighter than ``loop.run_in_executor`` on a ``ThreadPoolExecutor``: a queue put on the way in
-    and one ``call_soon_threadsafe`` on the way out, no ``concurrent.futures`` future to wrap
-    (``bench/overheads.py`` times both). Jobs run in order; one whose future was cancelled
-    before it started is skipped; a result for a future that is done by then (its caller gave
-    up) is dropped.
-    ``close`` lets queued jobs finish and ends the thread.
-
-    It also measures the event loop's lag: how long a finished job's callback waits before the
-    loop runs it (the time a request that has arrived waits before its handler runs, when the
-    loop is saturated), as :attr:`lag_s`, smoothed over the last jobs.
-    """
-
-    def __init__(self, name: str) -> None:
-        self.name = name
-        self._jobs: queue.SimpleQueue[tuple[Any, ...] | None] = queue.SimpleQueue()
-        self._thread: threading.Thread | None = None
-        self._closed = False
-        self._lock = threading.Lock()
-        self.lag_s = 0.0
-
-    def run(
-        self,
-        fn: Callable[..., R],
-        *args: Any,
-        then: Callable[[Any, bool], None] | None = None,
-    ) -> asyncio.Future[R]:
-        """``fn(*args)`` on the worker's thread; the future gets its result or exception.
-        ``then(outcome, ok)``, when given, runs on the loop first, in the same callback, even
-        when the future is done by then: what it wakes runs a loop step before the awaiter of
-        the future does."""
-        if self._closed:
-            raise RuntimeError(f"worker {self.name} is closed")
-        with self._lock:
-            if self._thread is None:
-                self._thread = threading.Thread(target=self._serve, name=self.name, daemon=True)
-                self._thread.start()
-        loop = asyncio.get_running_loop()
-        future: asyncio.Future[R] = loop.create_future()
-        self._jobs.put((loop, future, fn, args, then))
-        return future
-
-    def close(self) -> None:
-        self._closed = True
-        self._jobs.put(None)
-
-    def _serve(self) -> None:
-        while True:
-            job = self._jobs.get()
-            if job is None:
-                return
-            loop, future, fn, args, then = job
-            if future.done():  # cancelled while it waited (a read; set only on the loop)
-                continue
-            try:
-                outcome, ok = fn(*args), True
-            except Exception as exc:  # the caller's to handle
-                outcome, ok = exc, False
-            with contextlib.suppress(RuntimeError):  # the loop has closed: nobody to tell
-                loop.call_soon_threadsafe(self._settle, future, outcome, ok, then, time.monotonic())
-
-    def _settle(
-        self,
-        future: asyncio.Future[Any],
-        outcome: Any,
-        ok: bool,
-        then: Callable[[Any, bool], None] | None,
-        finished: float,
-    ) -> None:
-        self.lag_s += _LAG_WEIGHT * (time.monotonic() - finished - self.lag_s)
-        _settle(future, outcome, ok, then)
 
 
 def _deliver(batch: Sequence[_Entry[Any, Any]], outcome: Any, ok: bool) -> None:
@@ -144,70 +76,6 @@ def _deliver(batch: Sequence[_Entry[Any, Any]], outcome: Any, ok: bool) -> None:
             e.future.set_result(r)
 
 
-def _settle(
-    future: asyncio.Future[Any],
-    outcome: Any,
-    ok: bool,
-    then: Callable[[Any, bool], None] | None = None,
-) -> None:
-    try:
-        if then is not None:
-            then(outcome, ok)
-    finally:
-        if not future.done():
-            if ok:
-                future.set_result(outcome)
-            else:
-                future.set_exception(outcome)
-
-
-class BatcherError(Exception):
-    """Why the queue did not run a request."""
-
-
-class QueueFull(BatcherError):
-    """The queue is at ``max_queue``: shed at once (the service answers 503 with Retry-After)."""
-
-
-class Draining(BatcherError):
-    """The queue is stopping or stopped and takes no new work (503)."""
-
-
-class DeadlineExceeded(BatcherError):
-    """The request's deadline passed before it could be served (504)."""
-
-
-class Overloaded(QueueFull):
-    """The expected wait is longer than the request may wait: shed at once (503, Retry-After)."""
-
-    def __init__(self, message: str, expected_wait_s: float) -> None:
-        super().__init__(message)
-        self.expected_wait_s = expected_wait_s
-
-
-class Stalled(BatcherError):
-    """A batch has run for longer than ``stall_s``: nothing queued would run in time (503)."""
-
-
-class BatchObserver(Protocol):
-    """What the queue reports, for metrics; every method is optional to act on."""
-
-    def queue_depth(self, units: int) -> None: ...
-    def batch(self, size: int, units: int, waits_s: Sequence[float], run_s: float) -> None: ...
-    def dropped(self, reason: str, count: int) -> None: ...
-
-
-class _NoObserver:
-    def queue_depth(self, units: int) -> None:
-        pass
-
-    def batch(self, size: int, units: int, waits_s: Sequence[float], run_s: float) -> None:
-        pass
-
-    def dropped(self, reason: str, count: int) -> None:
-        pass
-
-
 @dataclass
 class _Entry(Generic[T, R]):
     item: T
@@ -228,15 +96,6 @@ def _expire(entry: _Entry[Any, Any], observer: BatchObserver) -> None:
         observer.dropped("deadline", 1)
 
 
-# the cost per unit starts here (a batch of one on this machine takes ≈0.5 ms), then is what the
-# last this-many batches measured: their seconds over their units (a ratio of sums, not a mean of
-# ratios: a batch of one whose cycle also parsed a burst of arrivals would otherwise count as
-# the cost of each)
-_FIRST_UNIT_COST_S = 0.001
-_COST_WINDOW = 32
-_LAG_WEIGHT = 0.3  # EWMA weight of each job's loop lag
-
-
 class Batcher(Generic[T, R]):
     def __init__(
         self,
@@ -253,9 +112,7 @@ class Batcher(Generic[T, R]):
     ) -> None:
         if max_batch_size < 1 or max_queue < 1 or max_wait_ms < 0:
             raise ValueError("max_batch_size and max_queue must be >= 1, max_wait_ms >= 0")
-        if (max_queue_wait_ms is not None and max_queue_wait_ms <= 0) or (
-            stall_s is not None and stall_s <= 0
-        ):
+        if any(v is not None and v <= 0 for v in (max_queue_wait_ms, stall_s)):
             raise ValueError("max_queue_wait_ms and stall_s must be > 0 (None: no limit)")
         self._fn = fn
         self.max_batch_size = max_batch_size
@@ -275,10 +132,7 @@ class Batcher(Generic[T, R]):
         self._arrived_while_running = 0
         self._inflight: list[_Entry[T, R]] = []
         self._started = 0.0  # when the batch in flight started
-        self._unit_cost_s = _FIRST_UNIT_COST_S
-        self._costs: deque[tuple[float, int]] = deque(maxlen=_COST_WINDOW)  # (seconds, units)
-        self._cost_sums = [0.0, 0]
-        self._previous: tuple[float, int] | None = None  # the last batch's start and units
+        self._cost = UnitCost()
         self.failures_in_row = 0  # batches whose function raised, since the last that did not
 
     # -- state
@@ -308,7 +162,7 @@ class Batcher(Generic[T, R]):
     @property
     def unit_cost_s(self) -> float:
         """The measured seconds it takes to serve one unit, queue to answer, under load."""
-        return self._unit_cost_s
+        return self._cost.seconds
 
     def expected_wait_s(self, units: int = 1) -> float:
         """How long ``units`` submitted now would wait before their batch ends: the event
@@ -319,7 +173,7 @@ class Batcher(Generic[T, R]):
             return 0.0
         ahead = self._units + units
         queued = 0.0 if ahead <= self.max_batch_size else (
-            ahead + sum(e.units for e in self._inflight)) * self._unit_cost_s  # fmt: skip
+            ahead + sum(e.units for e in self._inflight)) * self._cost.seconds  # fmt: skip
         return self._worker.lag_s + queued
 
     def admit(self, units: int = 1, deadline: float | None = None) -> None:
@@ -344,7 +198,7 @@ class Batcher(Generic[T, R]):
         if wait > budget:
             raise Overloaded(
                 f"the expected wait is {wait * 1e3:.0f} ms ({self._units} units queued at "
-                f"{self._unit_cost_s * 1e3:.2f} ms each, the event loop "
+                f"{self._cost.seconds * 1e3:.2f} ms each, the event loop "
                 f"{self._worker.lag_s * 1e3:.0f} ms behind), over the {budget * 1e3:.0f} ms "
                 "this request may wait",
                 wait,
@@ -408,7 +262,7 @@ class Batcher(Generic[T, R]):
             if not self._queue:
                 if not self._accepting:
                     return
-                self._previous = None  # idle: the next batch's cycle is not a cost
+                self._cost.idle()
                 self._wake.clear()
                 await self._wake.wait()
                 continue
@@ -431,8 +285,7 @@ class Batcher(Generic[T, R]):
             self._started = started = time.monotonic()
             waits = [started - e.enqueued for e in batch]
             units = sum(e.units for e in batch)
-            if self._previous is not None:  # back to back: the whole cycle is the cost
-                self._learn(started - self._previous[0], self._previous[1])
+            self._cost.started(started)
 
             # the callers get their results in the worker's own callback, so they answer a loop
             # step before this task goes on (≈30 µs of a request at one request a batch)
@@ -446,11 +299,7 @@ class Batcher(Generic[T, R]):
             self._inflight = []
             ended = time.monotonic()
             self._observer.batch(len(batch), units, waits, ended - started)
-            # with more waiting, the next batch starts back to back and measures the whole
-            # cycle; else this batch's own run is what a unit cost
-            self._previous = (started, units) if self._queue else None
-            if not self._queue:
-                self._learn(ended - started, units)
+            self._cost.ended(started, ended, units, more=bool(self._queue))
 
     def _settled_early(self, entry: _Entry[T, R], _future: asyncio.Future[R]) -> None:
         """An entry answered while it still waits (its caller gone, or its deadline passed)
@@ -465,17 +314,6 @@ class Batcher(Generic[T, R]):
         """A batch's outcome: counted, then delivered to its callers."""
         self.failures_in_row = 0 if ok else self.failures_in_row + 1
         _deliver(batch, outcome, ok)
-
-    def _learn(self, seconds: float, units: int) -> None:
-        sums = self._cost_sums
-        if len(self._costs) == self._costs.maxlen:
-            old_s, old_u = self._costs[0]
-            sums[0] -= old_s
-            sums[1] -= old_u
-        self._costs.append((seconds, units))
-        sums[0] += seconds
-        sums[1] += units
-        self._unit_cost_s = sums[0] / max(1, sums[1])
 
     def _dequeued(self, e: _Entry[T, R]) -> None:
         if e.queued:

@@ -13,7 +13,7 @@ import json
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, get_args
+from typing import Any, Literal, get_args
 
 import numpy as np
 import numpy.typing as npt
@@ -21,6 +21,9 @@ import numpy.typing as npt
 from app.baseline import baseline_scores, hand_vector
 from app.calibration import score_logits
 from app.features import FeatureBatch
+
+# the models a manifest may ship (model_export/variants.py names and describes them)
+ModelName = Literal["mmitf3", "mmitf2", "mmitf3-hand", "mmitf2-hand", "mmitf3-hand-loc", "baseline"]
 
 
 def make_session(path: Path, *, threads: int = 1, optimize: bool = True):  # type: ignore[no-untyped-def]
@@ -164,9 +167,6 @@ def resolve_default(
 
 
 def _read_manifest(manifest_path: Path) -> dict[str, Any]:
-    from app.settings import ModelName  # the model kinds a manifest may list (app.settings
-    # imports the detector, which imports this module)
-
     kinds = get_args(ModelName)
     try:
         manifest = json.loads(manifest_path.read_text())

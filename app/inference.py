@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from app import batcher as queue
+from app import queue_contract as contract
 from app.calibration import baseline_logits, probabilities
 from app.engine import BaselineEngine, LoadedModel, MMITFEngine, manifest_default
 from app.errors import ClientGone, DeadlineExceeded, InvalidInput, ServiceError, Unavailable
@@ -25,6 +26,7 @@ from app.features import FeatureBatch, encode_batch
 from app.gone import Gone, unless_gone
 from app.scene import HandScores, Scene, SceneObject, build_scene
 from app.settings import Settings
+from app.worker import Worker
 
 log = logging.getLogger("mmitf")
 
@@ -130,14 +132,14 @@ class Predictor:
         self,
         models: dict[str, LoadedModel],
         settings: Settings,
-        observer: Callable[[str], queue.BatchObserver] | None = None,
+        observer: Callable[[str], contract.BatchObserver] | None = None,
     ) -> None:
         self.models = models
         self.settings = settings
         # the model of requests that name none: the setting, else the weights' manifest's
         self.default = settings.default_model or manifest_default(settings.weights_dir)
         self.queues: dict[str, queue.Batcher[Job, Scored]] = {}
-        self._worker = queue.Worker("inference")  # one thread: one batch at a time, any model
+        self._worker = Worker("inference")  # one thread: one batch at a time, any model
         for name, m in models.items():
             self.queues[name] = queue.Batcher(
                 _logged(name, with_faults(name, batch_function(m))),
@@ -213,9 +215,9 @@ class Predictor:
         try:
             for other in self.queues.values():  # one thread runs every model's batches
                 if other is not q and other.stalled:
-                    raise queue.Stalled(f"a batch has run for {other.running_for_s:.1f} s")
+                    raise contract.Stalled(f"a batch has run for {other.running_for_s:.1f} s")
             q.admit(units, deadline)
-        except queue.BatcherError as exc:
+        except contract.BatcherError as exc:
             raise _unavailable(exc) from exc
 
     def model(self, name: str | None) -> LoadedModel:
@@ -244,7 +246,7 @@ class Predictor:
                 return await future
             # the client going away cancels the future, and the queue drops it before inference
             return await unless_gone(future, gone, "while its request waited")
-        except queue.BatcherError as exc:
+        except contract.BatcherError as exc:
             raise _unavailable(exc) from exc
         except (ServiceError, ClientGone, asyncio.CancelledError):
             raise
@@ -254,18 +256,18 @@ class Predictor:
             ) from exc
 
 
-def _unavailable(exc: queue.BatcherError) -> ServiceError:
+def _unavailable(exc: contract.BatcherError) -> ServiceError:
     """The queue's refusals as the service's errors."""
-    if isinstance(exc, queue.DeadlineExceeded):
+    if isinstance(exc, contract.DeadlineExceeded):
         return DeadlineExceeded(str(exc))
-    if isinstance(exc, queue.Overloaded):
+    if isinstance(exc, contract.Overloaded):
         return Unavailable(
             f"overloaded: {exc}; retry shortly or elsewhere",
             code="overloaded",
             retry_after_s=max(1, math.ceil(exc.expected_wait_s)),
         )
-    if isinstance(exc, queue.QueueFull):
+    if isinstance(exc, contract.QueueFull):
         return Unavailable(f"overloaded: {exc}; retry shortly", code="queue_full")
-    if isinstance(exc, queue.Stalled):
+    if isinstance(exc, contract.Stalled):
         return Unavailable(f"inference stalled: {exc}; retry elsewhere", code="inference_stalled")
     return Unavailable(str(exc), code="draining")

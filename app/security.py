@@ -138,25 +138,40 @@ def presented_key(headers: Iterable[tuple[bytes, bytes]]) -> bytes | None:
     return None
 
 
-class Bucket:
-    """Token buckets by identity: ``rate`` a second, ``burst`` at most."""
+class TokenBucket:
+    """``rate`` a second, ``burst`` at most: :meth:`take` is 0 when a token was there (and is
+    taken), else the seconds until one will be."""
 
     def __init__(self, rate: float, burst: float) -> None:
         self.rate, self.burst = rate, max(1.0, burst)
-        self._state: dict[str, tuple[float, float]] = {}
+        self.tokens, self.at = self.burst, time.monotonic()
+
+    def take(self) -> float:
+        now = time.monotonic()
+        self.tokens = min(self.burst, self.tokens + (now - self.at) * self.rate)
+        self.at = now
+        if self.tokens >= 1:
+            self.tokens -= 1
+            return 0.0
+        return (1 - self.tokens) / self.rate
+
+
+class Bucket:
+    """A :class:`TokenBucket` per identity (a key's name, or a client's address)."""
+
+    def __init__(self, rate: float, burst: float) -> None:
+        self.rate, self.burst = rate, max(1.0, burst)
+        self._buckets: dict[str, TokenBucket] = {}
 
     def take(self, who: str) -> float:
-        """0 when ``who`` may go now (a token taken), else the seconds until one is there."""
-        now = time.monotonic()
-        tokens, at = self._state.get(who, (self.burst, now))
-        tokens = min(self.burst, tokens + (now - at) * self.rate)
-        if tokens >= 1:
-            self._state[who] = (tokens - 1, now)
-            if len(self._state) > 10_000:  # forget the full ones (a scan of many addresses)
-                self._state = {k: s for k, s in self._state.items() if s[0] < self.burst - 1}
-            return 0.0
-        self._state[who] = (tokens, now)
-        return (1 - tokens) / self.rate
+        bucket = self._buckets.get(who)
+        if bucket is None:
+            if len(self._buckets) > 10_000:  # forget the full ones (a scan of many addresses)
+                now = time.monotonic()
+                self._buckets = {k: b for k, b in self._buckets.items()
+                                 if b.tokens + (now - b.at) * b.rate < b.burst}  # fmt: skip
+            bucket = self._buckets[who] = TokenBucket(self.rate, self.burst)
+        return bucket.take()
 
 
 class Guard:
@@ -256,6 +271,28 @@ class Guard:
         """A websocket's auth message's key (see :class:`Guard`)."""
         raw = key.encode() if isinstance(key, str) else None
         return self.keys.check(raw) is not None
+
+
+async def websocket_authenticated(ws: Any, guard: Guard, wait_s: float = 10.0) -> bool:
+    """Whether a stream's first message, within ``wait_s``, is ``{"type": "auth", "key": ...}``
+    with an accepted key (for a client that cannot send headers: a browser)."""
+    import asyncio
+
+    import orjson
+
+    try:
+        message = await asyncio.wait_for(ws.receive(), wait_s)
+        payload = orjson.loads(message.get("text") or b"")
+    except (TimeoutError, RuntimeError, orjson.JSONDecodeError):
+        return False
+    except Exception:  # the client went away (Starlette's WebSocketDisconnect)
+        return False
+    return (
+        isinstance(payload, dict)
+        and set(payload) == {"type", "key"}
+        and payload["type"] == "auth"
+        and guard.authenticate(payload["key"])
+    )
 
 
 async def _deny_websocket(receive: Receive, send: Send, err: ServiceError) -> None:

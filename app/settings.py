@@ -11,10 +11,9 @@ from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from app.detectors.objects import DEFAULT_QUERIES
+from app.engine import ModelName
 from app.imaging import MAX_PIXELS_CAP
 
-# the models a manifest may ship (model_export/variants.py names and describes them)
-ModelName = Literal["mmitf3", "mmitf2", "mmitf3-hand", "mmitf2-hand", "mmitf3-hand-loc", "baseline"]
 DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "weights"
 
 

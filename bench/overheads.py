@@ -7,7 +7,7 @@
   none; and the service state and pipeline as declared dependencies against one call
   (``app.routes.deps.serving``): a bare ASGI call of each, no network;
 - a round trip to the inference thread with the real MM-ITF batch function (one hand, ten
-  objects): ``app.batcher.Worker`` against ``loop.run_in_executor``, less the function's own time;
+  objects): ``app.worker.Worker`` against ``loop.run_in_executor``, less the function's own time;
 - MediaPipe on a real 640 x 480 photo (``../shared/data/images/tabletop/frame1.jpg``): a fresh
   video-mode instance's first frame against later ones, and the first frame of a spare (what a
   stream gets: ``HandFinder.stream_detector``, already run on a blank frame);
@@ -165,7 +165,7 @@ def one_hand_job() -> tuple[Any, Any]:
 def thread_hop() -> dict[str, float]:
     from concurrent.futures import ThreadPoolExecutor
 
-    from app.batcher import Worker
+    from app.worker import Worker
 
     fn, jobs = one_hand_job()
 

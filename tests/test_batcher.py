@@ -11,7 +11,9 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
-from app.batcher import Batcher, DeadlineExceeded, Draining, QueueFull, Worker
+from app.batcher import Batcher
+from app.queue_contract import DeadlineExceeded, Draining, QueueFull
+from app.worker import Worker
 
 
 class Recorder:
@@ -431,7 +433,7 @@ def test_a_request_whose_batch_runs_past_its_deadline_is_answered_then() -> None
 def test_admission_sheds_what_would_wait_too_long_at_once() -> None:
     """The queue learns what a unit costs from back-to-back batches and refuses, at submit, a
     request whose expected wait is over ``max_queue_wait_ms`` or its own deadline."""
-    from app.batcher import Overloaded
+    from app.queue_contract import Overloaded
 
     async def main() -> None:
         def slow(items: list[int]) -> list[int]:

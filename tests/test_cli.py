@@ -203,7 +203,7 @@ def test_every_setting_can_be_given_as_its_environment_variable(monkeypatch) -> 
 def test_the_service_takes_the_names_of_every_model_the_training_side_makes() -> None:
     from typing import get_args
 
-    from app.settings import ModelName
+    from app.engine import ModelName
     from model_export.variants import FILE_NAMES, KINDS, MODELS, TITLES
 
     assert set(get_args(ModelName)) == set(KINDS)

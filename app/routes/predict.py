@@ -13,6 +13,7 @@ from pydantic import Field, TypeAdapter, ValidationError
 from starlette.datastructures import FormData, UploadFile
 from starlette.requests import ClientDisconnect
 
+from app.engine import ModelName
 from app.errors import (
     BadRequest,
     ClientGone,
@@ -34,7 +35,6 @@ from app.schemas import (
     PredictRequest,
     PredictResponse,
 )
-from app.settings import ModelName
 
 router = APIRouter(tags=["predict"])
 

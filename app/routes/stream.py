@@ -8,9 +8,8 @@ Messages from the client:
   (without it, and with a detector installed, the detector finds them in the background,
   :mod:`app.scenes`; frames never wait for it, and each answer's ``"detection"`` says how old its
   objects are and whether a re-detection runs);
-- text, ``{"type": "auth", "key": ...}``, as the first message, when API keys are set and the
-  handshake carried none (a browser cannot send headers on a websocket); without it, or with a
-  wrong key, the stream is closed with 1008;
+- text, ``{"type": "auth", "key": ...}``, first, when keys are set and the handshake had none
+  (browsers cannot send headers here; ``app/security.py``); else it is closed with 1008;
 - text, ``{"type": "config", "model": ..., "top_k": ..., "max_hands": ...}`` (each message sets
   all three; one left out takes its default). ``max_hands`` (1 to ``MMITF_MAX_HANDS``) is how
   many hands the connection's MediaPipe tracks: fewer is faster, but a hand beyond them in view
@@ -28,10 +27,9 @@ anything over ``MMITF_MAX_BODY_BYTES``) gets ``{"type": "error", "error": {...}}
 connection stays open, as it does when a frame fails on the server's side (code ``internal``,
 that frame's ``seq``, logged). On shutdown the server closes streams with code 1001 (going away);
 a stream beyond ``max_streams`` open at once is closed with 1013 (try again later). A stream's
-messages beyond ``stream_max_rate`` a second (in bursts of a quarter second's) are dropped
-unread, counted in the next answer's ``dropped``; a client that keeps sending at over twice that
-for a second is closed with 1008 (policy violation): one client cannot take the event loop from
-the others.
+messages beyond ``stream_max_rate`` a second (bursts of a quarter second's) are dropped unread,
+counted in the next answer's ``dropped``; one sending over twice that for a second is closed with
+1008 (policy violation): one client cannot take the event loop from the others.
 
 Each connection has its own MediaPipe instance in tracking (video) mode, taken from a few kept
 initialised (``stream_spare_detectors``); while it tracks fewer than ``max_hands`` its palm
@@ -62,7 +60,7 @@ from app.pipeline import Pipeline
 from app.scene import build_scene, ms, new_timings, objects_from_request
 from app.scenes import SceneObjects
 from app.schemas import ObjectIn, PredictRequest
-from app.security import AUTH_SCOPE_KEY
+from app.security import AUTH_SCOPE_KEY, TokenBucket, websocket_authenticated
 from app.state import ServiceState
 
 router = APIRouter(tags=["stream"])
@@ -157,7 +155,7 @@ async def stream(ws: WebSocket) -> None:
     state: ServiceState = ws.app.state.service
     await ws.accept()
     guard = ws.scope.get(AUTH_SCOPE_KEY)
-    if guard is not None and not await _authenticated(ws, guard):
+    if guard is not None and not await websocket_authenticated(ws, guard):
         state.metrics.rejected.labels("unauthorized").inc()
         await ws.close(code=1008, reason="unauthorized: send the API key in a header, or as "
                        'the first message {"type": "auth", "key": ...}')  # fmt: skip
@@ -191,53 +189,10 @@ async def stream(ws: WebSocket) -> None:
         conn.executor.shutdown(wait=False)
 
 
-class _Pace:
-    """A stream's message rate: a token bucket of ``rate`` messages a second in bursts of
-    ``rate / 4``. :meth:`take` says whether the next message is within it; :attr:`excess`
-    counts the messages beyond it, draining at ``rate`` a second (a client that sends over twice
-    the rate for a second fills it past ``rate``)."""
-
-    def __init__(self, rate: float) -> None:
-        self.rate, self.burst = rate, max(1.0, rate / 4)
-        self.tokens, self.excess, self.at = self.burst, 0.0, time.monotonic()
-
-    def take(self) -> bool:
-        now = time.monotonic()
-        elapsed, self.at = now - self.at, now
-        self.tokens = min(self.burst, self.tokens + elapsed * self.rate)
-        self.excess = max(0.0, self.excess - elapsed * self.rate)
-        if self.tokens >= 1:
-            self.tokens -= 1
-            return True
-        self.excess += 1
-        return False
-
-
-AUTH_WAIT_S = 10.0
-
-
-async def _authenticated(ws: WebSocket, guard: Any) -> bool:
-    """Whether the stream's first message, within ``AUTH_WAIT_S``, is ``{"type": "auth",
-    "key": ...}`` with an accepted key (for a client that cannot send headers: a browser)."""
-    try:
-        message = await asyncio.wait_for(ws.receive(), AUTH_WAIT_S)
-    except (TimeoutError, WebSocketDisconnect, RuntimeError):
-        return False
-    try:
-        payload = orjson.loads(message.get("text") or b"")
-    except orjson.JSONDecodeError:
-        return False
-    return (
-        isinstance(payload, dict)
-        and set(payload) == {"type", "key"}
-        and payload["type"] == "auth"
-        and bool(guard.authenticate(payload["key"]))
-    )
-
-
 async def _read(conn: _Connection) -> None:
     rate = conn.state.settings.stream_max_rate
-    pace = _Pace(rate)
+    # the rate, in bursts of a quarter second's; past it a flood: over twice it for a second
+    pace, flood = TokenBucket(rate, rate / 4), TokenBucket(rate, rate)
     while True:
         try:
             message = await conn.ws.receive()
@@ -245,10 +200,10 @@ async def _read(conn: _Connection) -> None:
             return
         if message["type"] == "websocket.disconnect":
             return
-        if not pace.take():  # over the rate: dropped unread, as cheaply as it can be
+        if pace.take():  # over the rate: dropped unread, as cheaply as it can be
             conn.dropped += 1
             conn.state.metrics.stream_dropped.inc()
-            if pace.excess > rate:
+            if flood.take():
                 conn.state.metrics.rejected.labels("stream_flood").inc()
                 await conn.ws.close(code=1008, reason=f"more than {rate:g} messages a second "
                                     "(MMITF_STREAM_MAX_RATE)")  # fmt: skip
