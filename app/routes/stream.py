@@ -51,10 +51,11 @@ from typing import Any
 
 import orjson
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
-from pydantic import TypeAdapter, ValidationError
 
+from app import stream_messages
 from app.detectors.hands import HandDetector
-from app.errors import InvalidInput, PayloadTooLarge, ServiceError, _describe
+from app.errors import InvalidInput, PayloadTooLarge, ServiceError
+from app.events import EventTracker
 from app.frames import HandFinder, decode_and_detect
 from app.pipeline import Pipeline
 from app.scene import build_scene, ms, new_timings, objects_from_request
@@ -66,7 +67,6 @@ from app.state import ServiceState
 router = APIRouter(tags=["stream"])
 log = logging.getLogger("mmitf")
 
-_OBJECTS = TypeAdapter(list[ObjectIn])
 
 # A connection keeps up when its last KEEP_UP_WINDOW frames (1 s at 30 fps) took, on average,
 # less than KEEP_UP_MARGIN of the time between the client's frames.
@@ -78,6 +78,7 @@ class _Frame:
     seq: int
     data: bytes | None = None  # an encoded image
     request: PredictRequest | None = None  # or keypoints
+    arrived: float = field(default_factory=time.monotonic)  # the events' clock
 
 
 @dataclass
@@ -98,6 +99,8 @@ class _Connection:
     max_hands: int | None = None  # the connection's own, below MMITF_MAX_HANDS; None: that
     detector_hands: int | None = None  # the max_hands ``detector`` was made for
     scene: SceneObjects | None = None  # the detector's objects, when the client sends none
+    events: EventTracker = field(default_factory=EventTracker)  # app/events.py
+    pending_events: list[dict[str, Any]] = field(default_factory=list)  # sent with the next
     executor: ThreadPoolExecutor = field(
         default_factory=lambda: ThreadPoolExecutor(max_workers=1, thread_name_prefix="stream")
     )
@@ -235,70 +238,19 @@ async def _read(conn: _Connection) -> None:
             await conn.error(err)
 
 
-_KEYS = {"objects": {"type", "objects"}, "config": {"type", "model", "top_k", "max_hands"}}
-
-
 def _handle_text(conn: _Connection, text: str) -> None:
-    try:
-        payload = orjson.loads(text)
-    except orjson.JSONDecodeError as exc:
-        raise InvalidInput(f"the message is not valid JSON: {exc}", code="bad_message") from exc
-    if not isinstance(payload, dict):
-        raise InvalidInput("a text message must be a JSON object", code="bad_message")
-    kind = payload.get("type")
-    # as a request's body does, refuse what would be ignored (a misspelt key)
-    if isinstance(kind, str) and kind in _KEYS:
-        unknown = sorted(set(payload) - _KEYS[kind])
-        if unknown:
-            raise InvalidInput(
-                f"the {kind} message has no {', '.join(map(repr, unknown))}; it takes "
-                f"{', '.join(sorted(_KEYS[kind] - {'type'}))}",
-                code="bad_message",
-            )
-    if kind == "objects":
-        try:
-            objects = _OBJECTS.validate_python(payload.get("objects"))
-        except ValidationError as exc:
-            raise InvalidInput(f"objects: {_describe(exc.errors())}", code="bad_message") from exc
-        objects_from_request(objects, conn.state.settings)  # the limits, checked now
-        conn.objects = objects
-    elif kind == "config":
-        model, top_k = payload.get("model"), payload.get("top_k")
-        max_hands = payload.get("max_hands")
-        served = conn.state.predictor.models if conn.state.predictor else {}
-        if model is not None and (not isinstance(model, str) or model not in served):
-            raise InvalidInput(
-                f"no model {model!r}; served: {', '.join(served)}", code="unknown_model"
-            )
-        if top_k is not None and (
-            not isinstance(top_k, int) or isinstance(top_k, bool) or top_k < 1
-        ):
-            raise InvalidInput("top_k must be an integer of at least 1", code="bad_message")
-        limit = conn.state.settings.max_hands
-        if max_hands is not None and (
-            not isinstance(max_hands, int) or isinstance(max_hands, bool)
-            or not 1 <= max_hands <= limit
-        ):  # fmt: skip
-            raise InvalidInput(
-                f"max_hands must be an integer from 1 to {limit} (MMITF_MAX_HANDS)",
-                code="bad_message",
-            )
-        conn.model, conn.top_k = model, top_k
-        conn.set_max_hands(max_hands)
-    elif kind in (None, "predict"):
-        body = {k: v for k, v in payload.items() if k != "type"}
-        try:
-            request = PredictRequest.model_validate(body)
-        except ValidationError as exc:
-            raise InvalidInput(_describe(exc.errors()), code="bad_message") from exc
-        conn.offer(_Frame(seq=conn.seq, request=request))
+    served = conn.state.predictor.models if conn.state.predictor else {}
+    message = stream_messages.parse(text, conn.state.settings, served)
+    if isinstance(message, PredictRequest):
+        conn.offer(_Frame(seq=conn.seq, request=message))
         conn.seq += 1
+    elif isinstance(message, stream_messages.Config):
+        conn.model, conn.top_k = message.model, message.top_k
+        conn.set_max_hands(message.max_hands)
+        conn.events.settings = message.events
     else:
-        raise InvalidInput(
-            f"unknown message type {kind!r}: send frames as binary, or JSON of type "
-            "'objects', 'config' or a keypoints request",
-            code="bad_message",
-        )
+        conn.objects = message
+        conn.pending_events += conn.events.reset_objects()
 
 
 async def _work(conn: _Connection, pipeline: Pipeline) -> None:
@@ -319,8 +271,15 @@ async def _work(conn: _Connection, pipeline: Pipeline) -> None:
             log.exception("stream frame %d failed", frame.seq)
             await conn.error(ServiceError(f"internal error: {type(exc).__name__}"), seq=frame.seq)
             continue
-        answer.update(type="prediction", seq=frame.seq, dropped=dropped)
         conn.state.metrics.stream_frames.inc()
+        events, conn.pending_events = conn.pending_events, []
+        events += conn.events.update(frame.arrived, answer["image"]["width"],
+                                     answer["image"]["height"], answer["hands"])  # fmt: skip
+        answer.update(type="prediction", seq=frame.seq, dropped=dropped, events=events)
+        top_k = frame.request.top_k if frame.request is not None else conn.top_k
+        if top_k is not None:  # ranked whole for the events, sent as asked
+            for hand in answer["hands"]:
+                hand["ranking"] = hand["ranking"][:top_k]
         try:
             await conn.send(answer)
         except Exception:  # the client went away mid-send
@@ -349,7 +308,8 @@ def _release_detector(conn: _Connection, hands: HandFinder) -> None:
 async def _process(conn: _Connection, pipeline: Pipeline, frame: _Frame) -> dict[str, Any]:
     settings = conn.state.settings
     if frame.request is not None:
-        return await pipeline.predict_keypoints(frame.request, conn.model, pipeline.deadline(None))
+        whole = frame.request.model_copy(update={"top_k": None})  # ranked whole for the events
+        return await pipeline.predict_keypoints(whole, conn.model, pipeline.deadline(None))
     assert frame.data is not None
     start = time.perf_counter()
     chosen = pipeline.predictor.model(conn.model)
@@ -394,7 +354,7 @@ async def _process(conn: _Connection, pipeline: Pipeline, frame: _Frame) -> dict
         settings,
         detected=True,
     )
-    result = await pipeline.answer(scene, chosen, conn.top_k, deadline, start, timings)
+    result = await pipeline.answer(scene, chosen, None, deadline, start, timings)
     if detection is not None:
         result["detection"] = detection
     return result
