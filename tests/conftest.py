@@ -1,10 +1,13 @@
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+# the client package (client/, installable on its own), tested from its source
+sys.path.insert(0, str(ROOT / "client"))
 SHARED_DATA = ROOT.parent / "shared" / "data"
 HAND_SHAPES = SHARED_DATA / "hand_shapes"
 TABLETOP = SHARED_DATA / "images" / "tabletop"

@@ -38,12 +38,12 @@ def children(pid: int) -> list[int]:
 
 @contextlib.contextmanager
 def running_service(
-    tmp_path: Path, *, cpu: int | None = None, **env: str
+    tmp_path: Path, *, cpu: int | None = None, port: int | None = None, **env: str
 ) -> Iterator[tuple[subprocess.Popen[bytes], int]]:
-    """``mmitf serve`` on a free loopback port with these MMITF_ settings (pinned to ``cpu``
-    when given), once ready: the process and its port. Its log is ``tmp_path / "serve.log"``;
-    it is killed if still running at the end."""
-    port = free_port()
+    """``mmitf serve`` on a loopback port (``port``, or a free one) with these MMITF_ settings
+    (pinned to ``cpu`` when given), once ready: the process and its port. Its log is
+    ``tmp_path / "serve.log"``; it is killed if still running at the end."""
+    port = port or free_port()
     serve = [sys.executable, "-m", "app.cli", "serve", "--host", "127.0.0.1", "--port", str(port)]
     if cpu is not None:
         serve = ["taskset", "-c", str(cpu), *serve]
