@@ -63,10 +63,7 @@ def _deliver(batch: Sequence[_Entry[Any, Any]], outcome: Any, ok: bool) -> None:
         if count != len(batch):
             outcome = RuntimeError(f"batch function gave {count} results for {len(batch)}")
             ok = False
-    for e in batch:
-        if e.timer is not None:
-            e.timer.cancel()
-    if not ok:
+    if not ok:  # (each entry's deadline timer is cancelled by its future's done callback)
         for e in batch:
             if not e.future.done():
                 e.future.set_exception(outcome)
@@ -302,9 +299,11 @@ class Batcher(Generic[T, R]):
             self._cost.ended(started, ended, units, more=bool(self._queue))
 
     def _settled_early(self, entry: _Entry[T, R], _future: asyncio.Future[R]) -> None:
-        """An entry answered while it still waits (its caller gone, or its deadline passed)
-        leaves the count at once: the units ahead of a new request, and the depth metric, are
-        what will run."""
+        """Every entry's future, when done: its deadline timer cancelled; one answered while it
+        still waits (its caller gone, or its deadline passed) leaves the count at once: the
+        units ahead of a new request, and the depth metric, are what will run."""
+        if entry.timer is not None:
+            entry.timer.cancel()
         if entry.queued:
             entry.queued = False
             self._units -= entry.units
@@ -312,7 +311,8 @@ class Batcher(Generic[T, R]):
 
     def _done(self, batch: Sequence[_Entry[T, R]], outcome: Any, ok: bool) -> None:
         """A batch's outcome: counted, then delivered to its callers."""
-        self.failures_in_row = 0 if ok else self.failures_in_row + 1
+        whole = ok and hasattr(outcome, "__len__") and len(outcome) == len(batch)
+        self.failures_in_row = 0 if whole else self.failures_in_row + 1
         _deliver(batch, outcome, ok)
 
     def _dequeued(self, e: _Entry[T, R]) -> None:

@@ -34,6 +34,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 NONE = -1  # the "not pointing" token's key
+MAX_MS = 60_000.0  # the longest smoothing, hold or lost time a stream may ask for
+MAX_TRACKS = 16  # tracks a stream keeps at once: a new one beyond ends the longest unseen
 
 
 @dataclass(frozen=True)
@@ -51,8 +53,8 @@ class EventSettings:
         """Why these settings cannot work, if they cannot."""
         if not 0 < self.release_threshold < self.select_threshold <= 1:
             return "release_threshold must be above 0 and below select_threshold, at most 1"
-        if min(self.smoothing_ms, self.hold_ms, self.lost_ms) < 0:
-            return "smoothing_ms, hold_ms and lost_ms must be at least 0"
+        if not all(0 <= v <= MAX_MS for v in (self.smoothing_ms, self.hold_ms, self.lost_ms)):
+            return f"smoothing_ms, hold_ms and lost_ms must be from 0 to {MAX_MS:g}"
         if not 0 < self.match_distance <= 1:
             return "match_distance must be above 0 and at most 1 (a share of the diagonal)"
         return None
@@ -101,6 +103,11 @@ class EventTracker:
             if track is None:
                 track = Track(self._next_id, hand.get("handedness"), _wrist(hand), now_s)
                 self._next_id += 1
+                if len(self.tracks) >= MAX_TRACKS:
+                    oldest = min(self.tracks, key=lambda t: t.seen)
+                    if oldest.selected is not None:
+                        events.append(_released(oldest, "hand_lost"))
+                    self.tracks.remove(oldest)
                 self.tracks.append(track)
                 dt = math.inf  # the first frame sets the average
             else:

@@ -139,6 +139,7 @@ class Predictor:
         # the model of requests that name none: the setting, else the weights' manifest's
         self.default = settings.default_model or manifest_default(settings.weights_dir)
         self.queues: dict[str, queue.Batcher[Job, Scored]] = {}
+        self._rechecked = 0.0  # when recheck last ran
         self._worker = Worker("inference")  # one thread: one batch at a time, any model
         for name, m in models.items():
             self.queues[name] = queue.Batcher(
@@ -181,8 +182,10 @@ class Predictor:
         """Run one small batch through each model whose last batch raised, so that a service
         taken out of rotation for it (no requests come) sees when it can serve again."""
         failing = [q for q in self.queues.values() if q.failures_in_row]
-        if not failing:
+        now = time.monotonic()
+        if not failing or now - self._rechecked < 1.0:  # /readyz is open: no more than this
             return
+        self._rechecked = now
         scene = self._probe_scene()
         deadline = time.monotonic() + timeout_s
         for q in failing:

@@ -249,11 +249,12 @@ class Guard:
                 else:
                     await send_error(send_with_id, err)
                 return
-        if kind != "websocket" or not self.streams_per_key:
+        if kind != "websocket" or not self.streams_per_key or AUTH_SCOPE_KEY in scope:
+            # (a stream that authenticates by message claims its key's place once it has)
             await self.app(scope, receive, send_with_id)
             return
         who = self.identity(scope, key_name)
-        if self.streams.get(who, 0) >= self.streams_per_key:
+        if not self.claim_stream(who):
             err = TooManyRequests(
                 f"{self.streams_per_key} streams are open for this "
                 f"{'key' if key_name else 'client'} (MMITF_STREAMS_PER_KEY)",
@@ -261,21 +262,35 @@ class Guard:
             )
             await _deny_websocket(receive, send_with_id, err)
             return
-        self.streams[who] = self.streams.get(who, 0) + 1
         try:
             await self.app(scope, receive, send_with_id)
         finally:
-            self.streams[who] -= 1
+            self.release_stream(who)
 
-    def authenticate(self, key: object) -> bool:
-        """A websocket's auth message's key (see :class:`Guard`)."""
+    def authenticate(self, key: object) -> str | None:
+        """The name of a websocket's auth-message key, if it is one (see :class:`Guard`)."""
         raw = key.encode() if isinstance(key, str) else None
-        return self.keys.check(raw) is not None
+        return self.keys.check(raw)
+
+    def claim_stream(self, who: str) -> bool:
+        """A place for one more stream of ``who`` under ``MMITF_STREAMS_PER_KEY``, if there is
+        one (:meth:`release_stream` gives it back)."""
+        if self.streams_per_key and self.streams.get(who, 0) >= self.streams_per_key:
+            return False
+        self.streams[who] = self.streams.get(who, 0) + 1
+        return True
+
+    def release_stream(self, who: str) -> None:
+        left = self.streams.get(who, 1) - 1
+        if left > 0:
+            self.streams[who] = left
+        else:
+            self.streams.pop(who, None)
 
 
-async def websocket_authenticated(ws: Any, guard: Guard, wait_s: float = 10.0) -> bool:
-    """Whether a stream's first message, within ``wait_s``, is ``{"type": "auth", "key": ...}``
-    with an accepted key (for a client that cannot send headers: a browser)."""
+async def websocket_authenticated(ws: Any, guard: Guard, wait_s: float = 10.0) -> str | None:
+    """The key's name when a stream's first message, within ``wait_s``, is ``{"type": "auth",
+    "key": ...}`` with an accepted key (for a client that cannot send headers: a browser)."""
     import asyncio
 
     import orjson
@@ -284,15 +299,12 @@ async def websocket_authenticated(ws: Any, guard: Guard, wait_s: float = 10.0) -
         message = await asyncio.wait_for(ws.receive(), wait_s)
         payload = orjson.loads(message.get("text") or b"")
     except (TimeoutError, RuntimeError, orjson.JSONDecodeError):
-        return False
+        return None
     except Exception:  # the client went away (Starlette's WebSocketDisconnect)
-        return False
-    return (
-        isinstance(payload, dict)
-        and set(payload) == {"type", "key"}
-        and payload["type"] == "auth"
-        and guard.authenticate(payload["key"])
-    )
+        return None
+    if isinstance(payload, dict) and set(payload) == {"type", "key"} and payload["type"] == "auth":
+        return guard.authenticate(payload["key"])
+    return None
 
 
 async def _deny_websocket(receive: Receive, send: Send, err: ServiceError) -> None:

@@ -183,6 +183,7 @@ def test_a_wrong_number_of_results_fails_the_batch() -> None:
         await b.start()
         with pytest.raises(RuntimeError, match="results"):
             await b(1)
+        assert b.failures_in_row == 1  # a failure for readiness too
         await b.stop()
 
     run(main())

@@ -27,6 +27,7 @@ from mmitf_client import (
 )
 from mmitf_client.errors import MmitfError
 from mmitf_client.http import Retry as RetryPolicy
+from mmitf_client.stream import StreamClosed
 
 from .conftest import ROOT, TABLETOP, need
 from .test_api import body
@@ -165,6 +166,20 @@ def test_a_key_is_sent_and_a_wrong_one_is_unauthorized(tmp_path) -> None:  # typ
                 return m
 
         assert asyncio.run(stream()).hands
+
+        async def refused() -> None:
+            async with AsyncClient(url, api_key="nope") as c:
+                with pytest.raises(Unauthorized):  # at once, not after reconnect_s
+                    async with c.stream(objects=OBJECTS):
+                        pass
+            async with AsyncClient(url) as c, c.stream(objects=OBJECTS) as s:  # no key
+                await s.close()
+                with pytest.raises(StreamClosed):  # a closed stream refuses, never spins
+                    await s.send_keypoints(640, 480, HANDS)
+
+        start = time.monotonic()
+        asyncio.run(refused())
+        assert time.monotonic() - start < 10
 
 
 def test_a_stream_reconnects_when_the_service_restarts(tmp_path) -> None:  # type: ignore[no-untyped-def]

@@ -135,7 +135,7 @@ def test_the_config_message_sets_the_event_settings() -> None:
     assert isinstance(message, Config)
     assert message.events == EventSettings(smoothing_ms=50, select_threshold=0.7,
                                            release_threshold=0.5, hold_ms=100)  # fmt: skip
-    for bad in ({"release_threshold": 0.7}, {"hold_ms": -1}, {"hold_ms": "1"},
+    for bad in ({"release_threshold": 0.7}, {"hold_ms": -1}, {"hold_ms": "1"}, {"lost_ms": 1e12},
                 {"smoothing_ms": True}, {"match_distance": 0}, {"hold_ms": 1e999}):  # fmt: skip
         with pytest.raises(InvalidInput) as err:
             parse(json.dumps({"type": "config", **bad}).replace("Infinity", "1e999"), settings,
@@ -174,3 +174,15 @@ def client():  # type: ignore[no-untyped-def]
 
     with TestClient(create_app(settings())) as c:
         yield c
+
+
+def test_a_stream_keeps_at_most_max_tracks() -> None:
+    """Hands that match no track (each a new one) cannot grow a stream's tracks without
+    bound, however long lost_ms is."""
+    from app.events import MAX_TRACKS
+
+    tracker = EventTracker(EventSettings(lost_ms=60_000))
+    for k in range(100):  # a handedness of its own: no track matches it
+        tracker.update(k / 30, 640, 480, [hand([0.9, 0.0, 0.0], handedness=f"hand-{k}")])
+    assert len(tracker.tracks) == MAX_TRACKS
+    assert {t.id for t in tracker.tracks} == set(range(100 - MAX_TRACKS, 100))

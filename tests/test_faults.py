@@ -178,7 +178,11 @@ def test_a_model_session_that_raises_fails_its_batch_and_the_service_recovers(tm
         assert httpx.post(f"{url}/predict?model=mmitf3", json=body(), timeout=10).status_code == 200
         faults.write_text("")
         # readiness recovers by itself: out of rotation, no request comes, /readyz rechecks
-        assert httpx.get(f"{url}/readyz", timeout=5).status_code == 200
+        # (at most once a second)
+        deadline = time.monotonic() + 10
+        while httpx.get(f"{url}/readyz", timeout=5).status_code != 200:
+            assert time.monotonic() < deadline, "readiness never recovered"
+            time.sleep(0.2)
         assert _predict(url).status_code == 200
         log = (tmp_path / "serve.log").read_text()
         assert "inference failed: mmitf3-hand-loc" in log and "InjectedFault" in log

@@ -245,3 +245,22 @@ def test_json_logs_carry_the_request_id(tmp_path) -> None:  # type: ignore[no-un
     ours = [x for x in lines if x.get("request_id") == "trace-abc-123"]
     assert any(x["logger"] == "uvicorn.access" and x["status"] == 503 for x in ours), ours
     assert any(x["logger"] == "mmitf" and "inference failed" in x["message"] for x in lines)
+
+
+def test_streams_authenticated_by_message_count_against_their_key() -> None:
+    """A browser's streams (the key in the first message) take their key's places too, from
+    whatever address they come."""
+    with TestClient(create_app(settings(api_keys=[KEY], streams_per_key=1))) as c:
+        with c.websocket_connect("/stream") as first:
+            first.send_text(json.dumps({"type": "auth", "key": KEY}))
+            first.send_text(json.dumps(body()))
+            assert first.receive_json()["type"] == "prediction"
+            with c.websocket_connect("/stream") as second:
+                second.send_text(json.dumps({"type": "auth", "key": KEY}))
+                with pytest.raises(WebSocketDisconnect) as closed:
+                    second.receive_json()
+                assert closed.value.code == 1013 and "MMITF_STREAMS_PER_KEY" in closed.value.reason
+        with c.websocket_connect("/stream") as again:  # the place came back
+            again.send_text(json.dumps({"type": "auth", "key": KEY}))
+            again.send_text(json.dumps(body()))
+            assert again.receive_json()["type"] == "prediction"

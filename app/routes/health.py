@@ -33,7 +33,7 @@ async def readyz(state: StateDep, response: Response) -> dict[str, str]:
     """Ready: 200 once the models are loaded and the queues run; 503 before, while draining,
     and while inference stalls or fails (``degraded``, with the ``reason``)."""
     if state.status == "degraded" and state.predictor is not None:
-        await state.predictor.recheck()  # it may serve again
+        await state.predictor.recheck()  # it may serve again (at most once a second)
     status = state.status
     if status != "ready":
         response.status_code = 503

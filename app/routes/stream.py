@@ -158,7 +158,8 @@ async def stream(ws: WebSocket) -> None:
     state: ServiceState = ws.app.state.service
     await ws.accept()
     guard = ws.scope.get(AUTH_SCOPE_KEY)
-    if guard is not None and not await websocket_authenticated(ws, guard):
+    key_name = None if guard is None else await websocket_authenticated(ws, guard)
+    if guard is not None and key_name is None:
         state.metrics.rejected.labels("unauthorized").inc()
         await ws.close(code=1008, reason="unauthorized: send the API key in a header, or as "
                        'the first message {"type": "auth", "key": ...}')  # fmt: skip
@@ -166,6 +167,18 @@ async def stream(ws: WebSocket) -> None:
     if state.draining or not state.ready or state.pipeline is None:
         await ws.close(code=1013, reason="the service is not ready")  # try again later
         return
+    if guard is not None and key_name is not None and not guard.claim_stream(key_name):
+        await ws.close(code=1013, reason="this key's streams are open, the most it may "
+                       "(MMITF_STREAMS_PER_KEY); try again later")  # fmt: skip
+        return
+    try:
+        await _serve(ws, state)
+    finally:
+        if guard is not None and key_name is not None:
+            guard.release_stream(key_name)
+
+
+async def _serve(ws: WebSocket, state: ServiceState) -> None:
     limit = state.settings.max_streams
     if len(state.streams) >= limit:  # each holds a MediaPipe instance (≈55 MB) and a thread
         state.metrics.rejected.labels("streams_full").inc()
@@ -173,6 +186,7 @@ async def stream(ws: WebSocket) -> None:
                                          "(MMITF_MAX_STREAMS); try again later")  # fmt: skip
         return
     conn, pipeline = _Connection(ws, state), state.pipeline
+    assert pipeline is not None  # ready (checked by the caller)
     state.streams.add(ws)
     worker = asyncio.create_task(_work(conn, pipeline))
     try:

@@ -88,7 +88,12 @@ class _Base:
 
     def _outcome(self, r: httpx.Response) -> Prediction:
         if r.status_code == 200:
-            return Prediction.of(r.json())
+            try:
+                return Prediction.of(r.json())
+            except (ValueError, KeyError, TypeError) as exc:
+                raise MmitfError(
+                    f"the answer is not a prediction: {exc!r}", status=200, code="bad_answer"
+                ) from exc
         try:
             payload = r.json()
         except ValueError:
@@ -118,6 +123,7 @@ class Client(_Base):
         timeout_s: float = 30.0,
     ) -> None:
         super().__init__(base_url, api_key=api_key, deadline_ms=deadline_ms, retry=retry)
+        self.timeout_s = timeout_s
         self._http = httpx.Client(base_url=self.base_url, headers=self.headers, timeout=timeout_s)
 
     def __enter__(self) -> Client:
@@ -167,11 +173,15 @@ class Client(_Base):
             left_ms = max(1.0, (until - time.monotonic()) * 1000.0)
             headers = {**content.get("headers", {}), "X-Request-Deadline-Ms": f"{left_ms:.0f}"}
             try:
+                timeout = min(self.timeout_s, left_ms / 1000.0 + 1.0)
                 r = self._http.post(
-                    "/predict", params=self._params(top_k, model), **{**content, "headers": headers}
+                    "/predict",
+                    params=self._params(top_k, model),
+                    timeout=timeout,
+                    **{**content, "headers": headers},
                 )
                 return self._outcome(r)
-            except httpx.TransportError as exc:
+            except httpx.HTTPError as exc:
                 err: MmitfError = ConnectionFailed(f"no answer from {self.base_url}: {exc!r}")
             except MmitfError as exc:
                 err = exc
@@ -197,6 +207,7 @@ class AsyncClient(_Base):
     ) -> None:
         super().__init__(base_url, api_key=api_key, deadline_ms=deadline_ms, retry=retry)
         self.api_key = api_key
+        self.timeout_s = timeout_s
         self._http = httpx.AsyncClient(
             base_url=self.base_url, headers=self.headers, timeout=timeout_s
         )
@@ -248,11 +259,15 @@ class AsyncClient(_Base):
             left_ms = max(1.0, (until - time.monotonic()) * 1000.0)
             headers = {**content.get("headers", {}), "X-Request-Deadline-Ms": f"{left_ms:.0f}"}
             try:
+                timeout = min(self.timeout_s, left_ms / 1000.0 + 1.0)
                 r = await self._http.post(
-                    "/predict", params=self._params(top_k, model), **{**content, "headers": headers}
+                    "/predict",
+                    params=self._params(top_k, model),
+                    timeout=timeout,
+                    **{**content, "headers": headers},
                 )
                 return self._outcome(r)
-            except httpx.TransportError as exc:
+            except httpx.HTTPError as exc:
                 err: MmitfError = ConnectionFailed(f"no answer from {self.base_url}: {exc!r}")
             except MmitfError as exc:
                 err = exc

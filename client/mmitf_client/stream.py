@@ -8,8 +8,9 @@
 When the service closes the stream to go away or restart (1001, 1012), or is not ready yet or
 full (1013), or the connection drops, the stream reconnects with backoff (up to
 ``reconnect_s``), sends its objects and config again, and goes on; frames sent meanwhile wait
-for the new connection. Any other close (1008: the key or a flood; 1002/1007/1009: a broken
-message) ends it with :class:`StreamClosed`.
+for the new connection. Any other close (1008: the auth message or a flood; 1002/1007/1009: a
+broken message) ends it with :class:`StreamClosed`; a handshake refused by HTTP (401 without a
+valid key, 429 over the key's limits) raises that error (``Unauthorized``, ``RateLimited``).
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from typing import Any
 
 import websockets
 
-from mmitf_client.errors import ConnectionFailed, MmitfError
+from mmitf_client.errors import ConnectionFailed, MmitfError, from_response
 from mmitf_client.http import keypoints_body
 from mmitf_client.results import Prediction
 
@@ -68,6 +69,10 @@ class Stream:
         self._connected = asyncio.Event()
         self._closed = False
         self._lock = asyncio.Lock()
+        # reconnections since the last answer: their backoff and deadline span connections that
+        # open and are closed at once (1013: the service is full)
+        self._failing_since: float | None = None
+        self._failures = 0
 
     async def __aenter__(self) -> Stream:
         await self._connect()
@@ -78,6 +83,7 @@ class Stream:
 
     async def close(self) -> None:
         self._closed = True
+        self._connected.clear()
         if self._ws is not None:
             await self._ws.close()
 
@@ -120,6 +126,7 @@ class Stream:
                 continue
             m = json.loads(message)
             if m.get("type") == "prediction":
+                self._failing_since, self._failures = None, 0
                 return Prediction.of(m)
             if m.get("type") == "error":
                 err = m.get("error", {})
@@ -129,9 +136,16 @@ class Stream:
 
     async def _connect(self) -> None:
         headers = {"X-API-Key": self.api_key} if self.api_key else {}
-        deadline = time.monotonic() + self.reconnect_s
-        attempt = 0
         while True:
+            now = time.monotonic()
+            if self._failing_since is None:
+                self._failing_since = now
+            elif now - self._failing_since > self.reconnect_s:
+                raise ConnectionFailed(f"no answer from {self.url} for {self.reconnect_s:g} s")
+            if self._failures:
+                wait = min(2.0, 0.1 * 2 ** (self._failures - 1)) * (0.5 + random.random() / 2)
+                await asyncio.sleep(wait)
+            self._failures += 1
             try:
                 ws = await websockets.connect(
                     self.url, additional_headers=headers, max_size=None, open_timeout=10
@@ -140,19 +154,30 @@ class Stream:
                     await ws.send(json.dumps({"type": "objects", "objects": self.objects}))
                 if self.config:
                     await ws.send(json.dumps({"type": "config", **self.config}))
-                self._ws = ws
-                self._connected.set()
-                return
+            except websockets.InvalidStatus as exc:  # refused by HTTP: 401, 429, 503 ...
+                status = exc.response.status_code
+                try:
+                    payload = json.loads(exc.response.body or b"")
+                except ValueError:
+                    payload = None
+                err = from_response(status, payload, exc.response.headers)
+                if status < 500:
+                    raise err from exc
+                continue
             except (OSError, websockets.InvalidHandshake, TimeoutError) as exc:
-                if time.monotonic() > deadline:
+                if time.monotonic() - self._failing_since > self.reconnect_s:
                     raise ConnectionFailed(f"cannot open {self.url}: {exc!r}") from exc
-            except websockets.ConnectionClosed as exc:  # refused at once (1013: not ready)
+                continue
+            except websockets.ConnectionClosed as exc:  # closed at once (1013: not ready)
                 if exc.rcvd is not None and exc.rcvd.code not in RECONNECT_CODES:
                     raise StreamClosed(exc.rcvd.reason, code=str(exc.rcvd.code)) from exc
-                if time.monotonic() > deadline:
-                    raise ConnectionFailed(f"cannot open {self.url}: {exc!r}") from exc
-            await asyncio.sleep(min(2.0, 0.1 * 2**attempt) * (0.5 + random.random() / 2))
-            attempt += 1
+                continue
+            if self._closed:  # closed while this connection was being made
+                await ws.close()
+                return
+            self._ws = ws
+            self._connected.set()
+            return
 
     async def _on_closed(self, exc: websockets.ConnectionClosed) -> None:
         code = exc.rcvd.code if exc.rcvd is not None else 1006
@@ -169,6 +194,8 @@ class Stream:
                 await self._connect()
 
     async def _wait_connected(self) -> None:
+        if self._closed:
+            raise StreamClosed("the stream is closed", code="closed")
         try:
             await asyncio.wait_for(self._connected.wait(), self.reconnect_s)
         except TimeoutError as exc:
@@ -176,6 +203,8 @@ class Stream:
 
     async def _send(self, data: str | bytes) -> None:
         while True:
+            if self._closed:
+                raise StreamClosed("the stream is closed", code="closed")
             await self._wait_connected()
             try:
                 await self._ws.send(data)
