@@ -128,7 +128,7 @@ class Batcher(Generic[T, R]):
         self._accepting = False
         self._arrived_while_running = 0
         self._inflight: list[_Entry[T, R]] = []
-        self._started = 0.0  # when the batch in flight started
+        self._inflight_units = 0
         self._cost = UnitCost()
         self.failures_in_row = 0  # batches whose function raised, since the last that did not
 
@@ -149,8 +149,8 @@ class Batcher(Generic[T, R]):
 
     @property
     def running_for_s(self) -> float:
-        """How long the batch in flight has run (0 when none does)."""
-        return time.monotonic() - self._started if self._inflight else 0.0
+        """How long the batch on the queue's worker (this queue's, or a sharer's) has run."""
+        return self._worker.running_for_s
 
     @property
     def stalled(self) -> bool:
@@ -170,7 +170,7 @@ class Batcher(Generic[T, R]):
             return 0.0
         ahead = self._units + units
         queued = 0.0 if ahead <= self.max_batch_size else (
-            ahead + sum(e.units for e in self._inflight)) * self._cost.seconds  # fmt: skip
+            ahead + self._inflight_units) * self._cost.seconds  # fmt: skip
         return self._worker.lag_s + queued
 
     def admit(self, units: int = 1, deadline: float | None = None) -> None:
@@ -279,9 +279,9 @@ class Batcher(Generic[T, R]):
             self._arrived_while_running = 0
             self._inflight = batch
             items = [e.item for e in batch]
-            self._started = started = time.monotonic()
+            started = time.monotonic()
             waits = [started - e.enqueued for e in batch]
-            units = sum(e.units for e in batch)
+            self._inflight_units = units = sum(e.units for e in batch)
             self._cost.started(started)
 
             # the callers get their results in the worker's own callback, so they answer a loop
@@ -293,7 +293,7 @@ class Batcher(Generic[T, R]):
             else:
                 with contextlib.suppress(Exception):  # delivered to the callers already
                     await done
-            self._inflight = []
+            self._inflight, self._inflight_units = [], 0
             ended = time.monotonic()
             self._observer.batch(len(batch), units, waits, ended - started)
             self._cost.ended(started, ended, units, more=bool(self._queue))
@@ -388,7 +388,7 @@ class Batcher(Generic[T, R]):
                 e.timer.cancel()
             if not e.future.done():
                 e.future.set_exception(exc)
-        self._inflight = []
+        self._inflight, self._inflight_units = [], 0
         while self._queue:
             e = self._queue.popleft()
             e.queued = False

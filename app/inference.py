@@ -199,9 +199,9 @@ class Predictor:
         """Why inference cannot serve now, if it cannot: a batch that has run for longer than
         ``stall_s`` (every model shares the one inference thread), or a model whose last batch
         raised. ``/readyz`` answers 503 with it."""
-        for name, q in self.queues.items():
+        for q in self.queues.values():  # one thread: a stalled batch stalls every queue
             if q.stalled:
-                return f"inference stalled: a batch of {name} has run for {q.running_for_s:.1f} s"
+                return f"inference stalled: a batch has run for {q.running_for_s:.1f} s"
         failing = [n for n, q in self.queues.items() if q.failures_in_row]
         if failing:
             return f"inference failing: the last batch of {', '.join(failing)} raised"
@@ -211,15 +211,9 @@ class Predictor:
         """Refuse at once (503) what the queue would refuse, before any work is spent on it
         (an unknown model is left to the request's own check, which names the models)."""
         q = self.queues.get(name or self.default or "")
-        if q is not None:
-            self._admit(q, units, deadline)
-
-    def _admit(self, q: queue.Batcher[Job, Scored], units: int, deadline: float | None) -> None:
         try:
-            for other in self.queues.values():  # one thread runs every model's batches
-                if other is not q and other.stalled:
-                    raise contract.Stalled(f"a batch has run for {other.running_for_s:.1f} s")
-            q.admit(units, deadline)
+            if q is not None:
+                q.admit(units, deadline)
         except contract.BatcherError as exc:
             raise _unavailable(exc) from exc
 
@@ -241,7 +235,6 @@ class Predictor:
         if not scene.hands:
             return [], 0.0
         q = self.queues[name]
-        self._admit(q, len(scene.hands), deadline)
         try:
             waits = q.busy or q.queued_units > 0  # an idle queue runs it at once: nothing to watch
             future = q.submit(Job(scene), deadline=deadline)

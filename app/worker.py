@@ -38,6 +38,7 @@ class Worker:
         self._closed = False
         self._lock = threading.Lock()
         self.lag_s = 0.0
+        self._job_started: float | None = None  # when the job running now started
 
     def run(
         self,
@@ -60,6 +61,13 @@ class Worker:
         self._jobs.put((loop, future, fn, args, then))
         return future
 
+    @property
+    def running_for_s(self) -> float:
+        """How long the job running now has run (0 when none does): every queue that shares
+        this thread waits on it."""
+        started = self._job_started  # set and cleared by the thread; a read here
+        return 0.0 if started is None else time.monotonic() - started
+
     def close(self) -> None:
         self._closed = True
         self._jobs.put(None)
@@ -72,10 +80,13 @@ class Worker:
             loop, future, fn, args, then = job
             if future.done():  # cancelled while it waited (a read; set only on the loop)
                 continue
+            self._job_started = time.monotonic()
             try:
                 outcome, ok = fn(*args), True
             except Exception as exc:  # the caller's to handle
                 outcome, ok = exc, False
+            finally:
+                self._job_started = None
             with contextlib.suppress(RuntimeError):  # the loop has closed: nobody to tell
                 loop.call_soon_threadsafe(self._settle, future, outcome, ok, then, time.monotonic())
 

@@ -327,8 +327,6 @@ async def predict(request: Request) -> Response:
                 "annotate draws on an image: send a JPEG or PNG frame, or leave annotate out",
                 code="annotate_needs_image",
             )
-        # shed before the body is read when the queue would refuse a hand now
-        pipeline.predictor.admit(model, 1, deadline)
         body = await _read_body(request, settings.max_body_bytes)
         try:
             req = PredictRequest.model_validate(_loads(body, "the body"))
