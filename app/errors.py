@@ -113,17 +113,18 @@ def error_response(err: ServiceError) -> Response:
     )
 
 
-async def send_error(send: Send, err: ServiceError) -> None:
+async def send_error(send: Send, err: ServiceError, kind: str = "http") -> None:
     """``err`` as a whole response, straight onto the ASGI connection (for refusals made before
-    routing: the same bytes ``error_response`` would give)."""
+    routing: the same bytes ``error_response`` would give). ``kind="websocket.http"`` refuses
+    a websocket handshake (the ASGI denial-response extension)."""
     payload = orjson.dumps(err.body())
     headers = [
         (b"content-type", b"application/json"),
         (b"content-length", str(len(payload)).encode()),
         *((k.lower().encode(), v.encode()) for k, v in err.headers().items()),
     ]
-    await send({"type": "http.response.start", "status": err.status, "headers": headers})
-    await send({"type": "http.response.body", "body": payload})
+    await send({"type": f"{kind}.response.start", "status": err.status, "headers": headers})
+    await send({"type": f"{kind}.response.body", "body": payload})
 
 
 def install_handlers(app: FastAPI) -> None:

@@ -310,14 +310,6 @@ async def websocket_authenticated(ws: Any, guard: Guard, wait_s: float = 10.0) -
 async def _deny_websocket(receive: Receive, send: Send, err: ServiceError) -> None:
     """Refuse a websocket handshake with ``err`` as an HTTP response (the ASGI websocket denial
     response extension, which uvicorn implements)."""
-    import orjson
-
     message = await receive()
     assert message["type"] == "websocket.connect"
-    payload = orjson.dumps(err.body())
-    headers = [(b"content-type", b"application/json"),
-               (b"content-length", str(len(payload)).encode()),
-               *((k.lower().encode(), v.encode()) for k, v in err.headers().items())]  # fmt: skip
-    await send({"type": "websocket.http.response.start", "status": err.status,
-                "headers": headers})  # fmt: skip
-    await send({"type": "websocket.http.response.body", "body": payload})
+    await send_error(send, err, kind="websocket.http")
