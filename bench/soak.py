@@ -72,7 +72,10 @@ class Window:
         }
 
 
-async def keypoints(port: int, request: bytes, window: Window, end: float) -> None:
+async def requests(
+    port: int, request: bytes, window: Window, end: float, rate: float | None = None
+) -> None:
+    """One keep-alive connection sending ``request``: flat out, or ``rate`` a second."""
     reader, writer = await asyncio.open_connection("127.0.0.1", port)
     try:
         while time.monotonic() < end:
@@ -81,20 +84,8 @@ async def keypoints(port: int, request: bytes, window: Window, end: float) -> No
             status, _, _ = await response(reader)
             window.latencies.append(time.perf_counter() - t)
             window.errors += status != 200
-    finally:
-        writer.close()
-
-
-async def images(port: int, request: bytes, window: Window, end: float, rate: float) -> None:
-    reader, writer = await asyncio.open_connection("127.0.0.1", port)
-    try:
-        while time.monotonic() < end:
-            t = time.perf_counter()
-            writer.write(request)
-            status, _, _ = await response(reader)
-            window.latencies.append(time.perf_counter() - t)
-            window.errors += status != 200
-            await asyncio.sleep(max(0.0, 1 / rate - (time.perf_counter() - t)))
+            if rate is not None:
+                await asyncio.sleep(max(0.0, 1 / rate - (time.perf_counter() - t)))
     finally:
         writer.close()
 
@@ -159,9 +150,9 @@ async def soak(server: Server, minutes: float) -> list[dict[str, Any]]:
     end = time.monotonic() + minutes * 60
     windows = {"keypoints": Window(), "image": Window(), "stream": Window()}
     rng = random.Random(1)
-    tasks = [asyncio.create_task(keypoints(server.port, kp, windows["keypoints"], end))
+    tasks = [asyncio.create_task(requests(server.port, kp, windows["keypoints"], end))
              for _ in range(8)]  # fmt: skip
-    tasks.append(asyncio.create_task(images(server.port, img, windows["image"], end, 4.0)))
+    tasks.append(asyncio.create_task(requests(server.port, img, windows["image"], end, 4.0)))
     tasks += [asyncio.create_task(streams(server.port, jpeg, objects, windows["stream"], end, rng))
               for _ in range(2)]  # fmt: skip
     tasks.append(asyncio.create_task(vanishing(server.port, kp, end)))

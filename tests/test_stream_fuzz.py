@@ -16,11 +16,12 @@ import random
 import socket
 import struct
 import time
-from pathlib import Path
 from typing import Any
 
 import httpx
 import websockets
+
+from bench.soak import resources
 
 from .test_api import body
 from .test_serve import running_service
@@ -31,16 +32,6 @@ CODES = {"bad_message", "too_large", "invalid_input", "invalid_coordinates", "in
          "unsupported_media_type", "too_many_hands", "too_many_objects", "deadline_exceeded",
          "overloaded", "queue_full", "detector_failed"}  # fmt: skip
 LIMIT = 64 * 1024  # MMITF_MAX_BODY_BYTES for these tests: over it an error, over 16 MiB a close
-
-
-def proc_counts(pid: int) -> dict[str, int]:
-    status = Path(f"/proc/{pid}/status").read_text()
-    field = dict(line.split(":", 1) for line in status.splitlines())
-    return {
-        "threads": int(field["Threads"]),  # values: "\t12" and "  123456 kB"
-        "fds": len(list(Path(f"/proc/{pid}/fd").iterdir())),
-        "rss_mb": int(field["VmRSS"].split()[0]) // 1024,
-    }
 
 
 def fuzz_messages(rng: random.Random, n: int) -> list[str | bytes]:
@@ -142,12 +133,12 @@ def test_random_and_malformed_messages_get_documented_errors(tmp_path) -> None: 
                 await asyncio.gather(*(one_stream(fuzz_messages(rng, 40)) for _ in range(3)))
 
         asyncio.run(main())
-        before = proc_counts(proc.pid)
+        before = resources(proc.pid)
         asyncio.run(main())  # the second round: nothing may have grown
         time.sleep(1.0)
-        after = proc_counts(proc.pid)
+        after = resources(proc.pid)
         assert after["threads"] <= before["threads"] + 1, (before, after)
-        assert after["fds"] <= before["fds"] + 2, (before, after)
+        assert after["open_files"] <= before["open_files"] + 2, (before, after)
         assert after["rss_mb"] <= before["rss_mb"] + 100, (before, after)
         assert httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=5).status_code == 200
         assert proc.poll() is None
@@ -294,7 +285,7 @@ def test_half_open_streams_give_back_their_places(tmp_path) -> None:  # type: ig
     places and MediaPipe instances come back."""
     env = {"MMITF_LOG_LEVEL": "warning", "MMITF_MAX_STREAMS": "3", "MMITF_STREAM_PING_S": "1"}
     with running_service(tmp_path, **env) as (proc, port):
-        before = proc_counts(proc.pid)
+        before = resources(proc.pid)
         half_open = []
         for _ in range(3):
             sock = _raw_stream(port)
@@ -316,6 +307,6 @@ def test_half_open_streams_give_back_their_places(tmp_path) -> None:  # type: ig
         for sock in half_open:
             sock.close()
         time.sleep(1.0)
-        after = proc_counts(proc.pid)
+        after = resources(proc.pid)
         assert after["threads"] <= before["threads"] + 1, (before, after)
-        assert after["fds"] <= before["fds"] + 2, (before, after)
+        assert after["open_files"] <= before["open_files"] + 2, (before, after)
