@@ -75,6 +75,8 @@ def _image_request(
 
 
 class _Base:
+    timeout_s: float
+
     def __init__(
         self, base_url: str, *, api_key: str | None, deadline_ms: float, retry: Retry | None
     ) -> None:
@@ -99,6 +101,25 @@ class _Base:
         except ValueError:
             payload = None
         raise from_response(r.status_code, payload, r.headers)
+
+    def _request(
+        self, content: dict[str, Any], top_k: int | None, model: str | None, until: float
+    ) -> dict[str, Any]:
+        """One attempt's ``POST /predict`` arguments: the deadline left, as the header and as
+        the attempt's timeout."""
+        left_ms = max(1.0, (until - time.monotonic()) * 1000.0)
+        headers = {**content.get("headers", {}), "X-Request-Deadline-Ms": f"{left_ms:.0f}"}
+        return {
+            **content,
+            "params": self._params(top_k, model),
+            "timeout": min(self.timeout_s, left_ms / 1000.0 + 1.0),
+            "headers": headers,
+        }
+
+    def _failed(self, exc: Exception) -> MmitfError:
+        if isinstance(exc, MmitfError):
+            return exc
+        return ConnectionFailed(f"no answer from {self.base_url}: {exc!r}")
 
     def _retryable(self, err: MmitfError, attempt: int, until: float) -> float | None:
         """The wait before the next attempt, or None: give up."""
@@ -170,21 +191,12 @@ class Client(_Base):
         until = time.monotonic() + (deadline_ms or self.deadline_ms) / 1000.0
         attempt = 0
         while True:
-            left_ms = max(1.0, (until - time.monotonic()) * 1000.0)
-            headers = {**content.get("headers", {}), "X-Request-Deadline-Ms": f"{left_ms:.0f}"}
             try:
-                timeout = min(self.timeout_s, left_ms / 1000.0 + 1.0)
-                r = self._http.post(
-                    "/predict",
-                    params=self._params(top_k, model),
-                    timeout=timeout,
-                    **{**content, "headers": headers},
+                return self._outcome(
+                    self._http.post("/predict", **self._request(content, top_k, model, until))
                 )
-                return self._outcome(r)
-            except httpx.HTTPError as exc:
-                err: MmitfError = ConnectionFailed(f"no answer from {self.base_url}: {exc!r}")
-            except MmitfError as exc:
-                err = exc
+            except (httpx.HTTPError, MmitfError) as exc:
+                err = self._failed(exc)
             wait = self._retryable(err, attempt, until)
             if wait is None:
                 raise err
@@ -256,21 +268,12 @@ class AsyncClient(_Base):
         until = time.monotonic() + (deadline_ms or self.deadline_ms) / 1000.0
         attempt = 0
         while True:
-            left_ms = max(1.0, (until - time.monotonic()) * 1000.0)
-            headers = {**content.get("headers", {}), "X-Request-Deadline-Ms": f"{left_ms:.0f}"}
             try:
-                timeout = min(self.timeout_s, left_ms / 1000.0 + 1.0)
-                r = await self._http.post(
-                    "/predict",
-                    params=self._params(top_k, model),
-                    timeout=timeout,
-                    **{**content, "headers": headers},
+                return self._outcome(
+                    await self._http.post("/predict", **self._request(content, top_k, model, until))
                 )
-                return self._outcome(r)
-            except httpx.HTTPError as exc:
-                err: MmitfError = ConnectionFailed(f"no answer from {self.base_url}: {exc!r}")
-            except MmitfError as exc:
-                err = exc
+            except (httpx.HTTPError, MmitfError) as exc:
+                err = self._failed(exc)
             wait = self._retryable(err, attempt, until)
             if wait is None:
                 raise err
