@@ -2,6 +2,13 @@
 and off, interleaved.
 
     python bench/overload.py [--seconds 10] [--rounds 2] [--out bench/results/overload.json]
+    python bench/overload.py --refusals [--rounds 3]
+
+``--refusals`` measures instead what a refusal costs the server's core against a served request:
+requests/s at 32 connections for a keypoints request served, and for one refused from its head
+(a deadline already passed, ``X-Request-Deadline-Ms: 0.001``: the same early path, and the
+same bytes, as an ``overloaded`` 503), 3 s each, interleaved; written to
+``bench/results/refusals.json``.
 
 The server is pinned to core 0 and this load to core 1 (as ``bench/load.py``). Each round, for
 each configuration: the capacity is measured closed-loop at 32 connections for 3 s, then
@@ -67,13 +74,40 @@ async def run(port: int, seconds: float) -> dict[str, Any]:
     }
 
 
+async def refusals(port: int) -> dict[str, float]:
+    body = keypoints_body()
+    served = http_request("/predict", body, "application/json")
+    refused = served.replace(b"\r\n\r\n", b"\r\nX-Request-Deadline-Ms: 0.001\r\n\r\n", 1)
+    await closed_loop(port, served, 16, 1.0)  # warm
+    out = {}
+    for name, request in (("served", served), ("refused", refused)):
+        run = await closed_loop(port, request, 32, 3.0)
+        out[f"{name}_rps"] = run["rps"]
+        out[f"{name}_ms_per_request"] = round(1e3 / run["rps"], 3)
+    out["refusal_share_of_served"] = round(out["served_rps"] / out["refused_rps"], 3)
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--seconds", type=float, default=10.0)
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "overload.json")
+    parser.add_argument("--refusals", action="store_true", help="the cost of a refusal instead")
     args = parser.parse_args()
     os.sched_setaffinity(0, {CLIENT_CORE})
+    if args.refusals:
+        server = Server({"MMITF_LOG_LEVEL": "warning"})
+        try:
+            rows = [asyncio.run(refusals(server.port)) for _ in range(args.rounds)]
+        finally:
+            server.stop()
+        for row in rows:
+            print(json.dumps(row))
+        out = ROOT / "bench" / "results" / "refusals.json"
+        out.write_text(json.dumps({"rounds": rows}, indent=1))
+        print(f"wrote {out}")
+        return
     results: dict[str, list[dict[str, Any]]] = {name: [] for name in CONFIGS}
     for r in range(args.rounds):
         for name, env in CONFIGS.items():
