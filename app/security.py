@@ -8,8 +8,9 @@
   The presented key is hashed and compared with every stored digest in constant time; a missing,
   malformed or wrong key gets the same 401, with ``WWW-Authenticate: Bearer``, in the same time.
   ``/healthz`` and ``/readyz`` (``MMITF_OPEN_PROBES``) and ``/metrics``
-  (``MMITF_OPEN_METRICS``) stay open unless those settings say otherwise; every other path,
-  the unknown ones included, needs a key.
+  (``MMITF_OPEN_METRICS``) stay open unless those settings say otherwise, as do the demo page's
+  files (``MMITF_DEMO``; the page sends the key it is given); every other path, the unknown ones
+  included, needs a key.
 - **Rate limits** (off unless set): ``MMITF_RATE_LIMIT`` requests a second per key (per client
   address without keys), in bursts of ``MMITF_RATE_BURST``, and ``MMITF_STREAMS_PER_KEY``
   streams open at once per key; beyond either a 429 with ``Retry-After``.
@@ -42,6 +43,7 @@ REQUEST_ID_HEADER = b"x-request-id"
 _SANE_ID = re.compile(rb"[A-Za-z0-9._:-]{1,128}")
 OPEN_PROBES = ("/healthz", "/readyz")
 OPEN_METRICS = ("/metrics",)
+DEMO_FILES = ("/demo", "/demo/demo.js", "/demo/demo.css")  # app/routes/demo.py (MMITF_DEMO)
 AUTH_SCOPE_KEY = "mmitf.auth"  # the websocket route reads the outcome here
 
 
@@ -182,8 +184,10 @@ class Guard:
         self.state = state
         s = state.settings
         self.keys = KeyRing.load(s.api_keys or [], s.api_keys_file)
-        self.open = (OPEN_PROBES if s.open_probes else ()) + (
-            OPEN_METRICS if s.open_metrics else ()
+        self.open = (
+            (OPEN_PROBES if s.open_probes else ())
+            + (OPEN_METRICS if s.open_metrics else ())
+            + (DEMO_FILES if s.demo else ())
         )
         self.bucket = Bucket(s.rate_limit, s.rate_burst) if s.rate_limit > 0 else None
         self.streams_per_key = s.streams_per_key

@@ -208,6 +208,9 @@ class Settings(BaseSettings):
     )
     open_probes: bool = Field(True, description="with keys set, /healthz and /readyz need none")
     open_metrics: bool = Field(True, description="with keys set, /metrics needs none")
+    demo: bool = Field(
+        True, description="serve the live demo page at /demo (its files need no key)"
+    )
     rate_limit: float = Field(
         0.0,
         ge=0,

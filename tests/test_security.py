@@ -23,7 +23,7 @@ from .test_api import body, settings
 from .test_serve import running_service
 
 KEY = "s3cret-key-of-the-lab"
-OPEN = {"/healthz", "/readyz", "/metrics"}
+OPEN = {"/healthz", "/readyz", "/metrics", "/demo", "/demo/demo.js", "/demo/demo.css"}
 
 
 @pytest.fixture(scope="module")
@@ -83,10 +83,13 @@ def test_with_keys_every_route_but_the_open_ones_needs_one(keyed) -> None:  # ty
 
 def test_the_open_paths_can_be_closed_too() -> None:
     with TestClient(create_app(settings(api_keys=[KEY], open_probes=False,
-                                        open_metrics=False))) as c:  # fmt: skip
+                                        open_metrics=False, demo=False))) as c:  # fmt: skip
         for path in OPEN:
             assert c.get(path).status_code == 401, path
             assert c.get(path, headers={"X-API-Key": KEY}).status_code != 401, path
+        # the demo page turned off is not there, for a caller with a key too
+        r = c.get("/demo/demo.js", headers={"X-API-Key": KEY})
+        assert r.status_code == 404 and r.json()["error"]["code"] == "not_found"
 
 
 def test_a_missing_malformed_or_wrong_key_gets_the_same_answer(keyed) -> None:  # type: ignore[no-untyped-def]

@@ -24,15 +24,28 @@ PHOTOS = (  # file, shape drawn, seed, the label a person gives it
 )
 
 
-def draw(kind: str, seed: int) -> np.ndarray:
-    """A right hand's palm seen from the front, fingers up, a forearm below it."""
+def draw(
+    kind: str,
+    seed: int,
+    turn_deg: float = 0.0,
+    size: tuple[int, int] = SIZE,
+    palm: float = 120.0,
+    wrist: tuple[float, float] = (0.5, 0.72),
+) -> np.ndarray:
+    """A right hand's palm seen from the front, fingers up, a forearm below it; turned by
+    ``turn_deg`` clockwise in the image about its wrist (at ``wrist``, a share of ``size``)."""
     local = skeleton(sample_pose(kind, np.random.default_rng(seed)))
-    palm = 120.0
-    pts = np.stack([local[:, 0], -local[:, 1]], 1) * palm + [SIZE[0] / 2, SIZE[1] * 0.72]
+    t = np.deg2rad(turn_deg)
+    rot = np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])
+    pts = np.stack([local[:, 0], -local[:, 1]], 1) * palm @ rot.T
+    pts += [size[0] * wrist[0], size[1] * wrist[1]]
     depth = local[:, 2]
-    img = np.full((SIZE[1], SIZE[0], 3), (200, 205, 210), np.uint8)
+    img = np.full((size[1], size[0], 3), (200, 205, 210), np.uint8)
     skin = np.array([120, 160, 215], dtype=np.float64)  # BGR
-    cv2.line(img, tuple(pts[0].astype(int)), (int(pts[0, 0]), SIZE[1]), tuple(skin.tolist()),
+    # the forearm, to the image's edge (upright: the bottom edge, as the committed photos have it)
+    reach = size[1] - pts[0, 1] if turn_deg == 0 else 2.0 * max(size)
+    elbow = pts[0] + rot @ np.array([0.0, 1.0]) * reach
+    cv2.line(img, tuple(pts[0].astype(int)), tuple(elbow.astype(int)), tuple(skin.tolist()),
              int(palm * 0.55), cv2.LINE_AA)  # fmt: skip
     hull = cv2.convexHull(pts[[0, 1, 2, 5, 9, 13, 17]].astype(np.int32))
     cv2.fillConvexPoly(img, hull, tuple(skin.tolist()), cv2.LINE_AA)
@@ -45,7 +58,14 @@ def draw(kind: str, seed: int) -> np.ndarray:
     return cv2.GaussianBlur(img, (5, 5), 1.5)
 
 
+# The browser test's camera (tests/test_demo.py): a hand pointing down and a little left at the
+# table in a 640 x 480 frame.
+DEMO_FRAME = ("demo_pointing.png", "point", 0, 160.0)
+
+
 def main() -> None:
+    name, kind, seed, turn = DEMO_FRAME
+    cv2.imwrite(str(HERE / name), draw(kind, seed, turn, (640, 480), 70.0, (0.5, 0.35)))
     rows = []
     for name, kind, seed, label in PHOTOS:
         cv2.imwrite(str(HERE / name), draw(kind, seed))
