@@ -42,6 +42,7 @@ outside the image) raises :class:`FeatureError`, which the service answers with 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -298,6 +299,8 @@ def check_coordinates(
 ) -> None:
     """The range rule of :func:`encode_batch` on its own, for hands that are encoded later in a
     batch: no landmark or centroid more than ``margin`` of the image outside it."""
+    if _all_well_inside(landmarks, centroids, image_size, margin):
+        return  # the common case, in a few array operations; else each part's check names it
     size = _finite_array([image_size], "image size")
     if (size <= 0).any():
         raise FeatureError("image width and height must be positive")
@@ -307,6 +310,30 @@ def check_coordinates(
     cen = _finite_array(centroids, "object centroids").reshape(1, -1, 2)
     if cen.shape[1]:
         _check_inside(cen / size[:, None, :], None, size, margin, "object centroid")
+
+
+def _all_well_inside(
+    landmarks: Sequence[npt.ArrayLike],
+    centroids: npt.ArrayLike,
+    image_size: tuple[float, float],
+    margin: float,
+) -> bool:
+    """Whether the image size is positive and every point finite and inside the image's margin
+    by more than a rounding error (a point that close to the margin's edge is left to the exact
+    check, which also names what is wrong)."""
+    try:
+        w, h = float(image_size[0]), float(image_size[1])
+        parts = [np.asarray(p, dtype=np.float64).reshape(-1, 2) for p in (*landmarks, centroids)]
+    except (TypeError, ValueError, IndexError):
+        return False
+    if not (0 < w < math.inf and 0 < h < math.inf):
+        return False
+    points = np.concatenate(parts) if len(parts) > 1 else parts[0]
+    if not len(points):
+        return True
+    low, high = points.min(axis=0), points.max(axis=0)  # NaN in, NaN out: it fails below
+    a, b = -margin + 1e-9, 1.0 + margin - 1e-9
+    return bool(low[0] >= a * w and low[1] >= a * h and high[0] <= b * w and high[1] <= b * h)
 
 
 def collate(items: Sequence[HandFeatures]) -> FeatureBatch:

@@ -18,7 +18,7 @@ import numpy as np
 
 from app import batcher as queue
 from app import queue_contract as contract
-from app.calibration import baseline_logits, probabilities
+from app.calibration import baseline_logits, batch_probabilities, probabilities
 from app.engine import BaselineEngine, LoadedModel, MMITFEngine, manifest_default
 from app.errors import ClientGone, DeadlineExceeded, InvalidInput, ServiceError, Unavailable
 from app.faults import with_faults
@@ -62,18 +62,16 @@ def _mmitf_batch(engine: MMITFEngine, temperature: float) -> Callable[[list[Job]
         t = time.perf_counter()
         scores, logits = engine.run(batch_features(jobs))
         took = time.perf_counter() - t
+        counts = [len(job.scene.objects) + 1 for job in jobs for _ in job.scene.hands]
+        # one pass over the batch, each hand's row then cut to its own tokens
+        scores64 = scores.astype(np.float64)
+        probs = batch_probabilities(logits, counts, temperature)
         out: list[Scored] = []
         k = 0
         for job in jobs:
             tokens = len(job.scene.objects) + 1
-            rows = range(k, k + len(job.scene.hands))
-            per = [
-                HandScores(
-                    scores[r, :tokens].astype(np.float64),
-                    probabilities(logits[r, :tokens], temperature),
-                )
-                for r in rows
-            ]
+            per = [HandScores(scores64[r, :tokens], probs[r, :tokens])
+                   for r in range(k, k + len(job.scene.hands))]  # fmt: skip
             k += len(job.scene.hands)
             out.append((per, took))
         return out

@@ -24,13 +24,13 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.detectors.objects import OnnxObjectDetector, load_detector
 from app.engine import load_models, resolve_default
-from app.errors import install_handlers, send_error
+from app.errors import install_handlers
 from app.frames import HandFinder, ObjectFinder
 from app.inference import Predictor
 from app.keepawake import KeepAwake
 from app.pipeline import Pipeline
 from app.routes import api_router
-from app.routes.predict import DEADLINE_HEADER, shed_early
+from app.routes.keypoints import DEADLINE_HEADER, PredictFront
 from app.security import Guard
 from app.settings import Settings, get_settings
 from app.state import ServiceState
@@ -125,26 +125,6 @@ async def stop_service(state: ServiceState) -> None:
 CLOSE = (b"connection", b"close")
 
 
-class EarlyShed:
-    """``POST /predict`` refused from its head when the batching queue would refuse it
-    (``app.routes.predict.shed_early``), behind the keys and rate limits: a refusal costs a
-    fraction of a served request only when it skips the routing and the body."""
-
-    def __init__(self, app: ASGIApp, state: ServiceState) -> None:
-        self.app = app
-        self.state = state
-
-    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if (
-            scope["type"] == "http"
-            and scope["path"] == "/predict"
-            and (refused := shed_early(scope, self.state))
-        ):
-            await send_error(send, refused)
-            return
-        await self.app(scope, receive, send)
-
-
 class RequestMetrics:
     """Counts and times every HTTP request by route and status; no keep-alive while draining.
     Every request, and every message a stream gets or sends, tells the idle spinners when the
@@ -223,6 +203,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         summary="Which object is that person pointing at? MM-ITF over MediaPipe hand landmarks.",
         lifespan=lifespan,
         generate_unique_id_function=_operation_id,
+        # FastAPI's native OpenTelemetry only when asked for: otherwise each request would look
+        # up the global providers to learn that none is set (a share of the loop's time)
+        telemetry={"tracing": settings.otel, "metrics": settings.otel, "logs": settings.otel},
     )
     app.state.service = state
     install_handlers(app)
@@ -232,9 +215,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
         app.include_router(bench.router)
     # outermost last: metrics and keep-awake see everything, CORS answers a browser's
-    # preflight (which carries no key) before the keys are asked for, the early shed comes
-    # after the keys and limits
-    app.add_middleware(EarlyShed, state=state)
+    # preflight (which carries no key) before the keys are asked for, POST /predict's front
+    # (the early shed, and keypoints served before the routing) comes after the keys and limits
+    app.add_middleware(PredictFront, state=state)
     app.add_middleware(Guard, state=state)
     if settings.cors_origins:
         app.add_middleware(

@@ -135,8 +135,8 @@ def rank(scene: Scene, scored: Sequence[HandScores], top_k: int | None) -> list[
     objects = scene.objects
     out = []
     for i, (hand, s) in enumerate(zip(scene.hands, scored, strict=True)):
-        values = [float(v) for v in s.scores]
-        probs = [float(v) for v in s.probabilities]
+        values = s.scores.tolist()
+        probs = s.probabilities.tolist()
         entries = [{"index": o.index, "label": o.label, "score": values[j],
                     "probability": probs[j], "centroid": o.centroid}
                    for j, o in enumerate(objects)]  # fmt: skip

@@ -26,10 +26,11 @@ from __future__ import annotations
 
 import hashlib
 import hmac
+import itertools
 import math
+import os
 import re
 import time
-import uuid
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -192,6 +193,10 @@ class Guard:
         self.bucket = Bucket(s.rate_limit, s.rate_burst) if s.rate_limit > 0 else None
         self.streams_per_key = s.streams_per_key
         self.streams: dict[str, int] = {}
+        # ids made for requests that bring none: 32 hex digits as a uuid4's, a random prefix per
+        # process and a counter (a uuid4 a request was a measurable share of the loop's time)
+        self._id_prefix = os.urandom(8).hex()
+        self._ids = itertools.count()
 
     def identity(self, scope: Scope, key_name: str | None) -> str:
         if key_name is not None:
@@ -210,7 +215,7 @@ class Guard:
                 if _SANE_ID.fullmatch(v):
                     rid = v.decode()
                 break
-        rid = rid or uuid.uuid4().hex
+        rid = rid or f"{self._id_prefix}{next(self._ids):016x}"
         token = request_id.set(rid)
         try:
             await self._guarded(scope, receive, send, rid.encode())

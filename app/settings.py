@@ -194,6 +194,12 @@ class Settings(BaseSettings):
         description="text, or json: one JSON object a line (time, level, logger, message, "
         "request_id), for log shippers",
     )
+    otel: bool = Field(
+        False,
+        description="FastAPI's native OpenTelemetry spans, metrics and logs, through the global "
+        "providers (FASTAPI_OTEL_AUTO_CONFIGURE=true sets them up from OTEL_* variables); off, "
+        "a request does not look for them",
+    )
 
     # who may call it (app/security.py)
     api_keys: Annotated[list[str], NoDecode] = Field(

@@ -71,7 +71,7 @@ def fastapi_overheads() -> dict[str, dict[str, float]]:
     fetched by one call (``app.routes.deps.serving``)."""
     from types import SimpleNamespace
 
-    from app.routes.predict import _params
+    from app.routes.keypoints import params as _params
 
     app = FastAPI()
     app.state.service = SimpleNamespace(draining=False, ready=True, pipeline="ready")
@@ -90,7 +90,7 @@ def fastapi_overheads() -> dict[str, dict[str, float]]:
 
     @app.post("/parsed")
     async def parsed(request: Request) -> Response:
-        _params(request)
+        _params(request.scope)
         return Response(b"{}", media_type="application/json")
 
     @app.post("/dependencies")

@@ -8,6 +8,7 @@ import pytest
 from app.features import (
     FeatureError,
     box_centroids,
+    check_coordinates,
     collate,
     encode_batch,
     encode_hand,
@@ -223,3 +224,29 @@ def test_finger_angles_worked_out_by_hand() -> None:
     np.testing.assert_array_equal(
         finger_angles(np.full((21, 2), 5.0), [[9.0, 9.0]]), [[math.pi / 2] * 3]
     )
+
+
+@pytest.mark.parametrize("margin", [0.0, 0.25, 0.5])
+def test_check_coordinates_at_the_margins_edge(margin) -> None:  # type: ignore[no-untyped-def]
+    """The quick screen of the common case agrees with the exact rule at its edge: a point on
+    the margin's edge is taken, one a millionth of the image beyond it refused, NaN refused."""
+    w, h = 640.0, 480.0
+    inside = np.tile([[320.0, 240.0]], (21, 1))
+    for corner in ([-margin * w, -margin * h], [(1 + margin) * w, (1 + margin) * h]):
+        hand = inside.copy()
+        hand[8] = corner
+        check_coordinates([hand], np.array([corner]), (w, h), margin)  # on the edge: taken
+        beyond = np.sign(np.array(corner) - [320.0, 240.0]) * 1e-6 * np.array([w, h])
+        for where in ("hand", "object"):
+            hand2, cen = hand.copy(), np.array([[100.0, 100.0]])
+            if where == "hand":
+                hand2[8] = hand2[8] + beyond
+            else:
+                cen = cen * 0 + corner + beyond
+            with pytest.raises(FeatureError, match="far outside"):
+                check_coordinates([hand2], cen, (w, h), margin)
+    nan = inside.copy()
+    nan[3, 0] = np.nan
+    with pytest.raises(FeatureError, match="finite"):
+        check_coordinates([nan], np.zeros((0, 2)), (w, h), margin)
+    check_coordinates([inside, inside], np.zeros((0, 2)), (w, h), margin)  # no objects

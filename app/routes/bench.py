@@ -16,7 +16,7 @@ from fastapi import APIRouter, Request, Response
 
 from app.inference import Job, batch_features, batch_function
 from app.routes.deps import serving
-from app.routes.predict import _loads
+from app.routes.keypoints import loads
 from app.scene import Scene, build_scene, new_timings, objects_from_request, response
 from app.schemas import PredictRequest
 from app.state import ServiceState
@@ -25,7 +25,7 @@ router = APIRouter(include_in_schema=False)
 
 
 async def _scene(request: Request, state: ServiceState) -> tuple[PredictRequest, Scene]:
-    req = PredictRequest.model_validate(_loads(await request.body(), "the body"))
+    req = PredictRequest.model_validate(loads(await request.body(), "the body"))
     objects = objects_from_request(req.objects, state.settings)
     hands = [(h.landmarks, h.handedness) for h in req.hands]
     return req, build_scene(req.image.width, req.image.height, objects, hands, state.settings)

@@ -3,13 +3,11 @@
 from __future__ import annotations
 
 import json
-import time
-from collections.abc import Awaitable, Callable
-from typing import Annotated, Any, get_args
+from typing import Any, get_args
 
 import orjson
 from fastapi import APIRouter, Request, Response
-from pydantic import Field, TypeAdapter, ValidationError
+from pydantic import TypeAdapter, ValidationError
 from starlette.datastructures import FormData, UploadFile
 from starlette.requests import ClientDisconnect
 
@@ -17,22 +15,30 @@ from app.engine import ModelName
 from app.errors import (
     BadRequest,
     ClientGone,
-    DeadlineExceeded,
     InvalidInput,
     PayloadTooLarge,
-    ServiceError,
-    Unavailable,
     UnsupportedMedia,
     _describe,
 )
 from app.routes.deps import serving
+from app.routes.keypoints import (
+    DEADLINE,
+    DEADLINE_HEADER,
+    DEADLINE_TEXT,
+    content_type,
+    disconnected,
+    keypoints_answer,
+    loads,
+    read_body,
+    wants_drawing,
+)
+from app.routes.keypoints import params as read_params
 from app.schemas import (
     MAX_QUERIES,
     MAX_QUERY_CHARS,
     ErrorResponse,
     ObjectIn,
     PredictParams,
-    PredictRequest,
     PredictResponse,
 )
 
@@ -53,11 +59,6 @@ _ERRORS: dict[int | str, dict[str, Any]] = {
     }.items()
 }
 
-DEADLINE_HEADER = "x-request-deadline-ms"
-_DEADLINE_TEXT = "serve within this many ms, or answer 504"
-_DEADLINE = TypeAdapter(Annotated[float, Field(gt=0, allow_inf_nan=False)])
-_NO_PARAMS = PredictParams()
-
 
 def _parameters() -> list[dict[str, Any]]:
     """The OpenAPI parameters, from the same model and constraint the handler parses with."""
@@ -67,33 +68,10 @@ def _parameters() -> list[dict[str, Any]]:
          "description": prop["description"]}
         for name, prop in schema["properties"].items()
     ]  # fmt: skip
-    deadline = {**_DEADLINE.json_schema(), "description": _DEADLINE_TEXT}
+    deadline = {**DEADLINE.json_schema(), "description": DEADLINE_TEXT}
     out.append({"name": DEADLINE_HEADER, "in": "header", "required": False, "schema": deadline,
-                "description": _DEADLINE_TEXT})  # fmt: skip
+                "description": DEADLINE_TEXT})  # fmt: skip
     return out
-
-
-def _params(request: Request) -> tuple[PredictParams, float | None]:
-    """The query parameters and the deadline header, checked (422 naming the parameter).
-
-    Parsed here rather than declared to FastAPI, which validates each declared parameter on its
-    own even when a request sends none, as robots mostly do (``bench/overheads.py`` times
-    both)."""
-    params = _NO_PARAMS
-    if request.scope.get("query_string"):
-        try:
-            params = PredictParams.model_validate(dict(request.query_params))
-        except ValidationError as exc:
-            errors = [{**e, "loc": ("query", *e["loc"])} for e in exc.errors()]
-            raise InvalidInput(_describe(errors)) from exc
-    raw = request.headers.get(DEADLINE_HEADER)
-    if raw is None:
-        return params, None
-    try:
-        return params, _DEADLINE.validate_python(raw, strict=False)
-    except ValidationError as exc:
-        errors = [{**e, "loc": ("header", DEADLINE_HEADER)} for e in exc.errors()]
-        raise InvalidInput(_describe(errors)) from exc
 
 
 _BODY = {
@@ -135,54 +113,6 @@ _BODY = {
 }
 
 
-async def _read_body(request: Request, limit: int) -> bytes:
-    declared = request.headers.get("content-length")
-    if declared is not None and declared.isdigit() and int(declared) > limit:
-        raise PayloadTooLarge(
-            f"the body is {declared} bytes; at most {limit} are taken (MMITF_MAX_BODY_BYTES)"
-        )
-    chunks, size = [], 0
-    try:
-        async for chunk in request.stream():
-            size += len(chunk)
-            if size > limit:
-                raise PayloadTooLarge(f"the body is over {limit} bytes (MMITF_MAX_BODY_BYTES)")
-            chunks.append(chunk)
-    except ClientDisconnect as exc:
-        raise ClientGone("the client disconnected while it sent the body") from exc
-    return b"".join(chunks)
-
-
-def _loads(data: bytes | str, what: str) -> Any:
-    try:
-        return orjson.loads(data)
-    except orjson.JSONDecodeError as exc:
-        if _reads_with_nan_or_infinity(data):
-            raise InvalidInput(
-                f"{what} holds NaN or Infinity: coordinates must be finite numbers",
-                code="invalid_coordinates",
-            ) from exc
-        raise BadRequest(f"{what} is not valid JSON: {exc}") from exc
-
-
-def _reads_with_nan_or_infinity(data: bytes | str) -> bool:
-    """Whether Python's json, which takes NaN and Infinity (orjson rightly refuses them), reads
-    ``data`` and meets one of them. Anything else orjson refused stays bad JSON: nesting deeper
-    than it takes, or a body that is not UTF-8 (Python's json would read UTF-16 bytes)."""
-    met = False
-
-    def constant(_name: str) -> float:
-        nonlocal met
-        met = True
-        return 0.0
-
-    try:
-        json.loads(data, parse_constant=constant)
-    except (ValueError, RecursionError):
-        return False
-    return met
-
-
 def _int_field(value: Any, name: str) -> int | None:
     if value is None or value == "":
         return None
@@ -193,19 +123,6 @@ def _int_field(value: Any, name: str) -> int | None:
     if number < 1:
         raise InvalidInput(f"{name} must be at least 1")
     return number
-
-
-def _disconnected(request: Request) -> Callable[[], Awaitable[None]]:
-    """Resolves once the client has gone (the body is read by then, so the next ASGI message is
-    the disconnect)."""
-
-    async def wait() -> None:
-        while True:
-            message = await request.receive()
-            if message["type"] == "http.disconnect":
-                return
-
-    return wait
 
 
 FORM_FIELDS = ("image", "objects", "model", "top_k")
@@ -242,7 +159,7 @@ async def _read_form(
         # a file part's bytes go to orjson as they are: it refuses any that are not UTF-8
         text = raw_objects if isinstance(raw_objects, str) else await raw_objects.read()
         try:
-            objects = _OBJECTS.validate_python(_loads(text, "the objects field"))
+            objects = _OBJECTS.validate_python(loads(text, "the objects field"))
         except ValidationError as exc:
             raise InvalidInput(f"objects: {_describe(exc.errors())}") from exc
     model = form.get("model")
@@ -264,41 +181,6 @@ def _queries(raw: str | None) -> list[str] | None:
     return out
 
 
-_DEADLINE_KEY = DEADLINE_HEADER.encode()
-
-
-def shed_early(scope: Any, state: Any) -> ServiceError | None:
-    """The 503 a ``POST /predict`` would get from the batching queue's admission, decided from
-    the request's head alone, before routing, body or validation: under overload most requests
-    are refused, and a refusal must cost a fraction of a served request, or refusing them
-    would itself take the CPU the admitted ones need (``tests/test_faults.py``). ``None``: let
-    the route decide (not started, draining, another model asked for by name, a malformed
-    deadline: the route answers those with their own errors)."""
-    predictor = state.predictor
-    if (
-        predictor is None
-        or not state.ready
-        or state.draining
-        or scope["method"] != "POST"
-        or b"model=" in scope.get("query_string", b"")
-    ):
-        return None
-    ms = state.settings.deadline_ms
-    for key, value in scope["headers"]:
-        if key == _DEADLINE_KEY:
-            try:
-                ms = float(value)
-            except ValueError:
-                return None
-            if not 0 < ms < float("inf"):
-                return None
-    try:
-        predictor.admit(None, 1, time.monotonic() + ms / 1000.0)
-    except (Unavailable, DeadlineExceeded) as err:
-        return err
-    return None
-
-
 @router.post(
     "/predict",
     response_model=PredictResponse,
@@ -314,27 +196,16 @@ async def predict(request: Request) -> Response:
     """
     state, pipeline = serving(request)
     settings = state.settings
-    params, deadline_ms = _params(request)
-    model, top_k, annotate, scene = params.model, params.top_k, params.annotate, params.scene
+    if content_type(request.scope) == "application/json":  # PredictFront serves these before
+        answer = await keypoints_answer(state, request.scope, request.receive)
+        return Response(answer, media_type="application/json")
+    params, deadline_ms = read_params(request.scope)
+    model, top_k, scene = params.model, params.top_k, params.scene
     deadline = pipeline.deadline(deadline_ms)
     wanted = _queries(params.queries)
-    accept = request.headers.get("accept", "")
-    drawn = annotate or ("image/jpeg" in accept and "application/json" not in accept)
-    content_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
-    if content_type == "application/json":
-        if drawn:
-            raise InvalidInput(
-                "annotate draws on an image: send a JPEG or PNG frame, or leave annotate out",
-                code="annotate_needs_image",
-            )
-        body = await _read_body(request, settings.max_body_bytes)
-        try:
-            req = PredictRequest.model_validate(_loads(body, "the body"))
-        except ValidationError as exc:
-            raise InvalidInput(_describe(exc.errors())) from exc
-        result = await pipeline.predict_keypoints(req, model, deadline, _disconnected(request))
-        return Response(orjson.dumps(result), media_type="application/json")
-    if content_type == "multipart/form-data":
+    drawn = wants_drawing(request.scope, params)
+    kind = content_type(request.scope)
+    if kind == "multipart/form-data":
         declared = request.headers.get("content-length")
         if declared is not None and declared.isdigit() and int(declared) > settings.max_body_bytes:
             raise PayloadTooLarge(
@@ -354,15 +225,15 @@ async def predict(request: Request) -> Response:
         finally:
             await form.close()
         chosen, k = model or chosen, top_k or k
-    elif content_type in _IMAGE_TYPES:
-        data = await _read_body(request, settings.max_body_bytes)
+    elif kind in _IMAGE_TYPES:
+        data = await read_body(request.scope, request.receive, settings.max_body_bytes)
         objects, chosen, k = None, model, top_k
     else:
         raise UnsupportedMedia(
-            f"content type {content_type or '(none)'!r} is not taken: send application/json, "
+            f"content type {kind or '(none)'!r} is not taken: send application/json, "
             "multipart/form-data, image/jpeg or image/png"
         )
-    args = (data, objects, k, chosen, deadline, _disconnected(request), wanted, scene)
+    args = (data, objects, k, chosen, deadline, disconnected(request.receive), wanted, scene)
     if not drawn:
         result = await pipeline.predict_image(*args)
         return Response(orjson.dumps(result), media_type="application/json")
