@@ -40,7 +40,14 @@ from model_export.hand import (
 from model_export.shapes import HandShapes, place_shape
 
 Array = npt.NDArray[np.float64]
-GENERATOR_VERSION = 2  # 2: hard negatives (hands held up, reaching, grasping, holding)
+GENERATOR_VERSION = 3  # 2: hard negatives (hands held up, reaching, grasping, holding); 3: raised
+
+
+def seed_version(cfg: SimConfig) -> int:
+    """The version in the scenes' seeds: without raised hands (``raised=0``) generator 3 draws
+    what generator 2 did, seeds included, so that the first models' data regenerate."""
+    return GENERATOR_VERSION if cfg.raised > 0 else 2
+
 
 # Household objects of the YCB set (Calli et al. 2015) and the cubes of the real frames:
 # (label, width, depth, height) in metres.
@@ -121,6 +128,9 @@ class SimConfig:
     finger_error_deg: float = 3.0  # per-gesture random error of the finger's direction
     person_bias_deg: float = 2.0  # σ of each person's systematic finger offset, per axis
     hard_negatives: float = 0.5  # share of non-pointing hands held up, reaching or grasping
+    # the weight of the "raised" hard negatives (HARD_NEGATIVES): 1 as listed there; 0 none,
+    # which draws exactly what generator 2 drew (the first models' data)
+    raised: float = 1.0
 
     def to_json(self) -> dict[str, Any]:
         d = self.__dict__.copy()
@@ -553,10 +563,16 @@ def _resting_hand(
 # weight.) A share of the "air" hands have their index finger's DIP -> TIP line aimed at an
 # object, the case that fools a rule reading the finger's angle; a reach aims the hand, and so
 # often that line, at its object by itself.
+# "raised" hands are held up in front of the person with the forearm near upright and shown to
+# the camera (the real photos' fists and open palms, which a camera looking down onto the table
+# never saw in version 2).
 HARD_NEGATIVES = (("air", "fist", 0.17), ("air", "open", 0.10), ("air", "relaxed", 0.09),
                   ("air", "half", 0.11), ("air", "ok", 0.08), ("air", "thumbs_up", 0.06),
                   ("reach", "open", 0.06), ("reach", "relaxed", 0.05), ("reach", "grasp", 0.08),
-                  ("pregrasp", "grasp", 0.11), ("hold", "hold", 0.09))  # fmt: skip
+                  ("pregrasp", "grasp", 0.11), ("hold", "hold", 0.09),
+                  ("raised", "fist", 0.12), ("raised", "open", 0.05), ("raised", "half", 0.03),
+                  ("raised", "relaxed", 0.02), ("raised", "ok", 0.02),
+                  ("raised", "thumbs_up", 0.02))  # fmt: skip
 AIMED_SHARE = 0.6  # of the "air" hands: the DIP -> TIP line aimed at an object
 
 
@@ -576,9 +592,11 @@ def _in_cone(axis: Array, rng: np.random.Generator, max_deg: float) -> Array:
     return out
 
 
-def _hard_negative_kind(rng: np.random.Generator) -> tuple[str, str, bool]:
-    """(placement, shape, aimed) of a hard negative, drawn from ``HARD_NEGATIVES``."""
-    weights = np.array([r[2] for r in HARD_NEGATIVES])
+def _hard_negative_kind(rng: np.random.Generator, raised: float = 1.0) -> tuple[str, str, bool]:
+    """(placement, shape, aimed) of a hard negative, drawn from ``HARD_NEGATIVES``, the raised
+    hands' weights scaled by ``raised`` (``SimConfig.raised``; listed last, so that 0 draws as
+    the table without them did)."""
+    weights = np.array([r[2] * (raised if r[0] == "raised" else 1.0) for r in HARD_NEGATIVES])
     where, kind, _ = HARD_NEGATIVES[int(rng.choice(len(HARD_NEGATIVES), p=weights / weights.sum()))]
     return where, kind, where == "air" and rng.random() < AIMED_SHARE
 
@@ -600,9 +618,10 @@ def _hard_negative_hand(
     reach = person.arm + person.palm
     near = [j for j, o in enumerate(scene.objects)
             if np.linalg.norm(o.aim_point() - shoulder) < reach]  # fmt: skip
-    if where != "air" and not near:
+    free = where in ("air", "raised")  # held up, not at an object
+    if not free and not near:
         return None
-    j = int(rng.choice(near)) if where != "air" else int(rng.integers(len(scene.objects)))
+    j = int(rng.integers(len(scene.objects))) if free else int(rng.choice(near))
     obj = scene.objects[j]
     aim = obj.aim_point()
     flat = aim - shoulder
@@ -630,6 +649,12 @@ def _hard_negative_hand(
             rot = align_rotation(local[INDEX_TIP] - local[7], _random_unit(rng), direction,
                                  _random_unit(rng))  # fmt: skip
             world = tip + (local - local[INDEX_TIP]) @ rot.T
+        elif where == "raised":
+            world = _raised(scene, side, shoulder, local, rng)
+            # the elbow is bent: the hand need not continue the shoulder -> wrist line
+            if np.linalg.norm(world[0] - shoulder) <= person.arm and world[:, 2].min() >= 0.005:
+                return _Hand(side=side, world=world, target=None, kind=kind, placement=where)
+            continue
         elif where == "air":  # anywhere in reach in front of the person, any orientation
             u = _random_unit(rng)
             u[1] = -abs(u[1])  # forwards, over the table, from below the shoulder to above it
@@ -661,6 +686,33 @@ def _hard_negative_hand(
             return _Hand(side=side, world=world, target=None, kind=kind, placement=where,
                          decoy=j if aimed else None)  # fmt: skip
     return None
+
+
+def _raised(
+    scene: Scene, side: str, shoulder: Array, local: Array, rng: np.random.Generator
+) -> Array:
+    """A hand held up in front of the shoulder, the forearm within 30° of upright, shown to the
+    camera: the palm towards it (half), the back (a quarter) or sideways (a quarter)."""
+    up = np.array([0.0, 0.0, 1.0])
+    ahead = scene.camera.position - shoulder
+    ahead[2] = 0.0
+    ahead /= np.linalg.norm(ahead)
+    outward = np.array([scene.person.side_x(side), 0.0, 0.0])
+    wrist = (shoulder + ahead * rng.uniform(0.12, 0.45) + outward * rng.uniform(-0.12, 0.25)
+             + up * rng.uniform(-0.35, 0.1))  # fmt: skip
+    distal = _in_cone(up + ahead * rng.uniform(-0.2, 0.5), rng, 30.0)
+    r = rng.random()
+    if r < 0.5:
+        turn = rng.normal(0, 30)
+    elif r < 0.75:
+        turn = rng.normal(180, 30)
+    else:
+        turn = float(rng.choice([-1, 1])) * rng.uniform(60, 120)
+    t = np.deg2rad(turn)
+    # the palmar direction: towards the camera, turned about the vertical
+    palmar = np.cos(t) * ahead + np.sin(t) * np.cross(up, ahead)
+    out: Array = wrist + local @ frame_rotation(distal, palmar).T
+    return out
 
 
 def _visible(hand: _Hand, scene: Scene) -> bool:
@@ -763,7 +815,7 @@ def _frame_hands(scene: Scene, rng: np.random.Generator, cfg: SimConfig) -> list
     hands: list[_Hand] = []
     placement: str | None = None
     hard: dict[str, tuple[str, str, bool] | None] = {
-        side: _hard_negative_kind(rng) if rng.random() < cfg.hard_negatives else None
+        side: _hard_negative_kind(rng, cfg.raised) if rng.random() < cfg.hard_negatives else None
         for side, _ in sides_targets
     }
     for side, target in sides_targets:
@@ -894,7 +946,7 @@ REAL_SHAPE_LABELS: dict[str, tuple[int, ...]] = {
     "point": (2,), "fist": (1,), "half": (1,), "flat": (0,), "open": (0,), "relaxed": (0, 1, 3),
     "ok": (3,),
 }  # fmt: skip
-HARD_PLACEMENTS = ("air", "reach", "pregrasp", "hold")
+HARD_PLACEMENTS = ("air", "reach", "pregrasp", "hold", "raised")
 MAX_AIM_TURN_DEG = 60.0
 
 
@@ -1047,7 +1099,7 @@ def generate(
     for sid in range(cfg.n_scenes + cfg.extra_train_scenes):
         if wanted is not None and sid not in wanted:
             continue
-        rng = np.random.default_rng([cfg.seed, GENERATOR_VERSION, sid])
+        rng = np.random.default_rng([cfg.seed, seed_version(cfg), sid])
         scene = sample_scene(sid, rng)
         scenes.append(scene)
         pool = "test" if sid in test else "train"

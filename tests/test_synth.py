@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -11,6 +12,7 @@ from model_export.dataset import HandRecord, ObjectRecord, Sample
 from model_export.hand import KINDS
 from model_export.synth import (
     ALIGNED_DEG,
+    GENERATOR_VERSION,
     HARD_NEGATIVES,
     HARD_PLACEMENTS,
     MAX_OBJECTS,
@@ -26,6 +28,7 @@ from model_export.synth import (
     generate,
     hand_tags,
     sample_scene,
+    seed_version,
     tag_sample,
 )
 
@@ -115,6 +118,22 @@ def test_the_mix_of_frames_over_a_full_dataset() -> None:
     assert 8 <= np.median(counts) <= 11  # most often about ten
     sizes = {(s.width, s.height) for s in samples}
     assert any(h > w for w, h in sizes) and any(w > h for w, h in sizes)  # portrait and landscape
+
+
+def test_raised_hands_and_the_first_generator() -> None:
+    """Hands raised before the camera are a share of the hard negatives (fists the most of
+    them); ``raised=0`` draws none, with generator 2's seeds (the first models' data)."""
+    cfg = SimConfig(real_shapes=0.0, n_scenes=12, n_test=2, n_folds=2)
+    _, samples, _ = generate(cfg)
+    raised = [h for s in samples for h in s.hands if h.placement == "raised"]
+    assert raised and all(h.target is None and "hard_negative" in h.tags for h in raised)
+    kinds = [h.kind for h in raised]
+    assert max(set(kinds), key=kinds.count) == "fist"
+    assert seed_version(cfg) == GENERATOR_VERSION == 3
+    off = replace(cfg, raised=0.0)
+    assert seed_version(off) == 2
+    _, samples, _ = generate(off)
+    assert all(h.placement != "raised" for s in samples for h in s.hands)
 
 
 def constructed_scene(objects: list[SceneObject]) -> Scene:
@@ -338,6 +357,9 @@ def test_a_hard_negative_is_a_hand_an_arm_can_hold_over_the_table(variant) -> No
             fixed = _aim_at(px, centre)
             assert fixed is not None
             assert np.degrees(relation_angles(fixed, centre[None])[0]) < 1e-6
+        if variant[0] == "raised":  # held up: the fingers above the wrist, nearer upright than 60°
+            axis = hand.world[9] - hand.world[0]
+            assert axis[2] / np.linalg.norm(axis) > np.cos(np.deg2rad(60))
         wrist = hand.world[0]
         shoulder_reach = min(
             np.linalg.norm(wrist - person.shoulder("Right", lean)) for lean in range(0, 51, 5)

@@ -133,6 +133,13 @@ def _add_sim_args(p: argparse.ArgumentParser) -> None:
         "(default 0.5)",
     )
     p.add_argument(
+        "--raised",
+        type=float,
+        default=1.0,
+        help="weight of the hard negatives raised before the camera (fists, palms shown to it); "
+        "0 draws the first models' data (generator 2). Default 1",
+    )
+    p.add_argument(
         "--hand-shapes",
         type=Path,
         default=None,
@@ -153,6 +160,7 @@ def _simulate(args: argparse.Namespace) -> tuple[SimConfig, list[Scene], list[Sa
         extra_train_scenes=args.extra_train_scenes,
         real_shapes=args.real_shapes,
         hard_negatives=args.hard_negatives,
+        raised=args.raised,
     )
     shapes = None
     if cfg.real_shapes > 0:
