@@ -106,9 +106,14 @@ def test_four_times_capacity_is_shed_at_once_and_every_request_answered(tmp_path
         assert len(answers) == int(figures["rate"] * 10.0)
         assert set(statuses) <= {200, 503, 504}, sorted(set(statuses))
         assert shed and all(b"retry-after: " in head.lower() for _, _, head in shed)
-        # the service kept serving: the refusals cost a fraction of a served request (measured:
-        # 0.5 to 0.6 of the capacity still served at 4x, on one core shared with the refusals)
-        assert len(admitted) > figures["capacity"] * 10 * 0.25, report
+        # the service kept serving: the refusals cost a fraction of a served request, but on one
+        # core at 4x they take most of it. Measured: 0.5 to 0.6 of the capacity still served at
+        # first, 0.37 to 0.43 once the keys and limits came before the shed, and 0.17 to 0.19
+        # since keypoints are served before the routing (PredictFront): serving got 1.5 to 2x
+        # cheaper and a refusal did not (0.17 of a served request, `bench/overload.py
+        # --refusals`), so the same absolute goodput (about 240/s here) is a smaller share of
+        # the higher capacity. Cheaper refusals need shedding before uvicorn's HTTP parsing.
+        assert len(admitted) > figures["capacity"] * 10 * 0.12, report
         # the admitted were served within their deadline (2 s; + the load's own scheduling)
         assert report["admitted_p99_ms"] < 2500, report
         # the queue depth gauge is honest: bounded while loaded, zero once idle

@@ -1,0 +1,235 @@
+"""mmitf beside its peers, in one interleaved run: keypoints ``POST /predict`` against servers that
+differ from it only in the serving layer (``bench/peer_servers.py``), on the same body, model
+(``weights/mmitf3.onnx``) and feature code.
+
+    python bench/peers.py [--rounds 3] [--seconds 20] [--warmup 5] [--only NAME ...]
+                          [--out bench/results/peers.json]
+
+Each server runs pinned to core 0; the load comes from core 1: wrk (Debian's ``wrk``; one
+thread, 32 connections, ``bench/wrk_post.lua``) for throughput, and a client that times every
+request (``bench/load.py``'s closed loop: wrk's percentiles are skewed at low concurrency) for the
+median at one connection. Per round every configuration is started, warmed for ``--warmup`` s,
+measured and stopped, in an order turned by one each round; this machine's speed moves by up to
+2x within an hour, so the table reports each figure's median over the rounds (min..max) and the
+ratios within each round. Ray Serve is not among them (it is not a dependency of the project;
+``docs/benchmarks.md`` quotes the issue's figures for it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import shutil
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from bench.load import (  # noqa: E402
+    CLIENT_CORE,
+    SERVER_CORE,
+    Server,
+    closed_loop,
+    free_port,
+    http_request,
+    keypoints_body,
+)
+
+LUA = ROOT / "bench" / "wrk_post.lua"
+SIZE = (1280, 720)
+
+
+def body_1280x720() -> bytes:
+    """bench/load.py's keypoints body (a simulated pointing hand, ten objects) scaled to
+    1280 x 720."""
+    body = json.loads(keypoints_body())
+    sx, sy = SIZE[0] / body["image"]["width"], SIZE[1] / body["image"]["height"]
+    body["image"] = {"width": SIZE[0], "height": SIZE[1]}
+    for hand in body["hands"]:
+        hand["landmarks"] = [[round(x * sx, 1), round(y * sy, 1)] for x, y in hand["landmarks"]]
+    for o in body["objects"]:
+        o["centroid"] = [round(o["centroid"][0] * sx, 1), round(o["centroid"][1] * sy, 1)]
+    return json.dumps(body).encode()
+
+
+class Peer:
+    """A peer server (``bench/peer_servers.py``) under uvicorn, pinned to the server's core."""
+
+    def __init__(self, env: dict[str, str]) -> None:
+        self.port = free_port()
+        cmd = ["taskset", "-c", str(SERVER_CORE), sys.executable, "-m", "uvicorn",
+               "bench.peer_servers:app", "--host", "127.0.0.1", "--port", str(self.port),
+               "--http", "httptools", "--loop", "uvloop", "--no-access-log",
+               "--log-level", "warning"]  # fmt: skip
+        quiet = subprocess.DEVNULL
+        self.proc = subprocess.Popen(
+            cmd, cwd=ROOT, env={**os.environ, **env}, stdout=quiet, stderr=quiet
+        )
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                with socket.create_connection(("127.0.0.1", self.port), timeout=1):
+                    return
+            except OSError:
+                if self.proc.poll() is not None or time.monotonic() > deadline:
+                    raise RuntimeError(f"peer {env} did not start") from None
+                time.sleep(0.2)
+
+    def stop(self) -> None:
+        self.proc.send_signal(signal.SIGTERM)
+        try:
+            self.proc.wait(20)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+
+
+@dataclass
+class Config:
+    name: str
+    path: str
+    peer: dict[str, str] | None = None  # a peer server's environment, or None for mmitf
+    mmitf: dict[str, str] = field(default_factory=dict)  # mmitf's settings
+
+    def start(self) -> Server | Peer:
+        if self.peer is not None:
+            return Peer(self.peer)
+        # the peers' model, with idle spinning off (the default)
+        return Server({"MMITF_DEFAULT_MODEL": "mmitf3", "MMITF_IDLE_SPIN_MS": "0", **self.mmitf})
+
+
+CONFIGS = [
+    Config("minimal route: validate + features, no model", "/rank", {"PEER": "minimal"}),
+    Config("mmitf ceiling route (/_bench/features)", "/_bench/features"),
+    Config("mmitf POST /predict", "/predict"),
+    Config("asyncio batcher 32 / 2 ms, orjson", "/rank", {"PEER": "batch_orjson"}),
+    Config("asyncio batcher 32 / 2 ms", "/rank", {"PEER": "batch"}),
+    Config("asyncio batcher, no wait", "/rank", {"PEER": "batch", "WAIT_S": "0"}),
+    Config("plain FastAPI, model in the handler", "/rank", {"PEER": "plain"}),
+]
+BATCHER, CEILING, MMITF, PLAIN = CONFIGS[3].name, CONFIGS[1].name, CONFIGS[2].name, CONFIGS[6].name
+
+
+def wrk(
+    port: int,
+    path: str,
+    body: Path,
+    seconds: float,
+    connections: int = 32,
+    content_type: str = "application/json",
+) -> dict[str, Any]:
+    """wrk from the client's core, POSTing ``body``: its figures (``bench/wrk_post.lua``)."""
+    duration = f"-d{max(1, round(seconds))}s"  # wrk takes whole seconds
+    out = subprocess.run(
+        ["taskset", "-c", str(CLIENT_CORE), "wrk", "-t1", f"-c{connections}", duration,
+         "-s", str(LUA), f"http://127.0.0.1:{port}{path}"],
+        env={**os.environ, "BODY": str(body), "CONTENT_TYPE": content_type},
+        capture_output=True, text=True, check=True,
+    )  # fmt: skip
+    line = next(x for x in out.stdout.splitlines() if x.startswith("RESULT "))
+    result: dict[str, Any] = json.loads(line[len("RESULT ") :])
+    return result
+
+
+def one_connection(port: int, path: str, body: bytes, seconds: float) -> dict[str, Any]:
+    request = http_request(path, body, "application/json")
+    return asyncio.run(closed_loop(port, request, 1, seconds))
+
+
+def measure(cfg: Config, body: bytes, body_file: Path, args: argparse.Namespace) -> dict[str, Any]:
+    server = cfg.start()
+    try:
+        # the answer must be a 200, or the figures would be of an error path
+        request = http_request(cfg.path, body, "application/json")
+        check = asyncio.run(closed_loop(server.port, request, 1, 0.3))
+        if check["errors"] or not check["requests"]:
+            raise RuntimeError(f"{cfg.name}: {cfg.path} does not answer 200")
+        wrk(server.port, cfg.path, body_file, args.warmup)
+        loaded = wrk(server.port, cfg.path, body_file, args.seconds)
+        single = one_connection(server.port, cfg.path, body, args.seconds / 2)
+    finally:
+        server.stop()
+    errors = sum(v for k, v in loaded.items() if k.startswith("err_"))
+    return {
+        "rps_32": round(loaded["rps"], 1),
+        "wrk_errors": errors,
+        "p50_ms_1": single["p50_ms"],
+        "p99_ms_1": single["p99_ms"],
+        "rps_1": single["rps"],
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--seconds", type=float, default=20.0)
+    parser.add_argument("--warmup", type=float, default=5.0)
+    parser.add_argument("--only", nargs="*", help="configurations whose name contains these")
+    parser.add_argument("--out", type=Path, default=ROOT / "bench/results/peers.json")
+    args = parser.parse_args()
+    if shutil.which("wrk") is None:
+        raise SystemExit("wrk is needed: apt-get install wrk")
+    os.sched_setaffinity(0, {CLIENT_CORE})
+    configs = [c for c in CONFIGS if not args.only or any(o in c.name for o in args.only)]
+    body = body_1280x720()
+    body_file = ROOT / "bench" / "results" / ".peers_body.json"
+    body_file.write_bytes(body)
+    rounds: list[dict[str, dict[str, Any]]] = []
+    try:
+        for r in range(args.rounds):
+            order = configs[r % len(configs) :] + configs[: r % len(configs)]
+            got: dict[str, dict[str, Any]] = {}
+            for cfg in order:
+                got[cfg.name] = measure(cfg, body, body_file, args)
+                print(f"round {r + 1}: {cfg.name}: {got[cfg.name]}", flush=True)
+            rounds.append(got)
+    finally:
+        body_file.unlink(missing_ok=True)
+
+    def ratios(of: str, to: str, key: str) -> list[float]:
+        return [round(g[of][key] / g[to][key], 3) for g in rounds if of in g and to in g]
+
+    table = []
+    print(f"\n{'server (one core)':46} {'req/s at 32: median (min..max)':>32} {'p50 at 1, ms':>14}")
+    for cfg in configs:
+        rps = [g[cfg.name]["rps_32"] for g in rounds]
+        p50 = [g[cfg.name]["p50_ms_1"] for g in rounds]
+        row = {"name": cfg.name, "rps_32": rps, "p50_ms_1": p50}
+        table.append(row)
+        spread = f"{statistics.median(rps):,.0f} ({min(rps):,.0f}..{max(rps):,.0f})"
+        print(f"{cfg.name:46} {spread:>32} {statistics.median(p50):>14.2f}")
+    summary = {
+        "predict_over_batcher_32": ratios(MMITF, BATCHER, "rps_32"),
+        "predict_over_ceiling_32": ratios(MMITF, CEILING, "rps_32"),
+        "predict_over_plain_p50_1": ratios(MMITF, PLAIN, "p50_ms_1"),
+        "predict_minus_ceiling_p50_1_ms": [
+            round(g[MMITF]["p50_ms_1"] - g[CEILING]["p50_ms_1"], 3)
+            for g in rounds
+            if MMITF in g and CEILING in g
+        ],
+    }
+    print("\nper round:")
+    for k, v in summary.items():
+        print(f"  {k}: {v}")
+    result = {
+        "command": "python bench/peers.py " + " ".join(sys.argv[1:]),
+        "body": {"image": list(SIZE), "landmarks": 21, "objects": 10, "bytes": len(body)},
+        "rounds": rounds,
+        "table": table,
+        "ratios": summary,
+    }
+    args.out.write_text(json.dumps(result, indent=1) + "\n")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
