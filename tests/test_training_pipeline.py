@@ -115,7 +115,8 @@ def test_evaluate_writes_the_report_and_fills_the_manifest(trained) -> None:
         assert len(report["cv"][kind]["folds"]) == 2
         assert (out / f"confusion_{kind}.png").read_bytes()[:4] == b"\x89PNG"
         conf = np.array(report["confusion"][kind]["matrix"])
-        assert np.allclose(conf.sum(1)[conf.sum(1) > 0], 1.0)
+        # each share is rounded to 4 decimals in the report: a row of 17 may be 8.5e-4 off
+        assert np.allclose(conf.sum(1)[conf.sum(1) > 0], 1.0, rtol=0, atol=1e-3)
     if TABLETOP.exists():
         assert {r["frame"] for r in report["real"]["frames"]} == {"frame1", "frame13", "frame15"}
     md = (out / "evaluation.md").read_text()
