@@ -38,14 +38,9 @@ def batch_probabilities(
 ) -> FloatArray:
     """:func:`probabilities` of a padded batch (B, T) in one pass: row ``b``'s first
     ``counts[b]`` tokens sum to 1, its padding gets 0."""
-    if not temperature > 0:
-        raise ValueError(f"a temperature must be positive, got {temperature}")
-    z = np.asarray(logits, dtype=np.float64) / temperature
-    z[np.arange(z.shape[-1]) >= np.asarray(counts)[:, None]] = -np.inf
-    z -= z.max(axis=-1, keepdims=True)
-    e = np.exp(z)
-    out: FloatArray = e / e.sum(axis=-1, keepdims=True)
-    return out
+    z = np.array(logits, dtype=np.float64)
+    z[np.arange(z.shape[-1]) >= np.asarray(counts)[:, None]] = -np.inf  # exp(-inf) = 0
+    return probabilities(z, temperature)
 
 
 def probabilities(logits: npt.ArrayLike, temperature: float) -> FloatArray:

@@ -282,18 +282,18 @@ def free_port() -> int:
 
 
 class Server:
-    def __init__(self, env: dict[str, str], *, pin: bool = True) -> None:
+    """``mmitf serve`` (or, with ``argv``, another server run by this Python: its arguments,
+    ``{port}`` filled in), pinned to the server's core, once ``GET /readyz`` answers 200."""
+
+    def __init__(
+        self, env: dict[str, str], *, pin: bool = True, argv: list[str] | None = None
+    ) -> None:
         self.port = free_port()
+        argv = argv or ["-m", "app.cli", "serve", "--host", "127.0.0.1", "--port", "{port}"]
         cmd = [
             *(["taskset", "-c", str(SERVER_CORE)] if pin else []),
             sys.executable,
-            "-m",
-            "app.cli",
-            "serve",
-            "--host",
-            "127.0.0.1",
-            "--port",
-            str(self.port),
+            *(a.replace("{port}", str(self.port)) for a in argv),
         ]
         full_env = {
             **os.environ,

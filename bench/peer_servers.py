@@ -143,6 +143,12 @@ async def lifespan(_: FastAPI) -> AsyncIterator[None]:
 
 app = FastAPI(lifespan=lifespan)
 
+
+@app.get("/readyz")
+async def readyz() -> dict[str, str]:  # what bench/load.py's Server waits for
+    return {"status": "ready"}
+
+
 if PEER == "minimal":
 
     @app.post("/rank")

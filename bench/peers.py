@@ -22,12 +22,9 @@ import asyncio
 import json
 import os
 import shutil
-import signal
-import socket
 import statistics
 import subprocess
 import sys
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -37,10 +34,8 @@ sys.path.insert(0, str(ROOT))
 
 from bench.load import (  # noqa: E402
     CLIENT_CORE,
-    SERVER_CORE,
     Server,
     closed_loop,
-    free_port,
     http_request,
     keypoints_body,
 )
@@ -62,35 +57,10 @@ def body_1280x720() -> bytes:
     return json.dumps(body).encode()
 
 
-class Peer:
-    """A peer server (``bench/peer_servers.py``) under uvicorn, pinned to the server's core."""
-
-    def __init__(self, env: dict[str, str]) -> None:
-        self.port = free_port()
-        cmd = ["taskset", "-c", str(SERVER_CORE), sys.executable, "-m", "uvicorn",
-               "bench.peer_servers:app", "--host", "127.0.0.1", "--port", str(self.port),
-               "--http", "httptools", "--loop", "uvloop", "--no-access-log",
-               "--log-level", "warning"]  # fmt: skip
-        quiet = subprocess.DEVNULL
-        self.proc = subprocess.Popen(
-            cmd, cwd=ROOT, env={**os.environ, **env}, stdout=quiet, stderr=quiet
-        )
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                with socket.create_connection(("127.0.0.1", self.port), timeout=1):
-                    return
-            except OSError:
-                if self.proc.poll() is not None or time.monotonic() > deadline:
-                    raise RuntimeError(f"peer {env} did not start") from None
-                time.sleep(0.2)
-
-    def stop(self) -> None:
-        self.proc.send_signal(signal.SIGTERM)
-        try:
-            self.proc.wait(20)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
+# a peer server (bench/peer_servers.py) under uvicorn, as its docstring runs it
+PEER_ARGV = ["-m", "uvicorn", "bench.peer_servers:app", "--host", "127.0.0.1", "--port", "{port}",
+             "--http", "httptools", "--loop", "uvloop", "--no-access-log", "--log-level",
+             "warning"]  # fmt: skip
 
 
 @dataclass
@@ -100,9 +70,9 @@ class Config:
     peer: dict[str, str] | None = None  # a peer server's environment, or None for mmitf
     mmitf: dict[str, str] = field(default_factory=dict)  # mmitf's settings
 
-    def start(self) -> Server | Peer:
+    def start(self) -> Server:
         if self.peer is not None:
-            return Peer(self.peer)
+            return Server(self.peer, argv=PEER_ARGV)
         # the peers' model, with idle spinning off (the default)
         return Server({"MMITF_DEFAULT_MODEL": "mmitf3", "MMITF_IDLE_SPIN_MS": "0", **self.mmitf})
 

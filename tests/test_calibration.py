@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from app.calibration import baseline_logits, probabilities, score_logits
+from app.calibration import baseline_logits, batch_probabilities, probabilities, score_logits
 from model_export.calibrate import fit_temperature, nll, reliability, top_confidence
 
 from .conftest import HAND_SHAPES, ROOT, need
@@ -89,3 +89,16 @@ def test_the_shipped_temperature_is_the_fit_on_the_validation_scenes(name: str) 
     logits = set_logits(cs, onnx_logits_of(entry["kind"], ROOT / "weights" / name))
     t = fit_temperature(logits, cs.items.label_index())
     assert t == pytest.approx(calibration["temperature"], rel=2e-3)
+
+
+def test_a_padded_batch_gets_each_hands_own_probabilities() -> None:
+    """The batch function's one-pass softmax: each row's tokens as ``probabilities`` gives them
+    alone, its padding 0."""
+    rng = np.random.default_rng(3)
+    logits = rng.normal(0, 3, size=(4, 7))
+    counts = [7, 3, 1, 5]
+    out = batch_probabilities(logits, counts, 1.7)
+    for b, n in enumerate(counts):
+        np.testing.assert_allclose(out[b, :n], probabilities(logits[b, :n], 1.7), rtol=1e-12)
+        assert (out[b, n:] == 0).all()  # exp(-inf): exactly 0
+    assert np.isfinite(logits).all()  # the input is not changed in place

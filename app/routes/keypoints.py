@@ -168,14 +168,13 @@ def shed_early(scope: Scope, state: Any) -> ServiceError | None:
     ):
         return None
     ms = state.settings.deadline_ms
-    for key, value in scope["headers"]:
-        if key == _DEADLINE_KEY:
-            try:
-                ms = float(value)
-            except ValueError:
-                return None
-            if not 0 < ms < float("inf"):
-                return None
+    if (raw := header(scope, _DEADLINE_KEY)) is not None:
+        try:
+            ms = float(raw)
+        except ValueError:
+            return None
+        if not 0 < ms < float("inf"):
+            return None
     try:
         predictor.admit(None, 1, time.monotonic() + ms / 1000.0)
     except (Unavailable, DeadlineExceeded) as err:
