@@ -166,11 +166,11 @@ async def open_loop(
     seconds: float,
     *,
     connections: int = 64,
-    answers: list[tuple[int, float, bytes]] | None = None,
+    answers: list[tuple[int, float, bytes, bytes]] | None = None,
 ) -> dict[str, Any]:
     """Requests scheduled at a constant rate over a pool of connections; a request's latency runs
     from its scheduled time, so a stall counts against every request it delays. Each answer's
-    status, latency and head go to ``answers`` when given."""
+    status, latency, head and body go to ``answers`` when given."""
     pool: asyncio.Queue[tuple[asyncio.StreamReader, asyncio.StreamWriter]] = asyncio.Queue()
     for _ in range(connections):
         pool.put_nowait(await asyncio.open_connection("127.0.0.1", port))
@@ -183,12 +183,12 @@ async def open_loop(
         nonlocal errors
         reader, writer = await pool.get()
         writer.write(request)
-        status, _, head = await response(reader)
+        status, body, head = await response(reader)
         if status != 200:
             errors += 1
         latencies.append(time.perf_counter() - at)
         if answers is not None:
-            answers.append((status, latencies[-1], head))
+            answers.append((status, latencies[-1], head, body))
         pool.put_nowait((reader, writer))
 
     tasks = []

@@ -123,6 +123,8 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=15.0)
     parser.add_argument("--path", default="/predict")
     parser.add_argument("--image", action="store_true", help="a 640 x 480 JPEG, multipart")
+    parser.add_argument("--refused", action="store_true",
+                        help="requests with a deadline of 1 µs: what a refusal costs")  # fmt: skip
     parser.add_argument("--rate", type=int, default=250, help="py-spy samples a second")
     parser.add_argument("--out", type=Path, default=ROOT / "bench/results/profile.json")
     args = parser.parse_args()
@@ -149,7 +151,8 @@ def main() -> None:
                     ["taskset", "-c", str(CLIENT_CORE), "wrk", "-t1", f"-c{c}",
                      f"-d{round(args.seconds) + 3}s", "-s", str(ROOT / "bench" / "wrk_post.lua"),
                      f"http://127.0.0.1:{server.port}{args.path}"],
-                    env={**os.environ, "BODY": str(body_file), "CONTENT_TYPE": ctype},
+                    env={**os.environ, "BODY": str(body_file), "CONTENT_TYPE": ctype,
+                         **({"DEADLINE_MS": "0.001"} if args.refused else {})},
                     stdout=subprocess.PIPE, text=True,
                 )  # fmt: skip
                 time.sleep(1.0)

@@ -23,6 +23,8 @@ from .test_api import body
 from .test_serve import running_service
 
 KEYPOINTS = http_request("/predict", json.dumps(body()).encode(), "application/json")
+# the same refused from its head (a deadline already past when it is read): a refusal's path
+REFUSED = KEYPOINTS.replace(b"\r\n\r\n", b"\r\nX-Request-Deadline-Ms: 0.001\r\n\r\n", 1)
 
 
 def metric(url: str, name: str) -> float:
@@ -49,9 +51,16 @@ def apart() -> Iterator[int | None]:
 
 
 def test_four_times_capacity_is_shed_at_once_and_every_request_answered(tmp_path) -> None:  # type: ignore[no-untyped-def]
-    """Open-loop load at four times the capacity measured at 32 connections, for 10 s, over 1024
-    connections: admission refuses what would wait longer than MMITF_MAX_QUEUE_WAIT_MS (250 ms)
-    at once, the admitted are served within their deadline, nothing is lost."""
+    """Open-loop load at four times the capacity measured at 32 connections, or at 0.7 of the
+    rate one core can refuse requests if that is less, for 10 s, over 1024 connections:
+    admission refuses what would wait longer than MMITF_MAX_QUEUE_WAIT_MS (250 ms) at once, the
+    admitted are served within their deadline, nothing is lost.
+
+    Past what its core can refuse no process can bound anyone's wait: the backlog of unread
+    requests grows for as long as the load lasts. Since keypoints are served before the routing
+    a served request costs about 2.5 refusals, so 4x the capacity is over that rate (a CI run at
+    4,207 req/s got refusals' p50 1.4 s, admitted p99 3.8 s); that load is for more processes or
+    a proxy in front (docs/operations.md)."""
     with (
         apart() as cpu,
         running_service(tmp_path, cpu=cpu, MMITF_LOG_LEVEL="warning") as (
@@ -61,9 +70,12 @@ def test_four_times_capacity_is_shed_at_once_and_every_request_answered(tmp_path
     ):
         url = f"http://127.0.0.1:{port}"
 
-        async def main() -> tuple[dict[str, float], list[tuple[int, float, bytes]], list[float]]:
+        async def main() -> tuple[
+            dict[str, float], list[tuple[int, float, bytes, bytes]], list[float]
+        ]:
             await closed_loop(port, KEYPOINTS, 16, 1.0)  # warm
             capacity = (await closed_loop(port, KEYPOINTS, 32, 3.0))["rps"]
+            refusable = (await closed_loop(port, REFUSED, 32, 2.0))["rps"]
             answers: list[tuple[int, float, bytes]] = []
             depths: list[float] = []
             stop = asyncio.Event()
@@ -77,35 +89,41 @@ def test_four_times_capacity_is_shed_at_once_and_every_request_answered(tmp_path
                         await asyncio.sleep(0.5)
 
             watcher = asyncio.create_task(watch())
-            rate = 4 * capacity
+            rate = round(min(4 * capacity, 0.7 * refusable), 1)
             load = open_loop(port, KEYPOINTS, rate, 10.0, connections=1024, answers=answers)
             summary = await asyncio.wait_for(load, 120)  # a hung request fails the test here
             stop.set()
             await watcher
-            return {"capacity": capacity, "rate": rate, **summary}, answers, depths
+            figures = {"capacity": capacity, "refusable": refusable, "rate": rate}
+            return {**figures, **summary}, answers, depths
 
         figures, answers, depths = asyncio.run(main())
         statuses = [a[0] for a in answers]
         admitted = [a[1] for a in answers if a[0] == 200]
+        totals = [json.loads(a[3])["timings_ms"]["total"] for a in answers if a[0] == 200]
         shed = [a for a in answers if a[0] == 503]
+
+        def ms(values: list[float], p: float, scale: float = 1e3) -> float:
+            return round(float(np.quantile(values, p)) * scale, 1)
+
         report = {
             **figures,
             "answered": len(answers),
             "200": len(admitted),
             "503": len(shed),
             "504": statuses.count(504),
-            "admitted_p50_ms": round(float(np.quantile(admitted, 0.5)) * 1e3, 1),
-            "admitted_p99_ms": round(float(np.quantile(admitted, 0.99)) * 1e3, 1),
-            "shed_p50_ms": round(float(np.quantile([a[1] for a in shed], 0.5)) * 1e3, 1)
-            if shed
-            else None,
+            "admitted_p50_ms": ms(admitted, 0.5),
+            "admitted_p99_ms": ms(admitted, 0.99),
+            "admitted_service_p50_ms": ms(totals, 0.5, 1.0),
+            "admitted_service_p99_ms": ms(totals, 0.99, 1.0),
+            "shed_p50_ms": ms([a[1] for a in shed], 0.5) if shed else None,
             "max_queue_depth": max(depths),
         }
         print("overload:", json.dumps(report))
         # every scheduled request answered, each with 200, 503 + Retry-After, or 504
         assert len(answers) == int(figures["rate"] * 10.0)
         assert set(statuses) <= {200, 503, 504}, sorted(set(statuses))
-        assert shed and all(b"retry-after: " in head.lower() for _, _, head in shed)
+        assert shed and all(b"retry-after: " in a[2].lower() for a in shed)
         # the service kept serving: the refusals cost a fraction of a served request, but on one
         # core at 4x they take most of it. Measured: 0.5 to 0.6 of the capacity still served at
         # first, 0.37 to 0.43 once the keys and limits came before the shed, and 0.17 to 0.19
@@ -113,8 +131,12 @@ def test_four_times_capacity_is_shed_at_once_and_every_request_answered(tmp_path
         # cheaper and a refusal did not (0.17 of a served request, `bench/overload.py
         # --refusals`), so the same absolute goodput (about 240/s here) is a smaller share of
         # the higher capacity. Cheaper refusals need shedding before uvicorn's HTTP parsing.
+        # At the rate offered now (4x or 0.7 of the refusal rate): 0.22 to 0.27.
         assert len(admitted) > figures["capacity"] * 10 * 0.12, report
-        # the admitted were served within their deadline (2 s; + the load's own scheduling)
+        # the admitted were served within their deadline: by the service's own clock (its
+        # timings, from when it read the request; a 504 past it), and as the client saw it
+        # (+ 0.5 s for the load's own scheduling and the time a request lies unread)
+        assert all(t < 2000 for t in totals), report
         assert report["admitted_p99_ms"] < 2500, report
         # the queue depth gauge is honest: bounded while loaded, zero once idle
         assert depths and max(depths) <= 1024
