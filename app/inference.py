@@ -13,8 +13,10 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any, TypeVar, cast
 
 import numpy as np
+import numpy.typing as npt
 
 from app import batcher as queue
 from app import queue_contract as contract
@@ -24,6 +26,7 @@ from app.errors import ClientGone, DeadlineExceeded, InvalidInput, ServiceError,
 from app.faults import with_faults
 from app.features import FeatureBatch, encode_batch
 from app.gone import Gone, unless_gone
+from app.oip import Signature, graph_signature, token_axes
 from app.scene import HandScores, Scene, SceneObject, build_scene
 from app.settings import Settings
 from app.worker import Worker
@@ -38,7 +41,22 @@ class Job:
     scene: Scene
 
 
+_I = TypeVar("_I")
+_R = TypeVar("_R")
 Scored = tuple[list[HandScores], float]  # each hand's answer, and the batch's inference seconds
+
+
+@dataclass
+class TensorJob:
+    """One Open Inference Protocol request's tensors for a model's graph (``app/oip.py``): the
+    graph's own queue's item (its size: the batch rows)."""
+
+    tensors: dict[str, npt.NDArray[Any]]
+    rows: int
+    tokens: int | None  # its token axis' length, where the graph has one
+
+
+TensorResult = tuple[dict[str, npt.NDArray[Any]], float]  # the outputs, the inference seconds
 
 
 def batch_features(jobs: Sequence[Job]) -> FeatureBatch:
@@ -100,6 +118,50 @@ def _baseline_batch(
     return run
 
 
+def tensor_batch(
+    session: Any, signature: Signature
+) -> Callable[[list[TensorJob]], list[TensorResult]]:
+    """A graph's tensors from many requests in one run: stacked on the batch axis, those with a
+    token axis padded to the longest (zeros; a BOOL token input is the mask, padded with True,
+    as :func:`app.features.encode_batch` pads), each request's outputs cut back to its own."""
+    ins, outs = token_axes(signature.inputs), token_axes(signature.outputs)
+    names = signature.output_names()
+
+    def run(jobs: list[TensorJob]) -> list[TensorResult]:
+        t = time.perf_counter()
+        width = max(job.tokens or 0 for job in jobs)
+        feeds = {}
+        for spec in signature.inputs:
+            parts = [job.tensors[spec.name] for job in jobs]
+            if (axis := ins.get(spec.name)) is not None:
+                parts = [_pad(a, axis, width, spec.datatype == "BOOL") for a in parts]
+            feeds[spec.name] = parts[0] if len(parts) == 1 else np.concatenate(parts)
+        results = session.run(names, feeds)
+        took = time.perf_counter() - t
+        out: list[TensorResult] = []
+        row = 0
+        for job in jobs:
+            mine = {}
+            for name, value in zip(names, results, strict=True):
+                v = value[row : row + job.rows]
+                if (axis := outs.get(name)) is not None and job.tokens is not None:
+                    v = v[(slice(None),) * axis + (slice(0, job.tokens),)]
+                mine[name] = v
+            out.append((mine, took))
+            row += job.rows
+        return out
+
+    return run
+
+
+def _pad(a: npt.NDArray[Any], axis: int, width: int, fill: bool) -> npt.NDArray[Any]:
+    if a.shape[axis] == width:
+        return a
+    pad = [(0, 0)] * a.ndim
+    pad[axis] = (0, width - a.shape[axis])
+    return np.pad(a, pad, constant_values=fill)
+
+
 def batch_function(model: LoadedModel) -> Callable[[list[Job]], list[Scored]]:
     """The batching queue's function for ``model``: jobs in, each hand's scores and
     probabilities out (one model run for the whole batch)."""
@@ -109,11 +171,11 @@ def batch_function(model: LoadedModel) -> Callable[[list[Job]], list[Scored]]:
 
 
 def _logged(
-    name: str, fn: Callable[[list[Job]], Sequence[Scored]]
-) -> Callable[[list[Job]], Sequence[Scored]]:
+    name: str, fn: Callable[[list[_I]], Sequence[_R]]
+) -> Callable[[list[_I]], Sequence[_R]]:
     """``fn``, its exceptions logged once per batch (its callers each get a 503)."""
 
-    def run(jobs: list[Job]) -> Sequence[Scored]:
+    def run(jobs: list[_I]) -> Sequence[_R]:
         try:
             return fn(jobs)
         except Exception:
@@ -137,6 +199,9 @@ class Predictor:
         # the model of requests that name none: the setting, else the weights' manifest's
         self.default = settings.default_model or manifest_default(settings.weights_dir)
         self.queues: dict[str, queue.Batcher[Job, Scored]] = {}
+        # each graph's own tensors (the Open Inference Protocol), on the same thread and limits
+        self.signatures: dict[str, Signature] = {}
+        self.tensor_queues: dict[str, queue.Batcher[TensorJob, TensorResult]] = {}
         self._rechecked = 0.0  # when recheck last ran
         self._worker = Worker("inference")  # one thread: one batch at a time, any model
         for name, m in models.items():
@@ -151,13 +216,28 @@ class Predictor:
                 worker=self._worker,
                 observer=observer(name) if observer else None,
             )
+            self.signatures[name] = sig = graph_signature(m.engine.session)
+            self.tensor_queues[name] = queue.Batcher(
+                _logged(name, with_faults(name, tensor_batch(m.engine.session, sig))),
+                max_batch_size=settings.max_batch_size,
+                max_wait_ms=settings.max_wait_ms,
+                max_queue=settings.max_queue,
+                max_queue_wait_ms=settings.max_queue_wait_ms or None,
+                stall_s=settings.stall_s,
+                size_of=lambda job: job.rows,
+                worker=self._worker,
+                observer=observer(f"{name}/tensors") if observer else None,
+            )
+
+    def _all_queues(self) -> list[queue.Batcher[Any, Any]]:
+        return [*self.queues.values(), *self.tensor_queues.values()]
 
     async def start(self) -> None:
-        for q in self.queues.values():
+        for q in self._all_queues():
             await q.start()
 
     async def stop(self, drain_s: float) -> None:
-        await asyncio.gather(*(q.stop(drain_s) for q in self.queues.values()))
+        await asyncio.gather(*(q.stop(drain_s) for q in self._all_queues()))
         self._worker.close()
 
     def _probe_scene(self) -> Scene:
@@ -197,10 +277,11 @@ class Predictor:
         """Why inference cannot serve now, if it cannot: a batch that has run for longer than
         ``stall_s`` (every model shares the one inference thread), or a model whose last batch
         raised. ``/readyz`` answers 503 with it."""
-        for q in self.queues.values():  # one thread: a stalled batch stalls every queue
+        for q in self._all_queues():  # one thread: a stalled batch stalls every queue
             if q.stalled:
                 return f"inference stalled: a batch has run for {q.running_for_s:.1f} s"
-        failing = [n for n, q in self.queues.items() if q.failures_in_row]
+        failing = [n for n, q in self.queues.items()
+                   if q.failures_in_row or self.tensor_queues[n].failures_in_row]  # fmt: skip
         if failing:
             return f"inference failing: the last batch of {', '.join(failing)} raised"
         return None
@@ -232,22 +313,52 @@ class Predictor:
         queue (never run) and :class:`ClientGone` raised, for there is nobody to answer."""
         if not scene.hands:
             return [], 0.0
-        q = self.queues[name]
-        try:
-            waits = q.busy or q.queued_units > 0  # an idle queue runs it at once: nothing to watch
-            future = q.submit(Job(scene), deadline=deadline)
-            if gone is None or not waits:
-                return await future
-            # the client going away cancels the future, and the queue drops it before inference
-            return await unless_gone(future, gone, "while its request waited")
-        except contract.BatcherError as exc:
-            raise _unavailable(exc) from exc
-        except (ServiceError, ClientGone, asyncio.CancelledError):
-            raise
-        except Exception as exc:  # the batch function raised (logged once, by _logged)
-            raise Unavailable(
-                f"inference failed ({type(exc).__name__}); retry shortly", code="inference_failed"
-            ) from exc
+        return cast(Scored, await _queued(self.queues[name], Job(scene), deadline, gone))
+
+    async def infer_tensors(
+        self, name: str, tensors: dict[str, npt.NDArray[Any]], deadline: float,
+        gone: Gone | None = None,
+    ) -> TensorResult:  # fmt: skip
+        """A graph's outputs for its inputs as a client sent them (checked against its
+        signature by :func:`app.oip.parse`), through the graph's own batching queue: the
+        limits of a request are the service's (rows per batch, objects per frame), and every
+        row must have a token that is not padding."""
+        sig = self.signatures[name]
+        first = sig.inputs[0]
+        rows = int(tensors[first.name].shape[0]) if first.dims[:1] == ("B",) else 1
+        if not 1 <= rows <= self.settings.max_batch_size:
+            raise InvalidInput(f"{rows} rows; a request takes 1 to {self.settings.max_batch_size} "
+                               "(MMITF_MAX_BATCH_SIZE)", code="too_many_rows")  # fmt: skip
+        axes = token_axes(sig.inputs)
+        tokens = next((int(tensors[n].shape[a]) for n, a in axes.items()), None)
+        most = self.settings.max_objects + 1
+        if tokens is not None and not 1 <= tokens <= most:
+            raise InvalidInput(f"{tokens} tokens; a request takes 1 to {most} (objects + 1, "
+                               "MMITF_MAX_OBJECTS)", code="too_many_objects")  # fmt: skip
+        mask = tensors.get("mask")
+        if mask is not None and mask.all(axis=-1).any():
+            raise InvalidInput("a row of mask is all padding (True): it has no token to score")
+        job = TensorJob(tensors, rows, tokens)
+        return cast(TensorResult, await _queued(self.tensor_queues[name], job, deadline, gone))
+
+
+async def _queued(q: queue.Batcher[Any, Any], item: Any, deadline: float, gone: Gone | None) -> Any:
+    """``item`` through its queue; the queue's refusals and failures as the service's errors."""
+    try:
+        waits = q.busy or q.queued_units > 0  # an idle queue runs it at once: nothing to watch
+        future = q.submit(item, deadline=deadline)
+        if gone is None or not waits:
+            return await future
+        # the client going away cancels the future, and the queue drops it before inference
+        return await unless_gone(future, gone, "while its request waited")
+    except contract.BatcherError as exc:
+        raise _unavailable(exc) from exc
+    except (ServiceError, ClientGone, asyncio.CancelledError):
+        raise
+    except Exception as exc:  # the batch function raised (logged once, by _logged)
+        raise Unavailable(
+            f"inference failed ({type(exc).__name__}); retry shortly", code="inference_failed"
+        ) from exc
 
 
 def _unavailable(exc: contract.BatcherError) -> ServiceError:

@@ -63,10 +63,14 @@ class Pipeline:
     ) -> dict[str, Any]:
         start = time.perf_counter()
         chosen = self.predictor.model(model or req.model)
+        scene = self.keypoints_scene(req)
+        return await self.answer(scene, chosen, req.top_k, deadline, start, new_timings(), gone)
+
+    def keypoints_scene(self, req: PredictRequest) -> Scene:
+        """A client's hands and objects, checked (422 on anything unusable)."""
         objects = objects_from_request(req.objects, self.settings)
         hands = [(h.landmarks, h.handedness) for h in req.hands]
-        scene = build_scene(req.image.width, req.image.height, objects, hands, self.settings)
-        return await self.answer(scene, chosen, req.top_k, deadline, start, new_timings(), gone)
+        return build_scene(req.image.width, req.image.height, objects, hands, self.settings)
 
     async def predict_image(self, *args: Any, **kwargs: Any) -> dict[str, Any]:
         """The answer for an encoded frame (the arguments of :meth:`_image`)."""

@@ -42,7 +42,7 @@ from app.errors import ServiceError, request_id, send_error
 
 REQUEST_ID_HEADER = b"x-request-id"
 _SANE_ID = re.compile(rb"[A-Za-z0-9._:-]{1,128}")
-OPEN_PROBES = ("/healthz", "/readyz")
+OPEN_PROBES = ("/healthz", "/readyz", "/v2/health/live", "/v2/health/ready")
 OPEN_METRICS = ("/metrics",)
 DEMO_FILES = ("/demo", "/demo/demo.js", "/demo/demo.css")  # app/routes/demo.py (MMITF_DEMO)
 AUTH_SCOPE_KEY = "mmitf.auth"  # the websocket route reads the outcome here

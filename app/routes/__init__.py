@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
-from app.routes import demo, health, metrics, predict, stream
+from app.routes import demo, health, metrics, predict, stream, v2
 
 api_router = APIRouter()
 api_router.include_router(predict.router)
@@ -12,3 +12,4 @@ api_router.include_router(stream.router)
 api_router.include_router(health.router)
 api_router.include_router(metrics.router)
 api_router.include_router(demo.router)
+api_router.include_router(v2.router)

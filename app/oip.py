@@ -1,0 +1,316 @@
+"""The Open Inference Protocol (KServe V2) over HTTP/REST: tensors in, tensors out.
+
+Two kinds of model are served under ``/v2/models/{name}`` for every model the service loads:
+
+- ``{name}``: the ONNX graph itself, its inputs and outputs named, typed and shaped as the graph
+  has them (``pose``, ``objects``, ``mask``, ... -> ``scores``, ``logits``; the baseline's
+  ``hand`` -> ``pointing``); a client sends the features :mod:`app.features` computes.
+- ``{name}-keypoints``: what a controller has, ``landmarks`` [H, 21, 2] FP32 (pixels),
+  ``centroids`` [N, 2] FP32 (pixels) and ``image_size`` [2] INT32 (width, height), to
+  ``scores`` and ``probabilities`` [H, N + 1] FP32 (the objects in order, then "not pointing"):
+  the same checks, features and answer as ``POST /predict``.
+
+Requests are JSON, or JSON followed by raw tensors (the binary tensor extension: the header
+``Inference-Header-Content-Length`` gives the JSON's length, an input's
+``parameters.binary_data_size`` its bytes, little-endian); an output is sent raw when asked for
+(``parameters.binary_data`` on it, or ``binary_data_output`` on the request). This module parses
+and checks a request against a model's signature and encodes the answer; ``app/routes/v2.py``
+serves it. Its errors are :class:`~app.errors.ServiceError` s, which the routes render in the
+protocol's own ``{"error": "..."}``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import orjson
+
+from app.errors import BadRequest, InvalidInput
+
+HEADER_LENGTH = "inference-header-content-length"
+KEYPOINTS_SUFFIX = "-keypoints"
+
+# the protocol's datatypes we serve, and ONNX Runtime's names of them
+DTYPES: dict[str, np.dtype[Any]] = {
+    "FP32": np.dtype("<f4"),
+    "BOOL": np.dtype("?"),
+    "INT32": np.dtype("<i4"),
+    "INT64": np.dtype("<i8"),
+}
+_ORT_TYPES = {"tensor(float)": "FP32", "tensor(bool)": "BOOL", "tensor(int32)": "INT32",
+              "tensor(int64)": "INT64"}  # fmt: skip
+
+
+@dataclass(frozen=True)
+class TensorSpec:
+    """One input or output: its name, datatype and shape (-1 where it varies); ``dims`` names
+    each axis (``B`` the batch, ``T`` the tokens: objects + 1, or a fixed size)."""
+
+    name: str
+    datatype: str
+    dims: tuple[str | int, ...]
+
+    @property
+    def shape(self) -> list[int]:
+        return [d if isinstance(d, int) else -1 for d in self.dims]
+
+    def metadata(self) -> dict[str, Any]:
+        return {"name": self.name, "datatype": self.datatype, "shape": self.shape}
+
+
+@dataclass(frozen=True)
+class Signature:
+    inputs: tuple[TensorSpec, ...]
+    outputs: tuple[TensorSpec, ...]
+
+    def output_names(self) -> list[str]:
+        return [o.name for o in self.outputs]
+
+
+def graph_signature(session: Any) -> Signature:
+    """An ONNX Runtime session's inputs and outputs as the protocol names them."""
+
+    def spec(arg: Any) -> TensorSpec:
+        if arg.type not in _ORT_TYPES:
+            raise ValueError(f"{arg.name}: {arg.type} has no Open Inference Protocol datatype")
+        dims = tuple(d if isinstance(d, int) else str(d) for d in arg.shape)
+        return TensorSpec(arg.name, _ORT_TYPES[arg.type], dims)
+
+    return Signature(
+        tuple(spec(i) for i in session.get_inputs()),
+        tuple(spec(o) for o in session.get_outputs()),
+    )
+
+
+KEYPOINTS_SIGNATURE = Signature(
+    (
+        TensorSpec("landmarks", "FP32", ("H", 21, 2)),
+        TensorSpec("centroids", "FP32", ("N", 2)),
+        TensorSpec("image_size", "INT32", (2,)),
+    ),
+    (
+        TensorSpec("scores", "FP32", ("H", "T")),
+        TensorSpec("probabilities", "FP32", ("H", "T")),
+    ),
+)
+
+
+@dataclass
+class InferRequest:
+    id: str | None
+    tensors: dict[str, npt.NDArray[Any]]
+    outputs: list[str]  # the outputs asked for, in order
+    binary: set[str]  # those to send raw
+    timeout_ms: float | None  # the request's ``parameters.timeout`` (µs, as Triton's)
+
+
+def parse(body: bytes, header_length: str | None, signature: Signature) -> InferRequest:
+    """A request body (JSON, or JSON then raw tensors) checked against ``signature``: every
+    input given once with its datatype and rank, fixed axes as the signature has them, one size
+    for each named axis across the inputs, finite numbers."""
+    head, raw = _split(body, header_length)
+    try:
+        doc = orjson.loads(head)
+    except orjson.JSONDecodeError as exc:
+        raise BadRequest(f"the request is not JSON: {exc}") from exc
+    if not isinstance(doc, dict) or not isinstance(doc.get("inputs"), list) or not doc["inputs"]:
+        raise BadRequest('the request must be a JSON object with a non-empty list "inputs"')
+    params = _object(doc.get("parameters"), "parameters")
+    expected = {s.name: s for s in signature.inputs}
+    tensors: dict[str, npt.NDArray[Any]] = {}
+    offset = 0
+    for k, item in enumerate(doc["inputs"]):
+        item = _object(item, f"inputs[{k}]")
+        name = item.get("name")
+        if name not in expected:
+            raise BadRequest(f"inputs[{k}]: {name!r} is not an input; the model takes "
+                             f"{', '.join(expected)}")  # fmt: skip
+        if name in tensors:
+            raise BadRequest(f"input {name!r} is given twice")
+        spec = expected[name]
+        if item.get("datatype") != spec.datatype:
+            raise BadRequest(f"input {name!r} is {spec.datatype}, not {item.get('datatype')!r}")
+        shape = item.get("shape")
+        if not isinstance(shape, list) or not all(
+            isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape
+        ):
+            raise BadRequest(f"input {name!r}: shape must be a list of integers >= 0")
+        size = math.prod(shape)
+        dtype = DTYPES[spec.datatype]
+        binary_size = _object(item.get("parameters"), f"{name}.parameters").get("binary_data_size")
+        if binary_size is not None:
+            if not isinstance(binary_size, int) or binary_size != size * dtype.itemsize:
+                raise BadRequest(f"input {name!r}: binary_data_size {binary_size!r} is not "
+                                 f"{size * dtype.itemsize} ({shape} {spec.datatype})")  # fmt: skip
+            if offset + binary_size > len(raw):
+                raise BadRequest(f"input {name!r}: the body ends before its {binary_size} bytes")
+            array = np.frombuffer(raw, dtype=dtype, count=size, offset=offset)
+            offset += binary_size
+        elif "data" in item:
+            array = _from_json(item["data"], size, spec, name)
+        else:
+            raise BadRequest(f"input {name!r} has neither data nor binary_data_size")
+        tensors[name] = array.reshape(shape)
+    if offset != len(raw):
+        raise BadRequest(f"{len(raw) - offset} bytes after the inputs' binary data")
+    missing = [n for n in expected if n not in tensors]
+    if missing:
+        raise BadRequest(f"missing input(s) {', '.join(missing)}")
+    _check_shapes(tensors, signature)
+    outputs, binary = _outputs(doc.get("outputs"), signature, params)
+    timeout = params.get("timeout")
+    if timeout is not None and (not isinstance(timeout, int | float) or timeout <= 0):
+        raise BadRequest("parameters.timeout must be a positive number of microseconds")
+    rid = doc.get("id")
+    if rid is not None and not isinstance(rid, str):
+        raise BadRequest("id must be a string")
+    return InferRequest(rid, tensors, outputs, binary, None if timeout is None else timeout / 1e3)
+
+
+def _split(body: bytes, header_length: str | None) -> tuple[bytes, bytes]:
+    if header_length is None:
+        return body, b""
+    try:
+        n = int(header_length)
+    except ValueError:
+        n = -1
+    if not 0 < n <= len(body):
+        raise BadRequest(f"Inference-Header-Content-Length {header_length!r} is not a length "
+                         f"within the {len(body)}-byte body")  # fmt: skip
+    return body[:n], body[n:]
+
+
+def _object(value: Any, what: str) -> dict[str, Any]:
+    if value is None:
+        return {}
+    if not isinstance(value, dict):
+        raise BadRequest(f"{what} must be a JSON object")
+    return value
+
+
+def _from_json(data: Any, size: int, spec: TensorSpec, name: str) -> npt.NDArray[Any]:
+    """The protocol's JSON data (flat, or nested as the shape) as an array of ``size``."""
+    flat = _flatten(data)
+    if len(flat) != size:
+        raise BadRequest(f"input {name!r}: {len(flat)} values for a shape of {size}")
+    if spec.datatype == "BOOL":
+        if not all(isinstance(v, bool) for v in flat):
+            raise BadRequest(f"input {name!r} is BOOL: its data must be true or false")
+    elif not all(isinstance(v, int | float) and not isinstance(v, bool) for v in flat):
+        raise BadRequest(f"input {name!r} is {spec.datatype}: its data must be numbers")
+    try:
+        return np.asarray(flat, dtype=DTYPES[spec.datatype])
+    except OverflowError as exc:
+        raise BadRequest(f"input {name!r}: a value is out of {spec.datatype}'s range") from exc
+
+
+def _flatten(data: Any) -> list[Any]:
+    if not isinstance(data, list):
+        return [data]
+    out: list[Any] = []
+    stack = [iter(data)]
+    while stack:  # no recursion: a deep nesting is just long
+        for v in stack[-1]:
+            if isinstance(v, list):
+                stack.append(iter(v))
+                break
+            out.append(v)
+        else:
+            stack.pop()
+    return out
+
+
+def _check_shapes(tensors: dict[str, npt.NDArray[Any]], signature: Signature) -> None:
+    sizes: dict[str, tuple[int, str]] = {}
+    for spec in signature.inputs:
+        a = tensors[spec.name]
+        if a.ndim != len(spec.dims):
+            raise BadRequest(f"input {spec.name!r} has shape {list(a.shape)}; it takes "
+                             f"{spec.shape} (-1: any)")  # fmt: skip
+        for axis, (dim, n) in enumerate(zip(spec.dims, a.shape, strict=True)):
+            if isinstance(dim, int):
+                if n != dim:
+                    raise BadRequest(f"input {spec.name!r}: axis {axis} is {n}, must be {dim}")
+            elif dim in sizes and sizes[dim][0] != n:
+                other = sizes[dim][1]
+                raise BadRequest(f"input {spec.name!r}: axis {axis} ({dim}) is {n}, but "
+                                 f"{other!r} has {sizes[dim][0]}")  # fmt: skip
+            else:
+                sizes[dim] = (n, spec.name)
+        if a.dtype.kind == "f" and not np.isfinite(a).all():
+            raise InvalidInput(f"input {spec.name!r} holds NaN or infinity")
+
+
+def _outputs(
+    asked: Any, signature: Signature, params: dict[str, Any]
+) -> tuple[list[str], set[str]]:
+    names = signature.output_names()
+    all_binary = params.get("binary_data_output") is True
+    if asked is None:
+        return names, set(names) if all_binary else set()
+    if not isinstance(asked, list) or not asked:
+        raise BadRequest('"outputs" must be a non-empty list of {"name": ...}')
+    chosen: list[str] = []
+    binary: set[str] = set()
+    for k, item in enumerate(asked):
+        item = _object(item, f"outputs[{k}]")
+        name = item.get("name")
+        if name not in names:
+            raise BadRequest(f"outputs[{k}]: {name!r} is not an output; the model gives "
+                             f"{', '.join(names)}")  # fmt: skip
+        if name not in chosen:
+            chosen.append(name)
+        flag = _object(item.get("parameters"), f"outputs[{k}].parameters").get("binary_data")
+        if flag is True or (flag is None and all_binary):
+            binary.add(name)
+    return chosen, binary
+
+
+def encode(
+    model: str,
+    version: str,
+    request: InferRequest,
+    results: dict[str, npt.NDArray[Any]],
+    signature: Signature,
+) -> tuple[bytes, int | None]:
+    """The answer's body, and the JSON header's length when raw tensors follow it."""
+    types = {o.name: o.datatype for o in signature.outputs}
+    outputs: list[dict[str, Any]] = []
+    raw: list[bytes] = []
+    for name in request.outputs:
+        a = np.ascontiguousarray(results[name], dtype=DTYPES[types[name]])
+        out: dict[str, Any] = {"name": name, "datatype": types[name], "shape": list(a.shape)}
+        if name in request.binary:
+            data = a.tobytes()
+            out["parameters"] = {"binary_data_size": len(data)}
+            raw.append(data)
+        else:
+            out["data"] = a.reshape(-1).tolist()
+        outputs.append(out)
+    doc: dict[str, Any] = {"model_name": model, "model_version": version, "outputs": outputs}
+    if request.id is not None:
+        doc["id"] = request.id
+    head = orjson.dumps(doc)
+    if not raw:
+        return head, None
+    return head + b"".join(raw), len(head)
+
+
+def model_metadata(name: str, version: str, platform: str, signature: Signature) -> dict[str, Any]:
+    return {
+        "name": name,
+        "versions": [version],
+        "platform": platform,
+        "inputs": [s.metadata() for s in signature.inputs],
+        "outputs": [s.metadata() for s in signature.outputs],
+    }
+
+
+def token_axes(specs: Sequence[TensorSpec]) -> dict[str, int]:
+    """The inputs or outputs with a token axis (``T``), and which axis it is."""
+    return {s.name: s.dims.index("T") for s in specs if "T" in s.dims}

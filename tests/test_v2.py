@@ -1,0 +1,260 @@
+"""The Open Inference Protocol (KServe V2), as Triton's own client speaks it: ``tritonclient[http]``
+against a real ``mmitf serve`` (metadata, readiness, inference on the graphs and on the
+keypoints models, equal to ``POST /predict``'s answers; the protocol's errors), and the
+batching of many requests' tensors in one run."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import onnxruntime as ort
+import pytest
+import tritonclient.http as triton
+from tritonclient.utils import InferenceServerException
+
+from app.features import encode_batch
+from app.inference import TensorJob, tensor_batch
+from app.oip import graph_signature
+
+from .conftest import ROOT
+from .test_api import pointing_hand
+from .test_serve import running_service
+
+WEIGHTS = ROOT / "weights"
+SCENE: dict[str, Any] = {
+    "image": {"width": 640, "height": 480},
+    "hands": [
+        {"landmarks": pointing_hand(), "handedness": "Right"},
+        {"landmarks": (np.array(pointing_hand()) + [150.0, -40.0]).tolist(), "handedness": "Left"},
+    ],
+    "objects": [
+        {"label": "below", "centroid": [300.0, 420.0]},
+        {"label": "aside", "centroid": [530.0, 130.0]},
+        {"label": "far", "centroid": [80.0, 60.0]},
+    ],
+}
+
+
+@pytest.fixture(scope="module")
+def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, Any]]:
+    with running_service(tmp_path_factory.mktemp("v2"), MMITF_LOG_LEVEL="warning") as (_, port):
+        url = f"127.0.0.1:{port}"
+        yield url, triton.InferenceServerClient(url=url)
+
+
+def predict(url: str, model: str) -> dict[str, Any]:
+    r = httpx.post(f"http://{url}/predict", params={"model": model}, json=SCENE, timeout=10)
+    assert r.status_code == 200, r.text
+    body: dict[str, Any] = r.json()
+    return body
+
+
+def token_order(answer: dict[str, Any], field: str) -> np.ndarray[Any, Any]:
+    """``/predict``'s per-hand ranking put back in the objects' order, then "not pointing"."""
+    rows = []
+    for hand in answer["hands"]:
+        by_index = {o["index"]: o[field] for o in hand["ranking"]}
+        none = hand["no_object_" + field]
+        rows.append([by_index[i] for i in range(len(SCENE["objects"]))] + [none])
+    return np.array(rows)
+
+
+def keypoint_inputs(binary: bool) -> list[Any]:
+    landmarks = np.array([h["landmarks"] for h in SCENE["hands"]], dtype=np.float32)
+    centroids = np.array([o["centroid"] for o in SCENE["objects"]], dtype=np.float32)
+    size = np.array([SCENE["image"]["width"], SCENE["image"]["height"]], dtype=np.int32)
+    inputs = []
+    for name, a, dtype in (("landmarks", landmarks, "FP32"), ("centroids", centroids, "FP32"),
+                           ("image_size", size, "INT32")):  # fmt: skip
+        i = triton.InferInput(name, list(a.shape), dtype)
+        i.set_data_from_numpy(a, binary_data=binary)
+        inputs.append(i)
+    return inputs
+
+
+def test_server_and_model_metadata_and_readiness(service) -> None:  # type: ignore[no-untyped-def]
+    """Server metadata, liveness and readiness; every served model's graph and keypoints model
+    listed with its version, ready, and its tensors named, typed and shaped as the graph has
+    them."""
+    url, client = service
+    assert client.is_server_live() and client.is_server_ready()
+    meta = client.get_server_metadata()
+    assert meta["name"] == "mmitf" and "binary_tensor_data" in meta["extensions"]
+    info = httpx.get(f"http://{url}/info", timeout=10).json()
+    served = info["models"]
+    assert "mmitf3-hand-loc" in served
+    for name, m in served.items():
+        graph = client.get_model_metadata(name)
+        assert graph["versions"] == [m["version"]] and graph["platform"] == "onnxruntime_onnx"
+        session = ort.InferenceSession(str(WEIGHTS / m["file"]), providers=["CPUExecutionProvider"])
+        dtypes = {"tensor(float)": "FP32", "tensor(bool)": "BOOL"}
+        for got, want in ((graph["inputs"], session.get_inputs()),
+                          (graph["outputs"], session.get_outputs())):  # fmt: skip
+            assert [t["name"] for t in got] == [a.name for a in want]
+            assert [t["datatype"] for t in got] == [dtypes[a.type] for a in want]
+            assert [t["shape"] for t in got] == [
+                [d if isinstance(d, int) else -1 for d in a.shape] for a in want
+            ]
+        assert client.is_model_ready(name) and client.is_model_ready(name, m["version"])
+        keypoints = client.get_model_metadata(f"{name}-keypoints", m["version"])
+        assert [t["name"] for t in keypoints["inputs"]] == ["landmarks", "centroids", "image_size"]
+        assert [t["name"] for t in keypoints["outputs"]] == ["scores", "probabilities"]
+    assert not client.is_model_ready("mmitf3-hand-loc", "0000")  # no such version
+
+
+@pytest.mark.parametrize("binary", [True, False], ids=["binary", "json"])
+@pytest.mark.parametrize("model", ["mmitf3-hand-loc", "mmitf3", "baseline"])
+def test_keypoints_model_answers_as_predict_does(service, model: str, binary: bool) -> None:  # type: ignore[no-untyped-def]
+    """Two hands and three objects as a controller has them, in raw tensors or JSON: each hand's
+    scores and probabilities equal ``/predict``'s (within float32)."""
+    url, client = service
+    outputs = [triton.InferRequestedOutput(n, binary_data=binary)
+               for n in ("scores", "probabilities")]  # fmt: skip
+    result = client.infer(f"{model}-keypoints", keypoint_inputs(binary), outputs=outputs)
+    answer = predict(url, model)
+    scores, probs = result.as_numpy("scores"), result.as_numpy("probabilities")
+    assert scores.dtype == np.float32 and scores.shape == (2, 4)
+    np.testing.assert_allclose(scores, token_order(answer, "score"), rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(probs, token_order(answer, "probability"), rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(probs.sum(axis=1), 1.0, atol=1e-5)
+    assert result.get_response()["model_name"] == f"{model}-keypoints"
+
+
+def graph_inputs(names: list[str]) -> dict[str, np.ndarray[Any, Any]]:
+    """The scene's features, as ``app/features.py`` computes them for the service."""
+    hands = np.array([h["landmarks"] for h in SCENE["hands"]], dtype=np.float64)
+    n = len(SCENE["objects"])
+    centroids = np.tile(np.array([o["centroid"] for o in SCENE["objects"]]), (len(hands), 1, 1))
+    size = (SCENE["image"]["width"], SCENE["image"]["height"])
+    batch = encode_batch(hands, centroids, np.full(len(hands), n), np.tile(size, (len(hands), 1)))
+    return {k: v for k, v in batch.as_inputs().items() if k in names}
+
+
+@pytest.mark.parametrize("model", ["mmitf3-hand-loc", "mmitf2"])
+def test_graph_answers_its_own_tensors_as_predict_does(service, model: str) -> None:  # type: ignore[no-untyped-def]
+    """The graph itself, fed the features of the scene: its scores are ``/predict``'s; asking
+    for no outputs gets them all, raw (as Triton does)."""
+    url, client = service
+    meta = client.get_model_metadata(model)
+    feeds = graph_inputs([t["name"] for t in meta["inputs"]])
+    inputs = []
+    for t in meta["inputs"]:
+        a = feeds[t["name"]].astype(bool if t["datatype"] == "BOOL" else np.float32)
+        i = triton.InferInput(t["name"], list(a.shape), t["datatype"])
+        i.set_data_from_numpy(a)
+        inputs.append(i)
+    result = client.infer(model, inputs)
+    got = {o["name"] for o in result.get_response()["outputs"]}
+    assert got == {"scores", "logits"}
+    np.testing.assert_allclose(
+        result.as_numpy("scores"), token_order(predict(url, model), "score"), rtol=1e-5, atol=1e-6
+    )
+
+
+def test_protocol_errors(service) -> None:  # type: ignore[no-untyped-def]
+    """A wrong shape, a wrong datatype, a missing input, NaN, an all-padding mask, an unknown
+    model or version and a passed deadline: each the protocol's ``{"error": ...}`` with its
+    status, through the real client."""
+    url, client = service
+
+    def status_of(call: Any) -> tuple[str | None, str]:
+        with pytest.raises(InferenceServerException) as err:
+            call()
+        return err.value.status(), err.value.message()
+
+    def keypoints(**change: Any) -> list[Any]:
+        inputs = keypoint_inputs(True)
+        for k, i in enumerate(inputs):
+            if i.name() in change:
+                a, dtype = change[i.name()]
+                inputs[k] = triton.InferInput(i.name(), list(a.shape), dtype)
+                inputs[k].set_data_from_numpy(a)
+        return inputs
+
+    bad_shape = keypoints(landmarks=(np.zeros((1, 20, 2), np.float32), "FP32"))
+    status, message = status_of(lambda: client.infer("mmitf3-keypoints", bad_shape))
+    assert status == "400" and "landmarks" in message and "21" in message
+    bad_type = keypoints(landmarks=(np.zeros((1, 21, 2), np.float64), "FP64"))
+    status, message = status_of(lambda: client.infer("mmitf3-keypoints", bad_type))
+    assert status == "400" and "FP32" in message
+    nan = np.full((1, 21, 2), np.nan, np.float32)
+    with_nan = keypoints(landmarks=(nan, "FP32"))
+    status, message = status_of(lambda: client.infer("mmitf3-keypoints", with_nan))
+    assert status == "422" and "NaN" in message
+    status, message = status_of(lambda: client.infer("mmitf3-keypoints", keypoint_inputs(True)[:2]))
+    assert status == "400" and "image_size" in message
+    status, message = status_of(lambda: client.infer("nope", keypoint_inputs(True)))
+    assert status == "404" and "mmitf3-hand-loc-keypoints" in message
+    status, _ = status_of(lambda: client.infer("mmitf3-keypoints", keypoint_inputs(True),
+                                               model_version="0000"))  # fmt: skip
+    assert status == "404"
+    passed = {"X-Request-Deadline-Ms": "0.001"}
+    status, message = status_of(
+        lambda: client.infer("mmitf3-keypoints", keypoint_inputs(True), headers=passed)
+    )
+    assert status == "504"
+    # a graph's mask that hides every token: nothing to score, refused before the model
+    meta = client.get_model_metadata("mmitf3")
+    feeds = graph_inputs([t["name"] for t in meta["inputs"]])
+    feeds["mask"] = np.ones_like(feeds["mask"], dtype=bool)
+    inputs = []
+    for t in meta["inputs"]:
+        a = feeds[t["name"]].astype(bool if t["datatype"] == "BOOL" else np.float32)
+        inputs.append(triton.InferInput(t["name"], list(a.shape), t["datatype"]))
+        inputs[-1].set_data_from_numpy(a)
+    status, message = status_of(lambda: client.infer("mmitf3", inputs))
+    assert status == "422" and "mask" in message
+    # the same errors' bodies, as plain HTTP sees them
+    r = httpx.post(f"http://{url}/v2/models/mmitf3/infer", content=b"{", timeout=10)
+    assert r.status_code == 400 and set(r.json()) == {"error"}
+    r = httpx.post(f"http://{url}/v2/models/mmitf3/infer", json={"inputs": []}, timeout=10)
+    assert r.status_code == 400 and "inputs" in r.json()["error"]
+    too_long = {"Inference-Header-Content-Length": "99"}
+    r = httpx.post(f"http://{url}/v2/models/mmitf3/infer", content=b"{}", headers=too_long)
+    assert r.status_code == 400 and "Inference-Header-Content-Length" in r.json()["error"]
+    assert client.is_server_ready()  # none of it changed anything
+
+
+def test_requests_with_different_objects_share_one_run() -> None:
+    """The graph's queue stacks requests of 2 and 5 tokens in one run, padding the shorter
+    (its mask True there): each gets what it gets alone."""
+    session = ort.InferenceSession(str(WEIGHTS / "mmitf3.onnx"), providers=["CPUExecutionProvider"])
+    sig = graph_signature(session)
+    run = tensor_batch(session, sig)
+    rng = np.random.default_rng(0)
+
+    def job(tokens: int, rows: int) -> TensorJob:
+        hands = rng.uniform(100, 400, (rows, 21, 2))
+        cents = rng.uniform(0, 600, (rows, tokens - 1, 2))
+        batch = encode_batch(
+            hands, cents, np.full(rows, tokens - 1), np.tile([640, 480], (rows, 1))
+        )
+        feeds = {k: v for k, v in batch.as_inputs().items() if k in {s.name for s in sig.inputs}}
+        return TensorJob(feeds, rows, tokens)
+
+    jobs = [job(2, 1), job(5, 3), job(3, 2)]
+    together = run(jobs)
+    for j, (outputs, _) in zip(jobs, together, strict=True):
+        ((alone, _),) = run([j])
+        assert outputs["scores"].shape == (j.rows, j.tokens)
+        np.testing.assert_allclose(outputs["scores"], alone["scores"], rtol=1e-6, atol=1e-7)
+
+
+def test_probes_are_open_and_models_need_a_key(tmp_path: Path) -> None:
+    """With API keys on, the V2 health probes stay open (as /healthz, /readyz) and everything
+    else under /v2 asks for a key."""
+    with running_service(tmp_path, MMITF_API_KEYS='["s3cret-key-0123456789"]',
+                         MMITF_LOG_LEVEL="warning") as (_, port):  # fmt: skip
+        base = f"http://127.0.0.1:{port}"
+        assert httpx.get(f"{base}/v2/health/live", timeout=5).status_code == 200
+        assert httpx.get(f"{base}/v2/health/ready", timeout=5).status_code == 200
+        assert httpx.get(f"{base}/v2/models/mmitf3", timeout=5).status_code == 401
+        key = {"Authorization": "Bearer s3cret-key-0123456789"}
+        assert httpx.get(f"{base}/v2/models/mmitf3", headers=key, timeout=5).status_code == 200
+        client = triton.InferenceServerClient(url=f"127.0.0.1:{port}")
+        result = client.infer("mmitf3-keypoints", keypoint_inputs(True), headers=key)
+        assert result.as_numpy("scores").shape == (2, 4)
