@@ -26,8 +26,45 @@ from app.features import FeatureBatch
 ModelName = Literal["mmitf3", "mmitf2", "mmitf3-hand", "mmitf2-hand", "mmitf3-hand-loc", "baseline"]
 
 
-def make_session(path: Path, *, threads: int = 1, optimize: bool = True):  # type: ignore[no-untyped-def]
-    """An ONNX Runtime CPU session with ``threads`` intra-op threads."""
+CPU = "CPUExecutionProvider"
+# MMITF_EXECUTION_PROVIDERS' short names; "auto" takes the accelerated ones that are installed
+PROVIDERS = {"tensorrt": "TensorrtExecutionProvider", "cuda": "CUDAExecutionProvider", "cpu": CPU}
+AUTO = ("TensorrtExecutionProvider", "CUDAExecutionProvider")
+
+
+def resolve_providers(wanted: Sequence[str], available: Sequence[str] | None = None) -> list[str]:
+    """ONNX Runtime's execution providers for ``wanted`` (MMITF_EXECUTION_PROVIDERS), in order
+    of preference and ending with the CPU, which runs whatever an accelerator does not take:
+    ``auto`` is TensorRT and CUDA where the installed onnxruntime has them; a provider named
+    (short, or ONNX Runtime's own name) must be installed, else :class:`WeightsError` says how to
+    get it."""
+    if available is None:
+        import onnxruntime as ort
+
+        available = ort.get_available_providers()
+    chosen: list[str] = []
+    for name in wanted:
+        if name.lower() == "auto":
+            chosen += [p for p in AUTO if p in available and p not in chosen]
+            continue
+        full = PROVIDERS.get(name.lower(), name)
+        if full not in available:
+            raise WeightsError(
+                f"MMITF_EXECUTION_PROVIDERS asks for {name}, which this onnxruntime does not "
+                f"have (it has {', '.join(available)}): install the onnxruntime build that "
+                "carries it (onnxruntime-gpu for CUDA and TensorRT), or set "
+                "MMITF_EXECUTION_PROVIDERS=auto"
+            )
+        if full not in chosen:
+            chosen.append(full)
+    return [p for p in chosen if p != CPU] + [CPU]
+
+
+def make_session(  # type: ignore[no-untyped-def]
+    path: Path, *, threads: int = 1, optimize: bool = True, providers: Sequence[str] = (CPU,)
+):
+    """An ONNX Runtime session on ``providers`` (resolved, :func:`resolve_providers`) with
+    ``threads`` intra-op threads."""
     import onnxruntime as ort
 
     opts = ort.SessionOptions()
@@ -38,15 +75,24 @@ def make_session(path: Path, *, threads: int = 1, optimize: bool = True):  # typ
         if optimize
         else ort.GraphOptimizationLevel.ORT_DISABLE_ALL
     )
-    return ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
+    return ort.InferenceSession(str(path), sess_options=opts, providers=list(providers))
 
 
 class MMITFEngine:
     """MM-ITF in ONNX Runtime."""
 
-    def __init__(self, path: Path, *, threads: int = 1, optimize: bool = True) -> None:
+    def __init__(
+        self,
+        path: Path,
+        *,
+        threads: int = 1,
+        optimize: bool = True,
+        providers: Sequence[str] = (CPU,),
+    ) -> None:
         self.path = Path(path)
-        self.session = make_session(self.path, threads=threads, optimize=optimize)
+        self.session = make_session(
+            self.path, threads=threads, optimize=optimize, providers=providers
+        )
         self.input_names = [i.name for i in self.session.get_inputs()]
         expected = {"pose", "objects", "relation", "mask", "hand", "angles"}
         if not set(self.input_names) <= expected or "pose" not in self.input_names:
@@ -74,9 +120,18 @@ class MMITFEngine:
 class BaselineEngine:
     """The line baseline: the pointing MLP in ONNX Runtime, the target by geometry."""
 
-    def __init__(self, path: Path, *, threads: int = 1, optimize: bool = True) -> None:
+    def __init__(
+        self,
+        path: Path,
+        *,
+        threads: int = 1,
+        optimize: bool = True,
+        providers: Sequence[str] = (CPU,),
+    ) -> None:
         self.path = Path(path)
-        self.session = make_session(self.path, threads=threads, optimize=optimize)
+        self.session = make_session(
+            self.path, threads=threads, optimize=optimize, providers=providers
+        )
 
     def pointing(self, landmarks: npt.ArrayLike) -> npt.NDArray[np.float32]:
         """P(pointing) for landmarks (B, 21, 2) in pixels."""
@@ -202,11 +257,17 @@ def _check_graph(
 
 
 def load_models(
-    weights_dir: Path, *, threads: int = 1, optimize: bool = True
+    weights_dir: Path,
+    *,
+    threads: int = 1,
+    optimize: bool = True,
+    providers: Sequence[str] = ("auto",),
 ) -> dict[str, LoadedModel]:
     """Every model of ``weights_dir/manifest.json``, each file checked against its sha256 and its
-    graph against the manifest's inputs; anything wrong is a :class:`WeightsError` that names
-    the file and what to do."""
+    graph against the manifest's inputs, in sessions on ``providers`` (MMITF_EXECUTION_PROVIDERS,
+    :func:`resolve_providers`); anything wrong is a :class:`WeightsError` that names the file
+    and what to do."""
+    resolved = resolve_providers(providers)
     weights_dir = Path(weights_dir)
     manifest_path = weights_dir / "manifest.json"
     if not manifest_path.is_file():
@@ -224,9 +285,9 @@ def load_models(
         kind = entry["kind"]
         try:
             engine: MMITFEngine | BaselineEngine = (
-                BaselineEngine(path, threads=threads, optimize=optimize)
+                BaselineEngine(path, threads=threads, optimize=optimize, providers=resolved)
                 if kind == "baseline"
-                else MMITFEngine(path, threads=threads, optimize=optimize)
+                else MMITFEngine(path, threads=threads, optimize=optimize, providers=resolved)
             )
         except Exception as exc:  # ONNX Runtime's load errors, or MMITFEngine's input check
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__

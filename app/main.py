@@ -65,6 +65,7 @@ async def start_service(state: ServiceState) -> None:
             settings.weights_dir,
             threads=settings.intra_op_threads,
             optimize=settings.graph_optimization,
+            providers=settings.execution_providers,
         ),
     )
     default = resolve_default(models, settings.default_model, settings.weights_dir)

@@ -156,6 +156,10 @@ class ServedModel(BaseModel):
     version: str
     sha256: str
     inputs: list[str] = Field(default_factory=list, description="the model file's input tensors")
+    providers: list[str] = Field(
+        default_factory=list,
+        description="the ONNX Runtime execution providers its session runs on, in order",
+    )
     config: dict[str, Any] | None = None
     parameters: int | None = None
     temperature: float = Field(
@@ -217,6 +221,11 @@ class IdleSpinInfo(BaseModel):
     off: str | None = Field(description="why it is off, or null")
 
 
+class ProvidersInfo(BaseModel):
+    requested: list[str] = Field(description="MMITF_EXECUTION_PROVIDERS")
+    available: list[str] = Field(description="those the installed onnxruntime has")
+
+
 class InfoResponse(BaseModel):
     """``GET /info``: what the service serves and the limits a client meets."""
 
@@ -231,6 +240,7 @@ class InfoResponse(BaseModel):
     idle_spin: IdleSpinInfo | None = Field(
         None, description="the idle spinners (app/keepawake.py); null before start-up"
     )
+    execution_providers: ProvidersInfo
 
 
 class ErrorBody(BaseModel):

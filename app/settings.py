@@ -29,6 +29,12 @@ class Settings(BaseSettings):
     )
     intra_op_threads: int = Field(1, ge=1, description="ONNX Runtime threads per session")
     graph_optimization: bool = Field(True, description="ONNX Runtime's graph optimisations")
+    execution_providers: Annotated[list[str], NoDecode] = Field(
+        ["auto"],
+        description="ONNX Runtime's execution providers, in order, comma-separated: auto "
+        "(TensorRT and CUDA where the installed onnxruntime has them), tensorrt, cuda, cpu, or "
+        "ONNX Runtime's own names; the CPU always runs what the others do not take",
+    )
 
     # the batching queue
     max_batch_size: int = Field(64, ge=1, description="hands per batch")
@@ -238,7 +244,7 @@ class Settings(BaseSettings):
         "JSON list; `*` any); empty, the default: no CORS headers",
     )
 
-    @field_validator("api_keys", "cors_origins", mode="before")
+    @field_validator("api_keys", "cors_origins", "execution_providers", mode="before")
     @classmethod
     def _comma_separated(cls, value: object) -> object:
         if isinstance(value, str):

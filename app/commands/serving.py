@@ -74,7 +74,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     settings = _settings(args)
     try:  # the checks the lifespan makes, so a bad weights or detector folder fails with its reason
-        models = load_models(settings.weights_dir)
+        models = load_models(settings.weights_dir, providers=settings.execution_providers)
         resolve_default(models, settings.default_model, settings.weights_dir)
         if settings.detector_dir.exists():
             verify(settings.detector_dir)

@@ -12,6 +12,7 @@ from app.schemas import (
     InfoResponse,
     LimitsInfo,
     ObjectsInfo,
+    ProvidersInfo,
     ServedModel,
     StreamInfo,
 )
@@ -71,14 +72,20 @@ async def info(state: StateDep) -> InfoResponse:
                 version=m.version,
                 sha256=m.entry["sha256"],
                 inputs=[i["name"] for i in m.entry.get("inputs", [])],
+                providers=m.engine.session.get_providers(),
                 config=m.entry.get("config"),
                 parameters=m.entry.get("parameters"),
                 temperature=m.temperature,
                 calibration=m.entry.get("calibration"),
                 evaluation=m.entry.get("evaluation"),
             )
+    import onnxruntime as ort
+
     return InfoResponse(
         status=state.status,
+        execution_providers=ProvidersInfo(
+            requested=s.execution_providers, available=ort.get_available_providers()
+        ),
         default_model=s.default_model,
         models=models,
         hands=HandsInfo(
