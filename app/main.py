@@ -30,7 +30,8 @@ from app.inference import Predictor
 from app.keepawake import KeepAwake
 from app.pipeline import Pipeline
 from app.routes import api_router
-from app.routes.keypoints import DEADLINE_HEADER, PredictFront
+from app.routes.front import PredictFront
+from app.routes.keypoints import DEADLINE_HEADER
 from app.security import Guard
 from app.settings import Settings, get_settings
 from app.state import ServiceState
@@ -178,8 +179,10 @@ class RequestMetrics:
         finally:
             route = scope.get("route")
             # refused before routing (401, 429, an early 503): the path, when it is a route's
-            path = getattr(route, "path", None) or (
-                scope["path"] if scope["path"] in self.paths else "unmatched"
+            path = (
+                getattr(route, "path", None)
+                or scope.get("mmitf.route")
+                or (scope["path"] if scope["path"] in self.paths else "unmatched")
             )
             self.state.metrics.request(path, status, time.perf_counter() - start)
             if spin is not None:

@@ -217,6 +217,10 @@ def test_protocol_errors(service) -> None:  # type: ignore[no-untyped-def]
     r = httpx.post(f"http://{url}/v2/models/mmitf3/infer", content=b"{}", headers=too_long)
     assert r.status_code == 400 and "Inference-Header-Content-Length" in r.json()["error"]
     assert client.is_server_ready()  # none of it changed anything
+    # served before the routing, still counted under the operation's own route
+    metrics = httpx.get(f"http://{url}/metrics", timeout=10).text
+    assert 'route="/v2/models/{name}/infer",status="400"' in metrics
+    assert 'route="/v2/models/{name}/infer",status="504"' in metrics
 
 
 def test_requests_with_different_objects_share_one_run() -> None:

@@ -1,6 +1,6 @@
 """``POST /predict`` before routing: a request's head read from the ASGI scope, a refusal decided
 from it (the early shed), and a keypoints body (JSON) served from here, straight off the ASGI
-connection (:class:`PredictFront`); frames go on to the route (``app/routes/predict.py``), which
+connection (``app/routes/front.py``); frames go on to the route (``app/routes/predict.py``), which
 documents the operation and reads its head with the same functions.
 
 Why a keypoints request skips the framework: at 32 concurrent requests on one core, Starlette's
@@ -21,7 +21,7 @@ from typing import Annotated, Any
 import orjson
 from pydantic import Field, TypeAdapter, ValidationError
 from starlette.datastructures import QueryParams
-from starlette.types import ASGIApp, Message, Receive, Scope, Send
+from starlette.types import Receive, Scope
 
 from app.errors import (
     BadRequest,
@@ -32,7 +32,6 @@ from app.errors import (
     ServiceError,
     Unavailable,
     _describe,
-    send_error,
 )
 from app.routes.deps import ready_pipeline
 from app.schemas import PredictParams, PredictRequest
@@ -199,45 +198,3 @@ async def keypoints_answer(state: Any, scope: Scope, receive: Receive) -> bytes:
         raise InvalidInput(_describe(exc.errors())) from exc
     result = await pipeline.predict_keypoints(req, parsed.model, deadline, disconnected(receive))
     return orjson.dumps(result)
-
-
-class PredictFront:
-    """``POST /predict`` ahead of the routing, behind the keys and rate limits: refused from its
-    head when the batching queue would refuse it (:func:`shed_early`; a refusal costs a
-    fraction of a served request only when it skips the routing and the body), and a JSON body
-    served from here (:func:`keypoints_answer`); anything else goes on to the route."""
-
-    def __init__(self, app: ASGIApp, state: Any) -> None:
-        self.app = app
-        self.state = state
-
-    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http" or scope["path"] != "/predict":
-            await self.app(scope, receive, send)
-            return
-        if refused := shed_early(scope, self.state):
-            await send_error(send, refused)
-            return
-        if scope["method"] != "POST" or content_type(scope) != "application/json":
-            await self.app(scope, receive, send)
-            return
-        try:
-            payload = await keypoints_answer(self.state, scope, receive)
-        except ServiceError as err:
-            await send_error(send, err)
-            return
-        except ClientGone:
-            await _send(send, 499, b"", [(b"content-length", b"0")])
-            return
-        except Exception as exc:  # a bug of ours: the documented 500, and its traceback logged
-            log.exception("POST /predict failed")
-            await send_error(send, ServiceError(f"internal error: {type(exc).__name__}"))
-            return
-        length = (b"content-length", str(len(payload)).encode())
-        await _send(send, 200, payload, [length, _JSON_HEADERS])
-
-
-async def _send(send: Send, status: int, body: bytes, headers: list[tuple[bytes, bytes]]) -> None:
-    start: Message = {"type": "http.response.start", "status": status, "headers": headers}
-    await send(start)
-    await send({"type": "http.response.body", "body": body})

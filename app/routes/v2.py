@@ -11,15 +11,17 @@ from collections.abc import Awaitable, Callable
 from typing import Any
 
 import numpy as np
+import orjson
 from fastapi import APIRouter, Request, Response
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, Field, ValidationError
+from starlette.types import Receive, Scope
 
 from app import oip
 from app.engine import LoadedModel
 from app.errors import ClientGone, InvalidInput, ServiceError, _describe
 from app.routes.deps import ready_pipeline
-from app.routes.keypoints import disconnected, params, read_body
+from app.routes.keypoints import disconnected, header, params, read_body
 from app.schemas import PredictRequest
 from app.state import ServiceState
 
@@ -211,33 +213,74 @@ _INFER: dict[str, Any] = {
 
 @router.post("/models/{name}/infer", **_INFER)
 async def infer(request: Request, name: str) -> Response:
-    return await _protocol(lambda: _infer(request, name, None))
+    return _response(*await answer_infer(_state(request), request.scope, request.receive, name))
 
 
 @router.post("/models/{name}/versions/{version}/infer", **_INFER)
 async def infer_version(request: Request, name: str, version: str) -> Response:
-    return await _protocol(lambda: _infer(request, name, version))
+    state, scope, receive = _state(request), request.scope, request.receive
+    return _response(*await answer_infer(state, scope, receive, name, version))
 
 
-async def _infer(request: Request, name: str, version: str | None) -> Response:
-    state = _state(request)
+def _response(status: int, body: bytes, headers: list[tuple[bytes, bytes]]) -> Response:
+    r = Response(body, status_code=status)
+    r.raw_headers = [*headers, (b"content-length", str(len(body)).encode())]
+    return r
+
+
+INFER_ROUTE = "/v2/models/{name}/infer"
+
+
+def infer_target(path: str) -> tuple[str, str | None] | None:
+    """The model and version of an infer path (``/v2/models/{name}[/versions/{v}]/infer``)."""
+    if not (path.startswith("/v2/models/") and path.endswith("/infer")):
+        return None
+    parts = path[len("/v2/models/") : -len("/infer")].split("/")
+    if len(parts) == 1 and parts[0]:
+        return parts[0], None
+    if len(parts) == 3 and parts[1] == "versions" and parts[0] and parts[2]:
+        return parts[0], parts[2]
+    return None
+
+
+async def answer_infer(
+    state: ServiceState, scope: Scope, receive: Receive, name: str, version: str | None = None
+) -> tuple[int, bytes, list[tuple[bytes, bytes]]]:
+    """An infer request's answer: its status, body and headers (errors in the protocol's shape,
+    a client gone a bodiless 499). The one implementation: ``app/routes/keypoints.py``'s front
+    serves infer requests with it before the routing, the routes above when called directly."""
+    try:
+        return await _infer(state, scope, receive, name, version)
+    except ServiceError as err:
+        headers = [(k.lower().encode(), v.encode()) for k, v in err.headers().items()]
+        return err.status, orjson.dumps({"error": err.message}), [_JSON, *headers]
+    except ClientGone:
+        return 499, b"", []
+
+
+_JSON = (b"content-type", b"application/json")
+
+
+async def _infer(
+    state: ServiceState, scope: Scope, receive: Receive, name: str, version: str | None
+) -> tuple[int, bytes, list[tuple[bytes, bytes]]]:
     model, keypoints = _resolve(state, name, version)
     pipeline = ready_pipeline(state)
-    _, deadline_ms = params(request.scope)
-    body = await read_body(request.scope, request.receive, state.settings.max_body_bytes)
+    _, deadline_ms = params(scope)
+    body = await read_body(scope, receive, state.settings.max_body_bytes)
     sig = _signature(state, model, keypoints)
-    req = oip.parse(body, request.headers.get(oip.HEADER_LENGTH), sig)
+    req = oip.parse(body, header(scope, oip.HEADER_LENGTH.encode()), sig)
     deadline = pipeline.deadline(deadline_ms if deadline_ms is not None else req.timeout_ms)
-    gone = disconnected(request.receive)
+    gone = disconnected(receive)
     if keypoints:
         results = await _keypoints(state, model, req.tensors, deadline, gone)
     else:
         results, _ = await pipeline.predictor.infer_tensors(model.name, req.tensors, deadline, gone)
     payload, head = oip.encode(name, model.version, req, results, sig)
     if head is None:
-        return Response(payload, media_type="application/json")
-    return Response(payload, media_type="application/octet-stream",
-                    headers={"Inference-Header-Content-Length": str(head)})  # fmt: skip
+        return 200, payload, [_JSON]
+    return 200, payload, [(b"content-type", b"application/octet-stream"),
+                          (b"inference-header-content-length", str(head).encode())]  # fmt: skip
 
 
 async def _keypoints(

@@ -1,0 +1,71 @@
+"""What is served before the routing, behind the keys and rate limits (``app/security.py``):
+``POST /predict`` (refused from its head when the batching queue would refuse it, a JSON body
+served straight off the ASGI connection: ``app/routes/keypoints.py``) and the Open Inference
+Protocol's ``POST /v2/models/{name}/infer`` (``app/routes/v2.py``). Both are the requests a
+robot sends at video rates, and for both the framework's routing and request objects cost more
+than the work (``docs/benchmarks.md``); every other request goes on to the routes, and what a
+client sees is the same either way."""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from app.errors import ClientGone, ServiceError, send_error
+from app.routes import v2
+from app.routes.keypoints import _JSON_HEADERS, content_type, keypoints_answer, shed_early
+
+log = logging.getLogger("mmitf")
+
+
+class PredictFront:
+    """``POST /predict`` and ``POST /v2/models/{name}/infer`` ahead of the routing, behind the
+    keys and rate limits. ``/predict``: refused from its head when the batching queue would
+    refuse it (:func:`shed_early`; a refusal costs a fraction of a served request only when it
+    skips the routing and the body), and a JSON body served from here
+    (:func:`keypoints_answer`); an infer request: :func:`app.routes.v2.answer_infer`. Anything
+    else goes on to the routes."""
+
+    def __init__(self, app: ASGIApp, state: Any) -> None:
+        self.app = app
+        self.state = state
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or scope["path"] != "/predict":
+            target = v2.infer_target(scope["path"]) if scope["type"] == "http" else None
+            if target is None or scope["method"] != "POST":
+                await self.app(scope, receive, send)
+                return
+            scope["mmitf.route"] = v2.INFER_ROUTE  # the metrics' route label
+            status, body, headers = await v2.answer_infer(self.state, scope, receive, *target)
+            length = (b"content-length", str(len(body)).encode())
+            await _send(send, status, body, [*headers, length])
+            return
+        if refused := shed_early(scope, self.state):
+            await send_error(send, refused)
+            return
+        if scope["method"] != "POST" or content_type(scope) != "application/json":
+            await self.app(scope, receive, send)
+            return
+        try:
+            payload = await keypoints_answer(self.state, scope, receive)
+        except ServiceError as err:
+            await send_error(send, err)
+            return
+        except ClientGone:
+            await _send(send, 499, b"", [(b"content-length", b"0")])
+            return
+        except Exception as exc:  # a bug of ours: the documented 500, and its traceback logged
+            log.exception("POST /predict failed")
+            await send_error(send, ServiceError(f"internal error: {type(exc).__name__}"))
+            return
+        length = (b"content-length", str(len(payload)).encode())
+        await _send(send, 200, payload, [length, _JSON_HEADERS])
+
+
+async def _send(send: Send, status: int, body: bytes, headers: list[tuple[bytes, bytes]]) -> None:
+    start: Message = {"type": "http.response.start", "status": status, "headers": headers}
+    await send(start)
+    await send({"type": "http.response.body", "body": body})
