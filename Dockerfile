@@ -19,9 +19,11 @@ RUN pip install --no-cache-dir .
 COPY weights ./weights
 ENV MMITF_WEIGHTS_DIR=/srv/mmitf/weights \
     MMITF_HOST=0.0.0.0 \
-    MMITF_PORT=8000
+    MMITF_PORT=8000 \
+    MPLCONFIGDIR=/tmp/matplotlib
 
-USER mmitf
+# numeric, so that Kubernetes' runAsNonRoot can check it (deploy/, docs/deployment.md)
+USER 10001
 EXPOSE 8000
 HEALTHCHECK --interval=10s --timeout=3s --start-period=60s --retries=3 \
   CMD curl -fsS http://127.0.0.1:8000/healthz || exit 1
