@@ -229,15 +229,15 @@ class Predictor:
                 observer=observer(f"{name}/tensors") if observer else None,
             )
 
-    def _all_queues(self) -> list[queue.Batcher[Any, Any]]:
+    def all_queues(self) -> list[queue.Batcher[Any, Any]]:
         return [*self.queues.values(), *self.tensor_queues.values()]
 
     async def start(self) -> None:
-        for q in self._all_queues():
+        for q in self.all_queues():
             await q.start()
 
     async def stop(self, drain_s: float) -> None:
-        await asyncio.gather(*(q.stop(drain_s) for q in self._all_queues()))
+        await asyncio.gather(*(q.stop(drain_s) for q in self.all_queues()))
         self._worker.close()
 
     def _probe_scene(self) -> Scene:
@@ -277,7 +277,7 @@ class Predictor:
         """Why inference cannot serve now, if it cannot: a batch that has run for longer than
         ``stall_s`` (every model shares the one inference thread), or a model whose last batch
         raised. ``/readyz`` answers 503 with it."""
-        for q in self._all_queues():  # one thread: a stalled batch stalls every queue
+        for q in self.all_queues():  # one thread: a stalled batch stalls every queue
             if q.stalled:
                 return f"inference stalled: a batch has run for {q.running_for_s:.1f} s"
         failing = [n for n, q in self.queues.items()

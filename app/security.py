@@ -193,10 +193,27 @@ class Guard:
         self.bucket = Bucket(s.rate_limit, s.rate_burst) if s.rate_limit > 0 else None
         self.streams_per_key = s.streams_per_key
         self.streams: dict[str, int] = {}
+        state.guard = self  # app/shed.py asks it before it refuses in the HTTP protocol
         # ids made for requests that bring none: 32 hex digits as a uuid4's, a random prefix per
         # process and a counter (a uuid4 a request was a measurable share of the loop's time)
         self._id_prefix = os.urandom(8).hex()
         self._ids = itertools.count()
+
+    def request_id(self, headers: Iterable[tuple[bytes, bytes]]) -> str:
+        """The request's ``X-Request-ID`` when it sent a sane one, else a new one."""
+        for k, v in headers:
+            if k == REQUEST_ID_HEADER:
+                if _SANE_ID.fullmatch(v):
+                    return v.decode()
+                break
+        return f"{self._id_prefix}{next(self._ids):016x}"
+
+    def sheds_before_keys(self, presented: bytes | None) -> bool:
+        """Whether a refusal may come before this guard has looked at a request: no rate limit
+        (its 429 and its count come first) and, with API keys, a valid one presented."""
+        if self.bucket is not None:
+            return False
+        return not self.keys.enabled or self.keys.check(presented) is not None
 
     def identity(self, scope: Scope, key_name: str | None) -> str:
         if key_name is not None:
@@ -209,13 +226,7 @@ class Guard:
         if kind not in ("http", "websocket"):
             await self.app(scope, receive, send)
             return
-        rid = None
-        for k, v in scope["headers"]:
-            if k == REQUEST_ID_HEADER:
-                if _SANE_ID.fullmatch(v):
-                    rid = v.decode()
-                break
-        rid = rid or f"{self._id_prefix}{next(self._ids):016x}"
+        rid = self.request_id(scope["headers"])
         token = request_id.set(rid)
         try:
             await self._guarded(scope, receive, send, rid.encode())

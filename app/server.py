@@ -47,9 +47,7 @@ class DrainingServer(uvicorn.Server):
         connection closes after its next answer; an idle one closes at uvicorn's keep-alive
         timeout."""
         predictor = self.state.predictor
-        if predictor is not None and any(
-            q.queued_units or q.busy for q in predictor.queues.values()
-        ):
+        if predictor is not None and any(q.queued_units or q.busy for q in predictor.all_queues()):
             return False
         return not any(
             "websockets" not in type(c).__module__ for c in self.server_state.connections
@@ -135,12 +133,15 @@ def worker_app() -> Any:
 
 
 def serve(settings: Settings) -> None:
+    from app.shed import SheddingProtocol
+
     if settings.workers > 1:
         # each worker process builds its own app from the MMITF_* environment
         for key, value in {"HOST": settings.host, "PORT": settings.port}.items():
             os.environ[f"MMITF_{key}"] = str(value)
         uvicorn.run(
             "app.server:worker_app", factory=True, host=settings.host, port=settings.port,
+            http=SheddingProtocol,
             workers=settings.workers, log_level=settings.log_level, log_config=log_config(settings),
             timeout_graceful_shutdown=int(settings.drain_s) + 5, ws_max_size=ws_max_size(settings),
             ws_ping_interval=settings.stream_ping_s, ws_ping_timeout=settings.stream_ping_s,
@@ -156,6 +157,7 @@ def serve(settings: Settings) -> None:
         log_level=settings.log_level,
         log_config=log_config(settings),
         lifespan="on",
+        http=SheddingProtocol,  # POST /predict refused from its head (app/shed.py)
         timeout_graceful_shutdown=int(settings.drain_s) + 5,
         ws_max_size=ws_max_size(settings),
         ws_ping_interval=settings.stream_ping_s,

@@ -28,6 +28,7 @@ class ServiceState:
     draining: bool = False  # shutting down: new work is refused
     streams: set[Any] = field(default_factory=set)  # open websockets
     keep_awake: KeepAwake | None = None  # the idle spinners (app/keepawake.py)
+    guard: Any = None  # the keys and limits' middleware, once built (app/security.py)
 
     async def close_streams(self) -> None:
         """Close every open stream with 1001 (going away), each handler then ending as on a

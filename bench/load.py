@@ -166,11 +166,12 @@ async def open_loop(
     seconds: float,
     *,
     connections: int = 64,
-    answers: list[tuple[int, float, bytes, bytes]] | None = None,
+    answers: list[tuple[int, float, bytes, bytes, float]] | None = None,
 ) -> dict[str, Any]:
     """Requests scheduled at a constant rate over a pool of connections; a request's latency runs
     from its scheduled time, so a stall counts against every request it delays. Each answer's
-    status, latency, head and body go to ``answers`` when given."""
+    status, latency, head, body and the seconds from its write to its answer (what the server,
+    not this client falling behind its schedule, took) go to ``answers`` when given."""
     pool: asyncio.Queue[tuple[asyncio.StreamReader, asyncio.StreamWriter]] = asyncio.Queue()
     for _ in range(connections):
         pool.put_nowait(await asyncio.open_connection("127.0.0.1", port))
@@ -182,13 +183,15 @@ async def open_loop(
     async def one(at: float) -> None:
         nonlocal errors
         reader, writer = await pool.get()
+        sent = time.perf_counter()
         writer.write(request)
         status, body, head = await response(reader)
         if status != 200:
             errors += 1
-        latencies.append(time.perf_counter() - at)
+        done = time.perf_counter()
+        latencies.append(done - at)
         if answers is not None:
-            answers.append((status, latencies[-1], head, body))
+            answers.append((status, latencies[-1], head, body, done - sent))
         pool.put_nowait((reader, writer))
 
     tasks = []

@@ -50,7 +50,7 @@ async def run(port: int, seconds: float) -> dict[str, Any]:
     request = http_request("/predict", keypoints_body(), "application/json")
     await closed_loop(port, request, 16, 1.0)  # warm
     capacity = (await closed_loop(port, request, 32, 3.0))["rps"]
-    answers: list[tuple[int, float, bytes, bytes]] = []
+    answers: list[tuple[int, float, bytes, bytes, float]] = []
     start = time.perf_counter()
     await open_loop(port, request, 4 * capacity, seconds, connections=1024, answers=answers)
     took = time.perf_counter() - start

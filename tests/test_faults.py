@@ -51,16 +51,19 @@ def apart() -> Iterator[int | None]:
 
 
 def test_four_times_capacity_is_shed_at_once_and_every_request_answered(tmp_path) -> None:  # type: ignore[no-untyped-def]
-    """Open-loop load at four times the capacity measured at 32 connections, or at 0.7 of the
-    rate one core can refuse requests if that is less, for 10 s, over 1024 connections:
+    """Open-loop load at four times the capacity measured at 32 connections, or at 0.4 of the
+    rate at which requests are refused closed-loop if that is less, for 10 s, over 1024
+    connections:
     admission refuses what would wait longer than MMITF_MAX_QUEUE_WAIT_MS (250 ms) at once, the
     admitted are served within their deadline, nothing is lost.
 
     Past what its core can refuse no process can bound anyone's wait: the backlog of unread
-    requests grows for as long as the load lasts. Since keypoints are served before the routing
-    a served request costs about 2.5 refusals, so 4x the capacity is over that rate (a CI run at
-    4,207 req/s got refusals' p50 1.4 s, admitted p99 3.8 s); that load is for more processes or
-    a proxy in front (docs/operations.md)."""
+    requests grows for as long as the load lasts (a CI run at 4,207 req/s, when a refusal cost
+    0.2 of a served request, got refusals' p50 1.4 s, admitted p99 3.8 s). Refused in the HTTP
+    protocol (app/shed.py) a refusal costs 0.08 of one, and the closed-loop refusal rate is this
+    one-core Python client's own limit; open-loop, with a task a request over 1024 connections,
+    the client keeps its schedule to less than half that (at 3,700 req/s of 6,500 it slipped by
+    seconds, at 3,900 of 7,700 by 0.9 s), hence 0.4."""
     with (
         apart() as cpu,
         running_service(tmp_path, cpu=cpu, MMITF_LOG_LEVEL="warning") as (
@@ -71,7 +74,7 @@ def test_four_times_capacity_is_shed_at_once_and_every_request_answered(tmp_path
         url = f"http://127.0.0.1:{port}"
 
         async def main() -> tuple[
-            dict[str, float], list[tuple[int, float, bytes, bytes]], list[float]
+            dict[str, float], list[tuple[int, float, bytes, bytes, float]], list[float]
         ]:
             await closed_loop(port, KEYPOINTS, 16, 1.0)  # warm
             capacity = (await closed_loop(port, KEYPOINTS, 32, 3.0))["rps"]
@@ -89,7 +92,7 @@ def test_four_times_capacity_is_shed_at_once_and_every_request_answered(tmp_path
                         await asyncio.sleep(0.5)
 
             watcher = asyncio.create_task(watch())
-            rate = round(min(4 * capacity, 0.7 * refusable), 1)
+            rate = round(min(4 * capacity, 0.4 * refusable), 1)
             load = open_loop(port, KEYPOINTS, rate, 10.0, connections=1024, answers=answers)
             summary = await asyncio.wait_for(load, 120)  # a hung request fails the test here
             stop.set()
@@ -114,6 +117,7 @@ def test_four_times_capacity_is_shed_at_once_and_every_request_answered(tmp_path
             "504": statuses.count(504),
             "admitted_p50_ms": ms(admitted, 0.5),
             "admitted_p99_ms": ms(admitted, 0.99),
+            "admitted_sent_p99_ms": ms([a[4] for a in answers if a[0] == 200], 0.99),
             "admitted_service_p50_ms": ms(totals, 0.5, 1.0),
             "admitted_service_p99_ms": ms(totals, 0.99, 1.0),
             "shed_p50_ms": ms([a[1] for a in shed], 0.5) if shed else None,
@@ -131,13 +135,14 @@ def test_four_times_capacity_is_shed_at_once_and_every_request_answered(tmp_path
         # cheaper and a refusal did not (0.17 of a served request, `bench/overload.py
         # --refusals`), so the same absolute goodput (about 240/s here) is a smaller share of
         # the higher capacity. Cheaper refusals need shedding before uvicorn's HTTP parsing.
-        # At the rate offered now (4x or 0.7 of the refusal rate): 0.22 to 0.27.
+        # Refused in the HTTP protocol (app/shed.py), at the rate offered now: 0.35 to 0.41.
         assert len(admitted) > figures["capacity"] * 10 * 0.12, report
         # the admitted were served within their deadline: by the service's own clock (its
-        # timings, from when it read the request; a 504 past it), and as the client saw it
-        # (+ 0.5 s for the load's own scheduling and the time a request lies unread)
-        assert all(t < 2000 for t in totals), report
-        assert report["admitted_p99_ms"] < 2500, report
+        # timings, from when it read the request; a 504 past it), and as the client saw it from
+        # its write (+ 0.5 s for the time a request lies unread); from the schedule, the figure
+        # reported, it also counts this one-core Python client falling behind its own schedule
+        assert all(t < 2500 for t in totals), report  # + the loop's lag after the batch
+        assert report["admitted_sent_p99_ms"] < 2500, report
         # the queue depth gauge is honest: bounded while loaded, zero once idle
         assert depths and max(depths) <= 1024
         time.sleep(0.5)

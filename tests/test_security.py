@@ -23,7 +23,16 @@ from .test_api import body, settings
 from .test_serve import running_service
 
 KEY = "s3cret-key-of-the-lab"
-OPEN = {"/healthz", "/readyz", "/metrics", "/demo", "/demo/demo.js", "/demo/demo.css"}
+OPEN = {
+    "/healthz",
+    "/readyz",
+    "/v2/health/live",
+    "/v2/health/ready",
+    "/metrics",
+    "/demo",
+    "/demo/demo.js",
+    "/demo/demo.css",
+}
 
 
 @pytest.fixture(scope="module")
