@@ -218,7 +218,9 @@ class Settings(BaseSettings):
         description="a file of accepted keys' sha256 digests, one a line as `name:hex` or "
         "`hex` (`printf %s KEY | sha256sum`), beside or instead of MMITF_API_KEYS",
     )
-    open_probes: bool = Field(True, description="with keys set, /healthz, /readyz and /v2/health/* need none")
+    open_probes: bool = Field(
+        True, description="with keys set, /healthz, /readyz and /v2/health/* need none"
+    )
     open_metrics: bool = Field(True, description="with keys set, /metrics needs none")
     demo: bool = Field(
         True, description="serve the live demo page at /demo (its files need no key)"
