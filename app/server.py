@@ -6,6 +6,12 @@ then carries ``Connection: close``. Once the queues are empty and the HTTP conne
 (or ``drain_s`` has passed) uvicorn stops as usual, finishing the requests in flight, and the
 lifespan's shutdown closes streams and stops the queues. A second signal exits at
 once.
+
+With ``--workers`` above 1 uvicorn's supervisor runs the workers. On Linux each worker listens on
+a socket of its own, bound to the same address with ``SO_REUSEPORT``, so that the kernel spreads
+new connections over the workers; uvicorn's own way, one socket shared by all, gives each
+connection to whichever worker wakes first, and that is mostly the same one (``bench/workers.py``
+saw 7 of 8 streams, and 7 of 8 HTTP connections, go to one of two workers).
 """
 
 from __future__ import annotations
@@ -15,7 +21,10 @@ import copy
 import logging
 import os
 import signal
+import socket
+import sys
 import time
+from dataclasses import dataclass
 from types import FrameType
 from typing import Any
 
@@ -132,6 +141,58 @@ def worker_app() -> Any:
     return create_app()
 
 
+def reuse_port_socket(family: int, host: str, port: int) -> socket.socket:
+    """A TCP socket bound to ``host:port`` with ``SO_REUSEPORT``: several such sockets of one
+    user share the address, and the kernel hands each new connection to one of those that listen
+    (by a hash of the connection's addresses)."""
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+        sock.bind((host, port))
+    except BaseException:
+        sock.close()
+        raise
+    return sock
+
+
+@dataclass(frozen=True)
+class WorkerSocket:
+    """Stands for the listening socket in what uvicorn's supervisor hands each worker it starts
+    (or restarts): pickled into the worker (multiprocessing's spawn), it becomes a socket of that
+    worker's own (:func:`reuse_port_socket`), which closes when the worker exits."""
+
+    family: int
+    host: str
+    port: int
+
+    def __reduce__(self) -> tuple[Any, tuple[int, str, int]]:
+        return reuse_port_socket, (self.family, self.host, self.port)
+
+
+def supervise(config: uvicorn.Config) -> None:
+    """What ``uvicorn.run`` does with workers, each worker with a socket of its own (see the
+    module). The supervisor holds the address with one more such socket that never listens (the
+    kernel hands connections only to listening ones): a port in use fails here, at once, and a
+    port 0 becomes one port for every worker."""
+    from uvicorn.config import STARTUP_FAILURE
+    from uvicorn.supervisors import Multiprocess
+
+    log = logging.getLogger("uvicorn.error")
+    family = socket.AF_INET6 if ":" in config.host else socket.AF_INET
+    try:
+        held = reuse_port_socket(family, config.host, config.port)
+    except OSError as exc:
+        log.error(exc)
+        sys.exit(STARTUP_FAILURE)
+    with held:
+        port = held.getsockname()[1]
+        os.environ["MMITF_PORT"] = str(port)
+        log.info("Uvicorn running on http://%s:%d (Press CTRL+C to quit)", config.host, port)
+        sockets: list[Any] = [WorkerSocket(family, config.host, port)]
+        Multiprocess(config, sockets=sockets).run()
+
+
 def serve(settings: Settings) -> None:
     from app.shed import SheddingProtocol
 
@@ -139,13 +200,17 @@ def serve(settings: Settings) -> None:
         # each worker process builds its own app from the MMITF_* environment
         for key, value in {"HOST": settings.host, "PORT": settings.port}.items():
             os.environ[f"MMITF_{key}"] = str(value)
-        uvicorn.run(
-            "app.server:worker_app", factory=True, host=settings.host, port=settings.port,
+        options: dict[str, Any] = dict(
+            factory=True, host=settings.host, port=settings.port,
             http=SheddingProtocol,
             workers=settings.workers, log_level=settings.log_level, log_config=log_config(settings),
             timeout_graceful_shutdown=int(settings.drain_s) + 5, ws_max_size=ws_max_size(settings),
             ws_ping_interval=settings.stream_ping_s, ws_ping_timeout=settings.stream_ping_s,
         )  # fmt: skip
+        if sys.platform == "linux" and hasattr(socket, "SO_REUSEPORT"):
+            supervise(uvicorn.Config("app.server:worker_app", **options))
+        else:  # elsewhere SO_REUSEPORT does not spread connections: uvicorn's one shared socket
+            uvicorn.run("app.server:worker_app", **options)
         return
     from app.main import create_app
 
