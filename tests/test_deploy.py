@@ -16,11 +16,9 @@ import os
 import re
 import shutil
 import signal
-import socket
 import subprocess
 import sys
-import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -36,6 +34,8 @@ from pydantic import ValidationError
 from app.main import create_app
 from app.metrics import Metrics
 from app.settings import Settings
+
+from .test_serve import running_service
 
 ROOT = Path(__file__).resolve().parents[1]  # tests/conftest.py's
 DEPLOY = ROOT / "deploy"
@@ -682,43 +682,6 @@ def test_the_pods_environment_is_the_services_settings(monkeypatch: pytest.Monke
 # -- the service, run as the pods run it
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-@contextlib.contextmanager
-def pod(
-    log: Path, env: dict[str, str], prefix: Sequence[str] = ()
-) -> Iterator[tuple[subprocess.Popen[bytes], int]]:
-    """``mmitf serve`` on a free loopback port with ``env`` (the whole environment), run under
-    ``prefix`` (a command that execs the rest), once /readyz answers 200: the process and its
-    port; killed at the end if still running. tests/test_serve.py's running_service, with the
-    environment and a command in front."""
-    port = free_port()
-    serve = [sys.executable, "-m", "app.cli", "serve", "--host", "127.0.0.1", "--port", str(port)]
-    with log.open("wb") as out:
-        proc = subprocess.Popen([*prefix, *serve], cwd=ROOT, env=env, stdout=out,
-                                stderr=subprocess.STDOUT)  # fmt: skip
-        try:
-            deadline = time.monotonic() + 90
-            while True:
-                try:
-                    if httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=1).status_code == 200:
-                        break
-                except httpx.TransportError:
-                    pass
-                assert proc.poll() is None, log.read_text()
-                assert time.monotonic() < deadline, "the service did not become ready"
-                time.sleep(0.2)
-            yield proc, port
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait(10)
-
-
 def deployment_environment() -> dict[str, str]:
     """This process's environment, less what a pod would not have (HOME, TMPDIR, caches, MMITF_),
     with the Deployment's pod environment; the weights where this checkout has them."""
@@ -821,7 +784,7 @@ def test_the_service_serves_on_a_read_only_root_filesystem(tmp_path: Path) -> No
     env = deployment_environment()
     env |= {"CHECK_ROOT": str(ROOT), "CHECK_PREFIX": sys.prefix, "MMITF_LOG_FORMAT": "text"}
     log = tmp_path / "serve.log"
-    with pod(log, env, READ_ONLY_PREFIX) as (proc, port):
+    with running_service(tmp_path, environ=env, prefix=READ_ONLY_PREFIX, log=log) as (proc, port):
         exercise(port)
         written = sorted(str(p.relative_to(f"/proc/{proc.pid}/root"))
                          for p in Path(f"/proc/{proc.pid}/root/tmp").rglob("*"))  # fmt: skip
@@ -858,7 +821,10 @@ def test_one_pod_fits_its_memory_request(tmp_path: Path) -> None:
     resources = spec["containers"][0]["resources"]
     cpu = [f"{min(os.sched_getaffinity(0))}"]
     prefix = ["taskset", "-c", *cpu] if shutil.which("taskset") else []
-    with pod(tmp_path / "serve.log", deployment_environment(), prefix) as (proc, port):
+    with running_service(tmp_path, environ=deployment_environment(), prefix=prefix) as (
+        proc,
+        port,
+    ):
         exercise(port)
         with contextlib.ExitStack() as streams:
             for _ in range(2):
@@ -1003,6 +969,7 @@ def test_a_stream_moves_to_the_other_pod_when_its_pod_drains(tmp_path: Path) -> 
     with contextlib.ExitStack() as stack:
         pods = {}
         for name in ("a", "b"):
-            proc, port = stack.enter_context(pod(tmp_path / f"{name}.log", env))
+            log = tmp_path / f"{name}.log"
+            proc, port = stack.enter_context(running_service(tmp_path, environ=env, log=log))
             pods[port] = proc
         asyncio.run(stream_across_a_drain(pods))
