@@ -78,8 +78,8 @@ def make_session(  # type: ignore[no-untyped-def]
     return ort.InferenceSession(str(path), sess_options=opts, providers=list(providers))
 
 
-class MMITFEngine:
-    """MM-ITF in ONNX Runtime."""
+class OnnxEngine:
+    """A model file in an ONNX Runtime session (:func:`make_session`'s options)."""
 
     def __init__(
         self,
@@ -93,6 +93,13 @@ class MMITFEngine:
         self.session = make_session(
             self.path, threads=threads, optimize=optimize, providers=providers
         )
+
+
+class MMITFEngine(OnnxEngine):
+    """MM-ITF in ONNX Runtime."""
+
+    def __init__(self, path: Path, **options: Any) -> None:
+        super().__init__(path, **options)
         self.input_names = [i.name for i in self.session.get_inputs()]
         expected = {"pose", "objects", "relation", "mask", "hand", "angles"}
         if not set(self.input_names) <= expected or "pose" not in self.input_names:
@@ -117,21 +124,8 @@ class MMITFEngine:
         return np.asarray(scores, dtype=np.float32), np.asarray(logits, dtype=np.float32)
 
 
-class BaselineEngine:
+class BaselineEngine(OnnxEngine):
     """The line baseline: the pointing MLP in ONNX Runtime, the target by geometry."""
-
-    def __init__(
-        self,
-        path: Path,
-        *,
-        threads: int = 1,
-        optimize: bool = True,
-        providers: Sequence[str] = (CPU,),
-    ) -> None:
-        self.path = Path(path)
-        self.session = make_session(
-            self.path, threads=threads, optimize=optimize, providers=providers
-        )
 
     def pointing(self, landmarks: npt.ArrayLike) -> npt.NDArray[np.float32]:
         """P(pointing) for landmarks (B, 21, 2) in pixels."""
