@@ -38,14 +38,17 @@ class SheddingProtocol(HttpToolsProtocol):
     The service's state is found once, through the app's middleware chain."""
 
     _refused = False
+    _state: Any = None  # the connection's: looked up on its first request
 
     def _service(self) -> Any:
         """The service's state (``app.state.service``), through the middleware uvicorn wraps
         around the app; ``None`` for an app that is not the service's."""
-        app = self.app
-        while app is not None and not hasattr(getattr(app, "state", None), "service"):
-            app = getattr(app, "app", None)
-        return None if app is None else app.state.service
+        if self._state is None:
+            app = self.app
+            while app is not None and not hasattr(getattr(app, "state", None), "service"):
+                app = getattr(app, "app", None)
+            self._state = False if app is None else app.state.service
+        return self._state or None
 
     def on_headers_complete(self) -> None:
         if (

@@ -6,12 +6,20 @@ when the head is read (``X-Request-Deadline-Ms: 0.001``) is what the service ref
 
 from __future__ import annotations
 
+import asyncio
 import json
 import re
 import socket
 from pathlib import Path
+from typing import Any
 
 import httpx
+import uvicorn
+from fastapi.testclient import TestClient
+from uvicorn.server import ServerState
+
+from app.main import create_app
+from app.shed import SheddingProtocol
 
 from .test_api import body
 from .test_serve import running_service
@@ -118,3 +126,57 @@ def test_keys_and_rate_limits_answer_before_a_refusal(tmp_path: Path) -> None:
             s.sendall(request("/predict", PAST) + request("/predict", PAST))
             got = [status for status, _, _ in answers(s, 2)]
         assert got == [504, 429]  # the second is over the limit: its 429, counted as such
+
+
+class Recorder(asyncio.Transport):
+    """A connection's transport that keeps what is written to it."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.out = bytearray()
+        self.closed = False
+
+    def get_extra_info(self, name: str, default: Any = None) -> Any:
+        addresses = {"sockname": ("127.0.0.1", 8000), "peername": ("127.0.0.1", 50000)}
+        return addresses.get(name, default)
+
+    def write(self, data: bytes | bytearray | memoryview) -> None:
+        self.out += data
+
+    def is_closing(self) -> bool:
+        return self.closed
+
+    def close(self) -> None:
+        self.closed = True
+
+    def pause_reading(self) -> None:
+        pass
+
+    def resume_reading(self) -> None:
+        pass
+
+
+def test_the_protocol_answers_the_refusal_itself_and_starts_no_request() -> None:
+    """The refusal is written by the protocol as the head is parsed, with no ASGI request task
+    (the answer alone cannot tell which layer refused: the front's is the same); a request it
+    does not refuse goes on to the app as a task, as uvicorn runs every request."""
+    with TestClient(create_app()) as client:  # started: models loaded, the guard built
+        assert client.get("/healthz").status_code == 200
+        config = uvicorn.Config(client.app, http=SheddingProtocol, log_level="warning")
+        config.load()
+        loop = asyncio.new_event_loop()
+        try:
+            proto = SheddingProtocol(config=config, server_state=ServerState(), app_state={},
+                                     _loop=loop)  # fmt: skip
+            transport = Recorder()
+            proto.connection_made(transport)
+            proto.data_received(request("/predict", PAST, "X-Request-ID: unit-0001"))
+            assert transport.out.startswith(b"HTTP/1.1 504 "), bytes(transport.out)
+            assert b"x-request-id: unit-0001" in transport.out and not proto.tasks
+            proto.data_received(request())
+            assert len(proto.tasks) == 1  # the next one is the app's
+            (task,) = proto.tasks
+            task.cancel()
+            loop.run_until_complete(asyncio.gather(task, return_exceptions=True))
+        finally:
+            loop.close()

@@ -20,6 +20,7 @@ from starlette.types import Receive, Scope
 from app import oip
 from app.engine import LoadedModel
 from app.errors import ClientGone, InvalidInput, ServiceError, _describe
+from app.pipeline import Pipeline
 from app.routes.deps import ready_pipeline
 from app.routes.keypoints import disconnected, header, params, read_body
 from app.schemas import PredictRequest
@@ -273,7 +274,7 @@ async def _infer(
     deadline = pipeline.deadline(deadline_ms if deadline_ms is not None else req.timeout_ms)
     gone = disconnected(receive)
     if keypoints:
-        results = await _keypoints(state, model, req.tensors, deadline, gone)
+        results = await _keypoints(pipeline, model, req.tensors, deadline, gone)
     else:
         results, _ = await pipeline.predictor.infer_tensors(model.name, req.tensors, deadline, gone)
     payload, head = oip.encode(name, model.version, req, results, sig)
@@ -284,7 +285,7 @@ async def _infer(
 
 
 async def _keypoints(
-    state: ServiceState,
+    pipeline: Pipeline,
     model: LoadedModel,
     tensors: dict[str, np.ndarray[Any, Any]],
     deadline: float,
@@ -302,7 +303,6 @@ async def _keypoints(
         req = PredictRequest.model_validate(doc)
     except ValidationError as exc:
         raise InvalidInput(_describe(exc.errors())) from exc
-    pipeline = ready_pipeline(state)
     scene = pipeline.keypoints_scene(req)
     scored, _ = await pipeline.predictor.score(model.name, scene, deadline, gone)
     tokens = len(scene.objects) + 1
