@@ -285,17 +285,24 @@ def free_port() -> int:
 
 
 class Server:
-    """``mmitf serve`` (or, with ``argv``, another server run by this Python: its arguments,
-    ``{port}`` filled in), pinned to the server's core, once ``GET /readyz`` answers 200."""
+    """``mmitf serve`` (or, with ``argv``, another server run by this Python or by ``python``:
+    its arguments, ``{port}`` filled in), pinned to the server's core, once ``GET /readyz``
+    answers 200 (within ``start_s``)."""
 
     def __init__(
-        self, env: dict[str, str], *, pin: bool = True, argv: list[str] | None = None
+        self,
+        env: dict[str, str],
+        *,
+        pin: bool = True,
+        argv: list[str] | None = None,
+        python: str | None = None,
+        start_s: float = 90.0,
     ) -> None:
         self.port = free_port()
         argv = argv or ["-m", "app.cli", "serve", "--host", "127.0.0.1", "--port", "{port}"]
         cmd = [
             *(["taskset", "-c", str(SERVER_CORE)] if pin else []),
-            sys.executable,
+            python or sys.executable,
             *(a.replace("{port}", str(self.port)) for a in argv),
         ]
         full_env = {
@@ -308,7 +315,7 @@ class Server:
         self.proc = subprocess.Popen(
             cmd, cwd=ROOT, env=full_env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
         )
-        deadline = time.monotonic() + 90
+        deadline = time.monotonic() + start_s
         while True:
             try:
                 with socket.create_connection(("127.0.0.1", self.port), timeout=1) as s:

@@ -9,7 +9,9 @@ probabilities or timings). ``PEER`` (an environment variable) picks one:
 - ``plain``: the model run in a sync handler (FastAPI's thread pool), one request at a time;
 - ``batch``: an asyncio micro-batcher, up to ``MAX_BS`` (32) requests or ``WAIT_S`` (0.002 s)
   after the first, one ``session.run`` a batch in one worker thread (``WAIT_S=0``: greedy);
-- ``batch_orjson``: the same, its answers encoded with orjson.
+- ``batch_orjson``: the same, its answers encoded with orjson;
+- ``ray``: none here: ``bench/peer_ray.py`` serves these bodies with Ray Serve, from this
+  module's request model, features, model run and answer.
 
 Run: ``PEER=batch taskset -c 0 python -m uvicorn bench.peer_servers:app --http httptools
 --loop uvloop --no-access-log`` from the repository's root.
@@ -79,14 +81,16 @@ def ranked(scores: np.ndarray, n: int) -> dict[str, Any]:
     }
 
 
-session = make_session(MODEL) if PEER != "minimal" else None
+session = make_session(MODEL) if PEER not in ("minimal", "ray") else None
 
 
-def run(items: list[HandFeatures]) -> list[np.ndarray]:
-    assert session is not None
-    names = {i.name for i in session.get_inputs()}
+def run(items: list[HandFeatures], on: Any = None) -> list[np.ndarray]:
+    """One ``session.run`` for the batch (``on``: another session than this module's)."""
+    session_ = on or session
+    assert session_ is not None
+    names = {i.name for i in session_.get_inputs()}
     feeds = {k: v for k, v in collate(items).as_inputs().items() if k in names}
-    scores = session.run(["scores"], feeds)[0]
+    scores = session_.run(["scores"], feeds)[0]
     return [scores[i, : item.num_tokens] for i, item in enumerate(items)]
 
 
@@ -172,5 +176,5 @@ elif PEER in ("batch", "batch_orjson"):
             return Response(orjson.dumps(answer), media_type="application/json")
         return answer
 
-else:
-    raise SystemExit(f"PEER={PEER!r}: one of minimal, plain, batch, batch_orjson")
+elif PEER != "ray":
+    raise SystemExit(f"PEER={PEER!r}: one of minimal, plain, batch, batch_orjson (ray: its own)")

@@ -3,7 +3,7 @@ differ from it only in the serving layer (``bench/peer_servers.py``), on the sam
 (``weights/mmitf3.onnx``) and feature code.
 
     python bench/peers.py [--rounds 3] [--seconds 20] [--warmup 5] [--only NAME ...]
-                          [--out bench/results/peers.json]
+                          [--ray-python PATH] [--out bench/results/peers.json]
 
 Each server runs pinned to core 0; the load comes from core 1: wrk (Debian's ``wrk``; one
 thread, 32 connections, ``bench/wrk_post.lua``) for throughput, and a client that times every
@@ -11,8 +11,10 @@ request (``bench/load.py``'s closed loop: wrk's percentiles are skewed at low co
 median at one connection. Per round every configuration is started, warmed for ``--warmup`` s,
 measured and stopped, in an order turned by one each round; this machine's speed moves by up to
 2x within an hour, so the table reports each figure's median over the rounds (min..max) and the
-ratios within each round. Ray Serve is not among them (it is not a dependency of the project;
-``docs/benchmarks.md`` quotes the issue's figures for it).
+ratios within each round. Ray Serve (``bench/peer_ray.py``, in its default proxy and in its
+high-throughput mode) is among them when ``--ray-python`` names a Python that has
+``ray[serve]==2.60.0`` (a virtual environment of its own, as that file says; Ray is not a
+dependency of the project), or when this Python has it.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ import shutil
 import statistics
 import subprocess
 import sys
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -63,18 +66,31 @@ PEER_ARGV = ["-m", "uvicorn", "bench.peer_servers:app", "--host", "127.0.0.1", "
              "warning"]  # fmt: skip
 
 
+RAY_ARGV = ["bench/peer_ray.py", "--port", "{port}"]
+RAY_FAST = {"RAY_SERVE_ENABLE_HA_PROXY": "1", "RAY_SERVE_THROUGHPUT_OPTIMIZED": "1"}
+
+
 @dataclass
 class Config:
     name: str
     path: str
     peer: dict[str, str] | None = None  # a peer server's environment, or None for mmitf
     mmitf: dict[str, str] = field(default_factory=dict)  # mmitf's settings
+    ray: bool = False  # bench/peer_ray.py, run by --ray-python
 
-    def start(self) -> Server:
+    def start(self, ray_python: str | None) -> Server:
+        if self.ray:
+            return Server(self.peer or {}, argv=RAY_ARGV, python=ray_python, start_s=180)
         if self.peer is not None:
             return Server(self.peer, argv=PEER_ARGV)
         # the peers' model, with idle spinning off (the default)
         return Server({"MMITF_DEFAULT_MODEL": "mmitf3", "MMITF_IDLE_SPIN_MS": "0", **self.mmitf})
+
+    def stop(self, server: Server, ray_python: str | None) -> None:
+        server.stop()
+        if self.ray:  # whatever of Ray outlived its driver's shutdown
+            ray = Path(ray_python or sys.executable).parent / "ray"
+            subprocess.run([str(ray), "stop", "--force"], capture_output=True, check=False)
 
 
 CONFIGS = [
@@ -87,6 +103,19 @@ CONFIGS = [
     Config("plain FastAPI, model in the handler", "/rank", {"PEER": "plain"}),
 ]
 BATCHER, CEILING, MMITF, PLAIN = CONFIGS[3].name, CONFIGS[1].name, CONFIGS[2].name, CONFIGS[6].name
+RAY_CONFIGS = [
+    Config("Ray Serve 2.60 @serve.batch 32 / 2 ms, HAProxy", "/rank", RAY_FAST, ray=True),
+    Config("Ray Serve 2.60 @serve.batch 32 / 2 ms", "/rank", ray=True),
+]
+
+
+def ray_python(given: str | None) -> str | None:
+    """The Python that runs Ray Serve: ``given``, else this one if it has Ray, else none (the
+    Ray configurations are left out)."""
+    if given:
+        return given
+    has = subprocess.run([sys.executable, "-c", "import ray.serve"], capture_output=True)
+    return sys.executable if has.returncode == 0 else None
 
 
 def wrk(
@@ -115,19 +144,34 @@ def one_connection(port: int, path: str, body: bytes, seconds: float) -> dict[st
     return asyncio.run(closed_loop(port, request, 1, seconds))
 
 
+def answers(port: int, request: bytes, within_s: float) -> bool:
+    """Whether the route answers 200 within ``within_s`` (Ray Serve's HAProxy answers 404 for
+    a few seconds after its application is ready)."""
+    until = time.monotonic() + within_s
+    while True:
+        try:
+            check = asyncio.run(closed_loop(port, request, 1, 0.3))
+        except (OSError, asyncio.IncompleteReadError):  # closed on us: not serving yet
+            check = {"requests": 0}
+        if check["requests"] and not check.get("errors"):
+            return True
+        if time.monotonic() > until:
+            return False
+        time.sleep(1.0)
+
+
 def measure(cfg: Config, body: bytes, body_file: Path, args: argparse.Namespace) -> dict[str, Any]:
-    server = cfg.start()
+    server = cfg.start(args.ray_python)
     try:
         # the answer must be a 200, or the figures would be of an error path
         request = http_request(cfg.path, body, "application/json")
-        check = asyncio.run(closed_loop(server.port, request, 1, 0.3))
-        if check["errors"] or not check["requests"]:
+        if not answers(server.port, request, 30.0 if cfg.ray else 0.0):
             raise RuntimeError(f"{cfg.name}: {cfg.path} does not answer 200")
         wrk(server.port, cfg.path, body_file, args.warmup)
         loaded = wrk(server.port, cfg.path, body_file, args.seconds)
         single = one_connection(server.port, cfg.path, body, args.seconds / 2)
     finally:
-        server.stop()
+        cfg.stop(server, args.ray_python)
     errors = sum(v for k, v in loaded.items() if k.startswith("err_"))
     return {
         "rps_32": round(loaded["rps"], 1),
@@ -144,12 +188,17 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=20.0)
     parser.add_argument("--warmup", type=float, default=5.0)
     parser.add_argument("--only", nargs="*", help="configurations whose name contains these")
+    parser.add_argument("--ray-python", help="a Python with ray[serve]==2.60.0 (bench/peer_ray.py)")
     parser.add_argument("--out", type=Path, default=ROOT / "bench/results/peers.json")
     args = parser.parse_args()
     if shutil.which("wrk") is None:
         raise SystemExit("wrk is needed: apt-get install wrk")
     os.sched_setaffinity(0, {CLIENT_CORE})
-    configs = [c for c in CONFIGS if not args.only or any(o in c.name for o in args.only)]
+    args.ray_python = ray_python(args.ray_python)
+    every = CONFIGS + (RAY_CONFIGS if args.ray_python else [])
+    if args.ray_python is None:
+        print("Ray Serve left out: no --ray-python, and this Python has no ray[serve]")
+    configs = [c for c in every if not args.only or any(o in c.name for o in args.only)]
     body = body_1280x720()
     body_file = ROOT / "bench" / "results" / ".peers_body.json"
     body_file.write_bytes(body)
@@ -181,6 +230,7 @@ def main() -> None:
         "predict_over_batcher_32": ratios(MMITF, BATCHER, "rps_32"),
         "predict_over_ceiling_32": ratios(MMITF, CEILING, "rps_32"),
         "predict_over_plain_p50_1": ratios(MMITF, PLAIN, "p50_ms_1"),
+        "predict_over_ray_32": ratios(MMITF, RAY_CONFIGS[0].name, "rps_32"),
         "predict_minus_ceiling_p50_1_ms": [
             round(g[MMITF]["p50_ms_1"] - g[CEILING]["p50_ms_1"], 3)
             for g in rounds
@@ -192,6 +242,7 @@ def main() -> None:
         print(f"  {k}: {v}")
     result = {
         "command": "python bench/peers.py " + " ".join(sys.argv[1:]),
+        "ray_python": args.ray_python,
         "body": {"image": list(SIZE), "landmarks": 21, "objects": 10, "bytes": len(body)},
         "rounds": rounds,
         "table": table,

@@ -1,0 +1,95 @@
+"""The peer servers of ``bench/peers.py`` (``bench/peer_servers.py``) differ from mmitf only in
+the serving layer: on the benchmark's body they score every object as mmitf's ``POST /predict``
+does with the same model, or the comparison would not be of serving layers alone."""
+
+from __future__ import annotations
+
+import importlib
+import json
+import sys
+from collections.abc import Iterator
+from types import ModuleType
+from typing import Any
+
+import pytest
+from fastapi.testclient import TestClient
+
+from app.main import create_app
+from app.settings import Settings
+
+from .conftest import ROOT
+
+TOLERANCE = 1e-6  # float32 scores; the same graph and inputs, perhaps another kernel order
+
+
+def peer(kind: str, monkeypatch: pytest.MonkeyPatch) -> ModuleType:
+    monkeypatch.setenv("PEER", kind)
+    monkeypatch.syspath_prepend(str(ROOT))
+    import bench.peer_servers as module
+
+    return importlib.reload(module)  # PEER is read at import
+
+
+@pytest.fixture(scope="module")
+def body() -> dict[str, Any]:
+    sys.path.insert(0, str(ROOT))
+    from bench.peers import body_1280x720
+
+    parsed: dict[str, Any] = json.loads(body_1280x720())
+    return parsed
+
+
+@pytest.fixture(scope="module")
+def mmitf_scores(body: dict[str, Any]) -> dict[int, float]:
+    with TestClient(create_app(Settings(weights_dir=ROOT / "weights"))) as client:
+        r = client.post("/predict?model=mmitf3", json=body)
+    assert r.status_code == 200, r.text
+    hand = r.json()["hands"][0]
+    return {e["index"]: e["score"] for e in hand["ranking"]} | {-1: hand["no_object_score"]}
+
+
+@pytest.fixture
+def restore_peer_module() -> Iterator[None]:
+    yield
+    sys.modules.pop("bench.peer_servers", None)
+
+
+@pytest.mark.parametrize("kind", ["plain", "batch", "batch_orjson"])
+def test_a_peer_scores_what_mmitf_scores(
+    kind: str,
+    body: dict[str, Any],
+    mmitf_scores: dict[int, float],
+    monkeypatch: pytest.MonkeyPatch,
+    restore_peer_module: None,
+) -> None:
+    with TestClient(peer(kind, monkeypatch).app) as client:
+        r = client.post("/rank", json=body)
+    assert r.status_code == 200, r.text
+    answer = r.json()
+    got = {e["index"]: e["score"] for e in answer["ranking"]} | {-1: answer["none_score"]}
+    assert got.keys() == mmitf_scores.keys()
+    for index, score in mmitf_scores.items():
+        assert got[index] == pytest.approx(score, abs=TOLERANCE), index
+    # the same order: ranked by score, highest first
+    assert [e["index"] for e in answer["ranking"]] == sorted(
+        (i for i in got if i >= 0), key=lambda i: -mmitf_scores[i]
+    )
+
+
+def test_the_minimal_peer_runs_no_model(
+    body: dict[str, Any], monkeypatch: pytest.MonkeyPatch, restore_peer_module: None
+) -> None:
+    module = peer("minimal", monkeypatch)
+    assert module.session is None
+    with TestClient(module.app) as client:
+        r = client.post("/rank", json=body)
+        bad = client.post("/rank", json={**body, "objects": []})
+    assert r.status_code == 200 and len(r.json()["ranking"]) == len(body["objects"])
+    assert bad.status_code == 422  # it validates as the others do
+
+
+def test_an_unknown_peer_is_refused(
+    monkeypatch: pytest.MonkeyPatch, restore_peer_module: None
+) -> None:
+    with pytest.raises(SystemExit, match="minimal, plain, batch"):
+        peer("nonesuch", monkeypatch)
