@@ -8,6 +8,16 @@
   (``app.routes.deps.serving``): a bare ASGI call of each, no network;
 - a round trip to the inference thread with the real MM-ITF batch function (one hand, ten
   objects): ``app.worker.Worker`` against ``loop.run_in_executor``, less the function's own time;
+- the parts of a keypoints ``POST /predict`` (``bench/peers.py``'s body: one hand, ten objects)
+  at one connection, in-process: the body's parse and validation, the scene's checks, the
+  features, ONNX Runtime's run, the rest of the batch function (probabilities, per-hand scores),
+  the batching queue's round trip to the inference thread on uvloop with 0.5 ms idle between
+  requests (as a lone client leaves it; the batch function's own time, timed on the thread,
+  taken off), and the answer's
+  construction and encoding;
+- the parts of a 640 x 480 JPEG request with its objects (``bench/load.py``'s frame, multipart)
+  that MediaPipe alone does not pay: Starlette's parse of the multipart body as the route calls
+  it (a bare call, no network) and the decode to RGB (``app.imaging.decode``);
 - MediaPipe on a real 640 x 480 photo (``../shared/data/images/tabletop/frame1.jpg``): a fresh
   video-mode instance's first frame against later ones, and the first frame of a spare (what a
   stream gets: ``HandFinder.stream_detector``, already run on a blank frame);
@@ -160,6 +170,130 @@ def one_hand_job() -> tuple[Any, Any]:
                for i in range(10)]  # fmt: skip
     scene = build_scene(640, 480, objects, [(landmarks, None)], settings)
     return batch_function(models["mmitf3"]), [Job(scene)]
+
+
+def keypoints_request_parts() -> dict[str, float]:
+    """Each part of a keypoints request's serving, timed alone (medians, µs). Where a part is
+    one function less another (the post-processing: the batch function less its features and
+    run), the two alternate and each pair's difference is taken, so that a change of the
+    machine's speed meets both."""
+    import orjson
+    import uvloop  # the server's event loop (uvicorn[standard]); asyncio's own wakes slower
+
+    from app import batcher
+    from app.engine import load_models
+    from app.inference import Job, batch_features, batch_function
+    from app.scene import build_scene, new_timings, objects_from_request, response
+    from app.schemas import PredictRequest
+    from app.settings import Settings
+    from app.worker import Worker
+    from bench.peers import body_1280x720
+
+    settings = Settings(intra_op_threads=1)
+    model = load_models(settings.weights_dir, threads=1)["mmitf3"]
+    body = body_1280x720()
+    req = PredictRequest.model_validate(orjson.loads(body))
+
+    def scene_of() -> Any:
+        hands = [(h.landmarks, h.handedness) for h in req.hands]
+        objects = objects_from_request(req.objects, settings)
+        return build_scene(req.image.width, req.image.height, objects, hands, settings)
+
+    scene = scene_of()
+    jobs = [Job(scene)]
+    fn = batch_function(model)
+    features = batch_features(jobs)
+    ((scores, _),) = fn(jobs)
+    out = {
+        "validate_us": median_us(lambda: PredictRequest.model_validate(orjson.loads(body))),
+        "scene_us": median_us(scene_of),
+        "features_us": median_us(lambda: batch_features(jobs)),
+        "onnx_run_us": median_us(lambda: model.engine.run(features)),
+        "batch_function_us": median_us(lambda: fn(jobs)),
+        "answer_us": median_us(lambda: orjson.dumps(
+            response(scene, model, scores, None, time.perf_counter(), new_timings()))),
+    }  # fmt: skip
+    post = []
+    for _ in range(2200):
+        t0 = time.perf_counter()
+        model.engine.run(batch_features(jobs))
+        t1 = time.perf_counter()
+        fn(jobs)
+        post.append((time.perf_counter() - t1) - (t1 - t0))
+    out["post_processing_us"] = round(statistics.median(post[200:]) * 1e6, 1)
+
+    ran: list[float] = []
+
+    def timed(items: list[Any]) -> Any:
+        t = time.perf_counter()
+        try:
+            return fn(items)
+        finally:
+            ran.append(time.perf_counter() - t)
+
+    async def queued() -> float:  # the service's queue and worker, this function timed inside
+        q = batcher.Batcher(timed, max_batch_size=settings.max_batch_size,
+                            worker=Worker("inference"))  # fmt: skip
+        await q.start()
+        over = []
+        for _ in range(2200):
+            t = time.perf_counter()
+            await q.submit(jobs[0], deadline=time.monotonic() + 1.0)
+            over.append(time.perf_counter() - t - ran[-1])
+            await asyncio.sleep(0.0005)
+        await q.stop(1.0)
+        return statistics.median(over[200:]) * 1e6
+
+    out["queue_round_trip_us"] = round(uvloop.run(queued()), 1)
+    return out
+
+
+def image_request_parts() -> dict[str, float]:
+    """The multipart body's parse (``request.form`` with the route's limits, the image read, the
+    form closed) and the frame's decode, each timed alone on the server's core."""
+    from starlette.requests import Request
+
+    from app.imaging import decode
+    from bench.load import frame_640x480, multipart
+
+    jpeg, objects = frame_640x480()
+    body, content_type = multipart(jpeg, objects)
+    scope = {"type": "http", "method": "POST", "path": "/predict", "query_string": b"",
+             "headers": [(b"content-type", content_type.encode()),
+                         (b"content-length", str(len(body)).encode())]}  # fmt: skip
+
+    async def parse() -> bytes:
+        sent = False
+
+        async def receive() -> dict[str, Any]:
+            nonlocal sent
+            if sent:
+                return {"type": "http.disconnect"}
+            sent = True
+            return {"type": "http.request", "body": body, "more_body": False}
+
+        form = await Request(scope, receive).form(
+            max_files=2, max_fields=8, max_part_size=len(body)
+        )
+        image = form["image"]
+        data = await image.read() if not isinstance(image, str) else b""
+        await form.close()
+        return data
+
+    async def timed() -> float:
+        assert await parse() == jpeg
+        times = []
+        for _ in range(1000):
+            t = time.perf_counter()
+            await parse()
+            times.append(time.perf_counter() - t)
+        return round(statistics.median(times) * 1e6, 1)
+
+    return {
+        "jpeg_bytes": len(jpeg),
+        "multipart_parse_us": asyncio.run(timed()),
+        "decode_us": median_us(lambda: decode(jpeg, max_pixels=10**7, max_side=10**4), 300),
+    }
 
 
 def thread_hop() -> dict[str, float]:
@@ -348,6 +482,8 @@ def _fastapi() -> dict[str, Any]:
 SECTIONS: dict[str, tuple[Callable[[], dict[str, Any]], bool]] = {
     "fastapi": (_fastapi, False),
     "inference_thread_round_trip": (lambda: {"inference_thread_round_trip": thread_hop()}, False),
+    "keypoints_request": (lambda: {"keypoints_request": keypoints_request_parts()}, False),
+    "image_request": (lambda: {"image_request": image_request_parts()}, True),
     "mediapipe": (lambda: {"mediapipe": mediapipe_start_and_cold_onnx()}, True),
     "stream_tracking": (lambda: {"stream_tracking": tracking_max_hands()}, True),
     "hand_model": (lambda: {"hand_model": lite_against_full()}, True),

@@ -1,4 +1,5 @@
-"""Issue 4's latency and throughput targets, each measured as an A/B in short interleaved slices.
+"""Issues 4's and 18's latency and throughput targets, each measured as an A/B in short
+interleaved slices, and one stream at 30 frames/s.
 
     python bench/targets.py [--pairs 12] [--slice 1.0] [--out bench/results/targets.json]
 
@@ -13,12 +14,16 @@ slices, so both meet the same stretch of the machine:
   ``/_bench/features`` (parse, validate, features): the throughput share and ``/predict``'s p99
   (targets: at least 0.8, at most 50 ms), and the ceiling's own p99;
 - keypoints at 1 connection: ``/predict``'s median against ``/_bench/direct`` (the model run in
-  the handler, no queue; target: at most 1.1 times);
+  the handler, no queue; target: at most 1.1 times), and against the ceiling route (issue 18:
+  at most 0.5 ms above it);
 - the 640 x 480 JPEG with its objects (multipart, 1 connection) against MediaPipe alone on that
   frame: a detector with the server's settings made on the server's core, run back to back
   there between the image slices while the server idles (target: the image path's median at
-  most MediaPipe's plus 5 ms); also against MediaPipe's time inside those requests
-  (``timings_ms.hands``).
+  most MediaPipe's plus 5 ms, issue 18: plus 3 ms); also against MediaPipe's time inside those
+  requests (``timings_ms.hands``);
+- one websocket stream of that frame and its objects at 30 frames/s for ``--stream-s`` seconds
+  (issue 18: answered at 30 frames/s from its second second on, ``bench/load.py``'s
+  ``stream``), with its answers' lag behind their frames.
 
 A busy loop on the server's core for 3 s, first and last, says how much of it the machine took.
 """
@@ -117,6 +122,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--pairs", type=int, default=12)
     parser.add_argument("--slice", type=float, default=1.0, help="seconds per slice")
+    parser.add_argument("--stream-s", type=float, default=10.0, help="the 30 fps stream's length")
     parser.add_argument("--out", type=Path, default=load.ROOT / "bench/results/targets.json")
     args = parser.parse_args()
     os.sched_setaffinity(0, {load.CLIENT_CORE})
@@ -133,8 +139,13 @@ def main() -> None:
         print(f"c=32 /predict {c32['a']}, ceiling {c32['b']}", flush=True)
         c1 = ab(server.port, predict, direct, 1, args.pairs, args.slice)
         print(f"c=1 /predict {c1['a']}, direct {c1['b']}", flush=True)
+        c1c = ab(server.port, predict, ceiling, 1, args.pairs, args.slice)
+        print(f"c=1 /predict {c1c['a']}, ceiling {c1c['b']}", flush=True)
         img = image_against_mediapipe(server.port, args.pairs, args.slice)
         print(f"image {img}", flush=True)
+        jpeg, objects = load.frame_640x480()
+        live = asyncio.run(load.stream(server.port, jpeg, objects, 30, args.stream_s))
+        print(f"stream at 30 frames/s: {live}", flush=True)
     finally:
         server.stop()
     stalls_after = load.stalls(load.SERVER_CORE)
@@ -144,14 +155,20 @@ def main() -> None:
         "c32_p99_ms": c32["a"]["p99_ms"],
         "ceiling_c32_p99_ms": c32["b"]["p99_ms"],
         "c1_median_vs_direct": round(c1["a"]["p50_ms"] / c1["b"]["p50_ms"], 3),
+        "c1_median_minus_ceiling_ms": round(c1c["a"]["p50_ms"] - c1c["b"]["p50_ms"], 3),
         "image_median_minus_mediapipe_ms": round(img["p50_ms"] - img["mediapipe_alone_p50_ms"], 2),
         "image_median_minus_in_request_mediapipe_ms": round(img["p50_ms"] - hands, 2),
+        "stream_30fps_answered_fps": live["answered_fps_after_1s"],
+        "stream_30fps_lag_p50_ms": live["lag_p50_ms"],
     }
+    minus_mediapipe = checks["image_median_minus_mediapipe_ms"]
     targets = {
         "c32_share_of_ceiling": checks["c32_share_of_ceiling"] >= 0.8,
         "c32_p99_ms": checks["c32_p99_ms"] <= 50,
         "c1_median_vs_direct": checks["c1_median_vs_direct"] <= 1.1,
-        "image_median_minus_mediapipe_ms": checks["image_median_minus_mediapipe_ms"] <= 5,
+        "c1_median_minus_ceiling_ms": checks["c1_median_minus_ceiling_ms"] <= 0.5,  # issue 18
+        "image_median_minus_mediapipe_ms": minus_mediapipe <= 5 and minus_mediapipe <= 3,
+        "stream_30fps_answered_fps": checks["stream_30fps_answered_fps"] >= 29.7,  # ≥ 99 %
     }
     print(f"\n{'target':44} {'measured':>10}   met")
     for key, value in checks.items():
@@ -166,7 +183,10 @@ def main() -> None:
                           "rps_ratio_per_pair": c32["rps_ratio_per_pair"]},
         "keypoints_c1": {"predict": c1["a"], "direct": c1["b"],
                          "rps_ratio_per_pair": c1["rps_ratio_per_pair"]},
+        "keypoints_c1_ceiling": {"predict": c1c["a"], "ceiling": c1c["b"],
+                                 "rps_ratio_per_pair": c1c["rps_ratio_per_pair"]},
         "image_640x480": img,
+        "stream_30fps": live,
         "checks": checks,
         "met": targets,
     }  # fmt: skip
