@@ -12,6 +12,8 @@ answers with probability 0.9, about nine in ten are answered right.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 import numpy.typing as npt
 
@@ -34,13 +36,21 @@ def baseline_logits(scores: npt.ArrayLike) -> FloatArray:
 
 
 def batch_probabilities(
-    logits: npt.ArrayLike, counts: npt.ArrayLike, temperature: float
+    logits: npt.ArrayLike, counts: Sequence[int], temperature: float
 ) -> FloatArray:
     """:func:`probabilities` of a padded batch (B, T) in one pass: row ``b``'s first
-    ``counts[b]`` tokens sum to 1, its padding gets 0."""
-    z = np.array(logits, dtype=np.float64)
-    z[np.arange(z.shape[-1]) >= np.asarray(counts)[:, None]] = -np.inf  # exp(-inf) = 0
-    return probabilities(z, temperature)
+    ``counts[b]`` tokens sum to 1, its padding gets 0. On the request's path (each batch): one
+    copy, then in place, and no mask when no row is padded (one hand, or hands of one frame)."""
+    if not temperature > 0:
+        raise ValueError(f"a temperature must be positive, got {temperature}")
+    z: FloatArray = np.array(logits, dtype=np.float64)  # a copy: the input stays as it was
+    if min(counts) < z.shape[-1]:
+        z[np.arange(z.shape[-1]) >= np.asarray(counts)[:, None]] = -np.inf  # exp(-inf) = 0
+    z /= temperature
+    z -= z.max(axis=-1, keepdims=True)
+    np.exp(z, out=z)
+    z /= z.sum(axis=-1, keepdims=True)
+    return z
 
 
 def probabilities(logits: npt.ArrayLike, temperature: float) -> FloatArray:
