@@ -44,7 +44,9 @@ def batch_probabilities(
     if not temperature > 0:
         raise ValueError(f"a temperature must be positive, got {temperature}")
     z: FloatArray = np.array(logits, dtype=np.float64)  # a copy: the input stays as it was
-    if min(counts) < z.shape[-1]:
+    if len(counts) != z.shape[0]:
+        raise ValueError(f"{len(counts)} counts for a batch of {z.shape[0]} rows")
+    if len(counts) and min(counts) < z.shape[-1]:
         z[np.arange(z.shape[-1]) >= np.asarray(counts)[:, None]] = -np.inf  # exp(-inf) = 0
     z /= temperature
     z -= z.max(axis=-1, keepdims=True)

@@ -102,3 +102,16 @@ def test_a_padded_batch_gets_each_hands_own_probabilities() -> None:
         np.testing.assert_allclose(out[b, :n], probabilities(logits[b, :n], 1.7), rtol=1e-12)
         assert (out[b, n:] == 0).all()  # exp(-inf): exactly 0
     assert np.isfinite(logits).all()  # the input is not changed in place
+
+
+def test_batch_probabilities_of_unpadded_rows_and_edge_cases() -> None:
+    logits = np.random.default_rng(4).normal(0, 3, size=(3, 5)).astype(np.float32)
+    before = logits.copy()
+    out = batch_probabilities(logits, np.array([5, 5, 5]), 0.8)  # no row padded: no mask
+    np.testing.assert_allclose(out, probabilities(logits, 0.8), rtol=1e-12)
+    assert out.dtype == np.float64 and (logits == before).all()
+    assert batch_probabilities(np.zeros((0, 5)), [], 1.0).shape == (0, 5)
+    with pytest.raises(ValueError, match="2 counts for a batch of 3"):
+        batch_probabilities(logits, [5, 5], 1.0)
+    with pytest.raises(ValueError, match="positive"):
+        batch_probabilities(logits, [5, 5, 5], 0.0)
