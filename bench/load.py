@@ -325,6 +325,8 @@ class Server:
             except OSError:
                 pass
             if self.proc.poll() is not None or time.monotonic() > deadline:
+                self.proc.kill()  # not left running on the server's core
+                self.proc.wait()
                 raise RuntimeError("the server did not start")
             time.sleep(0.3)
 

@@ -86,11 +86,12 @@ class Config:
         # the peers' model, with idle spinning off (the default)
         return Server({"MMITF_DEFAULT_MODEL": "mmitf3", "MMITF_IDLE_SPIN_MS": "0", **self.mmitf})
 
-    def stop(self, server: Server, ray_python: str | None) -> None:
-        server.stop()
-        if self.ray:  # whatever of Ray outlived its driver's shutdown
-            ray = Path(ray_python or sys.executable).parent / "ray"
-            subprocess.run([str(ray), "stop", "--force"], capture_output=True, check=False)
+    def stop(self, server: Server | None, ray_python: str | None) -> None:
+        if server is not None:
+            server.stop()
+        if self.ray:  # whatever of Ray outlived its driver's shutdown, or its failed start
+            stop = [ray_python or sys.executable, "-m", "ray.scripts.scripts", "stop", "--force"]
+            subprocess.run(stop, capture_output=True, check=False)
 
 
 CONFIGS = [
@@ -112,8 +113,8 @@ RAY_CONFIGS = [
 def ray_python(given: str | None) -> str | None:
     """The Python that runs Ray Serve: ``given``, else this one if it has Ray, else none (the
     Ray configurations are left out)."""
-    if given:
-        return given
+    if given:  # absolute: Popen runs it from the repository's root
+        return str(Path.cwd() / (shutil.which(given) or given))  # not resolve(): a venv's link
     has = subprocess.run([sys.executable, "-c", "import ray.serve"], capture_output=True)
     return sys.executable if has.returncode == 0 else None
 
@@ -161,7 +162,11 @@ def answers(port: int, request: bytes, within_s: float) -> bool:
 
 
 def measure(cfg: Config, body: bytes, body_file: Path, args: argparse.Namespace) -> dict[str, Any]:
-    server = cfg.start(args.ray_python)
+    try:
+        server = cfg.start(args.ray_python)
+    except RuntimeError:
+        cfg.stop(None, args.ray_python)
+        raise
     try:
         # the answer must be a 200, or the figures would be of an error path
         request = http_request(cfg.path, body, "application/json")

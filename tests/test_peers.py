@@ -1,6 +1,7 @@
-"""The peer servers of ``bench/peers.py`` (``bench/peer_servers.py``) differ from mmitf only in
-the serving layer: on the benchmark's body they score every object as mmitf's ``POST /predict``
-does with the same model, or the comparison would not be of serving layers alone."""
+"""The peer servers of ``bench/peers.py`` (``bench/peer_servers.py``; ``bench/peer_ray.py`` runs
+its functions under Ray Serve, which is not installed here) differ from mmitf only in the
+serving layer: on the benchmark's body they score every object as mmitf's ``POST /predict`` does
+with the same model, or the comparison would not be of serving layers alone."""
 
 from __future__ import annotations
 
@@ -23,19 +24,26 @@ TOLERANCE = 1e-6  # float32 scores; the same graph and inputs, perhaps another k
 
 
 def peer(kind: str, monkeypatch: pytest.MonkeyPatch) -> ModuleType:
+    """``bench.peer_servers`` imported afresh with ``PEER=kind`` (it reads it at import)."""
     monkeypatch.setenv("PEER", kind)
     monkeypatch.syspath_prepend(str(ROOT))
-    import bench.peer_servers as module
+    _forget()
+    return importlib.import_module("bench.peer_servers")
 
-    return importlib.reload(module)  # PEER is read at import
+
+def _forget() -> None:
+    sys.modules.pop("bench.peer_servers", None)
+    if (package := sys.modules.get("bench")) is not None and hasattr(package, "peer_servers"):
+        delattr(package, "peer_servers")
 
 
 @pytest.fixture(scope="module")
 def body() -> dict[str, Any]:
-    sys.path.insert(0, str(ROOT))
-    from bench.peers import body_1280x720
+    with pytest.MonkeyPatch.context() as patch:
+        patch.syspath_prepend(str(ROOT))
+        from bench.peers import body_1280x720
 
-    parsed: dict[str, Any] = json.loads(body_1280x720())
+        parsed: dict[str, Any] = json.loads(body_1280x720())
     return parsed
 
 
@@ -51,7 +59,7 @@ def mmitf_scores(body: dict[str, Any]) -> dict[int, float]:
 @pytest.fixture
 def restore_peer_module() -> Iterator[None]:
     yield
-    sys.modules.pop("bench.peer_servers", None)
+    _forget()  # the next import reads PEER again
 
 
 @pytest.mark.parametrize("kind", ["plain", "batch", "batch_orjson"])
@@ -93,3 +101,23 @@ def test_an_unknown_peer_is_refused(
 ) -> None:
     with pytest.raises(SystemExit, match="minimal, plain, batch"):
         peer("nonesuch", monkeypatch)
+
+
+def test_the_ray_peers_functions_score_what_mmitf_scores(
+    body: dict[str, Any],
+    mmitf_scores: dict[int, float],
+    monkeypatch: pytest.MonkeyPatch,
+    restore_peer_module: None,
+) -> None:
+    """What ``bench/peer_ray.py``'s replica runs, without Ray: the module with ``PEER=ray`` (no
+    session, no routes of its own), the request model, the features, ``run`` on the replica's
+    own session, and the answer."""
+    module = peer("ray", monkeypatch)
+    assert module.session is None
+    assert not [r for r in module.app.routes if getattr(r, "path", "") == "/rank"]
+    session = module.make_session(module.MODEL)
+    request = module.Body.model_validate(body)
+    (scores,) = module.run([module.features(request)], session)
+    answer = module.ranked(scores, len(request.objects))
+    got = {e["index"]: e["score"] for e in answer["ranking"]} | {-1: answer["none_score"]}
+    assert got == pytest.approx(mmitf_scores, abs=TOLERANCE)
