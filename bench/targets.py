@@ -157,17 +157,20 @@ def main() -> None:
         "c1_median_vs_direct": round(c1["a"]["p50_ms"] / c1["b"]["p50_ms"], 3),
         "c1_median_minus_ceiling_ms": round(c1c["a"]["p50_ms"] - c1c["b"]["p50_ms"], 3),
         "image_median_minus_mediapipe_ms": round(img["p50_ms"] - img["mediapipe_alone_p50_ms"], 2),
+        "image_median_minus_mediapipe_ms_issue_18": round(
+            img["p50_ms"] - img["mediapipe_alone_p50_ms"], 2
+        ),
         "image_median_minus_in_request_mediapipe_ms": round(img["p50_ms"] - hands, 2),
         "stream_30fps_answered_fps": live["answered_fps_after_1s"],
         "stream_30fps_lag_p50_ms": live["lag_p50_ms"],
     }
-    minus_mediapipe = checks["image_median_minus_mediapipe_ms"]
     targets = {
         "c32_share_of_ceiling": checks["c32_share_of_ceiling"] >= 0.8,
         "c32_p99_ms": checks["c32_p99_ms"] <= 50,
         "c1_median_vs_direct": checks["c1_median_vs_direct"] <= 1.1,
         "c1_median_minus_ceiling_ms": checks["c1_median_minus_ceiling_ms"] <= 0.5,  # issue 18
-        "image_median_minus_mediapipe_ms": minus_mediapipe <= 5 and minus_mediapipe <= 3,
+        "image_median_minus_mediapipe_ms": checks["image_median_minus_mediapipe_ms"] <= 5,
+        "image_median_minus_mediapipe_ms_issue_18": checks["image_median_minus_mediapipe_ms"] <= 3,
         "stream_30fps_answered_fps": checks["stream_30fps_answered_fps"] >= 29.7,  # ≥ 99 %
     }
     print(f"\n{'target':44} {'measured':>10}   met")
