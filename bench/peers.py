@@ -3,7 +3,8 @@ differ from it only in the serving layer (``bench/peer_servers.py``), on the sam
 (``weights/mmitf3.onnx``) and feature code.
 
     python bench/peers.py [--rounds 3] [--seconds 20] [--warmup 5] [--only NAME ...]
-                          [--ray-python PATH] [--out bench/results/peers.json]
+                          [--slices 10] [--slice 1.0] [--ray-python PATH]
+                          [--out bench/results/peers.json]
 
 Each server runs pinned to core 0; the load comes from core 1: wrk (Debian's ``wrk``; one
 thread, 32 connections, ``bench/wrk_post.lua``) for throughput, and a client that times every
@@ -11,7 +12,12 @@ request (``bench/load.py``'s closed loop: wrk's percentiles are skewed at low co
 median at one connection. Per round every configuration is started, warmed for ``--warmup`` s,
 measured and stopped, in an order turned by one each round; this machine's speed moves by up to
 2x within an hour, so the table reports each figure's median over the rounds (min..max) and the
-ratios within each round. Ray Serve (``bench/peer_ray.py``, in its default proxy and in its
+ratios within each round. The medians at one connection move with the machine's speed by more
+than the differences between servers, so they are also taken side by side (``--slices``, after
+the rounds): the servers that run in this Python (not Ray) all started at once on the server's
+core, each idle while another is measured, and one connection's requests sent to each in turn in
+slices of ``--slice`` seconds, the order reversed every other pass, each server's latencies
+pooled. Ray Serve (``bench/peer_ray.py``, in its default proxy and in its
 high-throughput mode) is among them when ``--ray-python`` names a Python that has
 ``ray[serve]==2.60.0`` (a virtual environment of its own, as that file says; Ray is not a
 dependency of the project), or when this Python has it.
@@ -31,6 +37,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -187,12 +195,41 @@ def measure(cfg: Config, body: bytes, body_file: Path, args: argparse.Namespace)
     }
 
 
+def side_by_side(
+    configs: list[Config], body: bytes, slices: int, seconds: float
+) -> dict[str, dict[str, Any]]:
+    """One connection's latencies on every configuration, in turns of ``seconds`` on servers
+    that all run at once (each idle while another is measured)."""
+    servers: dict[str, Server] = {}
+    try:
+        for cfg in configs:
+            servers[cfg.name] = cfg.start(None)
+        requests = {cfg.name: http_request(cfg.path, body, "application/json") for cfg in configs}
+        latencies: dict[str, list[float]] = {cfg.name: [] for cfg in configs}
+        for name, server in servers.items():  # warm, and a 200 or nothing
+            if not answers(server.port, requests[name], 0.0):
+                raise RuntimeError(f"{name} does not answer 200")
+        for k in range(slices):
+            for cfg in configs if k % 2 == 0 else configs[::-1]:
+                port = servers[cfg.name].port
+                asyncio.run(closed_loop(port, requests[cfg.name], 1, seconds,
+                                        latencies=latencies[cfg.name]))  # fmt: skip
+    finally:
+        for server in servers.values():
+            server.stop()
+    return {name: {"requests": len(v), "p50_ms": round(statistics.median(v) * 1e3, 3),
+                   "p99_ms": round(float(np.quantile(v, 0.99)) * 1e3, 3)}
+            for name, v in latencies.items()}  # fmt: skip
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--seconds", type=float, default=20.0)
     parser.add_argument("--warmup", type=float, default=5.0)
     parser.add_argument("--only", nargs="*", help="configurations whose name contains these")
+    parser.add_argument("--slices", type=int, default=10, help="side-by-side passes at c=1")
+    parser.add_argument("--slice", type=float, default=1.0, help="seconds a server a pass")
     parser.add_argument("--ray-python", help="a Python with ray[serve]==2.60.0 (bench/peer_ray.py)")
     parser.add_argument("--out", type=Path, default=ROOT / "bench/results/peers.json")
     args = parser.parse_args()
@@ -218,19 +255,28 @@ def main() -> None:
             rounds.append(got)
     finally:
         body_file.unlink(missing_ok=True)
+    local = [c for c in configs if not c.ray]
+    paired: dict[str, dict[str, Any]] = {}
+    if args.slices > 0 and local:
+        paired = side_by_side(local, body, args.slices, args.slice)
+        for name, figures in paired.items():
+            print(f"side by side at 1 connection: {name}: {figures}", flush=True)
 
     def ratios(of: str, to: str, key: str) -> list[float]:
         return [round(g[of][key] / g[to][key], 3) for g in rounds if of in g and to in g]
 
     table = []
-    print(f"\n{'server (one core)':46} {'req/s at 32: median (min..max)':>32} {'p50 at 1, ms':>14}")
+    print(f"\n{'server (one core)':46} {'req/s at 32: median (min..max)':>32} {'p50 at 1, ms':>14}"
+          f" {'side by side':>13}")  # fmt: skip
     for cfg in configs:
         rps = [g[cfg.name]["rps_32"] for g in rounds]
         p50 = [g[cfg.name]["p50_ms_1"] for g in rounds]
-        row = {"name": cfg.name, "rps_32": rps, "p50_ms_1": p50}
+        beside = paired.get(cfg.name, {}).get("p50_ms")
+        row = {"name": cfg.name, "rps_32": rps, "p50_ms_1": p50, "p50_ms_1_side_by_side": beside}
         table.append(row)
         spread = f"{statistics.median(rps):,.0f} ({min(rps):,.0f}..{max(rps):,.0f})"
-        print(f"{cfg.name:46} {spread:>32} {statistics.median(p50):>14.2f}")
+        shown = "" if beside is None else f"{beside:.2f}"
+        print(f"{cfg.name:46} {spread:>32} {statistics.median(p50):>14.2f} {shown:>13}")
     summary = {
         "predict_over_batcher_32": ratios(MMITF, BATCHER, "rps_32"),
         "predict_over_ceiling_32": ratios(MMITF, CEILING, "rps_32"),
@@ -242,7 +288,15 @@ def main() -> None:
             if MMITF in g and CEILING in g
         ],
     }
-    print("\nper round:")
+    if MMITF in paired:
+        p50 = {name: figures["p50_ms"] for name, figures in paired.items()}
+        if PLAIN in p50:
+            summary["side_by_side_predict_over_plain_p50_1"] = round(p50[MMITF] / p50[PLAIN], 3)
+        if CEILING in p50:
+            summary["side_by_side_predict_minus_ceiling_p50_1_ms"] = round(
+                p50[MMITF] - p50[CEILING], 3
+            )
+    print("\nper round (side by side: one figure):")
     for k, v in summary.items():
         print(f"  {k}: {v}")
     result = {
@@ -251,6 +305,7 @@ def main() -> None:
         "body": {"image": list(SIZE), "landmarks": 21, "objects": 10, "bytes": len(body)},
         "rounds": rounds,
         "table": table,
+        "side_by_side_1": {"slices": args.slices, "slice_s": args.slice, "servers": paired},
         "ratios": summary,
     }
     args.out.write_text(json.dumps(result, indent=1) + "\n")
