@@ -39,28 +39,28 @@ def batch_probabilities(
     logits: npt.ArrayLike, counts: Sequence[int], temperature: float
 ) -> FloatArray:
     """:func:`probabilities` of a padded batch (B, T) in one pass: row ``b``'s first
-    ``counts[b]`` tokens sum to 1, its padding gets 0. On the request's path (each batch): one
-    copy, then in place, and no mask when no row is padded (one hand, or hands of one frame)."""
-    if not temperature > 0:
-        raise ValueError(f"a temperature must be positive, got {temperature}")
+    ``counts[b]`` tokens sum to 1, its padding gets 0 (no mask when no row is padded: one hand,
+    or the hands of one frame)."""
     z: FloatArray = np.array(logits, dtype=np.float64)  # a copy: the input stays as it was
     if len(counts) != z.shape[0]:
         raise ValueError(f"{len(counts)} counts for a batch of {z.shape[0]} rows")
     if len(counts) and min(counts) < z.shape[-1]:
         z[np.arange(z.shape[-1]) >= np.asarray(counts)[:, None]] = -np.inf  # exp(-inf) = 0
+    return _softmax(z, temperature)
+
+
+def probabilities(logits: npt.ArrayLike, temperature: float) -> FloatArray:
+    """softmax(logits / temperature) over the last axis: one hand's tokens sum to 1."""
+    return _softmax(np.array(logits, dtype=np.float64), temperature)
+
+
+def _softmax(z: FloatArray, temperature: float) -> FloatArray:
+    """softmax(z / temperature) over the last axis, in ``z`` itself (a copy of the caller's):
+    on the request's path, one allocation instead of one per step."""
+    if not temperature > 0:
+        raise ValueError(f"a temperature must be positive, got {temperature}")
     z /= temperature
     z -= z.max(axis=-1, keepdims=True)
     np.exp(z, out=z)
     z /= z.sum(axis=-1, keepdims=True)
     return z
-
-
-def probabilities(logits: npt.ArrayLike, temperature: float) -> FloatArray:
-    """softmax(logits / temperature) over the last axis: one hand's tokens sum to 1."""
-    if not temperature > 0:
-        raise ValueError(f"a temperature must be positive, got {temperature}")
-    z = np.asarray(logits, dtype=np.float64) / temperature
-    z = z - z.max(axis=-1, keepdims=True)
-    e = np.exp(z)
-    out: FloatArray = e / e.sum(axis=-1, keepdims=True)
-    return out
