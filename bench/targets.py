@@ -157,26 +157,31 @@ def main() -> None:
         "c1_median_vs_direct": round(c1["a"]["p50_ms"] / c1["b"]["p50_ms"], 3),
         "c1_median_minus_ceiling_ms": round(c1c["a"]["p50_ms"] - c1c["b"]["p50_ms"], 3),
         "image_median_minus_mediapipe_ms": round(img["p50_ms"] - img["mediapipe_alone_p50_ms"], 2),
-        "image_median_minus_mediapipe_ms_issue_18": round(
-            img["p50_ms"] - img["mediapipe_alone_p50_ms"], 2
-        ),
         "image_median_minus_in_request_mediapipe_ms": round(img["p50_ms"] - hands, 2),
         "stream_30fps_answered_fps": live["answered_fps_after_1s"],
         "stream_30fps_lag_p50_ms": live["lag_p50_ms"],
     }
-    targets = {
-        "c32_share_of_ceiling": checks["c32_share_of_ceiling"] >= 0.8,
-        "c32_p99_ms": checks["c32_p99_ms"] <= 50,
-        "c1_median_vs_direct": checks["c1_median_vs_direct"] <= 1.1,
-        "c1_median_minus_ceiling_ms": checks["c1_median_minus_ceiling_ms"] <= 0.5,  # issue 18
-        "image_median_minus_mediapipe_ms": checks["image_median_minus_mediapipe_ms"] <= 5,
-        "image_median_minus_mediapipe_ms_issue_18": checks["image_median_minus_mediapipe_ms"] <= 3,
-        "stream_30fps_answered_fps": checks["stream_30fps_answered_fps"] >= 29.7,  # ≥ 99 %
-    }
+    # (the bar's name, the figure it is on, met): issue 4's bars, then issue 18's
+    bars = [
+        ("c32_share_of_ceiling", "c32_share_of_ceiling", checks["c32_share_of_ceiling"] >= 0.8),
+        ("c32_p99_ms", "c32_p99_ms", checks["c32_p99_ms"] <= 50),
+        ("c1_median_vs_direct", "c1_median_vs_direct", checks["c1_median_vs_direct"] <= 1.1),
+        ("image_median_minus_mediapipe_ms", "image_median_minus_mediapipe_ms",
+         checks["image_median_minus_mediapipe_ms"] <= 5),
+        ("c1_median_minus_ceiling_ms", "c1_median_minus_ceiling_ms",
+         checks["c1_median_minus_ceiling_ms"] <= 0.5),
+        ("image_median_minus_mediapipe_ms_issue_18", "image_median_minus_mediapipe_ms",
+         checks["image_median_minus_mediapipe_ms"] <= 3),
+        ("stream_30fps_answered_fps", "stream_30fps_answered_fps",
+         checks["stream_30fps_answered_fps"] >= 29.7),  # ≥ 99 % of the frames
+    ]  # fmt: skip
+    targets = {name: met for name, _, met in bars}
     print(f"\n{'target':44} {'measured':>10}   met")
-    for key, value in checks.items():
-        met = targets.get(key)
-        print(f"{key:44} {value:>10}   {'' if met is None else ('yes' if met else 'no')}")
+    for name, figure, met in bars:
+        print(f"{name:44} {checks[figure]:>10}   {'yes' if met else 'no'}")
+    barred = {figure for _, figure, _ in bars}
+    for key in (k for k in checks if k not in barred):  # figures with no bar, in their order
+        print(f"{key:44} {checks[key]:>10}")
     print(f"server core stalls: before {stalls_before}, after {stalls_after}")
     result = {
         "pairs": args.pairs,
