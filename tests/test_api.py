@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
+from app.errors import ServiceError, send_error
 from app.main import create_app
 from app.routes.predict import FORM_FIELDS
 from app.schemas import PredictResponse
@@ -427,6 +428,34 @@ def test_a_raw_image_without_objects_says_to_send_them(client, annotations) -> N
                     headers={"content-type": "image/jpeg"})  # fmt: skip
     assert error_of(r) == (422, "objects_required")
     assert "objects" in r.json()["error"]["message"]
+
+
+def test_frames_are_served_before_the_routing_as_the_route_serves_them(annotations) -> None:  # type: ignore[no-untyped-def]
+    """PredictFront serves a frame (multipart, or a raw JPEG) with the route's own function:
+    with the routing behind the front answering 404 to everything, frames are still answered,
+    errors included, and a content type the front does not take goes on to the routing."""
+    from app.routes.front import PredictFront
+
+    async def no_routes(scope, receive, send):  # type: ignore[no-untyped-def]
+        await send_error(send, ServiceError("routed", code="not_found"))
+
+    objects = json.dumps([{"label": o["label"], "box": o["box"]}
+                          for o in annotations["frame1.jpg"]["objects"]])  # fmt: skip
+    image = ("frame1.jpg", jpeg(TABLETOP / "frame1.jpg"), "image/jpeg")
+    with TestClient(create_app(settings())) as c:
+        front = c.app.middleware_stack  # type: ignore[attr-defined]
+        while not isinstance(front, PredictFront):
+            front = front.app
+        front.app = no_routes
+        r = c.post("/predict", files={"image": image}, data={"objects": objects})
+        assert r.status_code == 200, r.text
+        assert r.json()["hands"][0]["target"]["label"] == annotations["frame1.jpg"]["target"]
+        r = c.post("/predict", files={"image": image}, data={"objcts": objects})
+        assert error_of(r) == (422, "invalid_input") and "'objcts'" in r.text, r.text
+        r = c.post("/predict", content=image[1], headers={"content-type": "image/jpeg"})
+        assert error_of(r) == (422, "objects_required")
+        r = c.post("/predict", content=b"x", headers={"content-type": "text/plain"})
+        assert r.json()["error"]["message"] == "routed"
 
 
 def png_of(width: int, height: int) -> bytes:

@@ -1,6 +1,7 @@
 """What is served before the routing, behind the keys and rate limits (``app/security.py``):
 ``POST /predict`` (refused from its head when the batching queue would refuse it, a JSON body
-served straight off the ASGI connection: ``app/routes/keypoints.py``) and the Open Inference
+served straight off the ASGI connection: ``app/routes/keypoints.py``; a frame by the route's own
+function, :func:`app.routes.predict.frame_answer`, on a bare request) and the Open Inference
 Protocol's ``POST /v2/models/{name}/infer`` (``app/routes/v2.py``). Both are the requests a
 robot sends at video rates, and for both the framework's routing and request objects cost more
 than the work (``docs/benchmarks.md``); every other request goes on to the routes, and what a
@@ -11,11 +12,13 @@ from __future__ import annotations
 import logging
 from typing import Any
 
+from starlette.requests import Request
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.errors import ClientGone, ServiceError, send_error
 from app.routes import v2
 from app.routes.keypoints import _JSON_HEADERS, content_type, keypoints_answer, shed_early
+from app.routes.predict import FRAME_TYPES, frame_answer
 
 log = logging.getLogger("mmitf")
 
@@ -24,9 +27,10 @@ class PredictFront:
     """``POST /predict`` and ``POST /v2/models/{name}/infer`` ahead of the routing, behind the
     keys and rate limits. ``/predict``: refused from its head when the batching queue would
     refuse it (:func:`shed_early`; a refusal costs a fraction of a served request only when it
-    skips the routing and the body), and a JSON body served from here
-    (:func:`keypoints_answer`); an infer request: :func:`app.routes.v2.answer_infer`. Anything
-    else goes on to the routes."""
+    skips the routing and the body), a JSON body served from here (:func:`keypoints_answer`),
+    a frame (multipart, JPEG or PNG) by :func:`~app.routes.predict.frame_answer` (FastAPI's
+    routing took ≈0.2 ms of a frame's request, ``docs/benchmarks.md``); an infer request:
+    :func:`app.routes.v2.answer_infer`. Anything else goes on to the routes."""
 
     def __init__(self, app: ASGIApp, state: Any) -> None:
         self.app = app
@@ -46,10 +50,15 @@ class PredictFront:
         if refused := shed_early(scope, self.state):
             await send_error(send, refused)
             return
-        if scope["method"] != "POST" or content_type(scope) != "application/json":
-            await self.app(scope, receive, send)
+        kind = content_type(scope) if scope["method"] == "POST" else None
+        if kind != "application/json" and kind not in FRAME_TYPES:
+            await self.app(scope, receive, send)  # another method (405), another type (415)
             return
         try:
+            if kind != "application/json":  # a frame: the route's own function, unrouted
+                response = await frame_answer(Request(scope, receive))
+                await response(scope, receive, send)
+                return
             payload = await keypoints_answer(self.state, scope, receive)
         except ServiceError as err:
             await send_error(send, err)

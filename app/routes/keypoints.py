@@ -1,7 +1,8 @@
 """``POST /predict`` before routing: a request's head read from the ASGI scope, a refusal decided
 from it (the early shed), and a keypoints body (JSON) served from here, straight off the ASGI
-connection (``app/routes/front.py``); frames go on to the route (``app/routes/predict.py``), which
-documents the operation and reads its head with the same functions.
+connection (``app/routes/front.py``); frames are served there too, by the route's own function
+(``app/routes/predict.py``, whose route documents the operation and reads its head with the same
+functions).
 
 Why a keypoints request skips the framework: at 32 concurrent requests on one core, Starlette's
 and FastAPI's routing, request objects, dependency resolution and exception middleware took

@@ -46,6 +46,7 @@ router = APIRouter(tags=["predict"])
 
 _OBJECTS = TypeAdapter(list[ObjectIn])
 _IMAGE_TYPES = ("image/jpeg", "image/png")
+FRAME_TYPES = frozenset(("multipart/form-data", *_IMAGE_TYPES))  # served by frame_answer
 
 _ERRORS: dict[int | str, dict[str, Any]] = {
     code: {"model": ErrorResponse, "description": text}
@@ -194,11 +195,19 @@ async def predict(request: Request) -> Response:
     Each hand's objects come back ranked by score; the top token is the answer, the non-object
     token meaning "not pointing".
     """
-    state, pipeline = serving(request)
-    settings = state.settings
     if content_type(request.scope) == "application/json":  # PredictFront serves these before
+        state, _ = serving(request)
         answer = await keypoints_answer(state, request.scope, request.receive)
         return Response(answer, media_type="application/json")
+    return await frame_answer(request)
+
+
+async def frame_answer(request: Request) -> Response:
+    """The answer to a frame: multipart with its objects, or a raw JPEG / PNG body (for any
+    other content type, the 415). ``PredictFront`` serves frames with it before the routing, on
+    a bare Starlette request; the route does when called without the front."""
+    state, pipeline = serving(request)
+    settings = state.settings
     params, deadline_ms = read_params(request.scope)
     model, top_k, scene = params.model, params.top_k, params.scene
     deadline = pipeline.deadline(deadline_ms)
