@@ -21,7 +21,8 @@
 - MediaPipe on a real 640 x 480 photo (``../shared/data/images/tabletop/frame1.jpg``): a fresh
   video-mode instance's first frame against later ones, and the first frame of a spare (what a
   stream gets: ``HandFinder.stream_detector``, already run on a blank frame);
-  ONNX Runtime's first run right after a MediaPipe frame against the next;
+  ONNX Runtime's first run right after a MediaPipe frame against the next, and after a frame
+  and a 5 ms pause;
 - a stream's MediaPipe on one pointing hand, tracking up to 4 hands against 1, and on two hands,
   tracking up to 4 against 2; with 4, its palm detector looking for more hands on every frame,
   every second or every third (``MMITF_STREAM_PALM_EVERY``);
@@ -363,7 +364,7 @@ def mediapipe_start_and_cold_onnx() -> dict[str, float]:
     hands.close()
     engine = MMITFEngine(ROOT / "weights" / "mmitf3.onnx")
     batch = random_batch(1, 11, np.random.default_rng(0))
-    after_mp, next_run = [], []
+    after_mp, next_run, after_pause = [], [], []
     with HandDetector() as d:
         for _ in range(40):
             d.detect(rgb)
@@ -373,10 +374,18 @@ def mediapipe_start_and_cold_onnx() -> dict[str, float]:
             t = time.perf_counter()
             engine.scores(batch)
             next_run.append(time.perf_counter() - t)
+            # a pause after the frame: were MediaPipe's threads still spinning on the core, the
+            # run would be back to its speed; were its caches the cause, it would not
+            d.detect(rgb)
+            time.sleep(0.005)
+            t = time.perf_counter()
+            engine.scores(batch)
+            after_pause.append(time.perf_counter() - t)
     ms = lambda v: round(statistics.median(v) * 1e3, 2)  # noqa: E731
     return {"fresh_first_frame_ms": ms(first), "later_frames_ms": ms(later),
             "spare_first_frame_ms": ms(spare_first),
-            "onnx_after_mediapipe_ms": ms(after_mp), "onnx_next_run_ms": ms(next_run)}  # fmt: skip
+            "onnx_after_mediapipe_ms": ms(after_mp), "onnx_next_run_ms": ms(next_run),
+            "onnx_after_mediapipe_and_5ms_pause_ms": ms(after_pause)}  # fmt: skip
 
 
 def tracking_max_hands() -> dict[str, float]:
