@@ -29,7 +29,7 @@ class PredictFront:
     refuse it (:func:`shed_early`; a refusal costs a fraction of a served request only when it
     skips the routing and the body), a JSON body served from here (:func:`keypoints_answer`),
     a frame (multipart, JPEG or PNG) by :func:`~app.routes.predict.frame_answer` (FastAPI's
-    routing took ≈0.2 ms of a frame's request, ``docs/benchmarks.md``); an infer request:
+    routing took ≈0.15 ms of a frame's request, ``bench/frame_stages.py``); an infer request:
     :func:`app.routes.v2.answer_infer`. Anything else goes on to the routes."""
 
     def __init__(self, app: ASGIApp, state: Any) -> None:
