@@ -430,11 +430,14 @@ def test_a_raw_image_without_objects_says_to_send_them(client, annotations) -> N
     assert "objects" in r.json()["error"]["message"]
 
 
-def test_frames_are_served_before_the_routing_as_the_route_serves_them(annotations) -> None:  # type: ignore[no-untyped-def]
+def test_frames_are_served_before_the_routing_as_the_route_serves_them(  # type: ignore[no-untyped-def]
+    annotations, monkeypatch
+) -> None:
     """PredictFront serves a frame (multipart, or a raw JPEG) with the route's own function:
-    with the routing behind the front answering 404 to everything, frames are still answered,
-    errors included, and a content type the front does not take goes on to the routing."""
-    from app.routes.front import PredictFront
+    with the routing behind the front answering "routed" to everything, frames are still
+    answered, errors included, and a content type the front does not take goes on to the
+    routing; with frames passed on to the routing instead, the route answers each the same."""
+    from app.routes import front as front_module
 
     async def no_routes(scope, receive, send):  # type: ignore[no-untyped-def]
         await send_error(send, ServiceError("routed", code="not_found"))
@@ -442,20 +445,57 @@ def test_frames_are_served_before_the_routing_as_the_route_serves_them(annotatio
     objects = json.dumps([{"label": o["label"], "box": o["box"]}
                           for o in annotations["frame1.jpg"]["objects"]])  # fmt: skip
     image = ("frame1.jpg", jpeg(TABLETOP / "frame1.jpg"), "image/jpeg")
+    requests = [
+        {"files": {"image": image}, "data": {"objects": objects}},
+        {"files": {"image": image}, "data": {"objcts": objects}},
+        {"content": image[1], "headers": {"content-type": "image/jpeg"}},
+    ]
+
+    def answers(c):  # type: ignore[no-untyped-def]
+        out = []
+        for kw in requests:
+            r = c.post("/predict", **kw)
+            body = r.json()
+            body.pop("timings_ms", None)
+            body.get("error", {}).pop("request_id", None)
+            out.append((r.status_code, body))
+        return out
+
     with TestClient(create_app(settings())) as c:
         front = c.app.middleware_stack  # type: ignore[attr-defined]
-        while not isinstance(front, PredictFront):
+        while not isinstance(front, front_module.PredictFront):
             front = front.app
-        front.app = no_routes
-        r = c.post("/predict", files={"image": image}, data={"objects": objects})
-        assert r.status_code == 200, r.text
-        assert r.json()["hands"][0]["target"]["label"] == annotations["frame1.jpg"]["target"]
-        r = c.post("/predict", files={"image": image}, data={"objcts": objects})
-        assert error_of(r) == (422, "invalid_input") and "'objcts'" in r.text, r.text
-        r = c.post("/predict", content=image[1], headers={"content-type": "image/jpeg"})
-        assert error_of(r) == (422, "objects_required")
+        routing, front.app = front.app, no_routes
+        served = answers(c)
+        (ok, hands), (bad, error), (raw, needs) = served
+        assert ok == 200 and hands["hands"][0]["target"]["label"] == "red", hands
+        assert (bad, error["error"]["code"]) == (422, "invalid_input") and "'objcts'" in str(error)
+        assert (raw, needs["error"]["code"]) == (422, "objects_required")
         r = c.post("/predict", content=b"x", headers={"content-type": "text/plain"})
         assert r.json()["error"]["message"] == "routed"
+        front.app = routing
+        monkeypatch.setattr(front_module, "FRAME_TYPES", frozenset())  # frames to the route
+        assert answers(c) == served
+
+
+def test_a_frame_whose_answer_fails_midway_is_not_answered_twice(annotations) -> None:  # type: ignore[no-untyped-def]
+    """A send that fails once a frame's answer has started (the connection broke) reaches the
+    server as it is: no error answer is started after it."""
+    objects = json.dumps([{"label": o["label"], "box": o["box"]}
+                          for o in annotations["frame1.jpg"]["objects"]])  # fmt: skip
+    image = ("frame1.jpg", jpeg(TABLETOP / "frame1.jpg"), "image/jpeg")
+    app = create_app(settings())
+
+    async def breaking(scope, receive, send):  # type: ignore[no-untyped-def]
+        async def send_until_the_body(message):  # type: ignore[no-untyped-def]
+            if scope.get("path") == "/predict" and message["type"] == "http.response.body":
+                raise OSError("the connection broke")
+            await send(message)
+
+        await app(scope, receive, send_until_the_body)
+
+    with TestClient(breaking) as c, pytest.raises(OSError, match="the connection broke"):
+        c.post("/predict", files={"image": image}, data={"objects": objects})
 
 
 def png_of(width: int, height: int) -> bytes:

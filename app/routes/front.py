@@ -5,7 +5,11 @@ function, :func:`app.routes.predict.frame_answer`, on a bare request) and the Op
 Protocol's ``POST /v2/models/{name}/infer`` (``app/routes/v2.py``). Both are the requests a
 robot sends at video rates, and for both the framework's routing and request objects cost more
 than the work (``docs/benchmarks.md``); every other request goes on to the routes, and what a
-client sees is the same either way."""
+client sees is the same either way, but for a 500 from a bug of ours: answered here, it carries
+the request id and the CORS headers, and the connection stays open (the framework's own 500
+comes from outside those middlewares and closes it). FastAPI's native OpenTelemetry
+(``MMITF_OTEL``) names the spans of these requests by their method alone: only its routing
+knows the route."""
 
 from __future__ import annotations
 
@@ -13,6 +17,7 @@ import logging
 from typing import Any
 
 from starlette.requests import Request
+from starlette.responses import Response
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.errors import ClientGone, ServiceError, send_error
@@ -54,12 +59,12 @@ class PredictFront:
         if kind != "application/json" and kind not in FRAME_TYPES:
             await self.app(scope, receive, send)  # another method (405), another type (415)
             return
+        response: Response | None = None
         try:
             if kind != "application/json":  # a frame: the route's own function, unrouted
                 response = await frame_answer(Request(scope, receive))
-                await response(scope, receive, send)
-                return
-            payload = await keypoints_answer(self.state, scope, receive)
+            else:
+                payload = await keypoints_answer(self.state, scope, receive)
         except ServiceError as err:
             await send_error(send, err)
             return
@@ -69,6 +74,9 @@ class PredictFront:
         except Exception as exc:  # a bug of ours: the documented 500, and its traceback logged
             log.exception("POST /predict failed")
             await send_error(send, ServiceError(f"internal error: {type(exc).__name__}"))
+            return
+        if response is not None:  # outside the try: no error answer after one has started
+            await response(scope, receive, send)
             return
         length = (b"content-length", str(len(payload)).encode())
         await _send(send, 200, payload, [length, _JSON_HEADERS])
