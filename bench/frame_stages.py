@@ -172,7 +172,8 @@ def main() -> None:
             for n in names:
                 argv = [__file__, "--serve", paths[n], *(["--routed"] if n == "routed" else []),
                         "serve", "--host", "127.0.0.1", "--port", "{port}"]  # fmt: skip
-                servers[n] = load.Server({}, argv=argv)
+                # one process: with MMITF_WORKERS > 1 the workers would not carry the hooks
+                servers[n] = load.Server({"MMITF_WORKERS": "1"}, argv=argv)
             latencies: dict[str, list[float]] = {n: [] for n in names}
             answers: dict[str, list[bytes]] = {n: [] for n in names}
             for pair in range(args.pairs):
