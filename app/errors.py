@@ -104,6 +104,19 @@ def _describe(errors: list[Any]) -> str:
     return "; ".join(parts) + more
 
 
+class HTTPError(ServiceError):
+    """Starlette's ``HTTPException`` (the router's 404 and 405, and the like) in the same shape as
+    every other error, with its own headers (a 405's Allow: RFC 9110 requires it)."""
+
+    def __init__(self, exc: StarletteHTTPException) -> None:
+        super().__init__(str(exc.detail), code=_HTTP_CODES.get(exc.status_code, "http_error"))
+        self.status = exc.status_code
+        self._headers = dict(exc.headers or {})
+
+    def headers(self) -> dict[str, str]:
+        return self._headers
+
+
 def error_response(err: ServiceError) -> Response:
     return Response(
         orjson.dumps(err.body()),
@@ -145,13 +158,7 @@ def install_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(_request: Request, exc: StarletteHTTPException) -> Response:
-        # 404, 405 and the like, in the same shape as every other error
-        err = ServiceError(str(exc.detail), code=_HTTP_CODES.get(exc.status_code, "http_error"))
-        err.status = exc.status_code
-        response = error_response(err)
-        # the router's own headers: a 405's Allow (RFC 9110 requires it)
-        response.headers.update(exc.headers or {})
-        return response
+        return error_response(HTTPError(exc))
 
     @app.exception_handler(ClientGone)
     async def _client_gone(_request: Request, exc: ClientGone) -> Response:

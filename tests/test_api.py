@@ -498,6 +498,31 @@ def test_a_frame_whose_answer_fails_midway_is_not_answered_twice(annotations) ->
         c.post("/predict", files={"image": image}, data={"objects": objects})
 
 
+def test_an_http_exception_from_a_frame_is_answered_as_the_routes_answer_it(  # type: ignore[no-untyped-def]
+    annotations, monkeypatch
+) -> None:
+    """Starlette's HTTPException raised while a frame is served gets its own status, headers
+    and the error shape, before the routing as through it (nothing raises one there today)."""
+    from starlette.exceptions import HTTPException
+
+    from app.routes import front, predict
+
+    async def teapot(request):  # type: ignore[no-untyped-def]
+        raise HTTPException(418, "a teapot", headers={"X-Teapot": "yes"})
+
+    monkeypatch.setattr(front, "frame_answer", teapot)
+    monkeypatch.setattr(predict, "frame_answer", teapot)
+    image = ("frame1.jpg", jpeg(TABLETOP / "frame1.jpg"), "image/jpeg")
+    seen = []
+    with TestClient(create_app(settings())) as c:
+        for frame_types in (front.FRAME_TYPES, frozenset()):  # served by the front, routed
+            monkeypatch.setattr(front, "FRAME_TYPES", frame_types)
+            r = c.post("/predict", files={"image": image}, data={"objects": "[]"})
+            assert error_of(r) == (418, "http_error") and r.headers["x-teapot"] == "yes"
+            seen.append(r.json()["error"]["message"])
+    assert seen == ["a teapot", "a teapot"]
+
+
 def png_of(width: int, height: int) -> bytes:
     from PIL import Image
 

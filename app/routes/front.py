@@ -16,11 +16,12 @@ from __future__ import annotations
 import logging
 from typing import Any
 
+from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import Request
 from starlette.responses import Response
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from app.errors import ClientGone, ServiceError, send_error
+from app.errors import ClientGone, HTTPError, ServiceError, send_error
 from app.routes import v2
 from app.routes.keypoints import _JSON_HEADERS, content_type, keypoints_answer, shed_early
 from app.routes.predict import FRAME_TYPES, frame_answer
@@ -67,6 +68,9 @@ class PredictFront:
                 payload = await keypoints_answer(self.state, scope, receive)
         except ServiceError as err:
             await send_error(send, err)
+            return
+        except StarletteHTTPException as exc:  # as the routes' handler answers one
+            await send_error(send, HTTPError(exc))
             return
         except ClientGone:
             await _send(send, 499, b"", [(b"content-length", b"0")])
