@@ -11,7 +11,14 @@ probabilities or timings). ``PEER`` (an environment variable) picks one:
   after the first, one ``session.run`` a batch in one worker thread (``WAIT_S=0``: greedy);
 - ``batch_orjson``: the same, its answers encoded with orjson;
 - ``ray``: none here: ``bench/peer_ray.py`` serves these bodies with Ray Serve, from this
-  module's request model, features, model run and answer.
+  module's request model, features, model run and answer;
+- ``frame``: a camera frame instead, as mmitf's multipart ``POST /predict`` takes it (an
+  ``image`` part, the JPEG, and an ``objects`` part, the JSON list of ``{label, box}``), served
+  with the least a server on this stack can do: Starlette's form parser, then on one thread
+  OpenCV's decode to RGB, MediaPipe's hands by mmitf's detector with the service's settings
+  (``bench/load.py``'s ``photo_detector``), the first hand's features and the model, and an
+  orjson answer of each object's score. No limits, checks, queue or timings: the floor under
+  mmitf's image path that ``bench/targets.py`` sets it against.
 
 Run: ``PEER=batch taskset -c 0 python -m uvicorn bench.peer_servers:app --http httptools
 --loop uvloop --no-access-log`` from the repository's root.
@@ -176,5 +183,38 @@ elif PEER in ("batch", "batch_orjson"):
             return Response(orjson.dumps(answer), media_type="application/json")
         return answer
 
+elif PEER == "frame":
+    import cv2
+    from fastapi import Request
+
+    from bench.load import photo_detector
+
+    detector = photo_detector()
+    frame_thread = ThreadPoolExecutor(max_workers=1)  # MediaPipe's graph: one frame at a time
+
+    def frame_scores(jpeg: bytes, boxes: list[list[float]]) -> dict[str, Any]:
+        rgb = cv2.imdecode(np.frombuffer(jpeg, dtype=np.uint8), cv2.IMREAD_COLOR_RGB)
+        found = detector.detect(rgb)
+        if not found:
+            return {"ranking": [], "none_score": None}
+        centroids = [((b[0] + b[2]) / 2, (b[1] + b[3]) / 2) for b in boxes]
+        size = (rgb.shape[1], rgb.shape[0])
+        scores = run([encode_hand(found[0].landmarks, centroids, size)])[0]
+        return ranked(scores, len(boxes))
+
+    @app.post("/rank")
+    async def rank_frame(request: Request) -> Response:
+        async with request.form() as form:
+            upload, objects = form["image"], form["objects"]
+            assert not isinstance(upload, str) and isinstance(objects, str)
+            jpeg = await upload.read()
+        boxes = [o["box"] for o in orjson.loads(objects)]
+        answer = await asyncio.get_running_loop().run_in_executor(
+            frame_thread, frame_scores, jpeg, boxes
+        )
+        return Response(orjson.dumps(answer), media_type="application/json")
+
 elif PEER != "ray":
-    raise SystemExit(f"PEER={PEER!r}: one of minimal, plain, batch, batch_orjson (ray: its own)")
+    raise SystemExit(
+        f"PEER={PEER!r}: one of minimal, plain, batch, batch_orjson, frame (ray: its own)"
+    )

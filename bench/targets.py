@@ -1,7 +1,8 @@
 """Issues 4's and 18's latency and throughput targets, each measured as an A/B in short
 interleaved slices, and one stream at 30 frames/s.
 
-    python bench/targets.py [--pairs 12] [--slice 1.0] [--out bench/results/targets.json]
+    python bench/targets.py [--pairs 12] [--slice 1.0] [--only image]
+                            [--out bench/results/targets.json]
 
 ``bench/load.py`` runs each route for 4 s in turn, so a stall of this VM's core (tens of ms, a
 few times a second on a bad stretch) lands in one route's run and not the other's, and the
@@ -18,9 +19,13 @@ slices, so both meet the same stretch of the machine:
   at most 0.5 ms above it);
 - the 640 x 480 JPEG with its objects (multipart, 1 connection) against MediaPipe alone on that
   frame: a detector with the server's settings made on the server's core, run back to back
-  there between the image slices while the server idles (target: the image path's median at
+  there between the image slices while the servers idle (target: the image path's median at
   most MediaPipe's plus 5 ms, issue 18: plus 3 ms); also against MediaPipe's time inside those
-  requests (``timings_ms.hands``);
+  requests (``timings_ms.hands``), and against the floor: the same frame to the ``frame`` peer
+  of ``bench/peer_servers.py`` (form, decode, MediaPipe, the service's default model, an orjson
+  answer, and nothing else), started beside the service on its core and sent its slices in
+  turn with it, so that its median over MediaPipe alone is what any server on this stack adds
+  here;
 - one websocket stream of that frame and its objects at 30 frames/s for ``--stream-s`` seconds
   (issue 18: answered at 30 frames/s from its second second on, ``bench/load.py``'s
   ``stream``), with its answers' lag behind their frames.
@@ -78,12 +83,15 @@ def ab(
     return out
 
 
-def image_against_mediapipe(port: int, pairs: int, seconds: float) -> dict[str, Any]:
+def image_against_mediapipe(
+    port: int, floor_port: int, pairs: int, seconds: float
+) -> dict[str, Any]:
     from app.imaging import decode
 
     jpeg, objects = load.frame_640x480()
     form, form_type = load.multipart(jpeg, objects)
     request = load.http_request("/predict", form, form_type)
+    floor_request = load.http_request("/rank", form, form_type)
     rgb = decode(jpeg, max_pixels=10**8, max_side=10**5).rgb
     os.sched_setaffinity(0, {load.SERVER_CORE})  # MediaPipe's threads start on the server's core
     detector = load.photo_detector()
@@ -91,12 +99,19 @@ def image_against_mediapipe(port: int, pairs: int, seconds: float) -> dict[str, 
         detector.detect(rgb)
     os.sched_setaffinity(0, {load.CLIENT_CORE})
     image: list[float] = []
+    floor: list[float] = []
     alone: list[float] = []
     steps: list[dict[str, float]] = []
+    floors: list[bytes] = []  # the floor's answers
     try:
-        for _ in range(pairs):
+        for k in range(pairs):
             answers: list[bytes] = []
-            asyncio.run(load.closed_loop(port, request, 1, seconds, answers, image))
+            for side in ("mmitf", "floor") if k % 2 == 0 else ("floor", "mmitf"):
+                if side == "mmitf":
+                    run = load.closed_loop(port, request, 1, seconds, answers, image)
+                else:
+                    run = load.closed_loop(floor_port, floor_request, 1, seconds, floors, floor)
+                asyncio.run(run)
             steps += [json.loads(a)["timings_ms"] for a in answers]
             os.sched_setaffinity(0, {load.SERVER_CORE})
             try:
@@ -108,14 +123,37 @@ def image_against_mediapipe(port: int, pairs: int, seconds: float) -> dict[str, 
                 os.sched_setaffinity(0, {load.CLIENT_CORE})
     finally:
         detector.close()
+    if not json.loads(floors[-1])["ranking"]:
+        raise SystemExit("the floor server found no hand on the frame: its figure is no floor")
     med = {k: round(statistics.median(s[k] for s in steps), 2) for k in steps[0]}
     return {
         "requests": len(image),
         "p50_ms": _q(image, 0.5),
+        "floor_requests": len(floor),
+        "floor_p50_ms": _q(floor, 0.5),
         "mediapipe_alone_runs": len(alone),
         "mediapipe_alone_p50_ms": _q(alone, 0.5),
         "in_request_timings_p50_ms": med,
     }
+
+
+def image_checks(img: dict[str, Any]) -> dict[str, float]:
+    alone, hands = img["mediapipe_alone_p50_ms"], img["in_request_timings_p50_ms"]["hands"]
+    return {
+        "image_median_minus_mediapipe_ms": round(img["p50_ms"] - alone, 2),
+        "image_median_minus_in_request_mediapipe_ms": round(img["p50_ms"] - hands, 2),
+        "floor_median_minus_mediapipe_ms": round(img["floor_p50_ms"] - alone, 2),
+        "image_median_minus_floor_ms": round(img["p50_ms"] - img["floor_p50_ms"], 2),
+    }
+
+
+def floor_server() -> load.Server:
+    """``bench/peer_servers.py``'s ``frame`` peer on the service's default model."""
+    from peers import PEER_ARGV
+
+    default = json.loads((load.ROOT / "weights" / "manifest.json").read_text())["default"]
+    onnx = load.ROOT / "weights" / f"{default}.onnx"
+    return load.Server({"PEER": "frame", "PEER_ONNX": str(onnx)}, argv=PEER_ARGV)
 
 
 def main() -> None:
@@ -123,6 +161,7 @@ def main() -> None:
     parser.add_argument("--pairs", type=int, default=12)
     parser.add_argument("--slice", type=float, default=1.0, help="seconds per slice")
     parser.add_argument("--stream-s", type=float, default=10.0, help="the 30 fps stream's length")
+    parser.add_argument("--only", choices=["image"], help="the image path's figures alone")
     parser.add_argument("--out", type=Path, default=load.ROOT / "bench/results/targets.json")
     args = parser.parse_args()
     os.sched_setaffinity(0, {load.CLIENT_CORE})
@@ -133,71 +172,78 @@ def main() -> None:
     )
     stalls_before = load.stalls(load.SERVER_CORE)
     print(f"server core, a busy loop for 3 s: {stalls_before}", flush=True)
+    result: dict[str, Any] = {"pairs": args.pairs, "slice_s": args.slice}
+    checks: dict[str, Any] = {}
     server = load.Server(load.BATCHING_ON)
     try:
-        c32 = ab(server.port, predict, ceiling, 32, args.pairs, args.slice)
-        print(f"c=32 /predict {c32['a']}, ceiling {c32['b']}", flush=True)
-        c1 = ab(server.port, predict, direct, 1, args.pairs, args.slice)
-        print(f"c=1 /predict {c1['a']}, direct {c1['b']}", flush=True)
-        c1c = ab(server.port, predict, ceiling, 1, args.pairs, args.slice)
-        print(f"c=1 /predict {c1c['a']}, ceiling {c1c['b']}", flush=True)
-        img = image_against_mediapipe(server.port, args.pairs, args.slice)
+        if args.only is None:
+            c32 = ab(server.port, predict, ceiling, 32, args.pairs, args.slice)
+            print(f"c=32 /predict {c32['a']}, ceiling {c32['b']}", flush=True)
+            c1 = ab(server.port, predict, direct, 1, args.pairs, args.slice)
+            print(f"c=1 /predict {c1['a']}, direct {c1['b']}", flush=True)
+            c1c = ab(server.port, predict, ceiling, 1, args.pairs, args.slice)
+            print(f"c=1 /predict {c1c['a']}, ceiling {c1c['b']}", flush=True)
+            result |= {
+                "keypoints_c32": {"predict": c32["a"], "ceiling": c32["b"],
+                                  "rps_ratio_per_pair": c32["rps_ratio_per_pair"]},
+                "keypoints_c1": {"predict": c1["a"], "direct": c1["b"],
+                                 "rps_ratio_per_pair": c1["rps_ratio_per_pair"]},
+                "keypoints_c1_ceiling": {"predict": c1c["a"], "ceiling": c1c["b"],
+                                         "rps_ratio_per_pair": c1c["rps_ratio_per_pair"]},
+            }  # fmt: skip
+            checks |= {
+                "c32_share_of_ceiling": round(c32["a"]["rps"] / c32["b"]["rps"], 3),
+                "c32_p99_ms": c32["a"]["p99_ms"],
+                "ceiling_c32_p99_ms": c32["b"]["p99_ms"],
+                "c1_median_vs_direct": round(c1["a"]["p50_ms"] / c1["b"]["p50_ms"], 3),
+                "c1_median_minus_ceiling_ms": round(c1c["a"]["p50_ms"] - c1c["b"]["p50_ms"], 3),
+            }
+        floor = floor_server()
+        try:
+            img = image_against_mediapipe(server.port, floor.port, args.pairs, args.slice)
+        finally:
+            floor.stop()
         print(f"image {img}", flush=True)
-        jpeg, objects = load.frame_640x480()
-        live = asyncio.run(load.stream(server.port, jpeg, objects, 30, args.stream_s))
-        print(f"stream at 30 frames/s: {live}", flush=True)
+        result["image_640x480"] = img
+        checks |= image_checks(img)
+        if args.only is None:
+            jpeg, objects = load.frame_640x480()
+            live = asyncio.run(load.stream(server.port, jpeg, objects, 30, args.stream_s))
+            print(f"stream at 30 frames/s: {live}", flush=True)
+            result["stream_30fps"] = live
+            checks |= {
+                "stream_30fps_answered_fps": live["answered_fps_after_1s"],
+                "stream_30fps_lag_p50_ms": live["lag_p50_ms"],
+            }
     finally:
         server.stop()
     stalls_after = load.stalls(load.SERVER_CORE)
-    hands = img["in_request_timings_p50_ms"]["hands"]
-    checks = {
-        "c32_share_of_ceiling": round(c32["a"]["rps"] / c32["b"]["rps"], 3),
-        "c32_p99_ms": c32["a"]["p99_ms"],
-        "ceiling_c32_p99_ms": c32["b"]["p99_ms"],
-        "c1_median_vs_direct": round(c1["a"]["p50_ms"] / c1["b"]["p50_ms"], 3),
-        "c1_median_minus_ceiling_ms": round(c1c["a"]["p50_ms"] - c1c["b"]["p50_ms"], 3),
-        "image_median_minus_mediapipe_ms": round(img["p50_ms"] - img["mediapipe_alone_p50_ms"], 2),
-        "image_median_minus_in_request_mediapipe_ms": round(img["p50_ms"] - hands, 2),
-        "stream_30fps_answered_fps": live["answered_fps_after_1s"],
-        "stream_30fps_lag_p50_ms": live["lag_p50_ms"],
-    }
-    # (the bar's name, the figure it is on, met): issue 4's bars, then issue 18's
+    # (the bar's name, the figure it is on, its test): issue 4's bars, then issue 18's
     bars = [
-        ("c32_share_of_ceiling", "c32_share_of_ceiling", checks["c32_share_of_ceiling"] >= 0.8),
-        ("c32_p99_ms", "c32_p99_ms", checks["c32_p99_ms"] <= 50),
-        ("c1_median_vs_direct", "c1_median_vs_direct", checks["c1_median_vs_direct"] <= 1.1),
-        ("image_median_minus_mediapipe_ms", "image_median_minus_mediapipe_ms",
-         checks["image_median_minus_mediapipe_ms"] <= 5),
-        ("c1_median_minus_ceiling_ms", "c1_median_minus_ceiling_ms",
-         checks["c1_median_minus_ceiling_ms"] <= 0.5),
+        ("c32_share_of_ceiling", "c32_share_of_ceiling", lambda v: v >= 0.8),
+        ("c32_p99_ms", "c32_p99_ms", lambda v: v <= 50),
+        ("c1_median_vs_direct", "c1_median_vs_direct", lambda v: v <= 1.1),
+        ("image_median_minus_mediapipe_ms", "image_median_minus_mediapipe_ms", lambda v: v <= 5),
+        ("c1_median_minus_ceiling_ms", "c1_median_minus_ceiling_ms", lambda v: v <= 0.5),
         ("image_median_minus_mediapipe_ms_issue_18", "image_median_minus_mediapipe_ms",
-         checks["image_median_minus_mediapipe_ms"] <= 3),
+         lambda v: v <= 3),
         ("stream_30fps_answered_fps", "stream_30fps_answered_fps",
-         checks["stream_30fps_answered_fps"] >= 29.7),  # ≥ 99 % of the frames
+         lambda v: v >= 29.7),  # ≥ 99 % of the frames
     ]  # fmt: skip
-    targets = {name: met for name, _, met in bars}
+    bars = [b for b in bars if b[1] in checks]  # --only: the bars of what was measured
+    targets = {name: bool(test(checks[figure])) for name, figure, test in bars}
     print(f"\n{'target':44} {'measured':>10}   met")
-    for name, figure, met in bars:
-        print(f"{name:44} {checks[figure]:>10}   {'yes' if met else 'no'}")
+    for name, figure, _ in bars:
+        print(f"{name:44} {checks[figure]:>10}   {'yes' if targets[name] else 'no'}")
     barred = {figure for _, figure, _ in bars}
     for key in (k for k in checks if k not in barred):  # figures with no bar, in their order
         print(f"{key:44} {checks[key]:>10}")
     print(f"server core stalls: before {stalls_before}, after {stalls_after}")
-    result = {
-        "pairs": args.pairs,
-        "slice_s": args.slice,
+    result |= {
         "server_core_stalls": {"before": stalls_before, "after": stalls_after},
-        "keypoints_c32": {"predict": c32["a"], "ceiling": c32["b"],
-                          "rps_ratio_per_pair": c32["rps_ratio_per_pair"]},
-        "keypoints_c1": {"predict": c1["a"], "direct": c1["b"],
-                         "rps_ratio_per_pair": c1["rps_ratio_per_pair"]},
-        "keypoints_c1_ceiling": {"predict": c1c["a"], "ceiling": c1c["b"],
-                                 "rps_ratio_per_pair": c1c["rps_ratio_per_pair"]},
-        "image_640x480": img,
-        "stream_30fps": live,
         "checks": checks,
         "met": targets,
-    }  # fmt: skip
+    }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1) + "\n")
     print(f"wrote {args.out}")

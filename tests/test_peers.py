@@ -1,7 +1,9 @@
 """The peer servers of ``bench/peers.py`` (``bench/peer_servers.py``; ``bench/peer_ray.py`` runs
 its functions under Ray Serve, which is not installed here) differ from mmitf only in the
 serving layer: on the benchmark's body they score every object as mmitf's ``POST /predict`` does
-with the same model, or the comparison would not be of serving layers alone."""
+with the same model, or the comparison would not be of serving layers alone. The same holds for
+the ``frame`` peer, ``bench/targets.py``'s floor under the image path, on the benchmark's
+frame."""
 
 from __future__ import annotations
 
@@ -18,7 +20,7 @@ from fastapi.testclient import TestClient
 from app.main import create_app
 from app.settings import Settings
 
-from .conftest import ROOT
+from .conftest import ROOT, TABLETOP, need
 
 TOLERANCE = 1e-6  # float32 scores; the same graph and inputs, perhaps another kernel order
 
@@ -82,6 +84,33 @@ def test_a_peer_scores_what_mmitf_scores(
     assert [e["index"] for e in answer["ranking"]] == sorted(
         (i for i in got if i >= 0), key=lambda i: -mmitf_scores[i]
     )
+
+
+def test_the_frame_peer_scores_the_frame_as_mmitf_does(
+    monkeypatch: pytest.MonkeyPatch, restore_peer_module: None
+) -> None:
+    """The floor does the image path's work: on ``bench/targets.py``'s frame (a real photo, its
+    objects) it finds the hand and scores every object as mmitf's multipart ``POST /predict``
+    does with the default model, which ``bench/targets.py`` gives it."""
+    need(TABLETOP)
+    monkeypatch.syspath_prepend(str(ROOT))
+    from bench.load import frame_640x480, multipart
+
+    default = json.loads((ROOT / "weights" / "manifest.json").read_text())["default"]
+    monkeypatch.setenv("PEER_ONNX", str(ROOT / "weights" / f"{default}.onnx"))
+    jpeg, objects = frame_640x480()
+    form, form_type = multipart(jpeg, objects)
+    headers = {"content-type": form_type}
+    with TestClient(create_app(Settings(weights_dir=ROOT / "weights"))) as client:
+        r = client.post("/predict", content=form, headers=headers)
+    assert r.status_code == 200, r.text
+    hand = r.json()["hands"][0]
+    want = {e["index"]: e["score"] for e in hand["ranking"]} | {-1: hand["no_object_score"]}
+    with TestClient(peer("frame", monkeypatch).app) as client:
+        answer = client.post("/rank", content=form, headers=headers).json()
+    got = {e["index"]: e["score"] for e in answer["ranking"]} | {-1: answer["none_score"]}
+    assert got.keys() == want.keys() and len(want) == len(objects) + 1
+    assert got == pytest.approx(want, abs=TOLERANCE)
 
 
 def test_the_minimal_peer_runs_no_model(
