@@ -147,12 +147,16 @@ def image_checks(img: dict[str, Any]) -> dict[str, float]:
     }
 
 
-def floor_server() -> load.Server:
-    """``bench/peer_servers.py``'s ``frame`` peer on the service's default model."""
+def floor_server(port: int) -> load.Server:
+    """``bench/peer_servers.py``'s ``frame`` peer on the file of the model the service on
+    ``port`` serves frames with (its default, from ``GET /info``)."""
+    from urllib.request import urlopen
+
     from peers import PEER_ARGV
 
-    default = json.loads((load.ROOT / "weights" / "manifest.json").read_text())["default"]
-    onnx = load.ROOT / "weights" / f"{default}.onnx"
+    with urlopen(f"http://127.0.0.1:{port}/info", timeout=10) as answer:
+        info = json.loads(answer.read())
+    onnx = load.ROOT / "weights" / info["models"][info["default_model"]]["file"]
     return load.Server({"PEER": "frame", "PEER_ONNX": str(onnx)}, argv=PEER_ARGV)
 
 
@@ -198,7 +202,7 @@ def main() -> None:
                 "c1_median_vs_direct": round(c1["a"]["p50_ms"] / c1["b"]["p50_ms"], 3),
                 "c1_median_minus_ceiling_ms": round(c1c["a"]["p50_ms"] - c1c["b"]["p50_ms"], 3),
             }
-        floor = floor_server()
+        floor = floor_server(server.port)
         try:
             img = image_against_mediapipe(server.port, floor.port, args.pairs, args.slice)
         finally:

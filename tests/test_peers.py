@@ -91,19 +91,21 @@ def test_the_frame_peer_scores_the_frame_as_mmitf_does(
 ) -> None:
     """The floor does the image path's work: on ``bench/targets.py``'s frame (a real photo, its
     objects) it finds the hand and scores every object as mmitf's multipart ``POST /predict``
-    does with the default model, which ``bench/targets.py`` gives it."""
+    does with the model it serves frames with, which ``bench/targets.py`` gives it."""
     need(TABLETOP)
     monkeypatch.syspath_prepend(str(ROOT))
     from bench.load import frame_640x480, multipart
 
-    default = json.loads((ROOT / "weights" / "manifest.json").read_text())["default"]
-    monkeypatch.setenv("PEER_ONNX", str(ROOT / "weights" / f"{default}.onnx"))
     jpeg, objects = frame_640x480()
     form, form_type = multipart(jpeg, objects)
     headers = {"content-type": form_type}
     with TestClient(create_app(Settings(weights_dir=ROOT / "weights"))) as client:
         r = client.post("/predict", content=form, headers=headers)
+        info = client.get("/info").json()
     assert r.status_code == 200, r.text
+    served = info["models"][info["default_model"]]  # as bench/targets.py picks the floor's
+    assert r.json()["model"]["name"] == info["default_model"]
+    monkeypatch.setenv("PEER_ONNX", str(ROOT / "weights" / served["file"]))
     hand = r.json()["hands"][0]
     want = {e["index"]: e["score"] for e in hand["ranking"]} | {-1: hand["no_object_score"]}
     with TestClient(peer("frame", monkeypatch).app) as client:
