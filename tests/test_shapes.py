@@ -1,7 +1,9 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
+from model_export.recorders import KINIVI
 from model_export.shapes import BLOCK_ROWS, chirality, place_shape, similarity_fit
 
 
@@ -28,32 +30,54 @@ def test_a_mirrored_shape_is_flipped_back_before_it_is_placed() -> None:
 
 
 def test_pools_are_whole_blocks_and_the_test_pool_is_a_fifth(hand_shapes) -> None:
-    pool, labels = hand_shapes.pool, hand_shapes.labels
+    pool = hand_shapes.pool
     assert set(np.unique(pool)) == {"train", "test"}
     assert 0.15 < np.mean(pool == "test") < 0.25
-    # a pool changes only at a block boundary or where the label changes
-    changes = np.flatnonzero(pool[1:] != pool[:-1]) + 1
-    label_starts = np.flatnonzero(np.r_[True, labels[1:] != labels[:-1]])
-    for c in changes:
-        start = label_starts[label_starts <= c].max()
-        assert (c - start) % BLOCK_ROWS == 0
-    for label in range(4):
-        assert {"train", "test"} <= set(pool[labels == label])
+    for name in hand_shapes.recorders:  # each recorder's rows are cut on their own
+        rows = np.flatnonzero(hand_shapes.recorder == name)
+        p, classes = pool[rows], hand_shapes.orig_class[rows]
+        # a pool changes only at a block boundary or where the class changes
+        changes = np.flatnonzero(p[1:] != p[:-1]) + 1
+        starts = np.flatnonzero(np.r_[True, classes[1:] != classes[:-1]])
+        for c in changes:
+            assert (c - starts[starts <= c].max()) % BLOCK_ROWS == 0
 
 
-def test_draw_takes_the_asked_pool_and_labels(hand_shapes) -> None:
+def test_kinivi_alone_is_the_first_rows_as_generator_3_numbered_them(hand_shapes) -> None:
+    from model_export.shapes import HandShapes
+
+    from .conftest import HAND_SHAPES
+
+    kinivi = HandShapes.load(HAND_SHAPES, "kinivi")
+    n = len(kinivi.rows)
+    assert n == 4787 and set(kinivi.recorder.tolist()) == {KINIVI}
+    raw = np.loadtxt(HAND_SHAPES / "keypoint.csv", delimiter=",")
+    np.testing.assert_array_equal(kinivi.rows.reshape(n, 42), raw[:, 1:])
+    np.testing.assert_array_equal(hand_shapes.rows[:n], kinivi.rows)
+    np.testing.assert_array_equal(hand_shapes.pool[:n], kinivi.pool)
+    assert (kinivi.pointing == (raw[:, 0] == 2)).all()
+
+
+def test_draw_takes_the_asked_pool_families_and_recorders(hand_shapes) -> None:
     rng = np.random.default_rng(0)
     for _ in range(50):
-        row, lm = hand_shapes.draw((2,), "test", rng)
-        assert hand_shapes.labels[row] == 2 and hand_shapes.pool[row] == "test"
+        row, lm = hand_shapes.draw(("point",), "test", rng)
+        assert hand_shapes.family[row] == "point" and hand_shapes.pool[row] == "test"
         assert lm.shape == (21, 2) and np.allclose(lm[0], 0)
+    some = ["ksackvil/virtual-trackpad", "Insitee/ASL"]
+    for _ in range(50):
+        row, _ = hand_shapes.draw(("point", "fist"), "train", rng, some)
+        assert hand_shapes.recorder[row] in some
+        assert hand_shapes.family[row] in ("point", "fist")
+    with pytest.raises(ValueError, match="no real hand shape"):
+        hand_shapes.draw(("horns",), "train", rng, ["ksackvil/virtual-trackpad"])
 
 
 def test_a_pointing_shape_keeps_the_simulated_finger_line(hand_shapes) -> None:
     rng = np.random.default_rng(2)
     sim = rng.uniform(100, 300, size=(21, 2))
     for _ in range(20):
-        _, row = hand_shapes.draw((2,), "train", rng)
+        _, row = hand_shapes.draw(("point",), "train", rng)
         placed = place_shape(row, sim, pointing=True)
         np.testing.assert_allclose(placed[8], sim[8], atol=1e-9)  # the fingertips coincide
         a, b = placed[8] - placed[5], sim[8] - sim[5]
