@@ -37,16 +37,20 @@ from model_export.hand import (
     sample_pose,
     skeleton,
 )
+from model_export.recorders import KINIVI
 from model_export.shapes import HandShapes, place_shape
 
 Array = npt.NDArray[np.float64]
-GENERATOR_VERSION = 3  # 2: hard negatives (hands held up, reaching, grasping, holding); 3: raised
+# 2: hard negatives (hands held up, reaching, grasping, holding); 3: raised; 4: real shapes of all
+# 31 recorders, by family (``shape_sources="all"``)
+GENERATOR_VERSION = 4
 
 
 def seed_version(cfg: SimConfig) -> int:
     """The version in the scenes' seeds: without raised hands (``raised=0``) generator 3 draws
-    what generator 2 did, seeds included, so that the first models' data regenerate."""
-    return GENERATOR_VERSION if cfg.raised > 0 else 2
+    what generator 2 did, seeds included, so that the first models' data regenerate. Generator 4
+    keeps generator 3's seeds: its scenes are laid out the same; only real shapes differ."""
+    return 3 if cfg.raised > 0 else 2
 
 
 # Household objects of the YCB set (Calli et al. 2015) and the cubes of the real frames:
@@ -131,11 +135,35 @@ class SimConfig:
     # the weight of the "raised" hard negatives (HARD_NEGATIVES): 1 as listed there; 0 none,
     # which draws exactly what generator 2 drew (the first models' data)
     raised: float = 1.0
+    # where real shapes come from: "all" 31 recorders (generator 4), or "kinivi" alone (3)
+    shape_sources: str = "all"
+    # the recorders real shapes may be drawn from (None: every one of ``shape_sources``): a
+    # leave-recorder-out fold trains on data without its held-out recorders
+    shape_recorders: tuple[str, ...] | None = None
 
     def to_json(self) -> dict[str, Any]:
         d = self.__dict__.copy()
         d["jitter_px"] = list(self.jitter_px)
+        if self.shape_recorders is not None:
+            d["shape_recorders"] = list(self.shape_recorders)
         return d
+
+    def recorders(self) -> tuple[str, ...] | None:
+        """The recorders real shapes are drawn from; None: all of a table of every recorder."""
+        if self.shape_recorders is not None:
+            return self.shape_recorders
+        return (KINIVI,) if self.shape_sources == "kinivi" else None
+
+    @staticmethod
+    def from_json(d: dict[str, Any]) -> SimConfig:
+        """The config a dataset's ``meta.json`` or a manifest stored; one written before generator
+        4 drew kinivi's shapes alone."""
+        args = dict(d)
+        args["jitter_px"] = tuple(args.get("jitter_px", (1.0, 3.0)))
+        args.setdefault("shape_sources", "kinivi")
+        if args.get("shape_recorders") is not None:
+            args["shape_recorders"] = tuple(args["shape_recorders"])
+        return SimConfig(**args)
 
 
 @dataclass(frozen=True)
@@ -860,10 +888,11 @@ def _observe(
     for h in hands:
         px = h.pixels
         shape = "sim"
-        labels = REAL_SHAPE_LABELS.get(h.kind)
-        if shapes is not None and labels and rng.random() < cfg.real_shapes:
+        families = REAL_SHAPE_FAMILIES[cfg.shape_sources].get(h.kind)
+        if shapes is not None and families and rng.random() < cfg.real_shapes:
             pointing = h.target is not None
-            row_id, row = shapes.draw(labels, shape_pool, rng)
+            row_id, row = shapes.draw(families, shape_pool, rng, cfg.recorders(),
+                                      clean=cfg.shape_sources != "kinivi")  # fmt: skip
             placed: Array | None = place_shape(row, px, pointing)
             if placed is not None and h.decoy is not None:  # its own finger aimed again
                 placed = _aim_at(placed, _box_centre(cam, scene.objects[h.decoy]))
@@ -940,11 +969,16 @@ def _observe(
     return tag_sample(sample)
 
 
-# The real shapes a simulated hand kind may take (shapes.LABELS: 0 Open, 1 Close, 2 Pointer, 3 OK);
-# the kinds with no real counterpart keep the simulated configuration.
-REAL_SHAPE_LABELS: dict[str, tuple[int, ...]] = {
-    "point": (2,), "fist": (1,), "half": (1,), "flat": (0,), "open": (0,), "relaxed": (0, 1, 3),
-    "ok": (3,),
+# The real shapes' families (model_export/recorders.py) a simulated hand kind may take, for each
+# ``SimConfig.shape_sources``; the kinds with no real counterpart keep the simulated configuration.
+# "kinivi" is generator 3's table (kinivi's Open, Close, Pointer and OK), which draws what it drew.
+REAL_SHAPE_FAMILIES: dict[str, dict[str, tuple[str, ...]]] = {
+    "kinivi": {"point": ("point",), "fist": ("fist",), "half": ("fist",), "flat": ("palm",),
+               "open": ("palm",), "relaxed": ("palm", "fist", "ok"), "ok": ("ok",)},
+    "all": {"point": ("point",), "fist": ("fist",), "half": ("fist", "half_open"),
+            "flat": ("palm",), "open": ("palm", "four"), "ok": ("ok",), "thumbs_up": ("thumb",),
+            "relaxed": ("palm", "fist", "ok", "half_open", "thumb", "other", "middle"),
+            "peace": ("v",), "horns": ("horns",), "three": ("three",)},
 }  # fmt: skip
 HARD_PLACEMENTS = ("air", "reach", "pregrasp", "hold", "raised")
 MAX_AIM_TURN_DEG = 60.0

@@ -129,7 +129,7 @@ def test_raised_hands_and_the_first_generator() -> None:
     assert raised and all(h.target is None and "hard_negative" in h.tags for h in raised)
     kinds = [h.kind for h in raised]
     assert max(set(kinds), key=kinds.count) == "fist"
-    assert seed_version(cfg) == GENERATOR_VERSION == 3
+    assert seed_version(cfg) == 3 and GENERATOR_VERSION == 4  # 4 lays out 3's scenes
     off = replace(cfg, raised=0.0)
     assert seed_version(off) == 2
     _, samples, _ = generate(off)
@@ -242,9 +242,42 @@ def test_real_shapes_in_test_scenes_come_from_the_test_pool(hand_shapes) -> None
                 row = int(h.shape.split(":")[1])
                 assert hand_shapes.pool[row] == ("test" if s.scene in split.test else "train")
                 assert "real_shape" in h.tags
-                expected = {2} if h.target is not None else {0, 1, 3}
-                assert int(hand_shapes.labels[row]) in expected
+                assert (hand_shapes.family[row] == "point") == (h.target is not None)
     assert used > 20
+
+
+def test_generator_3_s_data_regenerates_from_its_stored_config(hand_shapes) -> None:
+    """A config stored before generator 4 (no ``shape_sources``) draws kinivi's shapes alone,
+    row for row as generator 3 drew them; generator 4 lays out the same scenes with shapes of
+    every recorder, and a fold's data leaves its recorders out."""
+    from model_export.recorders import KINIVI
+    from model_export.shapes import HandShapes
+
+    from .conftest import HAND_SHAPES
+
+    cfg = SimConfig(n_scenes=10, frames_per_scene=10, n_test=2, n_folds=4, real_shapes=0.5)
+    stored = {k: v for k, v in cfg.to_json().items() if k not in ("shape_sources",
+                                                                  "shape_recorders")}  # fmt: skip
+    legacy = SimConfig.from_json(stored)
+    assert legacy.shape_sources == "kinivi"
+    _, old, _ = generate(legacy, HandShapes.load(HAND_SHAPES, "kinivi"))
+    _, again, _ = generate(legacy, hand_shapes)  # the same rows, numbered alike
+    assert [s.to_json() for s in old] == [s.to_json() for s in again]
+    rows = [int(h.shape[5:]) for s in old for h in s.hands if h.shape.startswith("real:")]
+    assert rows and set(hand_shapes.recorder[rows].tolist()) == {KINIVI}
+
+    scenes4, new, _ = generate(cfg, hand_shapes)
+    scenes3, _, _ = generate(legacy, hand_shapes)
+    assert [s.to_json() for s in scenes4] == [s.to_json() for s in scenes3]
+    rows = [int(h.shape[5:]) for s in new for h in s.hands if h.shape.startswith("real:")]
+    assert len(set(hand_shapes.recorder[rows].tolist())) > 5
+    others = tuple(r for r in hand_shapes.recorders if r != KINIVI)
+    _, fold, _ = generate(replace(cfg, shape_recorders=others), hand_shapes)
+    rows = [int(h.shape[5:]) for s in fold for h in s.hands if h.shape.startswith("real:")]
+    assert rows and KINIVI not in set(hand_shapes.recorder[rows].tolist())
+    assert SimConfig.from_json(replace(cfg, shape_recorders=others).to_json()) == replace(
+        cfg, shape_recorders=others
+    )
 
 
 def test_hard_negatives_with_real_shapes_keep_their_finger_lines_on_objects(hand_shapes) -> None:
@@ -253,7 +286,7 @@ def test_hard_negatives_with_real_shapes_keep_their_finger_lines_on_objects(hand
     hard = [(s, h) for s in samples for h in s.hands if "hard_negative" in h.tags]
     real = [(s, h) for s, h in hard if h.shape.startswith("real:")]
     assert len(real) > 12
-    assert {int(hand_shapes.labels[int(h.shape[5:])]) for _, h in real} <= {0, 1, 3}
+    assert "point" not in {hand_shapes.family[int(h.shape[5:])] for _, h in real}
     assert sum("finger_on_object" in h.tags for _, h in real) / len(real) > 0.25
     for s, h in hard:
         assert h.target is None and "resting" in h.tags and h.placement in HARD_PLACEMENTS
