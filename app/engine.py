@@ -23,7 +23,9 @@ from app.calibration import score_logits
 from app.features import FeatureBatch
 
 # the models a manifest may ship (model_export/variants.py names and describes them)
-ModelName = Literal["mmitf3", "mmitf2", "mmitf3-hand", "mmitf2-hand", "mmitf3-hand-loc", "baseline"]
+ModelName = Literal[
+    "mmitf3", "mmitf2", "mmitf3-hand", "mmitf2-hand", "mmitf3-hand-loc", "mmitf3-gated", "baseline"
+]
 
 
 CPU = "CPUExecutionProvider"

@@ -17,7 +17,9 @@ the same function with fewer and cheaper nodes:
 
 Outputs: ``scores`` (the sigmoid of each token's logit, the ranking the paper uses) and ``logits``
 themselves, from which the service computes calibrated probabilities (a softmax at the manifest's
-temperature) without losing the precision that a float32 sigmoid has lost near 1.
+temperature) without losing the precision that a float32 sigmoid has lost near 1. A model with a
+pointing head (``MMITFConfig.pointing_head``) gates the token logits (``model.gate``): its
+``logits`` are log-probabilities and its ``scores`` their exp, which sum to 1 over a hand.
 
 ``model_export.export`` checks it against PyTorch's own forward on every (B, T) of its parity
 grid, with the same tolerance as before; it is the only MM-ITF graph the project writes.
@@ -215,9 +217,51 @@ class _Builder:
         logit = self.linear(g.op("Gelu", self.linear(self.norm(tokens, norm), first)), second)
         shape_scores = g.op("Concat", batch, g.const([-1], dtype=np.int64), axis=0)
         logits = g.op("Reshape", logit, shape_scores)
+        if m.pointing is not None:  # log-probabilities: the head's P(pointing) times the ranking
+            logits = self.gate(logits)
         g.nodes.append(helper.make_node("Identity", [logits], ["logits"]))
-        g.nodes.append(helper.make_node("Sigmoid", [logits], ["scores"]))
+        score_op = "Exp" if m.pointing is not None else "Sigmoid"
+        g.nodes.append(helper.make_node(score_op, [logits], ["scores"]))
         return self._model()
+
+    def log_sigmoid(self, x: str) -> str:
+        """log sigmoid(x) = min(x, 0) − log(1 + exp(−|x|)), finite for any x."""
+        g = self.g
+        tail = g.op("Log", g.op("Add", g.op("Exp", g.op("Neg", g.op("Abs", x))), g.const(1.0)))
+        return g.op("Sub", g.op("Min", x, g.const(0.0)), tail)
+
+    def gate(self, token_logits: str) -> str:
+        """``model.gate`` on (B, T) token logits: the pointing head over ``hand``, then log p +
+        log softmax over the objects, and log(1 − p) for the non-object token."""
+        g, m = self.g, self.model
+        assert m.pointing is not None
+        first, _, second, _, third = m.pointing.net
+        views = _np(m.pointing.views)  # type: ignore[arg-type]  # (2, 2V), a buffer
+        n_views = views.shape[1] // 2
+        points = g.op("Reshape", "hand", g.const([-1, 2], dtype=np.int64))  # (B·21, 2)
+        turned = g.op("Reshape", g.op("MatMul", points, g.const(views)),
+                      g.const([-1, NUM_LANDMARKS, n_views, 2], dtype=np.int64))  # fmt: skip
+        rows = g.op("Reshape", g.op("Transpose", turned, perm=[0, 2, 1, 3]),
+                    g.const([-1, 2 * NUM_LANDMARKS], dtype=np.int64))  # (B·V, 42)  # fmt: skip
+        hidden = g.op("Gelu", self.linear(g.op("Gelu", self.linear(rows, first)), second))
+        per_view = g.op("Reshape", self.linear(hidden, third),
+                        g.const([-1, n_views], dtype=np.int64))  # (B, V)  # fmt: skip
+        pointing = g.op("ReduceMean", per_view, g.const([1], dtype=np.int64), keepdims=1)
+        # the non-object token's centroid is (-1, -1): its coordinates sum to -2, a real one's
+        # (at most 25 % outside the image) to more than -0.5
+        total = g.op("ReduceSum", "objects", g.const([-1], dtype=np.int64), keepdims=0)
+        non = g.op("Less", total, g.const(-1.5))  # (B, T)
+        bias = g.op("Where", g.op("Or", "mask", non), g.const(NEG), g.const(0.0))
+        z = g.op("Add", token_logits, bias)
+        top = g.op("ReduceMax", z, g.const([1], dtype=np.int64), keepdims=1)  # (B, 1)
+        spread = g.op("ReduceSum", g.op("Exp", g.op("Sub", z, top)), g.const([1], dtype=np.int64),
+                      keepdims=1)  # fmt: skip
+        lse = g.op("Add", top, g.op("Log", spread))
+        on = g.op("Sub", g.op("Add", token_logits, self.log_sigmoid(pointing)), lse)
+        # (B, 1); 0 (P(none) = 1) for a hand among no objects, whose sum was all padding bias
+        off = g.op("Where", g.op("Greater", top, g.const(NEG / 2)),
+                   self.log_sigmoid(g.op("Neg", pointing)), g.const(0.0))  # fmt: skip
+        return g.op("Where", "mask", g.const(NEG), g.op("Where", non, off, on))
 
     def _model(self) -> onnx.ModelProto:
         f = TensorProto.FLOAT

@@ -62,6 +62,10 @@ class MMITFConfig:
     # not in the paper: the relationship tokens read three angles per object, from the finger's
     # DIP -> TIP (the paper's), PIP -> TIP and MCP -> TIP lines (the ``angles`` feature)
     finger_angles: bool = False
+    # not in the paper: a pointing-shape head (an MLP over ``hand``, trained on the real
+    # recorders' shapes) decides whether the hand points, and the transformer's scores only rank
+    # the objects: log P(object i) = log p + log softmax(object logits)_i, log P(none) = log(1 - p)
+    pointing_head: bool = False
 
     def __post_init__(self) -> None:
         if self.d_model % 4 or self.d_model % self.heads:
@@ -70,10 +74,18 @@ class MMITFConfig:
             raise ValueError("modalities must be 2 or 3")
         if self.hand_shape not in HAND_SHAPES:
             raise ValueError(f"hand_shape must be one of {HAND_SHAPES}")
+        if self.pointing_head and self.hand_shape == "none":
+            raise ValueError("a pointing head reads the hand's shape: set hand_shape")
 
     @property
     def reads_hand(self) -> bool:
         return self.hand_shape != "none"
+
+    @property
+    def score_op(self) -> str:
+        """How a token's score follows from its logit: the paper's sigmoid, or, with a pointing
+        head whose logits are log-probabilities, exp (the scores then sum to 1 over a hand)."""
+        return "exp" if self.pointing_head else "sigmoid"
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -193,6 +205,65 @@ class DecoderBlock(nn.Module):
         return out
 
 
+def view_matrices(turns: int = 8) -> Tensor:
+    """(2, 2 · 2 · turns): the linear maps of ``turns`` rotations, each plain and mirrored, side
+    by side, for row vectors: ``points @ m`` gives every view of each point at once."""
+    out = []
+    for mirror in (1.0, -1.0):
+        for k in range(turns):
+            a = 2 * math.pi * k / turns
+            rotation = torch.tensor([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+            out.append(torch.diag(torch.tensor([mirror, 1.0])) @ rotation.T)
+    return torch.cat(out, dim=1)
+
+
+class PointingHead(nn.Module):
+    """P(pointing) from the hand's shape alone: an MLP over the ``hand`` feature (42 values),
+    trained on the real recorders' shapes (``model_export/pointing.py``). Served, its logit is
+    the mean over 16 views of the hand (8 turns, each plain and mirrored), so that neither the
+    direction a hand points in nor which hand it is moves the decision much."""
+
+    def __init__(self, hidden: int = 128) -> None:
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Linear(2 * NUM_LANDMARKS, hidden),
+            nn.GELU(),
+            nn.Linear(hidden, 64),
+            nn.GELU(),
+            nn.Linear(64, 1),
+        )
+        self.register_buffer("views", view_matrices(), persistent=False)
+
+    def one_view(self, hand: Tensor) -> Tensor:
+        """(B, 21, 2) -> (B,) the logit of the hand as it is (what training fits)."""
+        out: Tensor = self.net(hand.flatten(1)).squeeze(-1)
+        return out
+
+    def forward(self, hand: Tensor) -> Tensor:
+        """(B, 21, 2) -> (B,) the pointing logit: the mean over the views."""
+        b = hand.shape[0]
+        views: Tensor = self.views  # type: ignore[assignment]
+        turned = (hand.reshape(-1, 2) @ views).reshape(b, NUM_LANDMARKS, -1, 2)  # (B, 21, V, 2)
+        rows = turned.transpose(1, 2).reshape(-1, 2 * NUM_LANDMARKS)  # (B·V, 42)
+        out: Tensor = self.net(rows).reshape(b, -1).mean(dim=1)
+        return out
+
+
+def gate(token_logits: Tensor, pointing: Tensor, objects: Tensor, mask: Tensor) -> Tensor:
+    """Log-probabilities (B, T) of each token from the transformer's token logits and the pointing
+    head's logit (B,): log p + log softmax over the hand's objects for an object, log(1 - p) for
+    the non-object token (its centroid is (-1, -1), which no object's can be), or 0 when the
+    hand has no object; NEG for padding, whose probability is then exactly 0."""
+    non = objects.sum(-1) < -1.5  # (B, T): (-1, -1) sums to -2; a real centroid to > -0.5
+    bias = torch.where(mask | non, NEG, 0.0).to(token_logits.dtype)
+    lse = torch.logsumexp(token_logits + bias, dim=1, keepdim=True)  # (B, 1) over the objects
+    on = nn.functional.logsigmoid(pointing)[:, None]
+    # a hand among no objects points at none of them: P(none) = 1
+    off = torch.where(lse > NEG / 2, nn.functional.logsigmoid(-pointing)[:, None], 0.0)
+    out = torch.where(non, off.expand_as(token_logits), on + token_logits - lse)
+    return torch.where(mask, torch.full_like(out, NEG), out)
+
+
 class MMITF(nn.Module):
     def __init__(self, cfg: MMITFConfig) -> None:
         super().__init__()
@@ -215,6 +286,7 @@ class MMITF(nn.Module):
         self.memory_norm = nn.LayerNorm(d)
         self.decoder = nn.ModuleList(DecoderBlock(cfg) for _ in range(cfg.decoder_layers))
         self.head = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, d), nn.GELU(), nn.Linear(d, 1))
+        self.pointing = PointingHead() if cfg.pointing_head else None
         nn.init.normal_(self.landmark_embed, std=0.02)
 
     def logits(
@@ -226,7 +298,25 @@ class MMITF(nn.Module):
         hand: Tensor | None = None,
         angles: Tensor | None = None,
     ) -> Tensor:
-        """Raw scores (B, T), before the sigmoid. ``hand`` (B, 21, 2) is needed when the config
+        """What the graph's ``logits`` output holds (B, T): the token logits, or with a pointing
+        head the log-probabilities of :func:`gate`."""
+        z = self.token_logits(pose, objects, relation, mask, hand, angles)
+        if self.pointing is None:
+            return z
+        assert hand is not None  # token_logits has checked it
+        return gate(z, self.pointing(hand), objects, mask)
+
+    def token_logits(
+        self,
+        pose: Tensor,
+        objects: Tensor,
+        relation: Tensor,
+        mask: Tensor,
+        hand: Tensor | None = None,
+        angles: Tensor | None = None,
+    ) -> Tensor:
+        """The transformer's raw scores (B, T), before the sigmoid: what its per-token binary
+        cross-entropy trains. ``hand`` (B, 21, 2) is needed when the config
         reads the hand's shape and ``angles`` (B, T, 3) when it reads the finger's three angles
         (then instead of ``relation``); each is ignored otherwise."""
         if self.cfg.reads_hand and hand is None:
@@ -267,7 +357,8 @@ class MMITF(nn.Module):
         hand: Tensor | None = None,
         angles: Tensor | None = None,
     ) -> Tensor:
-        return torch.sigmoid(self.logits(pose, objects, relation, mask, hand, angles))
+        z = self.logits(pose, objects, relation, mask, hand, angles)
+        return torch.exp(z) if self.pointing is not None else torch.sigmoid(z)
 
 
 class PointingMLP(nn.Module):

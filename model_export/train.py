@@ -187,7 +187,7 @@ def train_mmitf(
     bce = nn.BCEWithLogitsLoss(reduction="none")
 
     def step_loss(batch: TrainingBatch) -> Tensor:
-        logits = model.logits(*_batch_tensors(batch))
+        logits = model.token_logits(*_batch_tensors(batch))
         mask = torch.from_numpy(batch.features.mask)
         per_token = bce(logits, torch.from_numpy(batch.target))
         real = ~mask

@@ -11,6 +11,9 @@ so the command line lists them without importing the training side.
   tokens to take the angles);
 - ``mmitf3-hand-loc``: ``mmitf3-hand`` whose relationship tokens also carry their object's
   location, so that two objects on one line of pointing differ to the decoder;
+- ``mmitf3-gated``: ``mmitf3-hand-loc`` with a pointing-shape head, an MLP over the hand's shape
+  trained on the real recorders, that decides whether the hand points; the transformer ranks the
+  objects (``model_export/pointing.py``, ``model.gate``);
 - ``baseline``: the line baseline of Ali et al. (an MLP on the hand, the line geometry).
 """
 
@@ -25,6 +28,13 @@ MODELS: dict[str, dict[str, Any]] = {
     "mmitf3-hand": {"modalities": 3, **_HAND, "finger_angles": True},
     "mmitf2-hand": {"modalities": 2, **_HAND},
     "mmitf3-hand-loc": {"modalities": 3, **_HAND, "finger_angles": True, "relation_location": True},
+    "mmitf3-gated": {
+        "modalities": 3,
+        **_HAND,
+        "finger_angles": True,
+        "relation_location": True,
+        "pointing_head": True,
+    },
 }
 KINDS = (*MODELS, "baseline")
 FILE_NAMES = {**{k: f"{k}.onnx" for k in MODELS}, "baseline": "baseline_mlp.onnx"}
@@ -35,5 +45,14 @@ TITLES = {
     "mmitf2-hand": "MM-ITF 2 + hand",
     "mmitf3-hand": "MM-ITF 3 + hand",
     "mmitf3-hand-loc": "MM-ITF 3 + hand + location",
+    "mmitf3-gated": "MM-ITF 3 + hand + location, gated",
 }
-ORDER = ("baseline", "mmitf2", "mmitf3", "mmitf2-hand", "mmitf3-hand", "mmitf3-hand-loc")
+ORDER = (
+    "baseline",
+    "mmitf2",
+    "mmitf3",
+    "mmitf2-hand",
+    "mmitf3-hand",
+    "mmitf3-hand-loc",
+    "mmitf3-gated",
+)
