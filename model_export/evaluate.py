@@ -31,6 +31,7 @@ import numpy as np
 import numpy.typing as npt
 
 from model_export.dataset import HandItems, Sample, hand_items
+from model_export.recorders import FAMILIES
 
 Scores = list[npt.NDArray[np.floating[Any]]]
 Scorer = Callable[[HandItems], Scores]
@@ -385,48 +386,134 @@ def answers_right(
     return items, tags, right
 
 
-def case_rates(
-    scorers: dict[str, Scorer],
-    samples: Sequence[Sample],
+# groups of the real-shape cases (``realchecks.shape_cases``' tags); a hand is in a group when it
+# has any of the group's tags
+SHAPE_GROUPS: dict[str, tuple[str, ...]] = {
+    "not_pointing": ("resting",),
+    "pointing": ("pointing",),
+    "index_with_others": ("index_with_others",),
+    "towards_camera": ("towards_camera",),
+    # pointing rows whose index finger does not reach out (HandShapes.clean): in no other group
+    "unclean": ("unclean",),
+    **{f"line_{line}": (f"line_{line}",) for line in ("dip", "pip", "mcp", "wrist", "off")},
+    **{f"points_{d}": (f"points_{d}",) for d in ("down", "left", "right")},
+    **{f"family_{f}": (f"family_{f}",) for f in FAMILIES},
+}
+PHOTO_GROUPS = {"not_pointing": ("not_pointing",), "index_up": ("index_up",),
+                "not_pointing_dip": ("not_pointing+line_dip",),
+                "not_pointing_mcp": ("not_pointing+line_mcp",)}  # fmt: skip
+
+
+def _recorder_of(tags: Sequence[str]) -> str:
+    return next(t for t in tags if t.startswith("recorder:"))[len("recorder:") :]
+
+
+def recorder_table(
+    tags: Sequence[Sequence[str]], right: npt.NDArray[np.bool_], keep: npt.NDArray[np.bool_]
+) -> list[dict[str, Any]]:
+    """Per recorder of the kept hands: the pointing and the not-pointing hands' rates of the
+    right answer, the worst recorder first (by the lower of its two rates)."""
+    by: dict[str, dict[str, list[bool]]] = {}
+    for ts, ok, k in zip(tags, right, keep, strict=True):
+        if k and "unclean" not in ts:
+            cell = by.setdefault(_recorder_of(ts), {"pointing": [], "not_pointing": []})
+            cell["pointing" if "pointing" in ts else "not_pointing"].append(bool(ok))
+    rows = []
+    for name, cells in by.items():
+        row: dict[str, Any] = {"recorder": name}
+        for group, oks in cells.items():
+            row[group] = ({"correct": int(sum(oks)), "n": len(oks),
+                           "rate": round(sum(oks) / len(oks), 4)} if oks else None)  # fmt: skip
+        rows.append(row)
+
+    def worst(row: dict[str, Any]) -> float:
+        return float(min(row[g]["rate"] for g in ("pointing", "not_pointing") if row[g]))
+
+    return sorted(rows, key=lambda r: (worst(r), r["recorder"]))
+
+
+def _rates(
+    tags: Sequence[Sequence[str]], right: npt.NDArray[np.bool_], keep: npt.NDArray[np.bool_],
     groups: Mapping[str, Sequence[str]],
-    answered: tuple[HandItems, list[list[str]], dict[str, npt.NDArray[np.bool_]]] | None = None,
-) -> dict[str, dict[str, dict[str, float]]]:
-    """Per scorer and per group (hands with any of the group's tags): how many hands get their
-    true answer. ``answered``: :func:`answers_right` of these samples, if already made."""
-    _, tags, right = answered or answers_right(scorers, samples)
-    out: dict[str, dict[str, dict[str, float]]] = {}
-    for kind, ok in right.items():
-        out[kind] = {}
-        for name, wanted in groups.items():
-            sel = np.array([any(t in ts for t in wanted) for ts in tags], dtype=bool)
-            n = int(sel.sum())
-            k = int(ok[sel].sum())
-            out[kind][name] = {"correct": k, "n": n, "rate": round(k / n, 4) if n else float("nan")}
+) -> dict[str, dict[str, float]]:  # fmt: skip
+    out = {}
+    for name, wanted in groups.items():
+        sel = keep & np.array([_has(ts, wanted) for ts in tags], dtype=bool)
+        n, k = int(sel.sum()), int(right[sel].sum())
+        out[name] = {"correct": k, "n": n, "rate": round(k / n, 4) if n else float("nan")}
     return out
 
 
-SHAPE_GROUPS = {
-    "not_pointing": ("shape_close", "shape_open", "shape_ok"),
-    "pointing": ("shape_pointer",),
-    "close": ("shape_close",),
-    "open": ("shape_open",),
-    "ok": ("shape_ok",),
-}
-PHOTO_GROUPS = {"not_pointing": ("not_pointing",), "index_up": ("index_up",)}
+def _has(tags: Sequence[str], wanted: Sequence[str]) -> bool:
+    """Whether ``tags`` hold one of ``wanted``; a wanted "a+b" needs both."""
+    return any(all(part in tags for part in w.split("+")) for w in wanted)
 
 
-def real_shape_check(scorers: dict[str, Scorer], folder: Any) -> dict[str, Any]:
-    """The held-out real shapes in tabletop frames (``model_export/realchecks.py``)."""
+def real_shape_check(
+    scorers: dict[str, Scorer],
+    folder: Any,
+    trained_on: Mapping[str, Sequence[str]] | None = None,
+    every: int = 1,
+) -> dict[str, Any]:
+    """Real shapes of every recorder in frames (``model_export/realchecks.py``), each scorer
+    scored on the recorders it did not learn from (``trained_on``: scorer -> recorders; none
+    for a rule): per group, and per recorder worst first."""
     from model_export.realchecks import shape_cases
     from model_export.shapes import HandShapes
 
-    cases = shape_cases(HandShapes.load(folder))
-    return {"cases": len(cases), "rates": case_rates(scorers, cases, SHAPE_GROUPS)}
+    shapes = HandShapes.load(folder)
+    cases = shape_cases(shapes, every=every, unclean=True)
+    _, tags, right = answers_right(scorers, cases)
+    recorders = np.array([_recorder_of(ts) for ts in tags])
+    out: dict[str, Any] = {"cases": len(cases), "out_of_recorder": {}, "rates": {},
+                           "recorders": {}}  # fmt: skip
+    for kind, ok in right.items():
+        seen = set((trained_on or {}).get(kind, ()))
+        keep = ~np.isin(recorders, sorted(seen))
+        out["out_of_recorder"][kind] = sorted(set(recorders[keep].tolist()))
+        out["rates"][kind] = _rates(tags, ok, keep, SHAPE_GROUPS)
+        out["recorders"][kind] = recorder_table(tags, ok, keep)
+    return out
+
+
+def recorder_fold_check(
+    fold_scorers: Sequence[tuple[Sequence[str], Scorer]], folder: Any, every: int = 1
+) -> dict[str, Any]:
+    """Leave-recorder-out: each fold's scorer (trained without the fold's recorders) scored on
+    the real shapes of those recorders; the folds' answers pooled, per group and per recorder."""
+    from model_export.realchecks import shape_cases
+    from model_export.shapes import HandShapes
+
+    shapes = HandShapes.load(folder)
+    cases, fold_of_case = [], []
+    for k, (recorders, _) in enumerate(fold_scorers):
+        fold_cases = shape_cases(shapes, recorders=recorders, every=every, unclean=True)
+        cases += fold_cases
+        fold_of_case += [k] * len(fold_cases)
+    items = hand_items(cases)
+    tags = [cases[s].hands[h].tags for s, h in zip(items.sample, items.hand, strict=True)]
+    fold = np.array(fold_of_case)[items.sample]
+    scores: Scores = [np.zeros(0)] * len(items)
+    for k, (_, scorer) in enumerate(fold_scorers):
+        idx = np.flatnonzero(fold == k)
+        for i, sc in zip(idx, scorer(items.take(idx)), strict=True):
+            scores[i] = sc
+    right = decide(scores, items.num_objects) == items.target
+    keep = np.ones(len(items), dtype=bool)
+    return {
+        "folds": [sorted(r) for r, _ in fold_scorers],
+        "cases": len(cases),
+        "rates": _rates(tags, right, keep, SHAPE_GROUPS),
+        "recorders": recorder_table(tags, right, keep),
+        "items": items,
+        "scores": scores,
+    }
 
 
 def photo_check(scorers: dict[str, Scorer], folder: Any) -> dict[str, Any]:
-    """MediaPipe on the real photos of hands, objects laid around each hand
-    (``model_export/realchecks.py``). For ``index_up`` the rate is that of "not pointing"."""
+    """MediaPipe on the real photos of hands, objects laid around each hand on its DIP -> TIP and
+    on its MCP -> TIP line (``model_export/realchecks.py``). ``not_pointing`` hands should answer
+    "not pointing", ``index_up`` hands the object on their finger's line."""
     from app.detectors.hands import HandDetector
     from model_export.realchecks import photo_cases
 
@@ -440,8 +527,9 @@ def photo_check(scorers: dict[str, Scorer], folder: Any) -> dict[str, Any]:
         wrong = [cases[items.sample[i]].id.rsplit("-", 1)[0] for i in np.flatnonzero(~ok)
                  if "not_pointing" in tags[i]]  # fmt: skip
         misses[kind] = dict(sorted(Counter(wrong).items()))
-    return {"cases": len(cases), "photos": photos, "misses": misses,
-            "rates": case_rates(scorers, cases, PHOTO_GROUPS, answered)}  # fmt: skip
+    keep = np.ones(len(items), dtype=bool)
+    rates = {kind: _rates(tags, ok, keep, PHOTO_GROUPS) for kind, ok in right.items()}
+    return {"cases": len(cases), "photos": photos, "misses": misses, "rates": rates}
 
 
 def calibration_check(

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 from collections.abc import Sequence
 from dataclasses import replace
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +23,7 @@ from model_export.evaluate import (
     patch_confusion,
     real_frame_check,
 )
+from model_export.recorders import FAMILIES
 from model_export.variants import FILE_NAMES, ORDER, TITLES
 
 MANIFEST_FORMAT = 1
@@ -123,6 +125,8 @@ def export_checkpoints(
             "checks": checks,
             # the service's probabilities: softmax(logits / temperature) (app/calibration.py)
             "calibration": history.get("calibration") or None,
+            # a gated model's head: the recorders it learnt from and how (model_export/pointing.py)
+            "pointing_head": ckpt.get("pointing_head"),
             "evaluation": evaluation,
         }
     if not keep:
@@ -150,6 +154,8 @@ RULE_TITLES = {"geometry": "DIP → TIP rule", "geometry_pip": "PIP → TIP rule
 
 
 def _title(kind: str) -> str:
+    if kind.endswith(" (folds)"):
+        return _title(kind.removesuffix(" (folds)")) + ", leave-recorder-out folds"
     return TITLES.get(kind, RULE_TITLES.get(kind, kind))
 
 
@@ -165,8 +171,18 @@ MANIFEST_TAGS = ("pointing", "resting", "hard_negative", "finger_on_object", "al
                  "aligned_front", "aligned_behind", "bimanual")  # fmt: skip
 
 
+MIN_RECORDER_HANDS = 20  # a recorder's rate counts against a bar from this many hands up
+
+
+def _worst_recorder(rows: Sequence[dict[str, Any]], group: str) -> float | None:
+    rates = [r[group]["rate"] for r in rows if r.get(group) and r[group]["n"] >= MIN_RECORDER_HANDS]
+    return min(rates) if rates else None
+
+
 def targets(report: dict[str, Any], kind: str) -> list[dict[str, Any]]:
-    """Issue 14's targets for the served model ``kind``: what it reached, the bar, met or not."""
+    """Issue 27's targets for the served model ``kind``: what it reached, the bar, met or not.
+    Real shapes are out-of-recorder: the leave-recorder-out folds' when they ran, else the
+    shipped file's on the recorders it did not learn from."""
     rows: list[dict[str, Any]] = []
 
     def add(name: str, value: float | None, bar: float | None) -> None:
@@ -175,30 +191,37 @@ def targets(report: dict[str, Any], kind: str) -> list[dict[str, Any]]:
         rows.append({"target": name, "value": round(value, 4), "bar": round(bar, 4),
                      "met": bool(value >= bar)})  # fmt: skip
 
-    shapes = report.get("real_shapes", {}).get("rates", {})
+    folds = report.get("recorder_folds", {}).get(kind)
+    shipped = report.get("real_shapes", {})
+    rates = folds["rates"] if folds else shipped.get("rates", {}).get(kind)
+    recorders = folds["recorders"] if folds else shipped.get("recorders", {}).get(kind)
+    where = "leave-recorder-out folds" if folds else "recorders it did not learn from"
+    if rates:
+        add(f"real pointing shapes -> the target ({where})", rates["pointing"]["rate"], 0.97)
+        add(f"... worst recorder (>= {MIN_RECORDER_HANDS} hands)",
+            _worst_recorder(recorders or [], "pointing"), 0.90)  # fmt: skip
+        add(f"real not-pointing shapes -> 'not pointing', objects on every line ({where})",
+            rates["not_pointing"]["rate"], 0.98)  # fmt: skip
+        add("... index finger out with others (V, horns, three)",
+            rates["index_with_others"]["rate"], 0.93)  # fmt: skip
+        add(f"... worst recorder (>= {MIN_RECORDER_HANDS} hands)",
+            _worst_recorder(recorders or [], "not_pointing"), 0.90)  # fmt: skip
     photos = report.get("photos", {}).get("rates", {})
-    if kind in shapes:
-        add("held-out real shapes, not pointing -> 'not pointing'",
-            shapes[kind]["not_pointing"]["rate"], 0.97)  # fmt: skip
-        geometry = shapes.get("geometry", {}).get("pointing", {}).get("rate")
-        add("held-out real shapes, pointing -> the target", shapes[kind]["pointing"]["rate"], 0.95)
-        if geometry is not None:
-            add("... above the DIP -> TIP geometry rule", shapes[kind]["pointing"]["rate"],
-                geometry + 1e-9)  # fmt: skip
     if kind in photos:
-        add("real photos, not_pointing -> 'not pointing'", photos[kind]["not_pointing"]["rate"],
-            0.97)  # fmt: skip
+        add("real photos, not_pointing -> 'not pointing' (DIP -> TIP and MCP -> TIP layouts)",
+            photos[kind]["not_pointing"]["rate"], 1.0)  # fmt: skip
     bd = report["breakdown"].get(kind, {})
     add("simulated test scenes, top-1", report["test"][kind]["accuracy"], 0.95)
     if "baseline" in report["breakdown"] and bd.get("aligned", {}).get("n"):
         add("aligned-distractor cases (>= baseline + 0.15)", bd["aligned"]["accuracy"],
             report["breakdown"]["baseline"]["aligned"]["accuracy"] + 0.15)  # fmt: skip
-    for tag in ("resting", "hard_negative"):
-        if bd.get(tag, {}).get("n"):
-            add(f"simulated {tag.replace('_', ' ')} -> 'not pointing'", bd[tag]["accuracy"], 0.97)
     real = report.get("real", {}).get("all_correct", {})
     if kind in real:
         add("the three real tabletop frames right", float(real[kind]), 1.0)
+    if folds and folds.get("ece") is not None:
+        rows.append({"target": "calibration ECE on the folds (<= 0.03)",
+                     "value": round(folds["ece"], 4), "bar": 0.03,
+                     "met": bool(folds["ece"] <= 0.03)})  # fmt: skip
     return rows
 
 
@@ -255,26 +278,24 @@ def _markdown(report: dict[str, Any]) -> str:
                   f"{ext['p50']:.3f} of the frame from the wrist (10th / 90th percentile "
                   f"{ext['p10']:.3f} / {ext['p90']:.3f}); their DIP -> TIP segment is "
                   f"{dip['p50']:.4f} ({dip['p10']:.4f} / {dip['p90']:.4f})."]  # fmt: skip
-    for key, title, groups in (
-        ("real_shapes", "Held-out real hand shapes in tabletop frames (the test pool; "
-         "`model_export/realchecks.py`): rate of the right answer (hands)",
-         (("not_pointing", "not pointing (Open, Close, OK) -> 'not pointing'"),
-          ("close", "… Close (fists)"), ("open", "… Open (palms)"), ("ok", "… OK"),
-          ("pointing", "pointing (Pointer) -> the target"))),
-        ("photos", "Real photos (MediaPipe on `images/hands`, objects laid around each hand): "
-         "rate of 'not pointing' (hands x layouts)",
-         (("not_pointing", "not_pointing photos"),
-          ("index_up", "index_up photos (a finger raised at the camera: either answer)"))),
-    ):  # fmt: skip
-        if not report.get(key):
-            continue
-        rates = report[key]["rates"]
+    if report.get("real_shapes"):
+        lines += _shape_lines(report, cols)
+    if report.get("photos"):
+        rates = report["photos"]["rates"]
         cols_k = [k for k in cols if k in rates]
-        lines += ["", title + ":", "", "| case | " + " | ".join(_title(k) for k in cols_k) + " |",
+        lines += ["", "Real photos (MediaPipe on `images/hands`, objects laid around each hand, "
+                  "one on its DIP -> TIP or its MCP -> TIP line): rate of the right answer "
+                  "(hands x layouts)", "",
+                  "| case | " + " | ".join(_title(k) for k in cols_k) + " |",
                   "|---|" + "---|" * len(cols_k)]  # fmt: skip
-        for g, label in groups:
+        for g, label in (
+            ("not_pointing", "not_pointing photos -> 'not pointing'"),
+            ("not_pointing_dip", "… object on the DIP -> TIP line"),
+            ("not_pointing_mcp", "… object on the MCP -> TIP line"),
+            ("index_up", "index_up photos -> the object on the finger's line"),
+        ):
             lines.append(f"| {label} | " + " | ".join(_rate(rates[k][g]) for k in cols_k) + " |")
-        misses = report[key].get("misses", {})
+        misses = report["photos"].get("misses", {})
         named = [k for k in kinds if misses.get(k)]  # the models; the rules miss every one
         if named:
             lines += ["", "not_pointing photo hands taken for pointing (photo-hand: layouts):", ""]
@@ -300,12 +321,65 @@ def _markdown(report: dict[str, Any]) -> str:
                          + " | ".join(cells) + " |")  # fmt: skip
     if report.get("targets"):
         default = report["default"]
-        lines += ["", f"Targets of issue 14 for the served default ({_title(default)}):", "",
+        lines += ["", f"Targets of issue 27 for the served default ({_title(default)}):", "",
                   "| target | value | bar | met |", "|---|---|---|---|"]  # fmt: skip
         for t in report["targets"]:
             lines.append(f"| {t['target']} | {t['value']:.3f} | {t['bar']:.3f} | "
                          f"{'yes' if t['met'] else '**no**'} |")  # fmt: skip
     return "\n".join(lines) + "\n"
+
+
+SHAPE_ROWS = (
+    ("pointing", "pointing -> the target"),
+    ("points_down", "… finger down the image"), ("points_left", "… to the left"),
+    ("points_right", "… to the right"), ("towards_camera", "… at the webcam (foreshortened)"),
+    ("not_pointing", "not pointing -> 'not pointing'"),
+    ("line_dip", "… an object on the DIP -> TIP line"), ("line_pip", "… on PIP -> TIP"),
+    ("line_mcp", "… on MCP -> TIP"), ("line_wrist", "… on wrist -> TIP"),
+    ("line_off", "… on none of them"),
+    ("index_with_others", "… index finger out with others"),
+    ("unclean", "pointing rows that show no pointing shape (left out above) -> the object on "
+     "the finger's line"),
+    *((f"family_{f}", f"… family {f}") for f in FAMILIES if f != "point"),
+)  # fmt: skip
+
+
+def _shape_lines(report: dict[str, Any], cols: Sequence[str]) -> list[str]:
+    """The real-shape tables: every model out-of-recorder, then the folds by recorder."""
+    shapes = report["real_shapes"]
+    rates = dict(shapes["rates"])
+    folds = report.get("recorder_folds", {})
+    for kind, fold in folds.items():
+        rates[f"{kind} (folds)"] = fold["rates"]
+    cols_k = [k for k in cols if k in rates] + [f"{k} (folds)" for k in folds]
+    lines = ["", "Real hand shapes of 31 recorders in frames (`model_export/realchecks.py`), "
+             "**out-of-recorder**: each model scored on the recorders it did not learn from "
+             "(the shipped files), or on each leave-recorder-out fold's own (folds). Rate of "
+             "the right answer (hands):", "",
+             "| case | " + " | ".join(_title(k) for k in cols_k) + " |",
+             "|---|" + "---|" * len(cols_k)]  # fmt: skip
+    for g, label in SHAPE_ROWS:
+        cells = [rates[k].get(g) for k in cols_k]
+        if all(c is None or not c["n"] for c in cells):
+            continue
+        lines.append(f"| {label} | " + " | ".join(_rate(c) if c and c["n"] else "–"
+                                                  for c in cells) + " |")  # fmt: skip
+    seen = ", ".join(f"{_title(k)} {len(v)}" for k, v in shapes["out_of_recorder"].items()
+                     if k in cols)  # fmt: skip
+    lines += ["", f"Recorders each shipped file is scored on: {seen}."]
+    for kind, fold in folds.items():
+        lines += [
+            "",
+            f"{_title(kind)}, leave-recorder-out ({len(fold['folds'])} folds), per "
+            "recorder, worst first:",
+            "",
+            "| recorder | pointing -> target | not pointing -> none |",
+            "|---|---|---|",
+        ]
+        for row in fold["recorders"]:
+            cells = [_rate(row[g]) if row.get(g) else "–" for g in ("pointing", "not_pointing")]
+            lines.append(f"| {row['recorder']} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def run_evaluation(
@@ -325,6 +399,10 @@ def run_evaluation(
     reliability_png: Path | None = None,
     cv_jobs: int = 1,
     cv_models: Sequence[str] | None = None,
+    recorder_folds: int | None = None,
+    fold_models: Sequence[str] | None = None,
+    shape_every: int = 1,
+    fold_temperature: bool = False,
 ) -> dict[str, Any]:
     from model_export.evaluate import (
         GEOMETRY_LINES,
@@ -374,6 +452,29 @@ def run_evaluation(
         cal = calibration_check(onnx_scorer(kind, Path(weights) / name, logits=True), scorer,
                                 items, temperature)  # fmt: skip
         report["calibration"][kind] = cal
+    rules = {name: geometry_scorer(line) for name, line in GEOMETRY_LINES.items()}
+    for name, rule in rules.items():
+        report["breakdown"][name] = breakdown(test, rule(items))
+    report["feature_scale"] = feature_scale(items)
+    checks = {**scorers, **rules}
+    if hand_shapes is not None and Path(hand_shapes).exists():
+        from model_export.folds import trained_on
+        from model_export.shapes import HandShapes
+
+        recorders = HandShapes.load(hand_shapes).recorders
+        seen = {e["kind"]: trained_on(e, recorders) for e in manifest["files"].values()}
+        report["real_shapes"] = real_shape_check(checks, hand_shapes, seen, shape_every)
+        if recorder_folds:
+            report["recorder_folds"] = _recorder_folds(
+                manifest, weights, data, hand_shapes, recorder_folds, fold_models, cv_epochs,
+                cv_samples_per_epoch, out / "folds", shape_every, fold_temperature)  # fmt: skip
+            for kind in report["recorder_folds"] if fold_temperature else ():
+                # the test scenes' calibration, again at the temperature of the folds
+                name, entry = next((n, e) for n, e in manifest["files"].items()
+                                   if e["kind"] == kind)  # fmt: skip
+                report["calibration"][kind] = calibration_check(
+                    onnx_scorer(kind, Path(weights) / name, logits=True), scorers[kind], items,
+                    float(entry["calibration"]["temperature"]))  # fmt: skip
     if report["calibration"]:
         from model_export.calibrate import Reliability, draw_reliability
 
@@ -384,13 +485,6 @@ def run_evaluation(
                     rel(report["calibration"][k]["calibrated"]))
                    for k in _ordered(list(report["calibration"]))]  # fmt: skip
         draw_reliability(ordered, reliability_png or out / "reliability.png")
-    rules = {name: geometry_scorer(line) for name, line in GEOMETRY_LINES.items()}
-    for name, rule in rules.items():
-        report["breakdown"][name] = breakdown(test, rule(items))
-    report["feature_scale"] = feature_scale(items)
-    checks = {**scorers, **rules}
-    if hand_shapes is not None and Path(hand_shapes).exists():
-        report["real_shapes"] = real_shape_check(checks, hand_shapes)
     if photos is not None and Path(photos).exists():
         report["photos"] = photo_check(checks, photos)
     if real is not None and Path(real).exists():
@@ -410,7 +504,10 @@ def run_evaluation(
                 train_cfg = replace(train_cfg, epochs=cv_epochs)
             if cv_samples_per_epoch:
                 train_cfg = replace(train_cfg, samples_per_epoch=cv_samples_per_epoch)
-        kinds = _ordered([k for k in scorers if cv_models is None or k in cv_models])
+        # a gated model's decision is its head's, learnt from recorders, not scenes: its
+        # out-of-recorder folds are --recorder-folds
+        kinds = _ordered([k for k in scorers if (cv_models is None or k in cv_models)
+                          and not cfgs.get(k, MMITFConfig()).pointing_head])  # fmt: skip
         report["cv"] = cross_validate(ds, kinds, cfgs, train_cfg, folds=folds, jobs=cv_jobs)
         report["cv_train_args"] = train_cfg.to_dict()
     if report["default"] in scorers:
@@ -438,7 +535,9 @@ def run_evaluation(
                 "cases": {t: {"accuracy": round(report["breakdown"][kind][t]["accuracy"], 4),
                               "hands": report["breakdown"][kind][t]["n"]}
                           for t in MANIFEST_TAGS if report["breakdown"][kind][t]["n"]},
-                "real_shapes": report.get("real_shapes", {}).get("rates", {}).get(kind),
+                # out-of-recorder: the recorders this file did not learn from
+                "real_shapes": _shape_summary(report.get("real_shapes", {}), kind),
+                "recorder_folds": _fold_summary(report.get("recorder_folds", {}).get(kind)),
                 "photos": report.get("photos", {}).get("rates", {}).get(kind),
                 "ece": {k: cal[k]["ece"] for k in ("top_score", "softmax_t1", "calibrated")},
                 "cv": cv_figures,
@@ -448,6 +547,96 @@ def run_evaluation(
                 entry["evaluation"]["targets"] = report["targets"]
         write_manifest(Path(weights) / "manifest.json", manifest)
     return report
+
+
+def _recorder_folds(
+    manifest: dict[str, Any],
+    weights: Path,
+    data: Path,
+    hand_shapes: Path,
+    k: int,
+    kinds: Sequence[str] | None,
+    cv_epochs: int | None,
+    cv_samples_per_epoch: int | None,
+    cache: Path | None = None,
+    every: int = 1,
+    fit_temperature_on_folds: bool = False,
+) -> dict[str, Any]:
+    """``model_export/folds.py`` for each of ``kinds`` (default: the served default): the
+    leave-recorder-out folds' rates, per recorder, and the calibration of their answers. With
+    ``fit_temperature_on_folds`` each model's temperature is fitted again on its folds' answers
+    and written into its manifest entry (``manifest``, in memory)."""
+    from app.calibration import probabilities
+    from model_export.calibrate import reliability, top_confidence
+    from model_export.evaluate import recorder_fold_check
+    from model_export.folds import fold_logits, fold_models, folds_of
+    from model_export.shapes import HandShapes
+    from model_export.train import TrainConfig
+
+    shapes = HandShapes.load(hand_shapes)
+    folds = folds_of(shapes, k)
+    out: dict[str, Any] = {}
+    for entry in manifest["files"].values():
+        kind = entry["kind"]
+        if kind not in (kinds or [manifest["default"]]) or kind == "baseline":
+            continue
+        train_cfg = TrainConfig(**entry["training"]["args"])
+        if cv_epochs:
+            train_cfg = replace(train_cfg, epochs=cv_epochs)
+        if cv_samples_per_epoch:
+            train_cfg = replace(train_cfg, samples_per_epoch=cv_samples_per_epoch)
+        models = fold_models(Path(weights) / entry["checkpoint"]["path"], data, shapes, folds,
+                             train_cfg, cache=cache)  # fmt: skip
+
+        scorers = [(f, partial(fold_logits, m)) for f, m in zip(folds, models, strict=True)]
+        check = recorder_fold_check(scorers, hand_shapes, every)
+        items, logits = check.pop("items"), check.pop("scores")
+        if fit_temperature_on_folds:
+            entry["calibration"] = fold_calibration(logits, items.label_index(), len(folds))
+        temperature = float((entry.get("calibration") or {}).get("temperature", 1.0))
+        conf = top_confidence([probabilities(z, temperature) for z in logits],
+                              items.label_index())  # fmt: skip
+        check["ece"] = reliability(*conf).ece
+        check["temperature"] = temperature
+        out[kind] = check
+    return out
+
+
+MANIFEST_SHAPE_GROUPS = ("pointing", "not_pointing", "index_with_others", "line_dip", "line_mcp",
+                         "towards_camera")  # fmt: skip
+
+
+def _shape_summary(shapes: dict[str, Any], kind: str) -> dict[str, Any] | None:
+    rates = shapes.get("rates", {}).get(kind)
+    if rates is None or not shapes["out_of_recorder"][kind]:
+        return None  # it learnt from every recorder: its figures are the folds
+    return {"recorders": len(shapes["out_of_recorder"][kind]),
+            **{g: rates[g] for g in MANIFEST_SHAPE_GROUPS}}  # fmt: skip
+
+
+def _fold_summary(folds: dict[str, Any] | None) -> dict[str, Any] | None:
+    if folds is None:
+        return None
+    return {"folds": folds["folds"], "ece": round(folds["ece"], 4),
+            **{g: folds["rates"][g] for g in MANIFEST_SHAPE_GROUPS},
+            "worst_recorders": folds["recorders"][:5]}  # fmt: skip
+
+
+def fold_calibration(logits: list[Any], labels: Any, folds: int) -> dict[str, Any]:
+    """The temperature that minimises the negative log-likelihood of the folds' answers
+    (out-of-recorder real hands), as the manifest's ``calibration``."""
+    from model_export.calibrate import fit_temperature, nll
+
+    t = fit_temperature(logits, labels)
+    return {
+        "temperature": round(t, 4),
+        "source": "recorder_folds",
+        "fitted_on": f"the leave-recorder-out folds' answers: {len(labels)} real hands of "
+        f"recorders each fold's model did not learn from ({folds} folds)",
+        "hands": len(labels),
+        "nll_t1": round(nll(logits, labels, 1.0), 4),
+        "nll": round(nll(logits, labels, t), 4),
+    }
 
 
 def _json_default(value: Any) -> Any:

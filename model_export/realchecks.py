@@ -1,25 +1,30 @@
 """Checks on real hands that the simulator did not make, as base samples for ``evaluate``.
 
-Two sets, both built the same way every time (seeded) and never trained on:
+Two sets, both built the same way every time (seeded):
 
-- **held-out real shapes** (:func:`shape_cases`): every row of the ``test`` pool of
-  ``shared/data/hand_shapes`` (whole blocks that no training scene draws from, ``shapes.py``),
-  placed in a tabletop frame of the real frames' size (700 x 950) with 6 or 7 objects:
+- **real shapes of 31 recorders** (:func:`shape_cases`): one case per row of
+  ``shared/data/hand_shapes`` (kinivi's ``keypoint.csv`` and ``recorders/``), in a frame of one of
+  ``FRAMES`` with 6 or 7 objects anywhere in it (a table, a shelf):
 
-  - a non-pointing shape (Open, Close, OK) is held over the table with its hand axis turned
-    towards the table, and one object lies on its index finger's DIP -> TIP line, the feature's
-    own finger vector: the case that fools an angle. The answer wanted is "not pointing";
-  - a pointing shape (Pointer) has its target on the line of the whole index finger (MCP -> TIP)
-    and every other object at least 25° off it. The answer wanted is the target. The DIP -> TIP
-    segment alone, two MediaPipe landmarks a few pixels apart, may point elsewhere: reading the
-    finger is the model's job.
+  - a pointing shape is turned so that its whole finger (MCP -> TIP) points down the image, to the
+    left or to the right (``POINT_SPREAD_DEG``), its target on that line and every other object
+    at least OFF_LINE_DEG off it. The answer wanted is the target. The DIP -> TIP segment alone,
+    two MediaPipe landmarks a few pixels apart, may point elsewhere: reading the finger is the
+    model's job;
+  - a not-pointing shape is turned any way, with one object on one of the index finger's lines
+    through its tip (``LINES``: from the DIP, the PIP, the MCP or the wrist), taken in turn by row
+    number, or on none, so that no single line gives the case away. The answer wanted is "not
+    pointing".
+
+  Each case carries its recorder, class, family (``recorders.py``), line or direction as tags;
+  ``evaluate`` scores each model only on recorders it did not learn from. Rows labelled pointing
+  that show no pointing shape (``HandShapes.clean``) are left out, or tagged ``unclean``.
 
 - **real photos** (:func:`photo_cases`): MediaPipe on the photos of ``shared/data/images/hands``
-  (``labels.csv``: ``not_pointing`` fists and open hands, ``index_up`` fingers raised towards the
-  camera), each hand with several object layouts: one object on its DIP -> TIP line, four at
-  least 25° off it. ``not_pointing`` hands should answer "not pointing"; an ``index_up`` finger
-  points at the camera, not at the table, so either answer can be argued and it is reported on its
-  own.
+  (``labels.csv``: ``not_pointing`` fists and open hands, ``index_up`` fingers held up), each hand
+  with several object layouts on each of its DIP -> TIP and MCP -> TIP lines: one object on the
+  line, four at least 25° off it. ``not_pointing`` hands should answer "not pointing"; an
+  ``index_up`` hand points, at the object on its line.
 
 The objects stand for detections: a centroid and a square box around it. The frames are not
 drawn; only the keypoints path's inputs exist.
@@ -36,9 +41,10 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from app.features import INDEX_DIP, INDEX_MCP, INDEX_TIP, WRIST, relation_angles
+from app.features import INDEX_DIP, INDEX_MCP, INDEX_PIP, INDEX_TIP, WRIST, relation_angles
 from model_export.dataset import HandRecord, ObjectRecord, Sample
-from model_export.shapes import LABELS, HandShapes
+from model_export.recorders import INDEX_WITH_OTHERS, TOWARDS_CAMERA
+from model_export.shapes import HandShapes
 
 Array = npt.NDArray[np.float64]
 
@@ -137,18 +143,42 @@ def _sample(
                   hands=[hand], tags=[])  # fmt: skip
 
 
+# the lines through the index tip that a not-pointing case puts an object on: from this landmark to
+# the tip, or "off": no object on any line of the finger
+LINES = {"dip": INDEX_DIP, "pip": INDEX_PIP, "mcp": INDEX_MCP, "wrist": WRIST, "off": None}
+FRAMES = ((700, 950), (640, 480), (1280, 720))  # the real tabletop frames, a webcam, a robot eye
+# a pointing case's finger heads this far either side of straight down the image: from the person
+# across the table towards the robot, to the left and the right as a camera beside them sees it
+POINT_SPREAD_DEG = 100.0
+
+
+def direction_name(v: Array) -> str:
+    """Where a vector heads in the image: right, down, left or up (image y grows downwards)."""
+    deg = np.degrees(np.arctan2(v[1], v[0])) % 360
+    return ("right", "down", "left", "up")[int(((deg + 45) % 360) // 90)]
+
+
 def shape_case(
-    row_id: int,
+    case_id: str,
     row: Array,
-    label: int,
+    pointing: bool,
+    family: str,
+    line: str,
     rng: np.random.Generator,
-    geo: CaseGeometry = CaseGeometry(),
+    tags: Sequence[str] = (),
 ) -> Sample | None:
-    """One real shape in a tabletop frame (module docstring); None if no placement was found."""
-    w, h = geo.size
+    """One real shape in a frame, turned any way and anywhere in it, with 6 or 7 objects anywhere
+    in the frame (a table, a shelf); None if no placement was found.
+
+    A pointing shape has its target on its whole finger's line (MCP -> TIP) and every other object
+    at least OFF_LINE_DEG off it. A not-pointing shape has one object on its ``line`` (``LINES``:
+    base -> TIP, or none for "off") and the others anywhere; the answer wanted is "not pointing".
+    """
+    size = FRAMES[int(rng.integers(len(FRAMES)))]
+    geo = CaseGeometry(size=size, table_y=(0.05, 0.95))
+    w, h = size
     short = min(w, h)
-    pointing = LABELS[label] == "pointer"
-    name = LABELS[label]
+    base = INDEX_MCP if pointing else LINES[line]
     for _ in range(200):
         shape = np.array(row, dtype=np.float64)
         if rng.random() < 0.5:  # either hand
@@ -157,55 +187,114 @@ def shape_case(
         if palm < 1e-6:
             return None
         shape = shape * (rng.uniform(*geo.palm) * short / palm)
-        down = np.pi / 2  # image y grows downwards, towards the robot
-        if pointing:  # the whole index finger towards the table
+        if pointing:  # the whole finger down, left or right (towards the robot, or aside)
             axis = shape[INDEX_TIP] - shape[INDEX_MCP]
-            want = down + np.deg2rad(rng.uniform(-70, 70))
-        else:  # the hand's own axis (wrist -> middle MCP) towards the table, as an arm holds it
-            axis = shape[MIDDLE_MCP] - shape[WRIST]
-            want = down + np.deg2rad(rng.uniform(-180, 180))
-        shape = _rotate(shape, want - _heading(axis), shape[WRIST])
-        wrist = np.array([rng.uniform(*geo.wrist_x) * w, rng.uniform(*geo.wrist_y) * h])
+            want = np.pi / 2 + np.deg2rad(rng.uniform(-POINT_SPREAD_DEG, POINT_SPREAD_DEG))
+            shape = _rotate(shape, want - _heading(axis), shape[WRIST])
+        else:  # a hand held any way round
+            shape = _rotate(shape, rng.uniform(-np.pi, np.pi), shape[WRIST])
+        wrist = np.array([rng.uniform(0.1, 0.9) * w, rng.uniform(0.1, 0.9) * h])
         lm = shape - shape[WRIST] + wrist
-        if (lm.min(0) < 0.02 * short).any() or (lm[:, 0] > w - 0.02 * short).any():
-            continue
-        if (lm[:, 1] > h * 0.8).any():
+        if (lm.min(0) < 0.02 * short).any() or (lm > np.array(size) - 0.02 * short).any():
             continue
         tip = lm[INDEX_TIP]
-        base = INDEX_MCP if pointing else INDEX_DIP
-        direction = tip - lm[base]
-        norm = float(np.linalg.norm(direction))
+        line_dir = tip - lm[INDEX_MCP if base is None else base]
+        norm = float(np.linalg.norm(line_dir))
         if norm < 1e-6:
             continue
-        direction = direction / norm
-        first = tip + direction * rng.uniform(*geo.on_line) * float(
-            np.linalg.norm(lm[MIDDLE_MCP] - lm[WRIST])
-        )
-        if not (0.06 * w <= first[0] <= 0.94 * w and geo.table_y[0] * h <= first[1] <= h * 0.97):
-            continue
-        lo, hi = lm.min(0), lm.max(0)
-        if ((first >= lo) & (first <= hi)).all():
-            continue  # under the hand: a hand over an object hides it
+        line_dir = line_dir / norm
+        hand_palm = float(np.linalg.norm(lm[MIDDLE_MCP] - lm[WRIST]))
+        lo, hi = lm.min(0) - 0.03 * short, lm.max(0) + 0.03 * short
         count = 7 if pointing else int(rng.integers(6, 8))
-        centres = _objects_around(rng, geo, lm, first, tip, direction, count)
+        if base is None:  # nothing on the finger's lines: every object anywhere off the hand
+            first = np.array([rng.uniform(0.06, 0.94) * w, rng.uniform(0.05, 0.95) * h])
+            centres = _objects_anywhere(rng, geo, lm, first, count)
+        else:
+            first = tip + line_dir * rng.uniform(*geo.on_line) * hand_palm
+            if not (0.06 * w <= first[0] <= 0.94 * w and 0.05 * h <= first[1] <= 0.95 * h):
+                continue
+            if ((first >= lo) & (first <= hi)).all():
+                continue  # under the hand: a hand over an object hides it
+            centres = (_objects_around(rng, geo, lm, first, tip, line_dir, count) if pointing
+                       else _objects_anywhere(rng, geo, lm, first, count))  # fmt: skip
         if centres is None:
             continue
         order = rng.permutation(count)
         centres = [centres[k] for k in order]
         target = int(np.flatnonzero(order == 0)[0]) if pointing else None
-        tags = ["real_shape_check", f"shape_{name}", "pointing" if pointing else "resting"]
-        kind = "point" if pointing else {"open": "open", "close": "fist", "ok": "ok"}[name]
-        return _sample(f"shape-{row_id}", lm, centres, target, geo.size, geo, kind,
-                       f"real:{row_id}", tags)  # fmt: skip
+        finger = lm[INDEX_TIP] - lm[INDEX_MCP]
+        all_tags = ["real_shape_check", f"family_{family}", *tags,
+                    "pointing" if pointing else "resting",
+                    f"points_{direction_name(finger)}" if pointing else f"line_{line}"]  # fmt: skip
+        kind = "point" if pointing else family
+        return _sample(case_id, lm, centres, target, size, geo, kind, f"real:{case_id}",
+                       all_tags)  # fmt: skip
     return None
 
 
-def shape_cases(shapes: HandShapes, *, pool: str = "test", seed: int = 0) -> list[Sample]:
-    """One case per row of ``pool`` (module docstring), in row order."""
+def _objects_anywhere(
+    rng: np.random.Generator, geo: CaseGeometry, hand: Array, first: Array, count: int
+) -> list[Array] | None:
+    """``first`` and ``count - 1`` more centres anywhere in the frame, spaced, off the hand."""
+    w, h = geo.size
+    short = min(w, h)
+    lo, hi = hand.min(0) - 0.03 * short, hand.max(0) + 0.03 * short
+    if ((first >= lo) & (first <= hi)).all():
+        return None
+    placed = [first]
+    for _ in range(400):
+        if len(placed) == count:
+            return placed
+        c = np.array([rng.uniform(0.06, 0.94) * w, rng.uniform(0.05, 0.95) * h])
+        if ((c >= lo) & (c <= hi)).all():
+            continue
+        if min(np.linalg.norm(c - p) for p in placed) < geo.spacing * short:
+            continue
+        placed.append(c)
+    return None
+
+
+NOT_POINTING_LINES = ("dip", "pip", "mcp", "wrist", "off")
+
+
+def shape_cases(
+    shapes: HandShapes,
+    *,
+    recorders: Sequence[str] | None = None,
+    pool: str | None = None,
+    seed: int = 0,
+    every: int = 1,
+    unclean: bool = False,
+) -> list[Sample]:
+    """One case per clean row (``HandShapes.clean``) of ``recorders`` (all when None; only the
+    ``pool`` rows when given; only every ``every``-th row number, for a quick look), in row
+    order. A not-pointing row's line is the row number's turn through ``NOT_POINTING_LINES``,
+    so consecutive frames of one recording cover every line. Each case is tagged with its row's
+    recorder (``recorder:NAME``) and class (``class:NAME``). With ``unclean``, the pointing rows
+    that show no pointing shape come too, tagged ``unclean`` (and ``unclean_pointing`` for
+    ``pointing``), so that they count in no group of the clean ones."""
+    ok = (shapes.clean | unclean) & (np.arange(len(shapes.rows)) % every == 0)
+    if recorders is not None:
+        ok &= np.isin(shapes.recorder, list(recorders))
+    if pool is not None:
+        ok &= shapes.pool == pool
     out = []
-    for i in np.flatnonzero(shapes.pool == pool):
+    for i in np.flatnonzero(ok):
         rng = np.random.default_rng([seed, int(i)])
-        case = shape_case(int(i), shapes.rows[i], int(shapes.labels[i]), rng)
+        pointing = bool(shapes.pointing[i])
+        line = "mcp" if pointing else NOT_POINTING_LINES[int(i) % len(NOT_POINTING_LINES)]
+        fam = str(shapes.family[i])
+        tags = [f"recorder:{shapes.recorder[i]}", f"class:{shapes.orig_class[i]}"]
+        if fam in INDEX_WITH_OTHERS:
+            tags.append("index_with_others")
+        if pointing and shapes.orig_class[i] in TOWARDS_CAMERA:
+            tags.append("towards_camera")
+        case = shape_case(f"shape-{i}", shapes.rows[i], pointing, fam, line, rng, tags)
+        if case is not None and not shapes.clean[i]:
+            marked = ("pointing", "towards_camera")
+            case.hands[0].tags = ["unclean", *(f"unclean_{t}" if t in marked or
+                                               t.startswith("points_") else t
+                                               for t in case.hands[0].tags)]  # fmt: skip
         if case is not None:
             out.append(case)
     return out
@@ -223,6 +312,9 @@ def read_photo_labels(folder: Path) -> dict[str, str]:
         return {row["file"]: row["shape"] for row in csv.DictReader(f)}
 
 
+PHOTO_LINES = ("dip", "mcp")  # the photos' layouts put their object on each line in turn
+
+
 def photo_layouts(
     case_id: str,
     landmarks: Array,
@@ -231,14 +323,16 @@ def photo_layouts(
     handedness: str | None,
     rng: np.random.Generator,
     layouts: int,
+    line: str = "dip",
 ) -> list[Sample]:
-    """``layouts`` object layouts around one detected hand: one object on its DIP -> TIP line,
-    four at least OFF_LINE_DEG off it, all inside the photo."""
+    """``layouts`` object layouts around one detected hand: one object on its ``line`` (base ->
+    TIP: ``dip`` or ``mcp``), four at least OFF_LINE_DEG off it, all inside the photo. An
+    ``index_up`` hand points: the object on its line is its target."""
     w, h = size
     short = min(w, h)
     geo = CaseGeometry(size=size, table_y=(0.05, 0.95), box=0.08, spacing=0.09)
     tip = landmarks[INDEX_TIP]
-    direction = tip - landmarks[INDEX_DIP]
+    direction = tip - landmarks[LINES[line]]
     norm = float(np.linalg.norm(direction))
     if norm < 1e-6:
         return []
@@ -254,6 +348,7 @@ def photo_layouts(
     reach = min(limits) if limits else 0.0
     palm = float(np.linalg.norm(landmarks[MIDDLE_MCP] - landmarks[WRIST]))
     lo, hi = landmarks.min(0), landmarks.max(0)
+    pointing = shape == "index_up"
     out: list[Sample] = []
     for _ in range(layouts * 20):
         if len(out) == layouts:
@@ -267,18 +362,20 @@ def photo_layouts(
         if centres is None:
             continue
         order = rng.permutation(5)
-        tags = ["photo_check", shape, "resting"]
+        target = int(np.flatnonzero(order == 0)[0]) if pointing else None
+        tags = ["photo_check", shape, f"line_{line}", "pointing" if pointing else "resting"]
         centred = [centres[j] for j in order]
-        out.append(_sample(f"{case_id}-{len(out)}", landmarks, centred, None, size, geo,
-                           "unknown", "real", tags, handedness or "Right"))  # fmt: skip
+        out.append(_sample(f"{case_id}-{line}{len(out)}", landmarks, centred, target, size, geo,
+                           "point" if pointing else "unknown", "real", tags,
+                           handedness or "Right"))  # fmt: skip
     return out
 
 
 def photo_cases(
     folder: Path, detector: Any, *, layouts: int = 5, seed: int = 0
 ) -> tuple[list[Sample], list[dict[str, Any]]]:
-    """Every hand MediaPipe finds on the labelled photos, with ``layouts`` object layouts each;
-    and one line per photo (file, shape, hands found)."""
+    """Every hand MediaPipe finds on the labelled photos, with ``layouts`` object layouts on each
+    of ``PHOTO_LINES``; and one line per photo (file, shape, hands found)."""
     from app.detectors.hands import read_rgb
 
     folder = Path(folder)
@@ -291,9 +388,11 @@ def photo_cases(
         hands = detector.detect(rgb)
         photos.append({"file": name, "shape": shape, "hands": len(hands)})
         for j, hand in enumerate(hands):
-            rng = np.random.default_rng([seed, n, j])
-            samples += photo_layouts(f"{Path(name).stem}-h{j}", hand.landmarks, (width, height),
-                                     shape, hand.handedness, rng, layouts)  # fmt: skip
+            for k, line in enumerate(PHOTO_LINES):
+                rng = np.random.default_rng([seed, n, j, k])
+                samples += photo_layouts(f"{Path(name).stem}-h{j}", hand.landmarks,
+                                         (width, height), shape, hand.handedness, rng, layouts,
+                                         line)  # fmt: skip
     return samples, photos
 
 

@@ -64,7 +64,11 @@ def test_expected_calibration_error_worked_by_hand() -> None:
 MANIFEST = json.loads((ROOT / "weights" / "manifest.json").read_text())
 
 
-@pytest.mark.parametrize("name", sorted(MANIFEST["files"]))
+VALIDATION_FIT = sorted(n for n, e in MANIFEST["files"].items()
+                        if e["calibration"].get("source") != "recorder_folds")  # fmt: skip
+
+
+@pytest.mark.parametrize("name", VALIDATION_FIT)
 def test_the_shipped_temperature_is_the_fit_on_the_validation_scenes(name: str) -> None:
     """Regenerate the shipped models' validation scenes from the manifest's data configuration
     and fit again, on the ONNX file's own logits: the temperature the service applies is that
@@ -77,9 +81,7 @@ def test_the_shipped_temperature_is_the_fit_on_the_validation_scenes(name: str) 
 
     entry = MANIFEST["files"][name]
     calibration = entry["calibration"]
-    config = dict(entry["training"]["data_config"])
-    config["jitter_px"] = tuple(config["jitter_px"])
-    cfg = SimConfig(**config)
+    cfg = SimConfig.from_json(entry["training"]["data_config"])
     _, _, split = generate(cfg, None, only=[])
     val_ids = split.folds[entry["training"]["fold"]][1]
     _, val, _ = generate(cfg, HandShapes.load(HAND_SHAPES), only=val_ids)

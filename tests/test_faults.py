@@ -19,6 +19,7 @@ import numpy as np
 
 from bench.load import closed_loop, http_request, open_loop
 
+from .conftest import ROOT
 from .test_api import body
 from .test_serve import running_service
 
@@ -205,7 +206,8 @@ def test_a_model_session_that_raises_fails_its_batch_and_the_service_recovers(tm
         assert ready.status_code == 503 and ready.json()["status"] == "degraded"
         assert "inference failing" in ready.json()["reason"]
         # a fault in one model's session leaves the others serving
-        faults.write_text(json.dumps({"mode": "raise", "model": "mmitf3-hand-loc"}))
+        default = json.loads((ROOT / "weights" / "manifest.json").read_text())["default"]
+        faults.write_text(json.dumps({"mode": "raise", "model": default}))
         assert _predict(url).status_code == 503
         assert httpx.post(f"{url}/predict?model=mmitf3", json=body(), timeout=10).status_code == 200
         faults.write_text("")
@@ -217,7 +219,7 @@ def test_a_model_session_that_raises_fails_its_batch_and_the_service_recovers(tm
             time.sleep(0.2)
         assert _predict(url).status_code == 200
         log = (tmp_path / "serve.log").read_text()
-        assert "inference failed: mmitf3-hand-loc" in log and "InjectedFault" in log
+        assert f"inference failed: {default}" in log and "InjectedFault" in log
         assert proc.poll() is None
 
 

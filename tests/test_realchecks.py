@@ -3,16 +3,20 @@ committed synthetic stand-in of ``tests/data/hand_photos``, through the real Med
 
 from __future__ import annotations
 
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from app.features import INDEX_DIP, INDEX_MCP, INDEX_TIP
+from app.features import INDEX_MCP, INDEX_TIP
 from model_export.hand import sample_pose, skeleton
 from model_export.realchecks import (
-    FRAME,
+    FRAMES,
+    LINES,
+    NOT_POINTING_LINES,
     OFF_LINE_DEG,
+    POINT_SPREAD_DEG,
     line_angle,
     photo_cases,
     shape_case,
@@ -30,42 +34,68 @@ def row_of(kind: str, seed: int) -> np.ndarray:
     return row / np.abs(row).max()
 
 
-def check_case(case, pointing: bool) -> None:  # type: ignore[no-untyped-def]
+def check_case(case, pointing: bool, line: str = "mcp") -> None:  # type: ignore[no-untyped-def]
     (hand,) = case.hands
     lm = hand.landmarks
     centres = case.centroids()
     w, h = case.width, case.height
-    assert (w, h) == FRAME and 6 <= len(centres) <= 7
+    assert (w, h) in FRAMES and 6 <= len(centres) <= 7
     assert (lm >= 0).all() and (lm[:, 0] <= w).all() and (lm[:, 1] <= h).all()
     assert (centres >= 0).all() and (centres[:, 0] <= w).all() and (centres[:, 1] <= h).all()
+    assert hand.target is None or pointing
     tip = lm[INDEX_TIP]
-    base = lm[INDEX_MCP] if pointing else lm[INDEX_DIP]
-    line = (tip - base) / np.linalg.norm(tip - base)
-    angles = line_angle(tip, line, centres)
+    if line == "off":
+        return
+    base = lm[LINES["mcp" if pointing else line]]
+    direction = (tip - base) / np.linalg.norm(tip - base)
+    angles = line_angle(tip, direction, centres)
     on = int(np.argmin(angles))
-    assert angles[on] < 1e-6  # one object exactly on the finger's line ...
-    assert (np.delete(angles, on) >= OFF_LINE_DEG).all()  # ... and every other one well off it
-    assert hand.target == (on if pointing else None)
+    assert angles[on] < 1e-6  # one object exactly on the line, beyond the tip
+    if pointing:
+        assert hand.target == on
+        assert (np.delete(angles, on) >= OFF_LINE_DEG).all()  # every other one well off it
+        finger = tip - lm[INDEX_MCP]  # down the image, to the left or the right; never up
+        off_down = (np.degrees(np.arctan2(finger[1], finger[0])) - 90 + 180) % 360 - 180
+        assert abs(off_down) <= POINT_SPREAD_DEG + 1e-6
 
 
-@pytest.mark.parametrize(("kind", "label"), [("fist", 1), ("open", 0), ("ok", 3), ("point", 2)])
-def test_a_shape_case_puts_one_object_on_the_finger_line(kind: str, label: int) -> None:
+@pytest.mark.parametrize("line", [*NOT_POINTING_LINES, "point"])
+@pytest.mark.parametrize("kind", ["fist", "open", "ok", "point"])
+def test_a_shape_case_puts_an_object_on_the_asked_line(kind: str, line: str) -> None:
+    pointing = line == "point"
+    if pointing != (kind == "point"):
+        return
     for seed in range(5):
-        case = shape_case(seed, row_of(kind, seed), label, np.random.default_rng(seed))
+        case = shape_case(f"c{seed}", row_of(kind, seed), pointing, kind, "mcp" if pointing
+                          else line, np.random.default_rng(seed), ["recorder:someone"])  # fmt: skip
         assert case is not None
-        check_case(case, pointing=label == 2)
-        assert "real_shape_check" in case.hands[0].tags
+        check_case(case, pointing, "mcp" if pointing else line)
+        tags = case.hands[0].tags
+        assert {"real_shape_check", f"family_{kind}", "recorder:someone"} <= set(tags)
+        assert ("pointing" in tags) == pointing and ("resting" in tags) != pointing
 
 
-def test_shape_cases_are_every_row_of_the_test_pool(hand_shapes) -> None:
-    cases = shape_cases(hand_shapes)
-    rows = [int(c.hands[0].shape.split(":")[1]) for c in cases]
-    test_rows = np.flatnonzero(hand_shapes.pool == "test")
-    assert len(rows) == len(set(rows)) and len(rows) >= 0.98 * len(test_rows)
-    assert set(rows) <= set(test_rows.tolist())  # never a row that training scenes draw from
-    for c in cases[::25]:
-        check_case(c, pointing=c.hands[0].target is not None)
-    assert shape_cases(hand_shapes)[0].to_json() == cases[0].to_json()  # the same every time
+def test_shape_cases_are_every_clean_row_of_the_asked_recorders(hand_shapes) -> None:
+    recorders = ["Djerry11/NeuroRaceML", "huyg1108/hand-gesture-recognition-mediapipe-for-car"]
+    cases = shape_cases(hand_shapes, recorders=recorders)
+    rows = [int(c.hands[0].shape.split("-")[1]) for c in cases]
+    wanted = np.flatnonzero(np.isin(hand_shapes.recorder, recorders) & hand_shapes.clean)
+    assert len(rows) == len(set(rows)) and len(rows) >= 0.98 * len(wanted)
+    assert set(rows) <= set(wanted.tolist())
+    # Djerry11's frames between gestures, labelled "Gear 1", are no pointing shape: left out
+    assert (~hand_shapes.clean[hand_shapes.recorder == recorders[0]]).sum() > 50
+    lines = Counter(next(t for t in c.hands[0].tags if t.startswith("line_")) for c in cases
+                    if c.hands[0].target is None)  # fmt: skip
+    assert set(lines) == {f"line_{x}" for x in NOT_POINTING_LINES}
+    assert min(lines.values()) > 0.15 * sum(lines.values())  # every line about as often
+    for c in cases[::40]:
+        tags = c.hands[0].tags
+        line = next(t for t in tags if t.startswith(("line_", "points_")))
+        check_case(c, c.hands[0].target is not None, line[5:] if line.startswith("line_")
+                   else "mcp")  # fmt: skip
+        assert any(t in (f"recorder:{r}" for r in recorders) for t in tags)
+    again = shape_cases(hand_shapes, recorders=recorders[:1])
+    assert again[0].to_json() == cases[0].to_json()  # the same every time
 
 
 def test_photo_cases_on_the_synthetic_stand_in() -> None:
@@ -76,15 +106,19 @@ def test_photo_cases_on_the_synthetic_stand_in() -> None:
     assert [(p["file"], p["hands"]) for p in photos] == [
         ("fist.png", 1), ("index_up.png", 1), ("open_palm.png", 1)
     ]  # fmt: skip
-    assert len(cases) == 12
+    assert len(cases) == 24  # 3 hands, 4 layouts on each of the two lines
     for c in cases:
         (hand,) = c.hands
-        assert hand.target is None and c.width == 800 and c.height == 600
-        tip, dip = hand.landmarks[INDEX_TIP], hand.landmarks[INDEX_DIP]
-        angles = line_angle(tip, (tip - dip) / np.linalg.norm(tip - dip), c.centroids())
+        assert c.width == 800 and c.height == 600
+        line = "dip" if "line_dip" in hand.tags else "mcp"
+        tip, base = hand.landmarks[INDEX_TIP], hand.landmarks[LINES[line]]
+        angles = line_angle(tip, (tip - base) / np.linalg.norm(tip - base), c.centroids())
         assert len(angles) == 5 and np.sort(angles)[0] < 1e-6
         assert (np.sort(angles)[1:] >= OFF_LINE_DEG).all()
-    assert sum("index_up" in c.hands[0].tags for c in cases) == 4
+        # a finger held up points: the object on its line is its target
+        assert hand.target == (int(np.argmin(angles)) if "index_up" in hand.tags else None)
+    assert sum("line_mcp" in c.hands[0].tags for c in cases) == 12
+    assert sum("index_up" in c.hands[0].tags for c in cases) == 8
 
 
 def test_the_evaluation_scores_the_photos_and_the_geometry_rule_never_says_none() -> None:
@@ -95,8 +129,12 @@ def test_the_evaluation_scores_the_photos_and_the_geometry_rule_never_says_none(
     baseline = onnx_scorer("baseline", ROOT / "weights" / "baseline_mlp.onnx")
     scorers = {"geometry": geometry_scorer(), "baseline": baseline}
     report = photo_check(scorers, STAND_IN)
-    assert report["cases"] == 15
+    assert report["cases"] == 30
     rates = report["rates"]
-    assert rates["geometry"]["not_pointing"] == {"correct": 0, "n": 10, "rate": 0.0}
-    assert rates["geometry"]["index_up"]["n"] == 5
+    assert rates["geometry"]["not_pointing"] == {"correct": 0, "n": 20, "rate": 0.0}
+    assert rates["geometry"]["not_pointing_mcp"]["n"] == 10
+    # the rule names the object on the raised finger's DIP -> TIP line; on the MCP -> TIP line
+    # it need not be the nearest in angle to the DIP -> TIP one
+    assert rates["geometry"]["index_up"]["n"] == 10
+    assert rates["geometry"]["index_up"]["correct"] >= 5
     assert 0 <= rates["baseline"]["not_pointing"]["rate"] <= 1

@@ -22,13 +22,23 @@ def trained(tmp_path_factory):
     data = root / "data"
     assert main(["data", str(data), "--scenes", "10", "--frames", "4", "--test", "2",
                  "--folds", "2", "--real-shapes", "0"]) == 0  # fmt: skip
-    for kind in KINDS:
+    for kind in KINDS[:-1]:
         assert main(["train", "--data", str(data), "--model", kind, "--quick", "--no-progress",
                      "--out", str(root / f"{kind}.pt")]) == 0  # fmt: skip
+    if HAND_SHAPES.exists():  # the gated model's head learns from the real recorders
+        assert main(["train", "--data", str(data), "--model", "mmitf3-gated", "--quick",
+                     "--no-progress", "--transformer", str(root / "mmitf3-hand-loc.pt"),
+                     "--hand-shapes", str(HAND_SHAPES), "--leave-out", "Insitee/ASL",
+                     "--out", str(root / "mmitf3-gated.pt")]) == 0  # fmt: skip
     return root
 
 
-KINDS = ("mmitf3", "mmitf2", "baseline", "mmitf3-hand-loc")  # the paper's three and a variant
+# the paper's three, a variant and the variant gated by a pointing head
+KINDS = ("mmitf3", "mmitf2", "baseline", "mmitf3-hand-loc", "mmitf3-gated")
+
+
+def kinds() -> tuple[str, ...]:
+    return KINDS if HAND_SHAPES.exists() else KINDS[:-1]
 
 
 def test_checkpoints_rebuild_from_their_stored_arguments(trained) -> None:
@@ -41,16 +51,26 @@ def test_checkpoints_rebuild_from_their_stored_arguments(trained) -> None:
     assert calibration["temperature"] > 0 and calibration["nll"] <= calibration["nll_t1"] + 1e-9
     _, variant, ckpt = load_checkpoint(trained / "mmitf3-hand-loc.pt")
     assert ckpt["model_args"]["hand_shape"] == "token" and variant.cfg.finger_angles
+    if HAND_SHAPES.exists():
+        kind, gated, ckpt = load_checkpoint(trained / "mmitf3-gated.pt")
+        assert kind == "mmitf3-gated" and gated.cfg.pointing_head
+        head = ckpt["pointing_head"]
+        assert "Insitee/ASL" not in head["recorders"] and len(head["recorders"]) == 30
+        assert head["config"]["steps"] == 50 and head["simulated_hands"] > 0
+        # the transformer is the one it was given, untouched
+        _, given, _ = load_checkpoint(trained / "mmitf3-hand-loc.pt")
+        own = {k: v for k, v in gated.state_dict().items() if not k.startswith("pointing.")}
+        assert all((own[k] == v).all() for k, v in given.state_dict().items())
 
 
 def test_export_checks_parity_and_writes_the_manifest(trained, capsys) -> None:
     weights = trained / "weights"
-    ckpts = [str(trained / f"{k}.pt") for k in KINDS]
+    ckpts = [str(trained / f"{k}.pt") for k in kinds()]
     assert main(["export", *ckpts, "--out", str(weights)]) == 0
     manifest = json.loads((weights / "manifest.json").read_text())
-    assert set(manifest["files"]) == {
-        "mmitf3.onnx", "mmitf2.onnx", "baseline_mlp.onnx", "mmitf3-hand-loc.onnx"
-    }  # fmt: skip
+    assert set(manifest["files"]) == {f"{k}.onnx" for k in kinds() if k != "baseline"} | {
+        "baseline_mlp.onnx"
+    }
     for name, entry in manifest["files"].items():
         assert entry["sha256"] == sha256(weights / name)
         assert entry["checks"]["parity"]["max_abs_diff"] <= 1e-4
@@ -81,38 +101,56 @@ def test_export_checks_parity_and_writes_the_manifest(trained, capsys) -> None:
 def test_evaluate_writes_the_report_and_fills_the_manifest(trained) -> None:
     weights = trained / "weights"
     if not (weights / "manifest.json").exists():
-        ckpts = [str(trained / f"{k}.pt") for k in KINDS]
+        ckpts = [str(trained / f"{k}.pt") for k in kinds()]
         main(["export", *ckpts, "--out", str(weights)])
     out = trained / "eval"
     args = ["evaluate", "--data", str(trained / "data"), "--weights", str(weights), "--out",
             str(out), "--cv", "--quick", "--update-manifest", "--real", str(TABLETOP),
             "--photos", str(STAND_IN), "--hand-shapes", str(HAND_SHAPES), "--cv-jobs", "2",
             "--folds-only", "0", "1"]  # fmt: skip
+    if HAND_SHAPES.exists():  # the gated model's leave-recorder-out folds, on a sample of rows
+        args += ["--recorder-folds", "2", "--shape-every", "40", "--fold-models", "mmitf3-gated"]
     assert main(args) == 0
     report = json.loads((out / "evaluation.json").read_text())
-    assert set(report["test"]) == set(KINDS)
+    assert set(report["test"]) == set(kinds())
     # the real-hand checks, beside the DIP -> TIP rule; calibration; the default's targets
     photos = report["photos"]["rates"]
     rules = {"geometry", "geometry_pip", "geometry_mcp"}
-    assert set(photos) == {*KINDS, *rules} and photos["geometry"]["not_pointing"]["n"] == 10
-    # which not_pointing hands were taken for pointing: the rule misses all 10 cases
+    assert set(photos) == {*kinds(), *rules} and photos["geometry"]["not_pointing"]["n"] == 20
+    # which not_pointing hands were taken for pointing: the rule misses all 20 cases (the stand-in's
+    # two not-pointing hands, 5 layouts on each of two lines)
     misses = report["photos"]["misses"]
-    assert set(misses) == set(photos) and sum(misses["geometry"].values()) == 10
+    assert set(misses) == set(photos) and sum(misses["geometry"].values()) == 20
     for kind in photos:
         wrong = photos[kind]["not_pointing"]["n"] - photos[kind]["not_pointing"]["correct"]
         assert sum(misses[kind].values()) == wrong
     assert set(report["feature_scale"]) == {"hand_extent", "dip_tip"}
     if HAND_SHAPES.exists():
-        assert report["real_shapes"]["rates"]["geometry"]["not_pointing"]["rate"] == 0.0
-        assert report["real_shapes"]["rates"]["mmitf3"]["pointing"]["n"] > 100
-    for kind in KINDS:
+        shapes = report["real_shapes"]
+        assert shapes["rates"]["geometry"]["not_pointing"]["rate"] == 0.0
+        assert shapes["rates"]["mmitf3"]["pointing"]["n"] > 40
+        # out-of-recorder: this data drew no real shape, so every model is scored on all 31
+        # recorders, but the gated model not on the 30 its head learnt from
+        assert len(shapes["out_of_recorder"]["mmitf3"]) == 31
+        assert shapes["out_of_recorder"]["mmitf3-gated"] == ["Insitee/ASL"]
+        folds = report["recorder_folds"]["mmitf3-gated"]
+        held_out = [r for fold in folds["folds"] for r in fold]
+        assert len(folds["folds"]) == 2
+        assert sorted(held_out) == sorted(shapes["out_of_recorder"]["mmitf3"])
+        assert {r["recorder"] for r in folds["recorders"]} <= set(held_out)
+        assert 0 <= folds["ece"] <= 1 and folds["rates"]["pointing"]["n"] > 40
+        assert any("leave-recorder-out" in t["target"] for t in report["targets"]) is (
+            report["default"] == "mmitf3-gated"
+        )
+    for kind in kinds():
         cal = report["calibration"][kind]
         assert {"top_score", "softmax_t1", "calibrated"} <= set(cal) and cal["temperature"] > 0
     assert (out / "reliability.png").read_bytes()[:4] == b"\x89PNG"
     assert [t["target"] for t in report["targets"]][:1] and report["default"] == "mmitf3"
     for kind in report["test"]:
         assert 0 <= report["test"][kind]["accuracy"] <= 1
-        assert len(report["cv"][kind]["folds"]) == 2
+        if kind != "mmitf3-gated":
+            assert len(report["cv"][kind]["folds"]) == 2
         assert (out / f"confusion_{kind}.png").read_bytes()[:4] == b"\x89PNG"
         conf = np.array(report["confusion"][kind]["matrix"])
         # each share is rounded to 4 decimals in the report: a row of 17 may be 8.5e-4 off

@@ -69,6 +69,15 @@ def register(sub: Any) -> None:
                    help="ablation: add object locations to the relationship tokens")  # fmt: skip
     p.add_argument("--hand-shape", choices=["none", "channel", "token", "both"],
                    help="ablation: how it reads the hand (default: the model's own)")  # fmt: skip
+    p.add_argument("--transformer", type=Path, metavar="CKPT",
+                   help="a gated model (mmitf3-gated): take its transformer from this checkpoint "
+                        "of the same model without the head, and train only the head")  # fmt: skip
+    p.add_argument("--hand-shapes", type=Path, default=None,
+                   help="a gated model's head learns from these real shapes (default: "
+                        "$MMITF_HAND_SHAPES or ../shared/data/hand_shapes)")  # fmt: skip
+    p.add_argument("--leave-out", nargs="*", default=[], metavar="RECORDER",
+                   help="recorders the head does not learn from (a fold's head)")  # fmt: skip
+    p.add_argument("--head-steps", type=int, help="the head's training steps (default 3000)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_train)
 
@@ -99,9 +108,20 @@ def register(sub: Any) -> None:
     p.add_argument("--update-manifest", action="store_true",
                    help="write the figures into the weights' manifest.json")  # fmt: skip
     p.add_argument("--hand-shapes", type=Path, default=_SHARED_DATA / "hand_shapes",
-                   help="real hand shapes (their test pool is checked)")  # fmt: skip
+                   help="real hand shapes of every recorder, scored out-of-recorder")  # fmt: skip
     p.add_argument("--photos", type=Path, default=_SHARED_DATA / "images" / "hands",
                    help="real photos of hands with labels.csv")  # fmt: skip
+    p.add_argument("--recorder-folds", type=int, metavar="K",
+                   help="leave-recorder-out: K folds of the real shapes' recorders, the model "
+                        "(--fold-models, default the served one) learnt again without each fold "
+                        "and scored on it")  # fmt: skip
+    p.add_argument("--fold-models", nargs="+", choices=KINDS,
+                   help="the models of --recorder-folds (default: the served one)")  # fmt: skip
+    p.add_argument("--fold-temperature", action="store_true",
+                   help="fit each --fold-models model's temperature on its folds' answers "
+                        "(out-of-recorder real hands); --update-manifest writes it")  # fmt: skip
+    p.add_argument("--shape-every", type=int, default=1, metavar="N",
+                   help="score every N-th real-shape row only (default 1: all)")  # fmt: skip
     p.add_argument("--reliability", type=Path,
                    help="the reliability diagram's PNG (default: OUT/reliability.png)")  # fmt: skip
     p.set_defaults(func=cmd_evaluate)
@@ -145,9 +165,16 @@ def _add_sim_args(p: argparse.ArgumentParser) -> None:
         default=None,
         help="folder of keypoint.csv (default: $MMITF_HAND_SHAPES or ../shared/data/hand_shapes)",
     )
+    p.add_argument("--shape-sources", choices=["all", "kinivi"], default="all",
+                   help="real shapes of all 31 recorders (default), or of kinivi's keypoint.csv "
+                        "alone, as generator 3 drew them")  # fmt: skip
+    p.add_argument("--leave-out-recorders", nargs="*", default=[], metavar="RECORDER",
+                   help="draw no real shape of these recorders (a fold's data)")  # fmt: skip
 
 
 def _simulate(args: argparse.Namespace) -> tuple[SimConfig, list[Scene], list[Sample], Split]:
+    from dataclasses import replace
+
     from model_export.shapes import HandShapes
     from model_export.synth import SimConfig, generate
 
@@ -161,10 +188,17 @@ def _simulate(args: argparse.Namespace) -> tuple[SimConfig, list[Scene], list[Sa
         real_shapes=args.real_shapes,
         hard_negatives=args.hard_negatives,
         raised=args.raised,
+        shape_sources=args.shape_sources,
     )
     shapes = None
     if cfg.real_shapes > 0:
-        shapes = HandShapes.load(args.hand_shapes or _default_hand_shapes())
+        shapes = HandShapes.load(args.hand_shapes or _default_hand_shapes(), cfg.shape_sources)
+        if args.leave_out_recorders:
+            unknown = set(args.leave_out_recorders) - set(shapes.recorders)
+            if unknown:
+                raise SystemExit(f"--leave-out-recorders: no recorder named {sorted(unknown)}")
+            kept = [r for r in shapes.recorders if r not in args.leave_out_recorders]
+            cfg = replace(cfg, shape_recorders=tuple(kept))
     scenes, samples, split = generate(cfg, shapes)
     return cfg, scenes, samples, split
 
@@ -228,9 +262,18 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     from torch import nn
 
-    from model_export.dataset import load_dataset
-    from model_export.model import MMITFConfig, count_parameters
-    from model_export.train import QUICK, TrainConfig, save_checkpoint, train_baseline, train_mmitf
+    from model_export.dataset import hand_items, load_dataset
+    from model_export.model import MMITF, MMITFConfig, count_parameters
+    from model_export.pointing import transformer_of
+    from model_export.train import (
+        QUICK,
+        TrainConfig,
+        calibrate,
+        mmitf_logits_of,
+        save_checkpoint,
+        train_baseline,
+        train_mmitf,
+    )
     from model_export.variants import MODELS
 
     ds = load_dataset(args.data)
@@ -249,6 +292,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         f"scenes, validating on {len(val)} frames of {len(val_ids)} scenes",
         flush=True,
     )
+    gated = False
     if args.model == "baseline":
         model: nn.Module
         model, history = train_baseline(train, val, cfg, progress=not args.no_progress)
@@ -258,11 +302,23 @@ def cmd_train(args: argparse.Namespace) -> int:
             variant["relation_location"] = True
         if args.hand_shape:
             variant["hand_shape"] = args.hand_shape
+        gated = bool(variant.pop("pointing_head", False))
         model_cfg = MMITFConfig(
             d_model=args.d_model, heads=args.heads, encoder_layers=args.layers,
             decoder_layers=args.layers, ffn=args.ffn, dropout=args.dropout, **variant,
         )  # fmt: skip
-        model, history = train_mmitf(train, val, model_cfg, cfg, progress=not args.no_progress)
+        if gated and args.transformer:
+            try:
+                model, history, cfg = transformer_of(args.transformer, model_cfg)
+            except ValueError as exc:
+                raise SystemExit(str(exc)) from None
+        else:
+            model, history = train_mmitf(train, val, model_cfg, cfg, progress=not args.no_progress)
+        if gated:
+            assert isinstance(model, MMITF)
+            joined, head_record = _with_head(args, model, train)
+            history.calibration = calibrate(mmitf_logits_of(joined), hand_items(val), seed=cfg.seed)
+            model = joined
     extra = {
         "command": args.invocation,
         "data": str(args.data),
@@ -270,11 +326,31 @@ def cmd_train(args: argparse.Namespace) -> int:
         "fold": args.fold,
         "parameters": count_parameters(model),
     }
+    if gated:
+        extra["pointing_head"] = head_record
     save_checkpoint(args.out, args.model, model, cfg, history, extra)
     print(f"best epoch {history.best_epoch}: validation loss {history.best_val_loss:.4f}, "
           f"accuracy {history.best_val_accuracy:.4f} ({history.seconds:.0f} s); "
           f"wrote {args.out}")  # fmt: skip
     return 0
+
+
+def _with_head(
+    args: argparse.Namespace, transformer: Any, train: list[Sample]
+) -> tuple[Any, dict[str, Any]]:
+    """``--leave-out`` and ``--head-steps`` for ``model_export.pointing.with_head``."""
+    from model_export.pointing import HeadConfig, with_head
+    from model_export.shapes import HandShapes
+
+    shapes = HandShapes.load(args.hand_shapes or _default_hand_shapes())
+    unknown = set(args.leave_out) - set(shapes.recorders)
+    if unknown:
+        raise SystemExit(f"--leave-out: no recorder named {sorted(unknown)}")
+    steps = args.head_steps or (50 if args.quick else HeadConfig.steps)
+    model, record = with_head(transformer, shapes, args.leave_out, train, HeadConfig(steps=steps))
+    print(f"pointing head: {record['rows']} rows of {len(record['recorders'])} recorders "
+          f"({record['seconds']:.0f} s)", flush=True)  # fmt: skip
+    return model, record
 
 
 def cmd_export(args: argparse.Namespace) -> int:
@@ -311,6 +387,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         reliability_png=args.reliability,
         cv_jobs=args.cv_jobs,
         cv_models=args.cv_models,
+        recorder_folds=args.recorder_folds,
+        fold_models=args.fold_models,
+        fold_temperature=args.fold_temperature,
+        shape_every=args.shape_every,
     )
     print(report["markdown"])
     print(f"wrote {Path(args.out) / 'evaluation.json'} and {Path(args.out) / 'evaluation.md'}")
