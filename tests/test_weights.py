@@ -26,12 +26,18 @@ FILES = sorted(MANIFEST["files"])
 
 
 SHIPPED = {"mmitf3.onnx", "mmitf2.onnx", "mmitf3-hand-loc.onnx", "mmitf2-hand.onnx",
-           "baseline_mlp.onnx"}  # fmt: skip
+           "mmitf3-gated.onnx", "baseline_mlp.onnx"}  # fmt: skip
 
 
 def test_the_paper_s_models_and_the_variants_are_shipped_with_the_default() -> None:
     assert set(FILES) == SHIPPED
-    assert MANIFEST["default"] == "mmitf3-hand-loc"
+    assert MANIFEST["default"] == "mmitf3-gated"
+    gated = MANIFEST["files"]["mmitf3-gated.onnx"]
+    # its head learnt from all 31 recorders, so its real-shape figures are the folds'
+    assert len(gated["pointing_head"]["recorders"]) == 31
+    assert gated["evaluation"]["real_shapes"] is None
+    folds = gated["evaluation"]["recorder_folds"]
+    assert len(folds["folds"]) == 5 and folds["pointing"]["n"] > 3000
     # the paper's models read what the paper gives them, and only that
     paper = MANIFEST["files"]["mmitf3.onnx"]
     assert [i["name"] for i in paper["inputs"]] == ["pose", "objects", "relation", "mask"]
@@ -43,7 +49,8 @@ def test_every_model_is_calibrated_and_evaluated_on_real_hands(name: str) -> Non
     entry = MANIFEST["files"][name]
     assert entry["calibration"]["temperature"] > 0
     evaluation = entry["evaluation"]
-    assert evaluation["real_shapes"]["not_pointing"]["n"] > 600
+    shapes = evaluation["real_shapes"] or evaluation["recorder_folds"]
+    assert shapes["not_pointing"]["n"] > 15000 and shapes["pointing"]["n"] > 1500
     assert evaluation["photos"]["not_pointing"]["n"] > 0
     if entry["training"]["data"] == evaluation["data"]:
         # scored on scenes of the data it was calibrated on, its temperature does no harm (the
@@ -90,10 +97,9 @@ def test_the_manifest_figures_on_the_regenerated_test_scenes() -> None:
     from model_export.synth import SimConfig, generate
 
     entry = MANIFEST["files"][f"{MANIFEST['default']}.onnx"]
-    config = dict(entry["training"]["data_config"])
-    config["jitter_px"] = tuple(config["jitter_px"])
+    config = SimConfig.from_json(entry["training"]["data_config"])
     test_ids = entry["evaluation"]["test_scenes"]
-    _, test, split = generate(SimConfig(**config), HandShapes.load(HAND_SHAPES), only=test_ids)
+    _, test, split = generate(config, HandShapes.load(HAND_SHAPES), only=test_ids)
     assert list(split.test) == test_ids and {s.scene for s in test} == set(test_ids)
     items = hand_items(test)
     for name in FILES:
@@ -105,18 +111,29 @@ def test_the_manifest_figures_on_the_regenerated_test_scenes() -> None:
 
 
 def test_the_manifest_real_hand_figures_reproduce() -> None:
-    """The held-out real shapes and the real photos, scored again with the shipped files, give
-    the manifest's rates (what docs/model.md quotes)."""
+    """The real shapes of the recorders each file did not learn from, and the real photos,
+    scored again with the shipped files, give the manifest's rates (what docs/model.md
+    quotes)."""
     need(HAND_SHAPES)
     need(HAND_PHOTOS)
     from model_export.evaluate import onnx_scorer, photo_check, real_shape_check
+    from model_export.folds import trained_on
+    from model_export.shapes import HandShapes
 
+    recorders = HandShapes.load(HAND_SHAPES).recorders
     scorers = {e["kind"]: onnx_scorer(e["kind"], WEIGHTS / n) for n, e in MANIFEST["files"].items()}
-    shapes = real_shape_check(scorers, HAND_SHAPES)["rates"]
+    seen = {e["kind"]: trained_on(e, recorders) for e in MANIFEST["files"].values()}
+    shapes = real_shape_check(scorers, HAND_SHAPES, seen)
     photos = photo_check(scorers, HAND_PHOTOS)["rates"]
     for e in MANIFEST["files"].values():
-        for got, shipped in ((shapes, e["evaluation"]["real_shapes"]),
-                             (photos, e["evaluation"]["photos"])):  # fmt: skip
+        summary = e["evaluation"]["real_shapes"]
+        pairs = [(photos, e["evaluation"]["photos"])]
+        if summary is None:  # learnt from every recorder: its figures are the folds'
+            assert shapes["out_of_recorder"][e["kind"]] == []
+        else:
+            assert summary["recorders"] == len(shapes["out_of_recorder"][e["kind"]])
+            pairs.append((shapes["rates"], {k: v for k, v in summary.items() if k != "recorders"}))
+        for got, shipped in pairs:
             for group, cell in shipped.items():
                 assert got[e["kind"]][group]["n"] == cell["n"]
                 # MediaPipe and ONNX Runtime on another CPU round a little differently: a hand
