@@ -38,7 +38,10 @@ _ARCH = np.array([0.0, 0.0, 0.03, 0.07])
 _THUMB_CMC = np.array([0.30, 0.32, 0.06])
 _THUMB_SEGMENTS = np.array([0.42, 0.36, 0.29])  # CMC -> MCP -> IP -> tip
 
-KINDS = ("point", "flat", "relaxed", "fist", "open", "half", "ok", "thumbs_up", "grasp", "hold")
+KINDS = ("point", "flat", "relaxed", "fist", "open", "half", "ok", "thumbs_up", "grasp", "hold",
+         "peace", "horns", "three")  # fmt: skip
+# which fingers (index, middle, ring, little) are out in the shapes with the index out with others
+_OUT_FINGERS = {"peace": (0, 1), "horns": (0, 3), "three": (0, 1, 2)}
 
 
 @dataclass(frozen=True)
@@ -61,7 +64,9 @@ def sample_pose(kind: str, rng: np.random.Generator) -> HandPose:
     ``relaxed``, ``fist``, ``open`` (fingers out and spread, as a hand hanging by the body),
     ``half`` (half closed), ``ok`` (index curled onto the thumb, the others out), ``thumbs_up`` (a
     fist with the thumb out), ``grasp`` (the open C of a hand about to take an object) or ``hold``
-    (the closed C of a hand holding one). Only ``point`` is a pointing shape."""
+    (the closed C of a hand holding one), or the index finger out with others: ``peace`` (V),
+    ``horns`` (index and little finger; the thumb out too, "I love you", a third of the time) or
+    ``three``. Only ``point`` is a pointing shape."""
     if kind == "point":
         index = [_u(rng, -5, 30), _u(rng, 0, 15), _u(rng, 0, 10)]
         curled = np.stack([_u(rng, 50, 95, 3), _u(rng, 70, 110, 3), _u(rng, 25, 65, 3)], axis=1)
@@ -116,6 +121,16 @@ def sample_pose(kind: str, rng: np.random.Generator) -> HandPose:
         flexion = np.stack([_u(rng, 35, 60, 4), _u(rng, 45, 75, 4), _u(rng, 20, 40, 4)], axis=1)
         thumb = (_u(rng, 30, 55), _u(rng, 40, 65), (_u(rng, 15, 35), _u(rng, 10, 30)))
         spread = _u(rng, 0.0, 0.3)
+    elif kind in _OUT_FINGERS:
+        out = _OUT_FINGERS[kind]
+        flexion = np.stack([_u(rng, 50, 95, 4), _u(rng, 70, 110, 4), _u(rng, 25, 65, 4)], axis=1)
+        for f in out:  # the fingers out, nearly straight
+            flexion[f] = [_u(rng, -5, 20), _u(rng, 0, 15), _u(rng, 0, 10)]
+        if kind == "horns" and rng.random() < 1 / 3:  # "I love you": the thumb out as well
+            thumb = (_u(rng, 45, 75), _u(rng, 5, 25), (_u(rng, 0, 15), _u(rng, 0, 15)))
+        else:  # tucked over the curled fingers
+            thumb = (_u(rng, 8, 25), _u(rng, 35, 55), (_u(rng, 20, 45), _u(rng, 15, 40)))
+        spread = _u(rng, 0.3, 1.0)
     else:
         raise ValueError(f"unknown hand kind {kind!r}; expected one of {KINDS}")
     abduction, palmar, thumb_flex = thumb

@@ -140,6 +140,13 @@ class SimConfig:
     # the recorders real shapes may be drawn from (None: every one of ``shape_sources``): a
     # leave-recorder-out fold trains on data without its held-out recorders
     shape_recorders: tuple[str, ...] | None = None
+    # generator 4, each 0 in a config stored before it (``from_json``): the share of scenes seen
+    # by a camera beside the person instead of across the table; the share of pointing hands
+    # whose index finger is bent at its DIP, so that DIP -> TIP leaves the finger's line; the
+    # weight of the hard negatives with the index finger out with others (HARD_NEGATIVES)
+    side_cameras: float = 0.25
+    bent_fingers: float = 0.2
+    index_out: float = 1.0
 
     def to_json(self) -> dict[str, Any]:
         d = self.__dict__.copy()
@@ -160,7 +167,9 @@ class SimConfig:
         4 drew kinivi's shapes alone."""
         args = dict(d)
         args["jitter_px"] = tuple(args.get("jitter_px", (1.0, 3.0)))
-        args.setdefault("shape_sources", "kinivi")
+        for key, legacy in (("shape_sources", "kinivi"), ("side_cameras", 0.0),
+                            ("bent_fingers", 0.0), ("index_out", 0.0)):  # fmt: skip
+            args.setdefault(key, legacy)
         if args.get("shape_recorders") is not None:
             args["shape_recorders"] = tuple(args["shape_recorders"])
         return SimConfig(**args)
@@ -305,11 +314,13 @@ class _Hand:
 # --------------------------------------------------------------------------- scenes
 
 
-def sample_scene(scene_id: int, rng: np.random.Generator) -> Scene:
+def sample_scene(scene_id: int, rng: np.random.Generator, cfg: SimConfig | None = None) -> Scene:
     """A table, a camera looking at it and a person across it, and a layout of objects.
 
     The object count is drawn first and kept while the rest is redrawn, so that views too narrow
-    for many objects do not bias the counts towards few."""
+    for many objects do not bias the counts towards few. ``cfg.side_cameras`` of the scenes are
+    seen by a camera beside the person, at the table's side."""
+    beside = cfg is not None and cfg.side_cameras > 0 and rng.random() < cfg.side_cameras
     count = _sample_count(rng)
     for _ in range(500):
         table = Table(
@@ -318,7 +329,7 @@ def sample_scene(scene_id: int, rng: np.random.Generator) -> Scene:
             height=rng.uniform(0.45, 0.78),
         )
         person = _sample_person(rng, table)
-        camera = _sample_camera(rng, table)
+        camera = _sample_camera(rng, table, beside)
         # the camera must see the table's middle, where the objects are, and the person's waist
         checks = np.array([[0, 0.15, 0], [0, table.depth * 0.85, 0], person.waist()])
         px, front = camera.project(checks)
@@ -362,20 +373,31 @@ def _sample_person(rng: np.random.Generator, table: Table) -> Person:
     )
 
 
-def _sample_camera(rng: np.random.Generator, table: Table) -> Camera:
+def _sample_camera(rng: np.random.Generator, table: Table, beside: bool = False) -> Camera:
+    """The robot's eye camera: across the table from the person, at its near edge, looking down
+    across it; or, ``beside``, at the table's left or right end looking across it at the objects
+    and the person, so that their pointing runs across its image rather than towards it."""
     sizes = np.array([s[2] for s in IMAGE_SIZES])
     w, h, _ = IMAGE_SIZES[int(rng.choice(len(IMAGE_SIZES), p=sizes / sizes.sum()))]
+    end = float(rng.choice([-1.0, 1.0])) if beside else 0.0
+    fov = rng.uniform(70 if beside else 65, 110)
+    fisheye = rng.uniform(0.2, 0.7)
+    if beside:
+        position = [end * (table.half_width + rng.uniform(0.05, 0.3)),
+                    table.depth * rng.uniform(0.3, 0.8), rng.uniform(0.25, 0.5)]  # fmt: skip
+        target = [rng.uniform(-0.1, 0.1), table.depth * rng.uniform(0.4, 0.9),
+                  rng.uniform(-0.1, 0.1)]  # fmt: skip
+    else:
+        position = [rng.uniform(-0.05, 0.05), rng.uniform(-0.15, -0.03), rng.uniform(0.22, 0.45)]
+        target = [rng.uniform(-0.08, 0.08), table.depth * rng.uniform(0.15, 0.8),
+                  rng.uniform(-0.15, 0.1)]  # fmt: skip
     return Camera.looking_at(
         width=w,
         height=h,
-        diagonal_fov_deg=rng.uniform(65, 110),
-        fisheye=rng.uniform(0.2, 0.7),
-        position=[rng.uniform(-0.05, 0.05), rng.uniform(-0.15, -0.03), rng.uniform(0.22, 0.45)],
-        target=[
-            rng.uniform(-0.08, 0.08),
-            table.depth * rng.uniform(0.15, 0.8),
-            rng.uniform(-0.15, 0.1),
-        ],
+        diagonal_fov_deg=fov,
+        fisheye=fisheye,
+        position=position,
+        target=target,
         roll_deg=rng.normal(0, 2),
         principal_offset=(rng.normal(0, 0.01), rng.normal(0, 0.01)),
     )
@@ -450,7 +472,13 @@ def _pointing_hand(
         if tip[2] < obj.size[2] + 0.02 or dist - t < 0.04:
             continue
         direction = _finger_direction(tip, aim, shoulder, person, rng, cfg)
-        local = chiral(skeleton(sample_pose("point", rng)) * person.palm, side)
+        pose = sample_pose("point", rng)
+        if cfg.bent_fingers > 0 and rng.random() < cfg.bent_fingers:
+            # the last joint bent: the whole finger still aims, its DIP -> TIP segment does not
+            flexion = pose.flexion.copy()
+            flexion[0, 2] += rng.uniform(15, 35)
+            pose = replace(pose, flexion=flexion)
+        local = chiral(skeleton(pose) * person.palm, side)
         # pointing is done palm down, the hand rolled a little, now and then thumb up
         medial = np.array([-person.side_x(side), 0.0, 0.0])
         roll = np.deg2rad(rng.uniform(50, 90) if rng.random() < 0.25 else rng.normal(0, 20))
@@ -600,7 +628,11 @@ HARD_NEGATIVES = (("air", "fist", 0.17), ("air", "open", 0.10), ("air", "relaxed
                   ("pregrasp", "grasp", 0.11), ("hold", "hold", 0.09),
                   ("raised", "fist", 0.12), ("raised", "open", 0.05), ("raised", "half", 0.03),
                   ("raised", "relaxed", 0.02), ("raised", "ok", 0.02),
-                  ("raised", "thumbs_up", 0.02))  # fmt: skip
+                  ("raised", "thumbs_up", 0.02),
+                  ("air", "peace", 0.06), ("air", "horns", 0.04), ("air", "three", 0.03),
+                  ("raised", "peace", 0.04), ("raised", "horns", 0.03),
+                  ("raised", "three", 0.02))  # fmt: skip
+INDEX_OUT = ("peace", "horns", "three")  # the index finger out with others (SimConfig.index_out)
 AIMED_SHARE = 0.6  # of the "air" hands: the DIP -> TIP line aimed at an object
 
 
@@ -620,11 +652,16 @@ def _in_cone(axis: Array, rng: np.random.Generator, max_deg: float) -> Array:
     return out
 
 
-def _hard_negative_kind(rng: np.random.Generator, raised: float = 1.0) -> tuple[str, str, bool]:
+def _hard_negative_kind(
+    rng: np.random.Generator, raised: float = 1.0, index_out: float = 0.0
+) -> tuple[str, str, bool]:
     """(placement, shape, aimed) of a hard negative, drawn from ``HARD_NEGATIVES``, the raised
-    hands' weights scaled by ``raised`` (``SimConfig.raised``; listed last, so that 0 draws as
-    the table without them did)."""
-    weights = np.array([r[2] * (raised if r[0] == "raised" else 1.0) for r in HARD_NEGATIVES])
+    hands' weights scaled by ``raised`` (``SimConfig.raised``) and those with the index finger
+    out with others by ``index_out`` (each listed after the hands before them, so that 0 draws
+    as the table without them did)."""
+    weights = np.array([r[2] * (raised if r[0] == "raised" else 1.0)
+                        * (index_out if r[1] in INDEX_OUT else 1.0)
+                        for r in HARD_NEGATIVES])  # fmt: skip
     where, kind, _ = HARD_NEGATIVES[int(rng.choice(len(HARD_NEGATIVES), p=weights / weights.sum()))]
     return where, kind, where == "air" and rng.random() < AIMED_SHARE
 
@@ -843,7 +880,9 @@ def _frame_hands(scene: Scene, rng: np.random.Generator, cfg: SimConfig) -> list
     hands: list[_Hand] = []
     placement: str | None = None
     hard: dict[str, tuple[str, str, bool] | None] = {
-        side: _hard_negative_kind(rng, cfg.raised) if rng.random() < cfg.hard_negatives else None
+        side: _hard_negative_kind(rng, cfg.raised, cfg.index_out)
+        if rng.random() < cfg.hard_negatives
+        else None
         for side, _ in sides_targets
     }
     for side, target in sides_targets:
@@ -1134,7 +1173,7 @@ def generate(
         if wanted is not None and sid not in wanted:
             continue
         rng = np.random.default_rng([cfg.seed, seed_version(cfg), sid])
-        scene = sample_scene(sid, rng)
+        scene = sample_scene(sid, rng, cfg)
         scenes.append(scene)
         pool = "test" if sid in test else "train"
         for f in range(cfg.frames_per_scene):

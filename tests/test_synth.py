@@ -256,23 +256,24 @@ def test_generator_3_s_data_regenerates_from_its_stored_config(hand_shapes) -> N
     from .conftest import HAND_SHAPES
 
     cfg = SimConfig(n_scenes=10, frames_per_scene=10, n_test=2, n_folds=4, real_shapes=0.5)
-    stored = {k: v for k, v in cfg.to_json().items() if k not in ("shape_sources",
-                                                                  "shape_recorders")}  # fmt: skip
+    new_keys = ("shape_sources", "shape_recorders", "side_cameras", "bent_fingers", "index_out")
+    stored = {k: v for k, v in cfg.to_json().items() if k not in new_keys}
     legacy = SimConfig.from_json(stored)
-    assert legacy.shape_sources == "kinivi"
+    assert legacy.shape_sources == "kinivi" and legacy.side_cameras == legacy.index_out == 0
     _, old, _ = generate(legacy, HandShapes.load(HAND_SHAPES, "kinivi"))
     _, again, _ = generate(legacy, hand_shapes)  # the same rows, numbered alike
     assert [s.to_json() for s in old] == [s.to_json() for s in again]
     rows = [int(h.shape[5:]) for s in old for h in s.hands if h.shape.startswith("real:")]
     assert rows and set(hand_shapes.recorder[rows].tolist()) == {KINIVI}
 
-    scenes4, new, _ = generate(cfg, hand_shapes)
+    g4 = replace(legacy, shape_sources="all")  # generator 4's shapes in generator 3's scenes
+    scenes4, new, _ = generate(g4, hand_shapes)
     scenes3, _, _ = generate(legacy, hand_shapes)
     assert [s.to_json() for s in scenes4] == [s.to_json() for s in scenes3]
     rows = [int(h.shape[5:]) for s in new for h in s.hands if h.shape.startswith("real:")]
     assert len(set(hand_shapes.recorder[rows].tolist())) > 5
     others = tuple(r for r in hand_shapes.recorders if r != KINIVI)
-    _, fold, _ = generate(replace(cfg, shape_recorders=others), hand_shapes)
+    _, fold, _ = generate(replace(g4, shape_recorders=others), hand_shapes)
     rows = [int(h.shape[5:]) for s in fold for h in s.hands if h.shape.startswith("real:")]
     assert rows and KINIVI not in set(hand_shapes.recorder[rows].tolist())
     assert SimConfig.from_json(replace(cfg, shape_recorders=others).to_json()) == replace(
@@ -413,3 +414,43 @@ def test_aim_at_turns_the_hand_about_its_wrist() -> None:
     np.testing.assert_allclose(np.linalg.norm(turned - turned[0], axis=1),
                                np.linalg.norm(lm - lm[0], axis=1))  # fmt: skip
     assert np.degrees(relation_angles(turned, point[None])[0]) < 1e-6
+
+
+def test_generator_4_s_views_bent_fingers_and_index_out_negatives() -> None:
+    """A camera beside the person for a share of the scenes, pointing hands whose last joint is
+    bent off the finger's line, and hard negatives with the index finger out with others."""
+    from model_export.hand import sample_pose, skeleton
+    from model_export.synth import INDEX_OUT
+
+    base = SimConfig(n_scenes=24, frames_per_scene=10, n_test=2, n_folds=4, real_shapes=0.0,
+                     hard_negatives=1.0)  # fmt: skip
+    scenes, samples, _ = generate(replace(base, side_cameras=0.5, index_out=3.0))
+    beside = [abs(s.camera.position[0]) > s.table.half_width for s in scenes]
+    assert 4 <= sum(beside) <= 20  # about half
+    plain, _, _ = generate(replace(base, side_cameras=0.0))
+    assert not any(abs(s.camera.position[0]) > s.table.half_width for s in plain)
+    out = [h for s in samples for h in s.hands if h.kind in INDEX_OUT]
+    assert len(out) > 10 and all(h.target is None and "hard_negative" in h.tags for h in out)
+    for kind, fingers in (("peace", [8, 12]), ("horns", [8, 20]), ("three", [8, 12, 16])):
+        sk = skeleton(sample_pose(kind, np.random.default_rng(1)))
+        reach = np.linalg.norm(sk[[8, 12, 16, 20]] - sk[0], axis=1)
+        out_ = reach[[[8, 12, 16, 20].index(f) for f in fingers]]
+        curled = np.delete(reach, [[8, 12, 16, 20].index(f) for f in fingers])
+        assert out_.min() > 1.5 * curled.max()  # those fingers out, the others curled
+
+    def dip_off_line(cfg: SimConfig) -> float:
+        _, frames, _ = generate(cfg)
+        angles = []
+        for s in frames:
+            for h in s.hands:
+                if h.target is not None:
+                    a, b = h.landmarks[8] - h.landmarks[7], h.landmarks[8] - h.landmarks[5]
+                    cos = a @ b / (np.linalg.norm(a) * np.linalg.norm(b))
+                    angles.append(np.degrees(np.arccos(np.clip(cos, -1, 1))))
+        return float(np.percentile(angles, 90))
+
+    # the bent share shows where the DIP -> TIP segment leaves the whole finger's line
+    assert (
+        dip_off_line(replace(base, bent_fingers=1.0))
+        > dip_off_line(replace(base, bent_fingers=0.0)) + 3
+    )
