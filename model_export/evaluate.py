@@ -451,18 +451,12 @@ def _has(tags: Sequence[str], wanted: Sequence[str]) -> bool:
 
 def real_shape_check(
     scorers: dict[str, Scorer],
-    folder: Any,
+    cases: Sequence[Sample],
     trained_on: Mapping[str, Sequence[str]] | None = None,
-    every: int = 1,
 ) -> dict[str, Any]:
-    """Real shapes of every recorder in frames (``model_export/realchecks.py``), each scorer
-    scored on the recorders it did not learn from (``trained_on``: scorer -> recorders; none
-    for a rule): per group, and per recorder worst first."""
-    from model_export.realchecks import shape_cases
-    from model_export.shapes import HandShapes
-
-    shapes = HandShapes.load(folder)
-    cases = shape_cases(shapes, every=every, unclean=True)
+    """Real shapes of every recorder in frames (``realchecks.shape_cases(..., unclean=True)``),
+    each scorer scored on the recorders it did not learn from (``trained_on``: scorer ->
+    recorders; none for a rule): per group, and per recorder worst first."""
     _, tags, right = answers_right(scorers, cases)
     recorders = np.array([_recorder_of(ts) for ts in tags])
     out: dict[str, Any] = {"cases": len(cases), "out_of_recorder": {}, "rates": {},
@@ -477,22 +471,18 @@ def real_shape_check(
 
 
 def recorder_fold_check(
-    fold_scorers: Sequence[tuple[Sequence[str], Scorer]], folder: Any, every: int = 1
+    fold_scorers: Sequence[tuple[Sequence[str], Scorer]], cases: Sequence[Sample]
 ) -> dict[str, Any]:
     """Leave-recorder-out: each fold's scorer (trained without the fold's recorders) scored on
-    the real shapes of those recorders; the folds' answers pooled, per group and per recorder."""
-    from model_export.realchecks import shape_cases
-    from model_export.shapes import HandShapes
-
-    shapes = HandShapes.load(folder)
-    cases, fold_of_case = [], []
-    for k, (recorders, _) in enumerate(fold_scorers):
-        fold_cases = shape_cases(shapes, recorders=recorders, every=every, unclean=True)
-        cases += fold_cases
-        fold_of_case += [k] * len(fold_cases)
+    the cases of those recorders; the folds' answers pooled, per group and per recorder."""
     items = hand_items(cases)
     tags = [cases[s].hands[h].tags for s, h in zip(items.sample, items.hand, strict=True)]
-    fold = np.array(fold_of_case)[items.sample]
+    recorders = np.array([_recorder_of(ts) for ts in tags])
+    fold = np.full(len(items), -1)
+    for k, (held_out, _) in enumerate(fold_scorers):
+        fold[np.isin(recorders, list(held_out))] = k
+    if (fold < 0).any():
+        raise ValueError(f"cases of recorders in no fold: {sorted(set(recorders[fold < 0]))}")
     scores: Scores = [np.zeros(0)] * len(items)
     for k, (_, scorer) in enumerate(fold_scorers):
         idx = np.flatnonzero(fold == k)

@@ -22,13 +22,9 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from model_export.dataset import HandItems, load_dataset
+from model_export.dataset import load_dataset
 from model_export.recorders import KINIVI, recorder_folds
 from model_export.shapes import HandShapes
-
-Logits = list[np.ndarray[Any, Any]]
 
 
 def data_recorders(data_config: dict[str, Any] | None, all_recorders: Sequence[str]) -> list[str]:
@@ -75,7 +71,7 @@ def fold_models(
     A transformer trained again is kept in ``cache`` (a folder), named by what it was trained
     from, and taken from there the next time."""
     from model_export.model import MMITF
-    from model_export.pointing import HeadConfig, with_head
+    from model_export.pointing import HeadConfig, with_head, without_head
     from model_export.train import load_checkpoint, save_checkpoint
 
     _, shipped, ckpt = load_checkpoint(checkpoint)
@@ -109,13 +105,7 @@ def fold_models(
                     save_checkpoint(kept, "fold", transformer, train_cfg, history)
                 note = "transformer trained again"
         else:
-            transformer = shipped
-            if gated:  # the shipped transformer without its head
-                transformer = MMITF(transformer_cfg)
-                state = {n: v for n, v in shipped.state_dict().items()
-                         if not n.startswith("pointing.")}  # fmt: skip
-                transformer.load_state_dict(state)
-                transformer.eval()
+            transformer = without_head(shipped) if gated else shipped
             note = "shipped transformer"
         model = transformer
         if gated:
@@ -164,22 +154,3 @@ def _key(checkpoint: Path, recorders: Sequence[str], train_cfg: Any) -> str:
 
     text = json.dumps([sha256(checkpoint), list(recorders), train_cfg.to_dict()], sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:12]
-
-
-def fold_logits(model: Any, items: HandItems) -> Logits:
-    """Each hand's logits over its real tokens (``model.logits``, what the graph's ``logits``
-    output holds)."""
-    import torch
-
-    from model_export.augment import make_batch
-    from model_export.train import _batch_tensors
-
-    model.eval()
-    out: Logits = []
-    with torch.no_grad():
-        for start in range(0, len(items), 512):
-            idx = np.arange(start, min(start + 512, len(items)))
-            batch = make_batch(items, idx, np.zeros_like(idx), None)
-            z = model.logits(*_batch_tensors(batch)).numpy()
-            out += [z[r, : items.num_objects[i] + 1].astype(np.float64) for r, i in enumerate(idx)]
-    return out

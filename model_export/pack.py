@@ -459,15 +459,17 @@ def run_evaluation(
     checks = {**scorers, **rules}
     if hand_shapes is not None and Path(hand_shapes).exists():
         from model_export.folds import trained_on
+        from model_export.realchecks import shape_cases
         from model_export.shapes import HandShapes
 
-        recorders = HandShapes.load(hand_shapes).recorders
-        seen = {e["kind"]: trained_on(e, recorders) for e in manifest["files"].values()}
-        report["real_shapes"] = real_shape_check(checks, hand_shapes, seen, shape_every)
+        shapes = HandShapes.load(hand_shapes)
+        cases = shape_cases(shapes, every=shape_every, unclean=True)
+        seen = {e["kind"]: trained_on(e, shapes.recorders) for e in manifest["files"].values()}
+        report["real_shapes"] = real_shape_check(checks, cases, seen)
         if recorder_folds:
             report["recorder_folds"] = _recorder_folds(
-                manifest, weights, data, hand_shapes, recorder_folds, fold_models, cv_epochs,
-                cv_samples_per_epoch, out / "folds", shape_every, fold_temperature)  # fmt: skip
+                manifest, weights, data, shapes, cases, recorder_folds, fold_models, cv_epochs,
+                cv_samples_per_epoch, out / "folds", fold_temperature)  # fmt: skip
             for kind in report["recorder_folds"] if fold_temperature else ():
                 # the test scenes' calibration, again at the temperature of the folds
                 name, entry = next((n, e) for n, e in manifest["files"].items()
@@ -553,13 +555,13 @@ def _recorder_folds(
     manifest: dict[str, Any],
     weights: Path,
     data: Path,
-    hand_shapes: Path,
+    shapes: Any,
+    cases: Sequence[Any],
     k: int,
     kinds: Sequence[str] | None,
     cv_epochs: int | None,
     cv_samples_per_epoch: int | None,
     cache: Path | None = None,
-    every: int = 1,
     fit_temperature_on_folds: bool = False,
 ) -> dict[str, Any]:
     """``model_export/folds.py`` for each of ``kinds`` (default: the served default): the
@@ -569,11 +571,9 @@ def _recorder_folds(
     from app.calibration import probabilities
     from model_export.calibrate import reliability, top_confidence
     from model_export.evaluate import recorder_fold_check
-    from model_export.folds import fold_logits, fold_models, folds_of
-    from model_export.shapes import HandShapes
-    from model_export.train import TrainConfig
+    from model_export.folds import fold_models, folds_of
+    from model_export.train import TrainConfig, mmitf_scores
 
-    shapes = HandShapes.load(hand_shapes)
     folds = folds_of(shapes, k)
     out: dict[str, Any] = {}
     for entry in manifest["files"].values():
@@ -588,8 +588,9 @@ def _recorder_folds(
         models = fold_models(Path(weights) / entry["checkpoint"]["path"], data, shapes, folds,
                              train_cfg, cache=cache)  # fmt: skip
 
-        scorers = [(f, partial(fold_logits, m)) for f, m in zip(folds, models, strict=True)]
-        check = recorder_fold_check(scorers, hand_shapes, every)
+        scorers = [(f, partial(mmitf_scores, m, logits=True))
+                   for f, m in zip(folds, models, strict=True)]  # fmt: skip
+        check = recorder_fold_check(scorers, cases)
         items, logits = check.pop("items"), check.pop("scores")
         if fit_temperature_on_folds:
             entry["calibration"] = fold_calibration(logits, items.label_index(), len(folds))

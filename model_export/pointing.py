@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -158,8 +158,6 @@ def head_pointing(head: PointingHead, landmarks: Array) -> npt.NDArray[np.float6
 def gated_model(transformer: Any, head: PointingHead) -> Any:
     """A trained MM-ITF without a head and a trained head -> the gated MM-ITF (a new module; its
     config is the transformer's with ``pointing_head``)."""
-    from dataclasses import replace
-
     from model_export.model import MMITF
 
     if transformer.cfg.pointing_head:
@@ -172,6 +170,17 @@ def gated_model(transformer: Any, head: PointingHead) -> Any:
     model.pointing.load_state_dict(head.state_dict())
     model.eval()
     return model
+
+
+def without_head(model: Any) -> Any:
+    """A gated MM-ITF's transformer alone (a new module, the head's weights left out)."""
+    from model_export.model import MMITF
+
+    transformer = MMITF(replace(model.cfg, pointing_head=False))
+    transformer.load_state_dict({n: v for n, v in model.state_dict().items()
+                                 if not n.startswith("pointing.")})  # fmt: skip
+    transformer.eval()
+    return transformer
 
 
 def transformer_of(path: Path, model_cfg: Any) -> tuple[Any, Any, Any]:

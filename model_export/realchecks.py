@@ -59,9 +59,7 @@ class CaseGeometry:
 
     size: tuple[int, int] = FRAME
     palm: tuple[float, float] = (0.07, 0.14)  # wrist -> middle MCP, of the short side
-    wrist_x: tuple[float, float] = (0.15, 0.85)
-    wrist_y: tuple[float, float] = (0.08, 0.45)  # the person's side of the frame
-    table_y: tuple[float, float] = (0.3, 0.97)  # where objects stand
+    table_y: tuple[float, float] = (0.05, 0.95)  # where objects stand: a table, a shelf
     on_line: tuple[float, float] = (1.2, 4.0)  # distance of the object on the line, palms
     box: float = 0.09  # an object's box side, of the short side
     spacing: float = 0.08  # between object centres, of the short side
@@ -93,11 +91,12 @@ def _objects_around(
     hand: Array,
     first: Array,
     tip: Array,
-    direction: Array,
+    direction: Array | None,
     count: int,
 ) -> list[Array] | None:
-    """``first`` and ``count - 1`` more object centres on the table, spaced, off the hand, each
-    at least OFF_LINE_DEG from the line (tip, direction); None when they do not fit."""
+    """``first`` and ``count - 1`` more object centres, spaced, off the hand, each at least
+    OFF_LINE_DEG from the line (tip, direction) unless ``direction`` is None; None when they do
+    not fit."""
     w, h = geo.size
     short = min(w, h)
     lo, hi = hand.min(0) - 0.03 * short, hand.max(0) + 0.03 * short
@@ -110,7 +109,7 @@ def _objects_around(
             continue  # under the hand
         if min(np.linalg.norm(c - p) for p in placed) < geo.spacing * short:
             continue
-        if line_angle(tip, direction, c[None])[0] < OFF_LINE_DEG:
+        if direction is not None and line_angle(tip, direction, c[None])[0] < OFF_LINE_DEG:
             continue
         placed.append(c)
     return None
@@ -175,7 +174,7 @@ def shape_case(
     base -> TIP, or none for "off") and the others anywhere; the answer wanted is "not pointing".
     """
     size = FRAMES[int(rng.integers(len(FRAMES)))]
-    geo = CaseGeometry(size=size, table_y=(0.05, 0.95))
+    geo = CaseGeometry(size=size)
     w, h = size
     short = min(w, h)
     base = INDEX_MCP if pointing else LINES[line]
@@ -208,15 +207,14 @@ def shape_case(
         count = 7 if pointing else int(rng.integers(6, 8))
         if base is None:  # nothing on the finger's lines: every object anywhere off the hand
             first = np.array([rng.uniform(0.06, 0.94) * w, rng.uniform(0.05, 0.95) * h])
-            centres = _objects_anywhere(rng, geo, lm, first, count)
         else:
             first = tip + line_dir * rng.uniform(*geo.on_line) * hand_palm
             if not (0.06 * w <= first[0] <= 0.94 * w and 0.05 * h <= first[1] <= 0.95 * h):
                 continue
-            if ((first >= lo) & (first <= hi)).all():
-                continue  # under the hand: a hand over an object hides it
-            centres = (_objects_around(rng, geo, lm, first, tip, line_dir, count) if pointing
-                       else _objects_anywhere(rng, geo, lm, first, count))  # fmt: skip
+        if ((first >= lo) & (first <= hi)).all():
+            continue  # under the hand, which would hide it
+        # only a pointing case keeps the other objects off its line
+        centres = _objects_around(rng, geo, lm, first, tip, line_dir if pointing else None, count)
         if centres is None:
             continue
         order = rng.permutation(count)
@@ -229,28 +227,6 @@ def shape_case(
         kind = "point" if pointing else family
         return _sample(case_id, lm, centres, target, size, geo, kind, f"real:{case_id}",
                        all_tags)  # fmt: skip
-    return None
-
-
-def _objects_anywhere(
-    rng: np.random.Generator, geo: CaseGeometry, hand: Array, first: Array, count: int
-) -> list[Array] | None:
-    """``first`` and ``count - 1`` more centres anywhere in the frame, spaced, off the hand."""
-    w, h = geo.size
-    short = min(w, h)
-    lo, hi = hand.min(0) - 0.03 * short, hand.max(0) + 0.03 * short
-    if ((first >= lo) & (first <= hi)).all():
-        return None
-    placed = [first]
-    for _ in range(400):
-        if len(placed) == count:
-            return placed
-        c = np.array([rng.uniform(0.06, 0.94) * w, rng.uniform(0.05, 0.95) * h])
-        if ((c >= lo) & (c <= hi)).all():
-            continue
-        if min(np.linalg.norm(c - p) for p in placed) < geo.spacing * short:
-            continue
-        placed.append(c)
     return None
 
 
@@ -330,7 +306,7 @@ def photo_layouts(
     ``index_up`` hand points: the object on its line is its target."""
     w, h = size
     short = min(w, h)
-    geo = CaseGeometry(size=size, table_y=(0.05, 0.95), box=0.08, spacing=0.09)
+    geo = CaseGeometry(size=size, box=0.08, spacing=0.09)
     tip = landmarks[INDEX_TIP]
     direction = tip - landmarks[LINES[line]]
     norm = float(np.linalg.norm(direction))

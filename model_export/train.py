@@ -77,16 +77,18 @@ def _batch_tensors(batch: TrainingBatch) -> tuple[Tensor, ...]:
 
 
 def mmitf_scores(
-    model: MMITF, items: HandItems, batch_size: int = 512
+    model: MMITF, items: HandItems, batch_size: int = 512, *, logits: bool = False
 ) -> list[npt.NDArray[np.float32]]:
-    """Scores of every hand's real tokens (objects, then the non-object token), un-augmented."""
+    """Scores of every hand's real tokens (objects, then the non-object token), un-augmented;
+    with ``logits``, what the graph's ``logits`` output holds instead (``MMITF.logits``)."""
     model.eval()
     out: list[npt.NDArray[np.float32]] = []
+    run = model.logits if logits else model
     with torch.no_grad():
         for start in range(0, len(items), batch_size):
             idx = np.arange(start, min(start + batch_size, len(items)))
             batch = make_batch(items, idx, np.zeros_like(idx), None)
-            scores = model(*_batch_tensors(batch)).numpy()
+            scores = run(*_batch_tensors(batch)).numpy()
             for row, i in enumerate(idx):
                 out.append(scores[row, : items.num_objects[i] + 1].copy())
     return out

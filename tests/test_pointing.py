@@ -19,6 +19,7 @@ from model_export.pointing import (
     head_pointing,
     sim_hands,
     train_pointing_head,
+    without_head,
 )
 
 GATED = MMITFConfig(hand_shape="token", finger_angles=True, relation_location=True,
@@ -142,5 +143,8 @@ def test_gated_model_joins_a_trained_transformer_and_a_head() -> None:
         torch.testing.assert_close(model.pointing(args[4]), head(args[4]))
     with pytest.raises(ValueError, match="already has a pointing head"):
         gated_model(model, head)
+    back = without_head(model)  # the transformer again, weight for weight
+    assert not back.cfg.pointing_head and back.pointing is None
+    assert all(torch.equal(v, transformer.state_dict()[k]) for k, v in back.state_dict().items())
     with pytest.raises(ValueError, match="reads the hand's shape"):
         MMITFConfig(pointing_head=True)

@@ -118,12 +118,13 @@ def test_the_manifest_real_hand_figures_reproduce() -> None:
     need(HAND_PHOTOS)
     from model_export.evaluate import onnx_scorer, photo_check, real_shape_check
     from model_export.folds import trained_on
+    from model_export.realchecks import shape_cases
     from model_export.shapes import HandShapes
 
-    recorders = HandShapes.load(HAND_SHAPES).recorders
+    table = HandShapes.load(HAND_SHAPES)
     scorers = {e["kind"]: onnx_scorer(e["kind"], WEIGHTS / n) for n, e in MANIFEST["files"].items()}
-    seen = {e["kind"]: trained_on(e, recorders) for e in MANIFEST["files"].values()}
-    shapes = real_shape_check(scorers, HAND_SHAPES, seen)
+    seen = {e["kind"]: trained_on(e, table.recorders) for e in MANIFEST["files"].values()}
+    shapes = real_shape_check(scorers, shape_cases(table, unclean=True), seen)
     photos = photo_check(scorers, HAND_PHOTOS)["rates"]
     for e in MANIFEST["files"].values():
         summary = e["evaluation"]["real_shapes"]
