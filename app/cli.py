@@ -10,7 +10,8 @@
     mmitf evaluate --data DIR      the paper's protocol on the shipped weights (and --cv)
 
 The serving commands live in ``app/commands/serving.py``, the data and training ones in
-``app/commands/training.py``, which imports ``model_export`` only when a command runs.
+``app/commands/training.py`` and ``evaluate`` in ``app/commands/evaluation.py``; the last two
+import ``model_export`` only when a command runs.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from app.commands import serving, training
+from app.commands import evaluation, serving, training
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -27,6 +28,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     serving.register(sub)
     training.register(sub)
+    evaluation.register(sub)
     return parser
 
 

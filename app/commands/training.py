@@ -1,5 +1,5 @@
-"""The training side of the ``mmitf`` command line: ``data``, ``synth``, ``train``, ``export``
-and ``evaluate``.
+"""The training side of the ``mmitf`` command line: ``data``, ``synth``, ``train`` and ``export``
+(``evaluate`` is ``app/commands/evaluation.py``).
 
 Each command imports ``model_export`` (torch and the rest of the training dependencies) only
 when it runs, so ``mmitf serve`` starts without them."""
@@ -19,7 +19,7 @@ if TYPE_CHECKING:
     from model_export.synth import Scene, SimConfig
 
 # ../shared/data beside a source checkout; elsewhere pass the paths explicitly
-_SHARED_DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
+SHARED_DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 
 
 def register(sub: Any) -> None:
@@ -89,46 +89,9 @@ def register(sub: Any) -> None:
                    help="keep only these models in the folder (delete the others)")  # fmt: skip
     p.set_defaults(func=cmd_export)
 
-    p = sub.add_parser("evaluate", help="the paper's evaluation on simulated and real frames")
-    p.add_argument("--data", type=Path, required=True)
-    p.add_argument("--weights", type=Path, default=Path("weights"))
-    p.add_argument("--out", type=Path, default=Path("runs/evaluation"))
-    p.add_argument("--real", type=Path, default=_SHARED_DATA / "images" / "tabletop",
-                   help="real tabletop frames with annotations.json")  # fmt: skip
-    p.add_argument("--cv", action="store_true", help="also run the 8-fold cross-validation")
-    p.add_argument("--folds-only", type=int, nargs="*", dest="folds_only",
-                   help="cross-validate on these folds only")  # fmt: skip
-    p.add_argument("--quick", action="store_true", help="tiny cross-validation runs, for tests")
-    p.add_argument("--cv-epochs", type=int, help="epochs per fold (default: the shipped models')")
-    p.add_argument("--cv-samples-per-epoch", type=int, help="samples per fold epoch")
-    p.add_argument("--cv-models", nargs="+", choices=KINDS,
-                   help="cross-validate these only (default: every shipped model)")  # fmt: skip
-    p.add_argument("--cv-jobs", type=int, default=1,
-                   help="trainings at once, a process of one thread each (default 1)")  # fmt: skip
-    p.add_argument("--update-manifest", action="store_true",
-                   help="write the figures into the weights' manifest.json")  # fmt: skip
-    p.add_argument("--hand-shapes", type=Path, default=_SHARED_DATA / "hand_shapes",
-                   help="real hand shapes of every recorder, scored out-of-recorder")  # fmt: skip
-    p.add_argument("--photos", type=Path, default=_SHARED_DATA / "images" / "hands",
-                   help="real photos of hands with labels.csv")  # fmt: skip
-    p.add_argument("--recorder-folds", type=int, metavar="K",
-                   help="leave-recorder-out: K folds of the real shapes' recorders, the model "
-                        "(--fold-models, default the served one) learnt again without each fold "
-                        "and scored on it")  # fmt: skip
-    p.add_argument("--fold-models", nargs="+", choices=KINDS,
-                   help="the models of --recorder-folds (default: the served one)")  # fmt: skip
-    p.add_argument("--fold-temperature", action="store_true",
-                   help="fit each --fold-models model's temperature on its folds' answers "
-                        "(out-of-recorder real hands); --update-manifest writes it")  # fmt: skip
-    p.add_argument("--shape-every", type=int, default=1, metavar="N",
-                   help="score every N-th real-shape row only (default 1: all)")  # fmt: skip
-    p.add_argument("--reliability", type=Path,
-                   help="the reliability diagram's PNG (default: OUT/reliability.png)")  # fmt: skip
-    p.set_defaults(func=cmd_evaluate)
-
 
 def _default_hand_shapes() -> Path:
-    return Path(os.environ.get("MMITF_HAND_SHAPES", _SHARED_DATA / "hand_shapes"))
+    return Path(os.environ.get("MMITF_HAND_SHAPES", SHARED_DATA / "hand_shapes"))
 
 
 def _add_sim_args(p: argparse.ArgumentParser) -> None:
@@ -365,33 +328,4 @@ def cmd_export(args: argparse.Namespace) -> int:
               + (f", padding max |Δ| {checks['padding']['max_abs_diff']:.1e}"
                  if "padding" in checks else ""))  # fmt: skip
     print(f"wrote {Path(args.out) / 'manifest.json'}")
-    return 0
-
-
-def cmd_evaluate(args: argparse.Namespace) -> int:
-    from model_export.pack import run_evaluation
-
-    report = run_evaluation(
-        data=args.data,
-        weights=args.weights,
-        out=args.out,
-        real=args.real,
-        cv=args.cv,
-        folds=args.folds_only,
-        quick=args.quick,
-        update_manifest=args.update_manifest,
-        cv_epochs=args.cv_epochs,
-        cv_samples_per_epoch=args.cv_samples_per_epoch,
-        hand_shapes=args.hand_shapes,
-        photos=args.photos,
-        reliability_png=args.reliability,
-        cv_jobs=args.cv_jobs,
-        cv_models=args.cv_models,
-        recorder_folds=args.recorder_folds,
-        fold_models=args.fold_models,
-        fold_temperature=args.fold_temperature,
-        shape_every=args.shape_every,
-    )
-    print(report["markdown"])
-    print(f"wrote {Path(args.out) / 'evaluation.json'} and {Path(args.out) / 'evaluation.md'}")
     return 0
