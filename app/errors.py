@@ -2,16 +2,16 @@
 
     ServiceError                      (JSON body {"error": {"code", "message", "request_id"}})
     ├── BadRequest          400       the body is not JSON, or not the JSON it should be
-    ├── Unauthorized        401       no valid API key (app/security.py)
+    ├── Unauthorized        401       no valid API key (app/http/auth.py)
     ├── PayloadTooLarge     413       body, image or pixel count over a limit
     ├── UnsupportedMedia    415       a content type the route does not take
     ├── InvalidInput        422       well-formed but unusable: wrong landmark count, NaN, ...
-    ├── TooManyRequests     429       over a rate limit (app/security.py; Retry-After)
+    ├── TooManyRequests     429       over a rate limit (app/http/auth.py; Retry-After)
     ├── Unavailable         503       not ready, draining, or the queue is full (Retry-After)
     └── DeadlineExceeded    504       the request's deadline passed before it was served
 
 Library errors are translated into these where they arise: ``FeatureError`` in
-``app/scene.py``, the batcher's in ``app/inference.py``.
+``app/scene.py``, the batcher's in ``app/inference/predictor.py``.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.responses import Response
 from starlette.types import Send
 
-# the running request's id (app/security.py sets it): in every error body and log line
+# the running request's id (app/http/auth.py sets it): in every error body and log line
 request_id: contextvars.ContextVar[str | None] = contextvars.ContextVar("request_id", default=None)
 
 

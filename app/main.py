@@ -22,19 +22,19 @@ from fastapi.middleware.cors import CORSMiddleware
 from fastapi.routing import APIRoute, iter_route_contexts
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from app.detectors.objects import OnnxObjectDetector, load_detector
-from app.engine import load_models, resolve_default
 from app.errors import install_handlers
-from app.frames import HandFinder, ObjectFinder
-from app.inference import Predictor
+from app.http.auth import Guard
+from app.http.front import PredictFront
+from app.http.requests import DEADLINE_HEADER
+from app.http.routes import api_router
+from app.inference.engine import load_models, resolve_default
+from app.inference.predictor import Predictor
 from app.keepawake import KeepAwake
 from app.pipeline import Pipeline
-from app.routes import api_router
-from app.routes.front import PredictFront
-from app.routes.keypoints import DEADLINE_HEADER
-from app.security import Guard
 from app.settings import Settings, get_settings
 from app.state import ServiceState
+from app.vision.finders import HandFinder, ObjectFinder
+from app.vision.objects import OnnxObjectDetector, load_detector
 
 log = logging.getLogger("mmitf")
 VERSION = "0.1.0"
@@ -215,7 +215,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     install_handlers(app)
     app.include_router(api_router)
     if settings.bench_routes:
-        from app.routes import bench
+        from app.http import bench
 
         app.include_router(bench.router)
     # outermost last: metrics and keep-awake see everything, CORS answers a browser's
@@ -258,7 +258,7 @@ def _document_request_bodies(app: FastAPI) -> None:
         components = spec.setdefault("components", {}).setdefault("schemas", {})
         components.update(schema.pop("$defs", {}))
         components["PredictRequest"] = schema
-        # optional API keys (app/security.py): none needed unless the service sets some
+        # optional API keys (app/http/auth.py): none needed unless the service sets some
         spec["components"]["securitySchemes"] = {
             "bearer": {"type": "http", "scheme": "bearer",
                        "description": "an API key, when MMITF_API_KEYS is set"},

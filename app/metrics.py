@@ -110,7 +110,8 @@ class Metrics:
 
 
 class QueueObserver:
-    """The batching queue's reports for one model (``app.batcher.BatchObserver``), on that model's
+    """The batching queue's reports for one model (``app.inference.batcher.BatchObserver``), on
+    that model's
     metric children, looked up once."""
 
     def __init__(self, metrics: Metrics, model: str) -> None:

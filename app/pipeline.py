@@ -1,6 +1,6 @@
 """What ``POST /predict`` and the stream run: a frame (or a client's keypoints) through the
-image side (:mod:`app.frames`), the scene model (:mod:`app.scene`) and the model side
-(:mod:`app.inference`) to the answer. Each step hands its result down to the next; nothing
+image side (:mod:`app.vision.finders`), the scene model (:mod:`app.scene`) and the model side
+(:mod:`app.inference.predictor`) to the answer. Each step hands its result down to the next; nothing
 returns to an earlier one."""
 
 from __future__ import annotations
@@ -13,15 +13,15 @@ from typing import Any, TypeVar
 import numpy as np
 import numpy.typing as npt
 
-from app.engine import LoadedModel
 from app.errors import InvalidInput, PayloadTooLarge, Unavailable
-from app.frames import HandFinder, ObjectFinder, decode_frame
 from app.gone import Gone
-from app.inference import Predictor
+from app.inference.engine import LoadedModel
+from app.inference.predictor import Predictor
 from app.scene import Scene, build_scene, ms, new_timings, objects_from_request, response
-from app.scenes import SceneCache
 from app.schemas import ObjectIn, PredictRequest
 from app.settings import Settings
+from app.vision.detection_cache import SceneCache
+from app.vision.finders import HandFinder, ObjectFinder, decode_frame
 
 _T = TypeVar("_T")
 
@@ -80,8 +80,8 @@ class Pipeline:
     async def predict_image_annotated(
         self, *args: Any, **kwargs: Any
     ) -> tuple[dict[str, Any], bytes]:
-        """The answer, and the frame with it drawn on as a JPEG (:mod:`app.annotate`)."""
-        from app.annotate import draw, encode_jpeg
+        """The answer, and the frame with it drawn on as a JPEG (:mod:`app.vision.drawing`)."""
+        from app.vision.drawing import draw, encode_jpeg
 
         result, rgb = await self._image(*args, **kwargs)
         jpeg = await asyncio.get_running_loop().run_in_executor(
@@ -102,7 +102,8 @@ class Pipeline:
     ) -> tuple[dict[str, Any], npt.NDArray[np.uint8]]:
         """``objects`` from the client, or ``None`` to let the detector find them (looking for
         ``queries``, or the configured list). With ``scene``, the detections of that scene id
-        are reused (re-detected in the background when due, :mod:`app.scenes`); only its first
+        are reused (re-detected in the background when due, :mod:`app.vision.detection_cache`);
+        only its first
         frame waits for the detector."""
         start = time.perf_counter()
         chosen = self.predictor.model(model)

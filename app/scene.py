@@ -20,7 +20,7 @@ from app.schemas import ObjectIn
 from app.settings import Settings
 
 if TYPE_CHECKING:
-    from app.engine import LoadedModel
+    from app.inference.engine import LoadedModel
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -123,7 +123,8 @@ def build_scene(
 @dataclass(frozen=True)
 class HandScores:
     """One hand's answer from a model: per token (its objects, then the non-object token) the
-    model's score and the calibrated probability (``app/calibration.py``; they sum to 1)."""
+    model's score and the calibrated probability (``app/inference/calibration.py``; they sum to
+    1)."""
 
     scores: FloatArray  # (N + 1,)
     probabilities: FloatArray  # (N + 1,)

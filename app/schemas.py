@@ -6,7 +6,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from app.engine import ModelName
+from app.inference.engine import ModelName
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Point = tuple[Finite, Finite]
@@ -64,7 +64,7 @@ QUERIES_PATTERN = f"^[ \\t]*{_QUERY}(?:[ \\t]*,[ \\t]*{_QUERY}){{0,{MAX_QUERIES 
 
 
 class PredictParams(BaseModel):
-    """The query parameters of ``POST /predict`` (``app/routes/predict.py`` parses them from the
+    """The query parameters of ``POST /predict`` (``app/http/predict.py`` parses them from the
     query string with this model and documents them in the OpenAPI spec from it)."""
 
     model_config = ConfigDict(extra="ignore", frozen=True)

@@ -84,7 +84,7 @@ class DrainingServer(uvicorn.Server):
 
 def ws_max_size(settings: Settings) -> int:
     """The largest websocket message uvicorn takes: one over ``max_body_bytes`` is answered with
-    an error and the stream goes on (``app.routes.stream``); one over twice that, or over
+    an error and the stream goes on (``app.http.stream``); one over twice that, or over
     uvicorn's own 16 MiB, whichever is more, closes the connection with 1009 (too big)."""
     return max(16 * 1024 * 1024, 2 * settings.max_body_bytes)
 

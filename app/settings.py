@@ -10,9 +10,9 @@ from typing import Annotated, Literal
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-from app.detectors.objects import DEFAULT_QUERIES
-from app.engine import ModelName
-from app.imaging import MAX_PIXELS_CAP
+from app.inference.engine import ModelName
+from app.vision.decode import MAX_PIXELS_CAP
+from app.vision.objects import DEFAULT_QUERIES
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "weights"
 
@@ -175,7 +175,7 @@ class Settings(BaseSettings):
         ge=0,
         le=1,
         description="re-detect when more than this share of the image outside the hands has "
-        "changed (see app/scenes.py; 0: never)",
+        "changed (see app/vision/detection_cache.py; 0: never)",
     )
 
     # serving
@@ -207,7 +207,7 @@ class Settings(BaseSettings):
         "a request does not look for them",
     )
 
-    # who may call it (app/security.py)
+    # who may call it (app/http/auth.py)
     api_keys: Annotated[list[str], NoDecode] = Field(
         default_factory=list,
         description="API keys, comma-separated or a JSON list (set, every path but the open "

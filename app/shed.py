@@ -2,11 +2,11 @@
 request exists.
 
 Under overload most requests are refused, and on one core the refusals themselves took the CPU
-the admitted requests needed: refused in the ASGI front (``app/routes/front.py``) a refusal cost
+the admitted requests needed: refused in the ASGI front (``app/http/front.py``) a refusal cost
 0.2 of a served keypoints request, uvicorn's request cycle and task, the framework's and the
 service's middleware most of it (``bench/profile.py --refused``), so at four times the capacity
 the core could not even refuse what came (``tests/test_faults.py``). Here the decision is the
-same function's (:func:`app.routes.keypoints.shed_early`: the batching queue's admission, the
+same function's (:func:`app.http.requests.shed_early`: the batching queue's admission, the
 deadline), taken once the head is parsed, and the answer the same bytes the front would send
 (the error body with the request's id, ``Retry-After``, uvicorn's default headers), written
 straight to the socket; the body that follows is read and dropped. A refusal costs about a
@@ -29,8 +29,8 @@ import orjson
 from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 
 from app.errors import ServiceError, request_id
-from app.routes.keypoints import shed_early
-from app.security import Guard, presented_key
+from app.http.auth import Guard, presented_key
+from app.http.requests import shed_early
 
 
 class SheddingProtocol(HttpToolsProtocol):

@@ -11,9 +11,9 @@ from app.metrics import Metrics
 from app.settings import Settings
 
 if TYPE_CHECKING:
-    from app.frames import HandFinder, ObjectFinder
-    from app.inference import Predictor
+    from app.inference.predictor import Predictor
     from app.pipeline import Pipeline
+    from app.vision.finders import HandFinder, ObjectFinder
 
 
 @dataclass
@@ -28,7 +28,7 @@ class ServiceState:
     draining: bool = False  # shutting down: new work is refused
     streams: set[Any] = field(default_factory=set)  # open websockets
     keep_awake: KeepAwake | None = None  # the idle spinners (app/keepawake.py)
-    guard: Any = None  # the keys and limits' middleware, once built (app/security.py)
+    guard: Any = None  # the keys and limits' middleware, once built (app/http/auth.py)
 
     async def close_streams(self) -> None:
         """Close every open stream with 1001 (going away), each handler then ending as on a

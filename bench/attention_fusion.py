@@ -30,7 +30,7 @@ from onnx import TensorProto, helper, numpy_helper
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from app.engine import manifest_default  # noqa: E402
+from app.inference.engine import manifest_default  # noqa: E402
 
 QUERIES, KEYS = 21, 11
 

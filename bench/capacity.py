@@ -294,7 +294,7 @@ def pod_plan(own_ms: float, detect_ms: float, robots: int, target: float) -> dic
     as many streams as keep its cores at most ``target`` busy, and at least one (``pod_busy``
     then says by how much it is over). A stream whose own frames, or whose re-detections, take
     more than ``ONE_CORE`` of one thread's time does not keep up at all (the service's own
-    measure of keeping up, ``app/routes/stream.py``): no pods. One pod more than needed: N+1."""
+    measure of keeping up, ``app/http/stream.py``): no pods. One pod more than needed: N+1."""
     own, detect = own_ms / 1e3, detect_ms / 1e3
     plan: dict[str, Any] = {"robots": robots, "cpu_ms": round(own_ms + detect_ms, 1),
                             "busy_cores": round(robots * (own + detect), 1)}  # fmt: skip

@@ -94,7 +94,7 @@ def median_ms(fn: Any, repeats: int) -> float:
 def bench_size(size: int, repeats: int, rounds: int, work: Path) -> dict[str, Any]:
     import torch
 
-    from app.detectors.objects import (
+    from app.vision.objects import (
         INT8_FILE,
         OnnxObjectDetector,
         TransformersObjectDetector,

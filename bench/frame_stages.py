@@ -46,8 +46,8 @@ def serve(stamps_path: str, routed: bool, cli_args: list[str]) -> int:
 
     import app.main
     from app.cli import main
+    from app.http import front
     from app.pipeline import Pipeline
-    from app.routes import front
 
     current: contextvars.ContextVar[dict[str, float]] = contextvars.ContextVar("stamps")
     records: list[dict[str, float]] = []

@@ -356,7 +356,7 @@ BATCHING_OFF = {"MMITF_MAX_BATCH_SIZE": "1", "MMITF_MAX_WAIT_MS": "0"}
 def mediapipe_ms(jpeg: bytes, repeats: int = 30) -> float:
     """MediaPipe's own time on the frame (static mode), in this process, on the server's core
     (idle between runs): the same core as the image path it is compared with."""
-    from app.imaging import decode
+    from app.vision.decode import decode
 
     rgb = decode(jpeg, max_pixels=10**8, max_side=10**5).rgb
     os.sched_setaffinity(0, {SERVER_CORE})
@@ -368,9 +368,9 @@ def mediapipe_ms(jpeg: bytes, repeats: int = 30) -> float:
 
 def photo_detector() -> Any:
     """MediaPipe with the server's settings, as its photo detector is made
-    (``app.frames.HandFinder``)."""
-    from app.detectors.hands import HandDetector
+    (``app.vision.finders.HandFinder``)."""
     from app.settings import Settings
+    from app.vision.hands import HandDetector
 
     settings = Settings()
     return HandDetector(

@@ -23,7 +23,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from app.detectors.hands import HandDetector  # noqa: E402
+from app.vision.hands import HandDetector  # noqa: E402
 
 IMAGES = ROOT.parent / "shared" / "data" / "images"
 

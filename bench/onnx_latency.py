@@ -28,7 +28,7 @@ import onnx
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from app.engine import BaselineEngine, MMITFEngine  # noqa: E402
+from app.inference.engine import BaselineEngine, MMITFEngine  # noqa: E402
 from model_export.export import random_batch  # noqa: E402
 
 CASES = ((1, 11), (8, 11), (16, 11), (32, 11), (64, 11), (64, 13))

@@ -1,4 +1,5 @@
-"""ONNX Runtime session options that might pay, measured: the served session's (app.engine:
+"""ONNX Runtime session options that might pay, measured: the served session's
+(app.inference.engine:
 one intra-op thread, ORT_ENABLE_ALL) against the extended and basic graph optimisation levels,
 no memory pattern, no CPU arena, and intra-op spinning off, on the keypoints body's features.
 

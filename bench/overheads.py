@@ -3,11 +3,12 @@
     python bench/overheads.py [--only SECTION] [--out bench/results/overheads.json]
 
 - FastAPI validating ``POST /predict``'s six query / header parameters declared on the route,
-  against the route parsing them itself (``app.routes.predict._params``), for a request that sends
+  against the route parsing them itself (``app.http.predict._params``), for a request that sends
   none; and the service state and pipeline as declared dependencies against one call
-  (``app.routes.deps.serving``): a bare ASGI call of each, no network;
+  (``app.http.deps.serving``): a bare ASGI call of each, no network;
 - a round trip to the inference thread with the real MM-ITF batch function (one hand, ten
-  objects): ``app.worker.Worker`` against ``loop.run_in_executor``, less the function's own time;
+  objects): ``app.inference.worker.Worker`` against ``loop.run_in_executor``, less the function's
+  own time;
 - the parts of a keypoints ``POST /predict`` (``bench/peers.py``'s body: one hand, ten objects)
   at one connection, in-process: the body's parse and validation, the scene's checks, the
   features, ONNX Runtime's run, the rest of the batch function (probabilities, per-hand scores),
@@ -17,7 +18,7 @@
   construction and encoding;
 - the parts of a 640 x 480 JPEG request with its objects (``bench/load.py``'s frame, multipart)
   that MediaPipe alone does not pay: Starlette's parse of the multipart body as the route calls
-  it (a bare call, no network) and the decode to RGB (``app.imaging.decode``);
+  it (a bare call, no network) and the decode to RGB (``app.vision.decode.decode``);
 - MediaPipe on a real 640 x 480 photo (``../shared/data/images/tabletop/frame1.jpg``): a fresh
   video-mode instance's first frame against later ones, and the first frame of a spare (what a
   stream gets: ``HandFinder.stream_detector``, already run on a blank frame);
@@ -58,7 +59,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 IMAGES = ROOT.parent / "shared" / "data" / "images"
 
-from app.routes.deps import StateDep, ready_pipeline, serving  # noqa: E402
+from app.http.deps import StateDep, ready_pipeline, serving  # noqa: E402
 
 
 def median_us(fn: Callable[[], Any], repeats: int = 2000) -> float:
@@ -79,10 +80,10 @@ async def _stand_in_pipeline(state: StateDep) -> Any:  # as /predict's dependenc
 def fastapi_overheads() -> dict[str, dict[str, float]]:
     """Bare ASGI calls of routes that differ in one thing: six query / header parameters declared
     to FastAPI or parsed in the route; the service state and pipeline as declared dependencies or
-    fetched by one call (``app.routes.deps.serving``)."""
+    fetched by one call (``app.http.deps.serving``)."""
     from types import SimpleNamespace
 
-    from app.routes.keypoints import params as _params
+    from app.http.requests import params as _params
 
     app = FastAPI()
     app.state.service = SimpleNamespace(draining=False, ready=True, pipeline="ready")
@@ -159,8 +160,8 @@ def fastapi_overheads() -> dict[str, dict[str, float]]:
 
 
 def one_hand_job() -> tuple[Any, Any]:
-    from app.engine import load_models
-    from app.inference import Job, batch_function
+    from app.inference.engine import load_models
+    from app.inference.predictor import Job, batch_function
     from app.scene import SceneObject, build_scene
     from app.settings import Settings
 
@@ -181,13 +182,13 @@ def keypoints_request_parts() -> dict[str, float]:
     import orjson
     import uvloop  # the server's event loop (uvicorn[standard]); asyncio's own wakes slower
 
-    from app import batcher
-    from app.engine import load_models
-    from app.inference import Job, batch_features, batch_function
+    from app.inference import batcher
+    from app.inference.engine import load_models
+    from app.inference.predictor import Job, batch_features, batch_function
+    from app.inference.worker import Worker
     from app.scene import build_scene, new_timings, objects_from_request, response
     from app.schemas import PredictRequest
     from app.settings import Settings
-    from app.worker import Worker
     from bench.peers import body_1280x720
 
     settings = Settings(intra_op_threads=1)
@@ -254,7 +255,7 @@ def image_request_parts() -> dict[str, float]:
     form closed) and the frame's decode, each timed alone on the server's core."""
     from starlette.requests import Request
 
-    from app.imaging import decode
+    from app.vision.decode import decode
     from bench.load import frame_640x480, multipart
 
     jpeg, objects = frame_640x480()
@@ -300,7 +301,7 @@ def image_request_parts() -> dict[str, float]:
 def thread_hop() -> dict[str, float]:
     from concurrent.futures import ThreadPoolExecutor
 
-    from app.worker import Worker
+    from app.inference.worker import Worker
 
     fn, jobs = one_hand_job()
 
@@ -335,8 +336,8 @@ def thread_hop() -> dict[str, float]:
 def mediapipe_start_and_cold_onnx() -> dict[str, float]:
     import cv2
 
-    from app.detectors.hands import HandDetector, read_rgb
-    from app.engine import MMITFEngine
+    from app.inference.engine import MMITFEngine
+    from app.vision.hands import HandDetector, read_rgb
     from model_export.export import random_batch
 
     rgb = cv2.resize(read_rgb(str(IMAGES / "tabletop" / "frame1.jpg")), (640, 480))
@@ -351,8 +352,8 @@ def mediapipe_start_and_cold_onnx() -> dict[str, float]:
                 t = time.perf_counter()
                 d.detect(rgb)
                 later.append(time.perf_counter() - t)
-    from app.frames import HandFinder
     from app.settings import Settings
+    from app.vision.finders import HandFinder
 
     hands = HandFinder(Settings(stream_spare_detectors=0))
     spare_first = []
@@ -399,7 +400,7 @@ def tracking_max_hands() -> dict[str, float]:
     interleaved, eight rounds of 15 frames each."""
     import cv2
 
-    from app.detectors.hands import HandDetector, read_rgb
+    from app.vision.hands import HandDetector, read_rgb
 
     one = cv2.resize(read_rgb(str(IMAGES / "tabletop" / "frame1.jpg")), (640, 480))
     two = read_rgb(str(IMAGES / "tabletop" / "frame15.jpg"))
@@ -429,8 +430,8 @@ def tracking_max_hands() -> dict[str, float]:
 def lite_against_full() -> dict[str, float]:
     import cv2
 
-    from app.detectors.hands import HandDetector, read_rgb
     from app.features import finger_vectors
+    from app.vision.hands import HandDetector, read_rgb
 
     frame = cv2.resize(read_rgb(str(IMAGES / "tabletop" / "frame1.jpg")), (640, 480))
     full, lite = HandDetector(model_complexity=1), HandDetector(model_complexity=0)

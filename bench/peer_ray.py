@@ -39,8 +39,8 @@ import ray  # type: ignore[import-not-found]  # noqa: E402
 from fastapi import FastAPI  # noqa: E402
 from ray import serve  # noqa: E402
 
-from app.engine import make_session  # noqa: E402
 from app.features import HandFeatures  # noqa: E402
+from app.inference.engine import make_session  # noqa: E402
 from bench.peer_servers import MAX_BS, MODEL, WAIT_S, Body, features, ranked, run  # noqa: E402
 
 ingress = FastAPI()

@@ -1,6 +1,7 @@
 """The peer servers ``bench/peers.py`` measures mmitf against: each takes mmitf's keypoints body
 on ``POST /rank``, runs ``weights/mmitf3.onnx`` with mmitf's own feature code (``app/features.py``)
-and ONNX Runtime options (``app.engine.make_session``), and answers each object's score, ranked.
+and ONNX Runtime options (``app.inference.engine.make_session``), and answers each object's score,
+ranked.
 They differ from mmitf only in the serving layer, and answer much less (no labels, landmarks,
 probabilities or timings). ``PEER`` (an environment variable) picks one:
 
@@ -39,8 +40,8 @@ import orjson
 from fastapi import FastAPI, Response
 from pydantic import BaseModel, Field, FiniteFloat
 
-from app.engine import make_session
 from app.features import HandFeatures, collate, encode_hand
+from app.inference.engine import make_session
 
 ROOT = Path(__file__).resolve().parents[1]
 PEER = os.environ.get("PEER", "batch")

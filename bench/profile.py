@@ -40,15 +40,15 @@ from bench.peers import body_1280x720, wrk  # noqa: E402
 # breaks ties within one frame
 PARTS: list[tuple[str, tuple[str, ...]]] = [
     ("ONNX Runtime", ("onnxruntime/",)),
-    ("MediaPipe", ("mediapipe/", "app/detectors/hands.py")),
-    ("decoding the image", ("decode_frame", "app/imaging.py", "cv2")),
+    ("MediaPipe", ("mediapipe/", "app/vision/hands.py")),
+    ("decoding the image", ("decode_frame", "app/vision/decode.py", "cv2")),
     ("metrics", ("prometheus_client/", "app/metrics.py")),
     ("answer: encoding", ("orjson", "dumps")),
     (
         "answer: construction",
         ("response (app/scene.py)", "rank (app/scene.py)", "rank.<locals>", "as_json", "ms (app"),
     ),
-    ("body: parsing and validation", ("pydantic", "loads (app/routes/", "read_body")),
+    ("body: parsing and validation", ("pydantic", "loads (app/http/", "read_body")),
     (
         "scene checks and features",
         (
@@ -63,9 +63,9 @@ PARTS: list[tuple[str, tuple[str, ...]]] = [
     (
         "queue, thread hop",
         (
-            "app/batcher.py",
-            "app/worker.py",
-            "app/inference.py",
+            "app/inference/batcher.py",
+            "app/inference/worker.py",
+            "app/inference/predictor.py",
             "app/gone.py",
             "asyncio/",
             "concurrent/",
@@ -73,14 +73,14 @@ PARTS: list[tuple[str, tuple[str, ...]]] = [
     ),
     (
         "service middleware",
-        ("app/security.py", "app/main.py", "app/routes/", "app/pipeline.py", "app/errors.py"),
+        ("app/http/auth.py", "app/main.py", "app/http/", "app/pipeline.py", "app/errors.py"),
     ),
     ("framework (Starlette, FastAPI)", ("starlette/", "fastapi/", "opentelemetry")),
     ("HTTP parsing and writing (uvicorn)", ("uvicorn/", "httptools", "h11")),
 ]
 # a thread waiting, its leaf the Python frame that called the blocking C function: the event
 # loop (uvloop's run), the inference thread's queue, the default executor's threads
-IDLE = ("Runner.run (asyncio/runners.py)", "Worker._serve (app/worker.py)",
+IDLE = ("Runner.run (asyncio/runners.py)", "Worker._serve (app/inference/worker.py)",
         "_worker (concurrent/futures/thread.py)", "wait (threading.py)")  # fmt: skip
 
 

@@ -20,7 +20,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from app.detectors.hands import HandDetector  # noqa: E402
+from app.vision.hands import HandDetector  # noqa: E402
 from model_export.dataset import Sample  # noqa: E402
 from model_export.realframes import real_frame_paths, real_sample  # noqa: E402
 from model_export.shapes import HandShapes  # noqa: E402

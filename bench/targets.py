@@ -86,7 +86,7 @@ def ab(
 def image_against_mediapipe(
     port: int, floor_port: int, pairs: int, seconds: float
 ) -> dict[str, Any]:
-    from app.imaging import decode
+    from app.vision.decode import decode
 
     jpeg, objects = load.frame_640x480()
     form, form_type = load.multipart(jpeg, objects)

@@ -1,6 +1,7 @@
 """Temperature scaling (Guo et al., "On Calibration of Modern Neural Networks", ICML 2017): one
 temperature per model, fitted on the validation scenes, so that the service's probabilities
-(``app/calibration.py``: a softmax of each hand's token logits over the temperature) mean what
+(``app/inference/calibration.py``: a softmax of each hand's token logits over the temperature) mean
+what
 they say.
 
 - :func:`calibration_set`: the validation scenes' hands, each as it is and in
@@ -25,7 +26,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from app.calibration import probabilities
+from app.inference.calibration import probabilities
 from model_export.dataset import HandItems
 
 FloatArray = npt.NDArray[np.float64]
@@ -98,7 +99,7 @@ def onnx_logits_of(kind: str, path: Path) -> Callable[[Any, FloatArray], FloatAr
     """What :func:`set_logits` takes, from a shipped ONNX file through the serving engines:
     MM-ITF's ``logits`` output, or the baseline's log scores (its line geometry in pixels, which
     the normalised features give back with the image sizes)."""
-    from app.engine import BaselineEngine, MMITFEngine
+    from app.inference.engine import BaselineEngine, MMITFEngine
 
     if kind != "baseline":
         engine = MMITFEngine(path)
@@ -118,7 +119,7 @@ def baseline_feature_logits(
     or ONNX Runtime) on the landmarks, and the line geometry in pixels, which the normalised
     features give back with the image sizes (B, 2); padded tokens stay 0."""
     from app.baseline import baseline_scores
-    from app.calibration import baseline_logits
+    from app.inference.calibration import baseline_logits
 
     landmarks = features.pose.astype(np.float64) * sizes[:, None, :]
     p = np.asarray(pointing(landmarks), dtype=np.float64).reshape(-1)

@@ -1,4 +1,4 @@
-"""OWLv2 / OWL-ViT to ONNX for serving (the torch side; ``app/detectors/objects.py`` serves it).
+"""OWLv2 / OWL-ViT to ONNX for serving (the torch side; ``app/vision/objects.py`` serves it).
 
 Two graphs, so that text queries are embedded once per query list and the per-frame graph never
 runs the text tower:
@@ -26,7 +26,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from app.detectors.objects import (
+from app.inference.engine import sha256
+from app.vision.objects import (
     DEFAULT_QUERIES,
     INT8_FILE,
     MANIFEST,
@@ -35,7 +36,6 @@ from app.detectors.objects import (
     sigmoid,
     tokenize,
 )
-from app.engine import sha256
 
 # ONNX Runtime against transformers on the same pixel_values: the box scores (sigmoid of the
 # class logits) within SCORE_ATOL, the boxes within BOX_ATOL of the padded square's side (about
@@ -48,7 +48,7 @@ SCORE_ATOL, BOX_ATOL = 2e-3, 3e-3
 def load_checkpoint(model: str | Path) -> tuple[Any, Any]:
     """The transformers model and tokenizer of a local folder, or of a model id already in the
     local Hugging Face cache. Never downloads: see :func:`fetch`."""
-    from app.detectors.objects import load_transformers
+    from app.vision.objects import load_transformers
 
     return load_transformers(model)
 
@@ -206,7 +206,7 @@ def _tokenizer_file(out: Path) -> Any:
 
 
 def _clip_stats() -> tuple[tuple[float, ...], tuple[float, ...]]:
-    from app.detectors.objects import CLIP_MEAN, CLIP_STD
+    from app.vision.objects import CLIP_MEAN, CLIP_STD
 
     return CLIP_MEAN, CLIP_STD
 
@@ -314,8 +314,8 @@ def compare_detections(
     how far the matched scores and boxes move. None without images."""
     import cv2
 
-    from app.detectors.objects import postprocess, preprocess
-    from app.scenes import iou
+    from app.vision.detection_cache import iou
+    from app.vision.objects import postprocess, preprocess
 
     if not images:
         return None

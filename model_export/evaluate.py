@@ -242,10 +242,11 @@ def feature_scale(items: HandItems) -> dict[str, dict[str, float]]:
 
 def onnx_scorer(kind: str, path: Any, threads: int = 1, *, logits: bool = False) -> Scorer:
     """Score with a shipped ONNX file through the serving engine (what the service runs);
-    ``logits``: the logits the service's probabilities come from (``app/calibration.py``), not
+    ``logits``: the logits the service's probabilities come from
+    (``app/inference/calibration.py``), not
     the scores."""
-    from app.calibration import baseline_logits
-    from app.engine import BaselineEngine, MMITFEngine
+    from app.inference.calibration import baseline_logits
+    from app.inference.engine import BaselineEngine, MMITFEngine
     from model_export.augment import make_batch
 
     if kind == "baseline":
@@ -343,7 +344,7 @@ def cross_validate(
 
 def real_frame_check(scorers: dict[str, Scorer], folder: Any) -> dict[str, Any]:
     """Each model's answer for every hand MediaPipe finds on the real tabletop frames."""
-    from app.detectors.hands import HandDetector
+    from app.vision.hands import HandDetector
     from model_export.realframes import real_frame_paths, real_sample
 
     with HandDetector() as detector:
@@ -504,7 +505,7 @@ def photo_check(scorers: dict[str, Scorer], folder: Any) -> dict[str, Any]:
     """MediaPipe on the real photos of hands, objects laid around each hand on its DIP -> TIP and
     on its MCP -> TIP line (``model_export/realchecks.py``). ``not_pointing`` hands should answer
     "not pointing", ``index_up`` hands the object on their finger's line."""
-    from app.detectors.hands import HandDetector
+    from app.vision.hands import HandDetector
     from model_export.realchecks import photo_cases
 
     with HandDetector() as detector:
@@ -527,7 +528,7 @@ def calibration_check(
 ) -> dict[str, Any]:
     """Expected calibration error on ``items``: of the raw top score (what a controller had to
     threshold before), of the softmax at T = 1, and of the calibrated probabilities."""
-    from app.calibration import probabilities
+    from app.inference.calibration import probabilities
     from model_export.calibrate import reliability, top_confidence
 
     labels = items.label_index()

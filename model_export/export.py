@@ -22,8 +22,8 @@ import numpy as np
 import torch
 
 from app.baseline import hand_vector
-from app.engine import BaselineEngine, MMITFEngine
 from app.features import FeatureBatch, encode_batch
+from app.inference.engine import BaselineEngine, MMITFEngine
 from model_export.graph import write_graph
 from model_export.model import MMITF, PointingMLP
 

@@ -150,7 +150,7 @@ def _key(checkpoint: Path, recorders: Sequence[str], train_cfg: Any) -> str:
     import hashlib
     import json
 
-    from app.engine import sha256
+    from app.inference.engine import sha256
 
     text = json.dumps([sha256(checkpoint), list(recorders), train_cfg.to_dict()], sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:12]

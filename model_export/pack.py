@@ -53,7 +53,7 @@ def export_checkpoints(
     request names none."""
     import shutil
 
-    from app.engine import BaselineEngine, MMITFEngine, sha256
+    from app.inference.engine import BaselineEngine, MMITFEngine, sha256
     from model_export.export import (
         BASELINE_OPSET,
         export_baseline,
@@ -123,7 +123,8 @@ def export_checkpoints(
             },
             "checkpoint": {"path": f"checkpoints/{kind}.pt", "sha256": kept_sha},
             "checks": checks,
-            # the service's probabilities: softmax(logits / temperature) (app/calibration.py)
+            # the service's probabilities: softmax(logits / temperature)
+            # (app/inference/calibration.py)
             "calibration": history.get("calibration") or None,
             # a gated model's head: the recorders it learnt from and how (model_export/pointing.py)
             "pointing_head": ckpt.get("pointing_head"),
@@ -568,7 +569,7 @@ def _recorder_folds(
     leave-recorder-out folds' rates, per recorder, and the calibration of their answers. With
     ``fit_temperature_on_folds`` each model's temperature is fitted again on its folds' answers
     and written into its manifest entry (``manifest``, in memory)."""
-    from app.calibration import probabilities
+    from app.inference.calibration import probabilities
     from model_export.calibrate import reliability, top_confidence
     from model_export.evaluate import recorder_fold_check
     from model_export.folds import fold_models, folds_of

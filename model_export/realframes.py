@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from app.detectors.hands import HandDetector, read_rgb
 from app.features import relation_angles
+from app.vision.hands import HandDetector, read_rgb
 from model_export.dataset import HandRecord, ObjectRecord, Sample
 from model_export.synth import tag_sample
 

@@ -13,8 +13,8 @@ import pytest
 from fastapi.testclient import TestClient
 
 from app.errors import ServiceError, send_error
+from app.http.predict import FORM_FIELDS
 from app.main import create_app
-from app.routes.predict import FORM_FIELDS
 from app.schemas import PredictResponse
 from app.settings import Settings
 
@@ -100,9 +100,9 @@ def test_keypoints_json_answers_the_contract(client) -> None:  # type: ignore[no
 def test_every_model_answers_calibrated_probabilities(client) -> None:  # type: ignore[no-untyped-def]
     """probability per object and no_object_probability sum to 1 and are the manifest's
     temperature applied to the model's own logits (recomputed here from the ONNX file)."""
-    from app.calibration import baseline_logits, probabilities
-    from app.engine import BaselineEngine, MMITFEngine
     from app.features import encode_batch
+    from app.inference.calibration import baseline_logits, probabilities
+    from app.inference.engine import BaselineEngine, MMITFEngine
 
     manifest = json.loads((ROOT / "weights" / "manifest.json").read_text())
     req = body()
@@ -315,7 +315,7 @@ def test_a_hand_reaching_past_a_close_crop_is_still_answered(client) -> None:  #
 
 
 def busy(line: Any) -> threading.Event:
-    """Hold an ``app.frames.ImageLine``'s thread until the returned event is set."""
+    """Hold an ``app.vision.finders.ImageLine``'s thread until the returned event is set."""
     free = threading.Event()
     line.executor.submit(free.wait)
     return free
@@ -437,7 +437,7 @@ def test_frames_are_served_before_the_routing_as_the_route_serves_them(  # type:
     with the routing behind the front answering "routed" to everything, frames are still
     answered, errors included, and a content type the front does not take goes on to the
     routing; with frames passed on to the routing instead, the route answers each the same."""
-    from app.routes import front as front_module
+    from app.http import front as front_module
 
     async def no_routes(scope, receive, send):  # type: ignore[no-untyped-def]
         await send_error(send, ServiceError("routed", code="not_found"))
@@ -505,7 +505,7 @@ def test_an_http_exception_from_a_frame_is_answered_as_the_routes_answer_it(  # 
     and the error shape, before the routing as through it (nothing raises one there today)."""
     from starlette.exceptions import HTTPException
 
-    from app.routes import front, predict
+    from app.http import front, predict
 
     async def teapot(request):  # type: ignore[no-untyped-def]
         raise HTTPException(418, "a teapot", headers={"X-Teapot": "yes"})
@@ -547,7 +547,7 @@ def png_header(width: int, height: int) -> bytes:
 def test_the_pixel_limit_stays_under_what_opencv_decodes() -> None:
     from pydantic import ValidationError
 
-    from app.imaging import MAX_PIXELS_CAP
+    from app.vision.decode import MAX_PIXELS_CAP
 
     assert MAX_PIXELS_CAP < 2**30
     with pytest.raises(ValidationError, match="max_image_pixels"):
@@ -678,7 +678,7 @@ def test_queue_full_is_503_with_retry_after() -> None:
 def test_weights_that_differ_from_the_manifest_refuse_to_start(tmp_path) -> None:  # type: ignore[no-untyped-def]
     import shutil
 
-    from app.engine import WeightsError
+    from app.inference.engine import WeightsError
 
     for f in WEIGHTS.iterdir():
         if f.is_file():
@@ -793,7 +793,7 @@ def test_the_queries_pattern_is_exactly_what_the_route_accepts(raw: str) -> None
     import re
 
     from app.errors import InvalidInput
-    from app.routes.predict import _queries
+    from app.http.predict import _queries
     from app.schemas import QUERIES_PATTERN
 
     by_pattern = re.fullmatch(QUERIES_PATTERN, raw) is not None

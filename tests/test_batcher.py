@@ -11,9 +11,9 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
-from app.batcher import Batcher
-from app.queue_contract import DeadlineExceeded, Draining, QueueFull
-from app.worker import Worker
+from app.inference.batcher import Batcher
+from app.inference.queue_contract import DeadlineExceeded, Draining, QueueFull
+from app.inference.worker import Worker
 
 
 class Recorder:
@@ -266,7 +266,7 @@ def test_submit_before_start_is_refused() -> None:
 def test_a_client_that_disconnects_is_withdrawn_before_inference() -> None:
     """Predictor.score with a `gone` signal: the request leaves the queue unrun."""
     from app.errors import ClientGone
-    from app.inference import Predictor
+    from app.inference.predictor import Predictor
     from app.scene import Scene
 
     async def main() -> None:
@@ -434,7 +434,7 @@ def test_a_request_whose_batch_runs_past_its_deadline_is_answered_then() -> None
 def test_admission_sheds_what_would_wait_too_long_at_once() -> None:
     """The queue learns what a unit costs from back-to-back batches and refuses, at submit, a
     request whose expected wait is over ``max_queue_wait_ms`` or its own deadline."""
-    from app.queue_contract import Overloaded
+    from app.inference.queue_contract import Overloaded
 
     async def main() -> None:
         def slow(items: list[int]) -> list[int]:

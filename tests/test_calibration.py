@@ -8,7 +8,12 @@ import json
 import numpy as np
 import pytest
 
-from app.calibration import baseline_logits, batch_probabilities, probabilities, score_logits
+from app.inference.calibration import (
+    baseline_logits,
+    batch_probabilities,
+    probabilities,
+    score_logits,
+)
 from model_export.calibrate import fit_temperature, nll, reliability, top_confidence
 
 from .conftest import HAND_SHAPES, ROOT, need

@@ -57,7 +57,7 @@ def test_synth_real_draws_mediapipe_on_the_tabletop_frames(tmp_path, capsys) -> 
 
 def test_real_samples_carry_the_annotated_target() -> None:
     need(TABLETOP)
-    from app.detectors.hands import HandDetector
+    from app.vision.hands import HandDetector
     from model_export.realframes import real_frame_paths, real_sample
 
     with HandDetector() as detector:
@@ -131,7 +131,7 @@ def _weights_copy(folder):  # type: ignore[no-untyped-def]
 
 def _reseal(folder, name: str) -> None:  # type: ignore[no-untyped-def]
     """Write the file's new sha256 into the manifest, as a hand-edited folder would have it."""
-    from app.engine import sha256
+    from app.inference.engine import sha256
 
     manifest = json.loads((folder / "manifest.json").read_text())
     manifest["files"][name]["sha256"] = sha256(folder / name)
@@ -203,7 +203,7 @@ def test_every_setting_can_be_given_as_its_environment_variable(monkeypatch) -> 
 def test_the_service_takes_the_names_of_every_model_the_training_side_makes() -> None:
     from typing import get_args
 
-    from app.engine import ModelName
+    from app.inference.engine import ModelName
     from model_export.variants import FILE_NAMES, KINDS, MODELS, TITLES
 
     assert set(get_args(ModelName)) == set(KINDS)

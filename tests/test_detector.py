@@ -15,7 +15,10 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from app.detectors.objects import (
+from app.main import create_app
+from app.schemas import PredictResponse
+from app.settings import Settings
+from app.vision.objects import (
     CLIP_MEAN,
     CLIP_STD,
     DetectorError,
@@ -26,9 +29,6 @@ from app.detectors.objects import (
     postprocess,
     preprocess,
 )
-from app.main import create_app
-from app.schemas import PredictResponse
-from app.settings import Settings
 
 from .conftest import ROOT
 from .test_api import busy, error_of, pointing_hand, until_waiting

@@ -11,8 +11,8 @@ import pytest
 
 from app.errors import InvalidInput
 from app.events import EventSettings, EventTracker
+from app.http.stream_messages import Config, parse
 from app.settings import Settings
-from app.stream_messages import Config, parse
 
 from .test_api import body
 

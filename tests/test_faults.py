@@ -1,5 +1,6 @@
 """Overload and faults, on a real ``mmitf serve`` over loopback: four times the measured capacity,
-clients that vanish mid-request, a model session that raises or hangs (``app/faults.py``), and
+clients that vanish mid-request, a model session that raises or hangs
+(``app/inference/faults.py``), and
 what ``/readyz`` says meanwhile. Bounded in time and count; the figures the overload run prints
 are the ones ``docs/operations.md`` quotes."""
 

@@ -1,4 +1,5 @@
-"""The image side (``app/frames.py``): the lines that bound how many requests' images wait for
+"""The image side (``app/vision/finders.py``): the lines that bound how many requests' images wait
+for
 MediaPipe and the object detector."""
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ def test_an_image_line_bounds_requests_only_and_skips_a_late_one() -> None:
     import time
 
     from app.errors import DeadlineExceeded, Unavailable
-    from app.frames import ImageLine
+    from app.vision.finders import ImageLine
 
     ran: list[str] = []
 
@@ -52,7 +53,7 @@ def test_an_image_line_never_runs_a_waiting_request_whose_client_has_gone() -> N
     import time
 
     from app.errors import ClientGone
-    from app.frames import ImageLine, ObjectFinder
+    from app.vision.finders import ImageLine, ObjectFinder
 
     ran: list[str] = []
 

@@ -10,7 +10,7 @@ import onnx
 import pytest
 import torch
 
-from app.engine import MMITFEngine
+from app.inference.engine import MMITFEngine
 from model_export.export import padding_check, parity_mmitf
 from model_export.graph import OPSET, build_graph, write_graph
 from model_export.model import MMITF, MMITFConfig

@@ -7,7 +7,7 @@ import csv
 import numpy as np
 import pytest
 
-from app.detectors.hands import HandDetector, read_rgb
+from app.vision.hands import HandDetector, read_rgb
 
 from .conftest import HAND_PHOTOS, TABLETOP, need
 
@@ -193,7 +193,7 @@ def test_a_hand_lost_where_the_palm_detector_did_not_look_is_looked_for_again() 
 def test_closing_a_detector_gives_its_memory_back_to_the_os(monkeypatch) -> None:  # type: ignore[no-untyped-def]
     """glibc keeps what a closed MediaPipe graph freed (≈50–75 MB) for reuse: a server whose
     streams come and go levelled off near 1 GB (``bench/stream_churn.py``). ``close`` trims."""
-    import app.detectors.hands as hands
+    import app.vision.hands as hands
 
     trim = hands._malloc_trim()
     assert trim is not None  # this machine's libc is glibc, as the Docker image's is

@@ -10,7 +10,7 @@ import pytest
 from PIL import Image
 
 from app.errors import InvalidInput, PayloadTooLarge, UnsupportedMedia
-from app.imaging import decode, probe
+from app.vision.decode import decode, probe
 
 from .conftest import HAND_PHOTOS, TABLETOP, need
 

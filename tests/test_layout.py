@@ -79,7 +79,7 @@ def test_the_cycle_finder_finds_a_circle() -> None:
 
 def test_no_app_modules_import_each_other() -> None:
     graph = app_graph()
-    assert "app.pipeline" in graph and "app.scenes" in graph["app.pipeline"]
+    assert "app.pipeline" in graph and "app.vision.detection_cache" in graph["app.pipeline"]
     assert cycles(graph) == []
 
 

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from app.engine import MMITFEngine
 from app.features import hand_shape
+from app.inference.engine import MMITFEngine
 from model_export.export import export_mmitf, padding_check, parity_mmitf, random_batch
 from model_export.model import MMITF, MMITFConfig, PointingHead, gate, view_matrices
 from model_export.pointing import (

@@ -12,7 +12,7 @@ import httpx
 import onnxruntime as ort
 import pytest
 
-from app.engine import WeightsError, resolve_providers
+from app.inference.engine import WeightsError, resolve_providers
 
 from .conftest import ROOT
 from .test_serve import free_port, running_service

@@ -99,7 +99,7 @@ def test_shape_cases_are_every_clean_row_of_the_asked_recorders(hand_shapes) -> 
 
 
 def test_photo_cases_on_the_synthetic_stand_in() -> None:
-    from app.detectors.hands import HandDetector
+    from app.vision.hands import HandDetector
 
     with HandDetector() as detector:
         cases, photos = photo_cases(STAND_IN, detector, layouts=4)

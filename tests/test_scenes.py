@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from app.frames import ObjectFinder
 from app.main import create_app
 from app.scene import SceneObject
-from app.scenes import SceneObjects, change, hand_mask, match, thumbnail
 from app.settings import Settings
+from app.vision.detection_cache import SceneObjects, change, hand_mask, match, thumbnail
+from app.vision.finders import ObjectFinder
 
 from .conftest import ROOT
 from .test_detector import frame, jpeg
@@ -75,7 +75,7 @@ def test_change_ignores_the_hands_and_sees_a_moved_object() -> None:
 
 
 def test_a_scene_detects_once_then_again_when_it_changes(detector_dir) -> None:  # type: ignore[no-untyped-def]
-    from app.detectors.objects import OnnxObjectDetector
+    from app.vision.objects import OnnxObjectDetector
 
     async def main() -> None:
         finder = ObjectFinder(
@@ -109,7 +109,7 @@ def test_a_scene_detects_once_then_again_when_it_changes(detector_dir) -> None: 
 
 
 def test_a_timed_re_detection_of_an_unchanged_scene_keeps_every_index(detector_dir) -> None:  # type: ignore[no-untyped-def]
-    from app.detectors.objects import OnnxObjectDetector
+    from app.vision.objects import OnnxObjectDetector
 
     async def main() -> None:
         finder = ObjectFinder(

@@ -1,4 +1,4 @@
-"""Who may call the service (``app/security.py``): API keys on every route but the open ones,
+"""Who may call the service (``app/http/auth.py``): API keys on every route but the open ones,
 the same 401 whatever was wrong, keys compared in constant time, rate limits per key, CORS off
 until asked for, request ids in responses, error bodies and log lines."""
 
@@ -16,8 +16,8 @@ from starlette.routing import Route, WebSocketRoute
 from starlette.testclient import WebSocketDenialResponse
 from starlette.websockets import WebSocketDisconnect
 
+from app.http.auth import KeyRing, KeysError
 from app.main import create_app
-from app.security import KeyRing, KeysError
 
 from .test_api import body, settings
 from .test_serve import running_service
@@ -117,7 +117,7 @@ def test_keys_are_compared_in_constant_time(monkeypatch) -> None:  # type: ignor
     """Every stored digest is compared, with hmac.compare_digest, whichever matches: the time
     does not say how many keys there are before the right one, or how much of a key was
     right (its sha256 is compared, never the key)."""
-    import app.security as security
+    import app.http.auth as security
 
     ring = KeyRing.load(["first", "second", "third"], None)
     seen: list[tuple[bytes, bytes]] = []

@@ -162,8 +162,8 @@ def test_a_detector_being_taken_when_the_client_goes_away_is_released(monkeypatc
     import threading
     import time
 
-    from app.detectors.hands import HandDetector
-    from app.frames import HandFinder
+    from app.vision.finders import HandFinder
+    from app.vision.hands import HandDetector
 
     taking, go = threading.Event(), threading.Event()
     taken: list[HandDetector] = []
@@ -207,7 +207,7 @@ def test_making_a_streams_detector_does_not_count_against_its_first_frames_deadl
     passed in the queue": its clock ran while its MediaPipe instance was made."""
     import time
 
-    from app.frames import HandFinder
+    from app.vision.finders import HandFinder
 
     real_take = HandFinder.take_stream_detector
 
@@ -227,7 +227,7 @@ def test_making_a_streams_detector_does_not_count_against_its_first_frames_deadl
 
 def test_a_stream_that_connects_while_the_spare_is_made_waits_for_it(monkeypatch) -> None:  # type: ignore[no-untyped-def]
     """One MediaPipe start-up, not two side by side, when a stream comes right after another."""
-    from app.frames import HandFinder
+    from app.vision.finders import HandFinder
 
     hands = HandFinder(Settings(weights_dir=WEIGHTS))
     made = []
@@ -252,7 +252,7 @@ def test_a_stream_that_connects_while_the_spare_is_made_waits_for_it(monkeypatch
 def test_streams_detectors_look_for_more_hands_as_often_as_set() -> None:
     """``MMITF_STREAM_PALM_EVERY`` reaches every stream's MediaPipe, the spares and those made
     for another ``max_hands``; the photo detector runs its palm detector on every image."""
-    from app.frames import HandFinder
+    from app.vision.finders import HandFinder
 
     hands = HandFinder(Settings(weights_dir=WEIGHTS, stream_palm_every=3))
     try:
@@ -300,7 +300,7 @@ def test_config_max_hands_tracks_fewer_hands_and_keeps_the_spare(client) -> None
 
 
 def _connection(backlog: int):  # type: ignore[no-untyped-def]
-    from app.routes.stream import _Connection
+    from app.http.stream import _Connection
     from app.state import ServiceState
 
     state = ServiceState(Settings(weights_dir=WEIGHTS, stream_backlog=backlog))
@@ -310,7 +310,7 @@ def _connection(backlog: int):  # type: ignore[no-untyped-def]
 def _paced(conn, frames: int, took: float, interval: float = 1 / 30) -> float:  # type: ignore[no-untyped-def]
     """``frames`` frames from the client every ``interval`` s, each processed in ``took`` s
     before the next came; the clock after them."""
-    from app.routes.stream import _Frame
+    from app.http.stream import _Frame
 
     now = 0.0
     for _ in range(frames):
@@ -323,7 +323,7 @@ def _paced(conn, frames: int, took: float, interval: float = 1 / 30) -> float:  
 
 
 def _burst(conn, n: int, now: float) -> None:  # type: ignore[no-untyped-def]
-    from app.routes.stream import _Frame
+    from app.http.stream import _Frame
 
     for _ in range(n):
         conn.offer(_Frame(seq=conn.seq), now=now)
@@ -362,7 +362,7 @@ def test_the_backlog_is_left_when_the_stream_stops_keeping_up() -> None:
 
 
 def test_without_history_or_backlog_the_newest_frame_wins() -> None:
-    from app.routes.stream import _Frame
+    from app.http.stream import _Frame
 
     conn = _connection(backlog=3)
     for seq in range(3):  # a new connection: not yet known to keep up

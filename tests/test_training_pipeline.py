@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from app.cli import main
-from app.engine import MMITFEngine, sha256
+from app.inference.engine import MMITFEngine, sha256
 from model_export.export import random_batch
 from model_export.train import load_checkpoint
 

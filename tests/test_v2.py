@@ -17,8 +17,8 @@ import tritonclient.http as triton
 from tritonclient.utils import InferenceServerException
 
 from app.features import encode_batch
-from app.inference import TensorJob, tensor_batch
-from app.oip import graph_signature
+from app.inference.predictor import TensorJob, tensor_batch
+from app.inference.tensors import graph_signature
 
 from .conftest import ROOT
 from .test_api import pointing_hand

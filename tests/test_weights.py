@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.engine import BaselineEngine, MMITFEngine, sha256
+from app.inference.engine import BaselineEngine, MMITFEngine, sha256
 from model_export.export import (
     padding_check,
     parity_baseline,

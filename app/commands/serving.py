@@ -67,10 +67,10 @@ def _settings(args: argparse.Namespace) -> Settings:
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
-    from app.detectors.objects import DetectorError, verify
-    from app.engine import WeightsError, load_models, resolve_default
-    from app.security import KeyRing, KeysError
+    from app.http.auth import KeyRing, KeysError
+    from app.inference.engine import WeightsError, load_models, resolve_default
     from app.server import serve
+    from app.vision.objects import DetectorError, verify
 
     settings = _settings(args)
     try:  # the checks the lifespan makes, so a bad weights or detector folder fails with its reason
@@ -103,14 +103,14 @@ def cmd_predict(args: argparse.Namespace) -> int:
 
     from pydantic import TypeAdapter, ValidationError
 
-    from app.detectors.objects import DetectorError
-    from app.engine import load_models
     from app.errors import ServiceError, _describe
-    from app.frames import HandFinder, ObjectFinder
-    from app.inference import Predictor
+    from app.inference.engine import load_models
+    from app.inference.predictor import Predictor
     from app.main import load_object_finder
     from app.pipeline import Pipeline
     from app.schemas import ObjectIn
+    from app.vision.finders import HandFinder, ObjectFinder
+    from app.vision.objects import DetectorError
 
     settings = _settings(args)
     objects = None
@@ -161,7 +161,7 @@ def cmd_predict(args: argparse.Namespace) -> int:
 
 def _image_files(paths: list[Path]) -> list[Path]:
     """Files as given, and the JPEG / PNG files of folders, sorted."""
-    from app.detectors.objects import DetectorError
+    from app.vision.objects import DetectorError
 
     files: list[Path] = []
     for path in paths:
@@ -176,7 +176,7 @@ def _image_files(paths: list[Path]) -> list[Path]:
 
 
 def cmd_detector(args: argparse.Namespace) -> int:
-    from app.detectors.objects import DEFAULT_QUERIES, DetectorError
+    from app.vision.objects import DEFAULT_QUERIES, DetectorError
 
     settings = _settings(args)
     out = args.out or settings.detector_dir

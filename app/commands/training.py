@@ -195,7 +195,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
     from model_export.preview import draw_grid, pick_for_preview
 
     if args.real:
-        from app.detectors.hands import HandDetector
+        from app.vision.hands import HandDetector
         from model_export.realframes import real_frame_paths, real_sample
 
         paths = [p for path in args.real for p in real_frame_paths(path)]

@@ -1,5 +1,5 @@
 // mmitf's live demo: the camera's frames as JPEG over WS /stream, the answers drawn on them.
-// No build step and nothing from outside: served as it is by the service (app/routes/demo.py).
+// No build step and nothing from outside: served as it is by the service (app/http/demo.py).
 // window.mmitfDemo is the page's state (read by tests/test_demo.py and handy in the console).
 "use strict";
 

@@ -1,7 +1,7 @@
 # The top (deploy/kustomization.yaml) with API keys: kubectl apply -k deploy/api-keys/
 #
 # The keys stay out of the repository and out of the cluster: the Secret holds their sha256
-# digests, one `name:hex` a line (app/security.py), made from your keys with
+# digests, one `name:hex` a line (app/http/auth.py), made from your keys with
 #   printf %s "$KEY" | sha256sum | sed 's/^/robot-1:/; s/ .*//' >> keys.sha256
 #   kubectl -n mmitf create secret generic mmitf-api-keys --from-file=keys.sha256
 # Without that Secret the pods do not start (the volume is not optional): no pod runs open.

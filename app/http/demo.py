@@ -19,8 +19,8 @@ from fastapi import APIRouter, Response
 
 from app.errors import ServiceError
 from app.hand_topology import BONES
-from app.routes.deps import StateDep
-from app.security import DEMO_FILES
+from app.http.auth import DEMO_FILES
+from app.http.deps import StateDep
 
 DEMO_DIR = Path(__file__).resolve().parent.parent / "demo"
 # path -> (file, media type)

@@ -14,7 +14,7 @@ Requests are JSON, or JSON followed by raw tensors (the binary tensor extension:
 ``Inference-Header-Content-Length`` gives the JSON's length, an input's
 ``parameters.binary_data_size`` its bytes, little-endian); an output is sent raw when asked for
 (``parameters.binary_data`` on it, or ``binary_data_output`` on the request). This module parses
-and checks a request against a model's signature and encodes the answer; ``app/routes/v2.py``
+and checks a request against a model's signature and encodes the answer; ``app/http/v2.py``
 serves it. Its errors are :class:`~app.errors.ServiceError` s, which the routes render in the
 protocol's own ``{"error": "..."}``.
 """

@@ -6,10 +6,11 @@ Messages from the client:
 - text, a keypoints request (the body of ``POST /predict``);
 - text, ``{"type": "objects", "objects": [...]}``: the scene's objects for the frames that follow
   (without it, and with a detector installed, the detector finds them in the background,
-  :mod:`app.scenes`; frames never wait for it, and each answer's ``"detection"`` says how old its
+  :mod:`app.vision.detection_cache`; frames never wait for it, and each answer's ``"detection"``
+  says how old its
   objects are and whether a re-detection runs);
 - text, ``{"type": "auth", "key": ...}``, first, when keys are set and the handshake had none
-  (browsers cannot send headers here; ``app/security.py``); else it is closed with 1008;
+  (browsers cannot send headers here; ``app/http/auth.py``); else it is closed with 1008;
 - text, ``{"type": "config", "model": ..., "top_k": ..., "max_hands": ...}`` (each message sets
   all three; one left out takes its default). ``max_hands`` (1 to ``MMITF_MAX_HANDS``) is how
   many hands the connection's MediaPipe tracks: fewer is faster, but a hand beyond them in view
@@ -33,7 +34,7 @@ counted in the next answer's ``dropped``; one sending over twice that for a seco
 
 Each connection has its own MediaPipe instance in tracking (video) mode, taken from a few kept
 initialised (``stream_spare_detectors``); while it tracks fewer than ``max_hands`` its palm
-detector looks for more on every ``stream_palm_every``-th frame only (:mod:`app.detectors.hands`).
+detector looks for more on every ``stream_palm_every``-th frame only (:mod:`app.vision.hands`).
 The costs of these choices: ``docs/benchmarks.md``.
 """
 
@@ -52,17 +53,17 @@ from typing import Any
 import orjson
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
-from app import stream_messages
-from app.detectors.hands import HandDetector
 from app.errors import InvalidInput, PayloadTooLarge, ServiceError
 from app.events import EventTracker
-from app.frames import HandFinder, decode_and_detect
+from app.http import stream_messages
+from app.http.auth import AUTH_SCOPE_KEY, TokenBucket, websocket_authenticated
 from app.pipeline import Pipeline
 from app.scene import build_scene, ms, new_timings, objects_from_request
-from app.scenes import SceneObjects
 from app.schemas import ObjectIn, PredictRequest
-from app.security import AUTH_SCOPE_KEY, TokenBucket, websocket_authenticated
 from app.state import ServiceState
+from app.vision.detection_cache import SceneObjects
+from app.vision.finders import HandFinder, decode_and_detect
+from app.vision.hands import HandDetector
 
 router = APIRouter(tags=["stream"])
 log = logging.getLogger("mmitf")

@@ -14,9 +14,9 @@ import time
 import orjson
 from fastapi import APIRouter, Request, Response
 
-from app.inference import Job, batch_features, batch_function
-from app.routes.deps import serving
-from app.routes.keypoints import loads
+from app.http.deps import serving
+from app.http.requests import loads
+from app.inference.predictor import Job, batch_features, batch_function
 from app.scene import Scene, build_scene, new_timings, objects_from_request, response
 from app.schemas import PredictRequest
 from app.state import ServiceState

@@ -18,18 +18,18 @@ from typing import Any, TypeVar, cast
 import numpy as np
 import numpy.typing as npt
 
-from app import batcher as queue
-from app import queue_contract as contract
-from app.calibration import baseline_logits, batch_probabilities, probabilities
-from app.engine import BaselineEngine, LoadedModel, MMITFEngine, manifest_default
 from app.errors import ClientGone, DeadlineExceeded, InvalidInput, ServiceError, Unavailable
-from app.faults import with_faults
 from app.features import FeatureBatch, encode_batch
 from app.gone import Gone, unless_gone
-from app.oip import Signature, graph_signature, token_axes
+from app.inference import batcher
+from app.inference import queue_contract as contract
+from app.inference.calibration import baseline_logits, batch_probabilities, probabilities
+from app.inference.engine import BaselineEngine, LoadedModel, MMITFEngine, manifest_default
+from app.inference.faults import with_faults
+from app.inference.tensors import Signature, graph_signature, token_axes
+from app.inference.worker import Worker
 from app.scene import HandScores, Scene, SceneObject, build_scene
 from app.settings import Settings
-from app.worker import Worker
 
 log = logging.getLogger("mmitf")
 
@@ -48,7 +48,8 @@ Scored = tuple[list[HandScores], float]  # each hand's answer, and the batch's i
 
 @dataclass
 class TensorJob:
-    """One Open Inference Protocol request's tensors for a model's graph (``app/oip.py``): the
+    """One Open Inference Protocol request's tensors for a model's graph
+    (``app/inference/tensors.py``): the
     graph's own queue's item (its size: the batch rows)."""
 
     tensors: dict[str, npt.NDArray[Any]]
@@ -198,14 +199,14 @@ class Predictor:
         self.settings = settings
         # the model of requests that name none: the setting, else the weights' manifest's
         self.default = settings.default_model or manifest_default(settings.weights_dir)
-        self.queues: dict[str, queue.Batcher[Job, Scored]] = {}
+        self.queues: dict[str, batcher.Batcher[Job, Scored]] = {}
         # each graph's own tensors (the Open Inference Protocol), on the same thread and limits
         self.signatures: dict[str, Signature] = {}
-        self.tensor_queues: dict[str, queue.Batcher[TensorJob, TensorResult]] = {}
+        self.tensor_queues: dict[str, batcher.Batcher[TensorJob, TensorResult]] = {}
         self._rechecked = 0.0  # when recheck last ran
         self._worker = Worker("inference")  # one thread: one batch at a time, any model
         for name, m in models.items():
-            self.queues[name] = queue.Batcher(
+            self.queues[name] = batcher.Batcher(
                 _logged(name, with_faults(name, batch_function(m))),
                 max_batch_size=settings.max_batch_size,
                 max_wait_ms=settings.max_wait_ms,
@@ -217,7 +218,7 @@ class Predictor:
                 observer=observer(name) if observer else None,
             )
             self.signatures[name] = sig = graph_signature(m.engine.session)
-            self.tensor_queues[name] = queue.Batcher(
+            self.tensor_queues[name] = batcher.Batcher(
                 _logged(name, with_faults(name, tensor_batch(m.engine.session, sig))),
                 max_batch_size=settings.max_batch_size,
                 max_wait_ms=settings.max_wait_ms,
@@ -229,7 +230,7 @@ class Predictor:
                 observer=observer(f"{name}/tensors") if observer else None,
             )
 
-    def all_queues(self) -> list[queue.Batcher[Any, Any]]:
+    def all_queues(self) -> list[batcher.Batcher[Any, Any]]:
         return [*self.queues.values(), *self.tensor_queues.values()]
 
     async def start(self) -> None:
@@ -320,7 +321,8 @@ class Predictor:
         gone: Gone | None = None,
     ) -> TensorResult:  # fmt: skip
         """A graph's outputs for its inputs as a client sent them (checked against its
-        signature by :func:`app.oip.parse`), through the graph's own batching queue: the
+        signature by :func:`app.inference.tensors.parse`), through the graph's own batching queue:
+        the
         limits of a request are the service's (rows per batch, objects per frame), and every
         row must have a token that is not padding."""
         sig = self.signatures[name]
@@ -342,7 +344,9 @@ class Predictor:
         return cast(TensorResult, await _queued(self.tensor_queues[name], job, deadline, gone))
 
 
-async def _queued(q: queue.Batcher[Any, Any], item: Any, deadline: float, gone: Gone | None) -> Any:
+async def _queued(
+    q: batcher.Batcher[Any, Any], item: Any, deadline: float, gone: Gone | None
+) -> Any:
     """``item`` through its queue; the queue's refusals and failures as the service's errors."""
     try:
         waits = q.busy or q.queued_units > 0  # an idle queue runs it at once: nothing to watch

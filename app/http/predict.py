@@ -11,7 +11,6 @@ from pydantic import TypeAdapter, ValidationError
 from starlette.datastructures import FormData, UploadFile
 from starlette.requests import ClientDisconnect
 
-from app.engine import ModelName
 from app.errors import (
     BadRequest,
     ClientGone,
@@ -20,8 +19,8 @@ from app.errors import (
     UnsupportedMedia,
     _describe,
 )
-from app.routes.deps import serving
-from app.routes.keypoints import (
+from app.http.deps import serving
+from app.http.requests import (
     DEADLINE,
     DEADLINE_HEADER,
     DEADLINE_TEXT,
@@ -32,7 +31,8 @@ from app.routes.keypoints import (
     read_body,
     wants_drawing,
 )
-from app.routes.keypoints import params as read_params
+from app.http.requests import params as read_params
+from app.inference.engine import ModelName
 from app.schemas import (
     MAX_QUERIES,
     MAX_QUERY_CHARS,

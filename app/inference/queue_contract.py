@@ -1,4 +1,4 @@
-"""What a batching queue (``app/batcher.py``) raises and reports."""
+"""What a batching queue (``app/inference/batcher.py``) raises and reports."""
 
 from __future__ import annotations
 

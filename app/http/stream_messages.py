@@ -1,4 +1,4 @@
-"""WS /stream's text messages, parsed and checked (``app/routes/stream.py`` acts on them):
+"""WS /stream's text messages, parsed and checked (``app/http/stream.py`` acts on them):
 ``objects``, ``config`` (with the stream's event settings, ``app/events.py``), or a keypoints
 request. Anything else, or a key a message does not take, is an :class:`InvalidInput` with code
 ``bad_message`` (``unknown_model`` for a model not served)."""

@@ -1,4 +1,5 @@
-"""The Open Inference Protocol (KServe V2) over HTTP/REST, beside ``/predict`` (``app/oip.py``
+"""The Open Inference Protocol (KServe V2) over HTTP/REST, beside ``/predict``
+(``app/inference/tensors.py``
 says what each model takes and gives). Every request goes through the same batching queues,
 deadlines (``X-Request-Deadline-Ms``, or the request's ``parameters.timeout`` in µs) and limits
 as ``/predict``; errors are the protocol's ``{"error": "..."}`` with the service's status
@@ -17,12 +18,12 @@ from fastapi.responses import JSONResponse
 from pydantic import BaseModel, Field, ValidationError
 from starlette.types import Receive, Scope
 
-from app import oip
-from app.engine import LoadedModel
 from app.errors import ClientGone, InvalidInput, ServiceError, _describe
+from app.http.deps import ready_pipeline
+from app.http.requests import disconnected, header, params, read_body
+from app.inference import tensors as oip
+from app.inference.engine import LoadedModel
 from app.pipeline import Pipeline
-from app.routes.deps import ready_pipeline
-from app.routes.keypoints import disconnected, header, params, read_body
 from app.schemas import PredictRequest
 from app.state import ServiceState
 
@@ -248,7 +249,7 @@ async def answer_infer(
     state: ServiceState, scope: Scope, receive: Receive, name: str, version: str | None = None
 ) -> tuple[int, bytes, list[tuple[bytes, bytes]]]:
     """An infer request's answer: its status, body and headers (errors in the protocol's shape,
-    a client gone a bodiless 499). The one implementation: ``app/routes/keypoints.py``'s front
+    a client gone a bodiless 499). The one implementation: ``app/http/requests.py``'s front
     serves infer requests with it before the routing, the routes above when called directly."""
     try:
         return await _infer(state, scope, receive, name, version)

@@ -1,8 +1,8 @@
-"""What is served before the routing, behind the keys and rate limits (``app/security.py``):
+"""What is served before the routing, behind the keys and rate limits (``app/http/auth.py``):
 ``POST /predict`` (refused from its head when the batching queue would refuse it, a JSON body
-served straight off the ASGI connection: ``app/routes/keypoints.py``; a frame by the route's own
-function, :func:`app.routes.predict.frame_answer`, on a bare request) and the Open Inference
-Protocol's ``POST /v2/models/{name}/infer`` (``app/routes/v2.py``). Both are the requests a
+served straight off the ASGI connection: ``app/http/requests.py``; a frame by the route's own
+function, :func:`app.http.predict.frame_answer`, on a bare request) and the Open Inference
+Protocol's ``POST /v2/models/{name}/infer`` (``app/http/v2.py``). Both are the requests a
 robot sends at video rates, and for both the framework's routing and request objects cost more
 than the work (``docs/benchmarks.md``); every other request goes on to the routes, and what a
 client sees is the same either way, but for a 500 from a bug of ours: answered here, it carries
@@ -22,9 +22,9 @@ from starlette.responses import Response
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.errors import ClientGone, HTTPError, ServiceError, send_error
-from app.routes import v2
-from app.routes.keypoints import _JSON_HEADERS, content_type, keypoints_answer, shed_early
-from app.routes.predict import FRAME_TYPES, frame_answer
+from app.http import v2
+from app.http.predict import FRAME_TYPES, frame_answer
+from app.http.requests import _JSON_HEADERS, content_type, keypoints_answer, shed_early
 
 log = logging.getLogger("mmitf")
 
@@ -34,9 +34,9 @@ class PredictFront:
     keys and rate limits. ``/predict``: refused from its head when the batching queue would
     refuse it (:func:`shed_early`; a refusal costs a fraction of a served request only when it
     skips the routing and the body), a JSON body served from here (:func:`keypoints_answer`),
-    a frame (multipart, JPEG or PNG) by :func:`~app.routes.predict.frame_answer` (FastAPI's
+    a frame (multipart, JPEG or PNG) by :func:`~app.http.predict.frame_answer` (FastAPI's
     routing took ≈0.15 ms of a frame's request, ``bench/frame_stages.py``); an infer request:
-    :func:`app.routes.v2.answer_infer`. Anything else goes on to the routes."""
+    :func:`app.http.v2.answer_infer`. Anything else goes on to the routes."""
 
     def __init__(self, app: ASGIApp, state: Any) -> None:
         self.app = app

@@ -1,7 +1,7 @@
 """``POST /predict`` before routing: a request's head read from the ASGI scope, a refusal decided
 from it (the early shed), and a keypoints body (JSON) served from here, straight off the ASGI
-connection (``app/routes/front.py``); frames are served there too, by the route's own function
-(``app/routes/predict.py``, whose route documents the operation and reads its head with the same
+connection (``app/http/front.py``); frames are served there too, by the route's own function
+(``app/http/predict.py``, whose route documents the operation and reads its head with the same
 functions).
 
 Why a keypoints request skips the framework: at 32 concurrent requests on one core, Starlette's
@@ -34,7 +34,7 @@ from app.errors import (
     Unavailable,
     _describe,
 )
-from app.routes.deps import ready_pipeline
+from app.http.deps import ready_pipeline
 from app.schemas import PredictParams, PredictRequest
 
 log = logging.getLogger("mmitf")

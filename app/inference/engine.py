@@ -19,8 +19,8 @@ import numpy as np
 import numpy.typing as npt
 
 from app.baseline import baseline_scores, hand_vector
-from app.calibration import score_logits
 from app.features import FeatureBatch
+from app.inference.calibration import score_logits
 
 # the models a manifest may ship (model_export/variants.py names and describes them)
 ModelName = Literal[
@@ -157,7 +157,7 @@ class LoadedModel:
 
     @property
     def temperature(self) -> float:
-        """The calibration's temperature (``app/calibration.py``); 1 for a file exported
+        """The calibration's temperature (``app/inference/calibration.py``); 1 for a file exported
         without one."""
         return float((self.entry.get("calibration") or {}).get("temperature", 1.0))
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Response
 
-from app.routes.deps import StateDep
+from app.http.deps import StateDep
 from app.schemas import (
     BatchingInfo,
     HandsInfo,

@@ -44,7 +44,7 @@ REQUEST_ID_HEADER = b"x-request-id"
 _SANE_ID = re.compile(rb"[A-Za-z0-9._:-]{1,128}")
 OPEN_PROBES = ("/healthz", "/readyz", "/v2/health/live", "/v2/health/ready")
 OPEN_METRICS = ("/metrics",)
-DEMO_FILES = ("/demo", "/demo/demo.js", "/demo/demo.css")  # app/routes/demo.py (MMITF_DEMO)
+DEMO_FILES = ("/demo", "/demo/demo.js", "/demo/demo.css")  # app/http/demo.py (MMITF_DEMO)
 AUTH_SCOPE_KEY = "mmitf.auth"  # the websocket route reads the outcome here
 
 
@@ -254,7 +254,7 @@ class Guard:
                         await send_error(send_with_id, Unauthorized())
                     return
                 # a browser cannot send headers on a websocket: the stream asks for an auth
-                # message first (app/routes/stream.py)
+                # message first (app/http/stream.py)
                 scope[AUTH_SCOPE_KEY] = self
         if self.bucket is not None and path not in self.open:
             wait = self.bucket.take(self.identity(scope, key_name))

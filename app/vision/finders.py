@@ -16,13 +16,13 @@ from typing import TypeVar
 import numpy as np
 import numpy.typing as npt
 
-from app.detectors.hands import DetectedHand, HandDetector
-from app.detectors.objects import OnnxObjectDetector
 from app.errors import ClientGone, DeadlineExceeded, InvalidInput, ServiceError, Unavailable
 from app.gone import Gone, unless_gone
-from app.imaging import Decoded, decode
 from app.scene import SceneObject
 from app.settings import Settings
+from app.vision.decode import Decoded, decode
+from app.vision.hands import DetectedHand, HandDetector
+from app.vision.objects import OnnxObjectDetector
 
 _T = TypeVar("_T")
 
@@ -126,7 +126,7 @@ class HandFinder:
         return self._detector
 
     def warm_up(self) -> None:
-        from app import imaging
+        from app.vision import decode as imaging
 
         imaging.warm_up()
         self.detect(np.zeros((64, 64, 3), dtype=np.uint8))
@@ -253,7 +253,7 @@ class ObjectFinder:
     ) -> list[SceneObject]:
         """The detector's objects in ``rgb``, on its thread; a request's ``deadline`` bounds
         the wait (:class:`ImageLine`), the background detections of streams and scenes
-        (:mod:`app.scenes`) come without one."""
+        (:mod:`app.vision.detection_cache`) come without one."""
         detector = self.detector
         if detector is None:
             raise InvalidInput(

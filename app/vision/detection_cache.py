@@ -32,8 +32,8 @@ import numpy as np
 import numpy.typing as npt
 
 if TYPE_CHECKING:  # the pipeline owns a SceneCache; only these types are needed here
-    from app.frames import ObjectFinder
     from app.scene import FloatArray, SceneObject
+    from app.vision.finders import ObjectFinder
 
 THUMB = (64, 48)  # width, height of the change-detection thumbnail
 MATCH_IOU = 0.3

@@ -10,7 +10,7 @@ thread so the event loop keeps serving). Its promises (``shared/DESIGN.md``):
   and waits up to ``max_wait_ms`` for more only when that pays, i.e. when items were arriving while
   the previous batch ran (under load); at low load a lone request goes straight in;
 - admission by the expected wait (the units ahead times the measured cost of one,
-  :class:`~app.worker.UnitCost`, and the event loop's lag): over the request's deadline or
+  :class:`~app.inference.worker.UnitCost`, and the event loop's lag): over the request's deadline or
   ``max_queue_wait_ms``, :class:`Overloaded` at once, so the caller can retry elsewhere now;
 - a request gets :class:`DeadlineExceeded` when its deadline passes, whether it still waits
   (it is then never run) or its batch runs too long (its result is dropped); one whose caller
@@ -22,7 +22,7 @@ thread so the event loop keeps serving). Its promises (``shared/DESIGN.md``):
   left with :class:`Draining`.
 
 The submitting side is synchronous (``put_nowait`` plus an event), as in Ray Serve's batching; the
-wait timer starts at a batch's first item. Batches run on a :class:`~app.worker.Worker`, a
+wait timer starts at a batch's first item. Batches run on a :class:`~app.inference.worker.Worker`, a
 thread of its own (shared by several queues when they should not run at once).
 """
 
@@ -37,7 +37,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Generic, TypeVar
 
-from app.queue_contract import (
+from app.inference.queue_contract import (
     BatcherError,
     BatchObserver,
     DeadlineExceeded,
@@ -47,7 +47,7 @@ from app.queue_contract import (
     Stalled,
     _NoObserver,
 )
-from app.worker import UnitCost, Worker
+from app.inference.worker import UnitCost, Worker
 
 T = TypeVar("T")
 R = TypeVar("R")

@@ -1,1 +1,0 @@
-"""Detectors that turn a camera frame into model input: hands (MediaPipe) and, later, objects."""
