@@ -13,8 +13,10 @@ from typing import Any
 
 import httpx
 
+from mmitf_client.bodies import keypoints_body
 from mmitf_client.errors import ConnectionFailed, MmitfError, Unavailable, from_response
 from mmitf_client.results import Prediction
+from mmitf_client.stream import Stream
 
 Point = Sequence[float]
 
@@ -34,26 +36,6 @@ class Retry:
         backoff = min(self.max_s, self.base_s * 2.0**attempt) * (0.5 + random.random() / 2)
         told = min(self.max_s, float(err.retry_after_s or 0.0))
         return max(backoff, told)
-
-
-def keypoints_body(
-    width: int,
-    height: int,
-    hands: Sequence[Any],
-    objects: Sequence[dict[str, Any]],
-    top_k: int | None = None,
-) -> dict[str, Any]:
-    """The JSON body: ``hands`` as lists of 21 (x, y) pixel points, or dicts with
-    ``landmarks`` and ``handedness``; ``objects`` as ``{"label", "centroid" | "box"}``."""
-    out_hands = [h if isinstance(h, dict) else {"landmarks": [list(p) for p in h]} for h in hands]
-    body: dict[str, Any] = {
-        "image": {"width": width, "height": height},
-        "hands": out_hands,
-        "objects": list(objects),
-    }
-    if top_k is not None:
-        body["top_k"] = top_k
-    return body
 
 
 def _image_request(
@@ -285,9 +267,7 @@ class AsyncClient(_Base):
         objects: Sequence[dict[str, Any]] | None = None,
         config: dict[str, Any] | None = None,
         **options: Any,
-    ) -> Any:
-        from mmitf_client.stream import Stream
-
+    ) -> Stream:
         return Stream(
             self.base_url, objects=objects, config=config, api_key=self.api_key, **options
         )

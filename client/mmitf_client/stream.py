@@ -25,8 +25,8 @@ from typing import Any
 
 import websockets
 
+from mmitf_client.bodies import keypoints_body
 from mmitf_client.errors import ConnectionFailed, MmitfError, from_response
-from mmitf_client.http import keypoints_body
 from mmitf_client.results import Prediction
 
 RECONNECT_CODES = frozenset({1001, 1006, 1011, 1012, 1013})
