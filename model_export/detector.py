@@ -31,7 +31,11 @@ from app.vision.objects import (
     DEFAULT_QUERIES,
     INT8_FILE,
     MANIFEST,
+    DetectedObject,
     DetectorError,
+    _check_queries,
+    postprocess,
+    preprocess,
     prompt,
     sigmoid,
     tokenize,
@@ -48,9 +52,90 @@ SCORE_ATOL, BOX_ATOL = 2e-3, 3e-3
 def load_checkpoint(model: str | Path) -> tuple[Any, Any]:
     """The transformers model and tokenizer of a local folder, or of a model id already in the
     local Hugging Face cache. Never downloads: see :func:`fetch`."""
-    from app.vision.objects import load_transformers
-
     return load_transformers(model)
+
+
+def load_transformers(model: str | Path) -> tuple[Any, Any]:
+    """An OWLv2 / OWL-ViT checkpoint and its tokenizer from a local folder or the local Hugging
+    Face cache (``local_files_only``: nothing is downloaded)."""
+    try:
+        from transformers import (
+            AutoConfig,
+            AutoTokenizer,
+            Owlv2ForObjectDetection,
+            OwlViTForObjectDetection,
+        )
+    except ImportError as exc:
+        raise DetectorError(
+            "transformers and torch are needed to load a checkpoint: pip install -e '.[train]'"
+        ) from exc
+    try:
+        config = AutoConfig.from_pretrained(str(model), local_files_only=True)
+        classes: dict[str, Any] = {
+            "owlv2": Owlv2ForObjectDetection,
+            "owlvit": OwlViTForObjectDetection,
+        }
+        if config.model_type not in classes:
+            raise DetectorError(f"{model} is a {config.model_type!r} model, not OWLv2 or OWL-ViT")
+        net = classes[config.model_type].from_pretrained(str(model), local_files_only=True)
+        tokenizer = AutoTokenizer.from_pretrained(str(model), local_files_only=True)
+    except DetectorError:
+        raise
+    except OSError as exc:
+        raise DetectorError(
+            f"no OWLv2 checkpoint at {model} (a folder, or a model id in the local Hugging Face "
+            f"cache): {exc}. On a machine with internet run `mmitf detector fetch {model}`"
+        ) from exc
+    return net.eval(), tokenizer
+
+
+class TransformersObjectDetector:
+    """The checkpoint run by transformers (torch): the reference for the ONNX graphs."""
+
+    def __init__(
+        self,
+        model: str | Path,
+        *,
+        queries: Sequence[str] = DEFAULT_QUERIES,
+        threshold: float = 0.1,
+        iou: float = 0.3,
+        max_objects: int = 32,
+    ) -> None:
+        self.model, self.tokenizer = load_transformers(model)
+        self.size = int(self.model.config.vision_config.image_size)
+        self.queries = _check_queries(queries)
+        self.threshold, self.iou, self.max_objects = threshold, iou, max_objects
+
+    def raw(
+        self, pixels: npt.NDArray[np.float32], queries: Sequence[str]
+    ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+        """Class logits (P, Q) and boxes (P, 4) for preprocessed pixels."""
+        import torch
+
+        text = self.tokenizer(
+            [prompt(q) for q in queries], padding="max_length", truncation=True,
+            max_length=int(self.model.config.text_config.max_position_embeddings),
+            return_tensors="pt",
+        )  # fmt: skip
+        with torch.no_grad():
+            out = self.model(
+                input_ids=text["input_ids"],
+                attention_mask=text["attention_mask"],
+                pixel_values=torch.from_numpy(pixels),
+            )
+        return out.logits[0].numpy(), out.pred_boxes[0].numpy()
+
+    def detect(
+        self, rgb: npt.NDArray[np.uint8], queries: Sequence[str] | None = None
+    ) -> list[DetectedObject]:
+        labels = _check_queries(queries) if queries else self.queries
+        pixels, scale = preprocess(rgb, self.size)
+        logits, boxes = self.raw(pixels, labels)
+        h, w = rgb.shape[:2]
+        return postprocess(
+            logits, boxes, scale, w, h, labels,
+            threshold=self.threshold, iou=self.iou, max_objects=self.max_objects,
+        )  # fmt: skip
 
 
 def _modules(model: Any) -> tuple[Any, Any]:

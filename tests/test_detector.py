@@ -23,12 +23,12 @@ from app.vision.objects import (
     CLIP_STD,
     DetectorError,
     OnnxObjectDetector,
-    TransformersObjectDetector,
     load_detector,
     nms,
     postprocess,
     preprocess,
 )
+from model_export.detector import TransformersObjectDetector
 
 from .conftest import ROOT
 from .test_api import busy, error_of, pointing_hand, until_waiting
@@ -229,6 +229,7 @@ def test_a_broken_detector_folder_stops_the_start(tmp_path: Path) -> None:
         pass
 
 
+@pytest.mark.slow
 def test_mmitf_detector_tiny_export_and_predict(tmp_path, monkeypatch, capsys) -> None:  # type: ignore[no-untyped-def]
     """The commands a user runs: a tiny stand-in checkpoint, its export, a frame through it."""
     from PIL import Image
@@ -261,6 +262,7 @@ def test_mmitf_detector_tiny_export_and_predict(tmp_path, monkeypatch, capsys) -
     assert json.loads(capsys.readouterr().out)["int8"]["detections"]["images"] == 1  # f.png
 
 
+@pytest.mark.slow
 def test_int8_export_serves_and_reports_its_error(tmp_path, tiny) -> None:  # type: ignore[no-untyped-def]
     import cv2
     import onnx
@@ -299,6 +301,7 @@ def test_int8_export_serves_and_reports_its_error(tmp_path, tiny) -> None:  # ty
     assert detector.detect(frame(320, 200))
 
 
+@pytest.mark.slow
 def test_owl_vit_exports_too(tmp_path) -> None:  # type: ignore[no-untyped-def]
     """OWL-ViT, OWLv2's predecessor, goes through the same export (preprocessing stays OWLv2's
     padding to a square, so its boxes are scaled the same way)."""

@@ -7,8 +7,9 @@ the preprocessing and the post-processing here:
   ``fetch``) writes to a folder (``model_export/detector.py``), no torch. The default queries'
   text embeddings are computed once at export; other query lists are embedded once each by the
   exported text tower and cached.
-- :class:`TransformersObjectDetector` runs the checkpoint itself through transformers (torch, the
-  training side's dependencies): the reference the ONNX graphs are checked against.
+- ``model_export.detector.TransformersObjectDetector`` runs the checkpoint itself through
+  transformers (torch, the training side's dependencies): the reference the ONNX graphs are
+  checked against.
 
 Preprocessing is OWLv2's: scale to [0, 1], pad bottom and right to a square with 0, resize to the
 model's input size (area interpolation, OpenCV, where transformers uses scipy's anti-aliased
@@ -21,6 +22,7 @@ boxes clipped to the image; each object's centroid is its box centre.
 from __future__ import annotations
 
 import json
+import logging
 import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -34,6 +36,7 @@ from app.inference.engine import check_files
 
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
 CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
+log = logging.getLogger("mmitf")
 MANIFEST = "detector.json"
 INT8_FILE = "detector_image.int8.onnx"  # the image graph quantised (`mmitf detector export --int8`)
 # what a robot's table holds: the YCB objects (Calli et al.) that such benchmarks use
@@ -262,7 +265,8 @@ class OnnxObjectDetector:
         self._lock = threading.Lock()
         self.queries = _check_queries(queries) if queries else exported
         self.threshold, self.iou, self.max_objects = threshold, iou, max_objects
-        self.name = str(self.manifest.get("checkpoint", self.folder.name))
+        # what GET /info shows: a local checkpoint folder by its last part only
+        self.name = _checkpoint(str(self.manifest.get("checkpoint", self.folder.name)))
 
     def embed(self, queries: Sequence[str]) -> npt.NDArray[np.float32]:
         """(Q, D) text embeddings of a query list, computed once per list."""
@@ -296,100 +300,29 @@ class OnnxObjectDetector:
         )  # fmt: skip
 
 
-def load_transformers(model: str | Path) -> tuple[Any, Any]:
-    """An OWLv2 / OWL-ViT checkpoint and its tokenizer from a local folder or the local Hugging
-    Face cache (``local_files_only``: nothing is downloaded)."""
-    try:
-        from transformers import (
-            AutoConfig,
-            AutoTokenizer,
-            Owlv2ForObjectDetection,
-            OwlViTForObjectDetection,
-        )
-    except ImportError as exc:
-        raise DetectorError(
-            "transformers and torch are needed to load a checkpoint: pip install -e '.[train]'"
-        ) from exc
-    try:
-        config = AutoConfig.from_pretrained(str(model), local_files_only=True)
-        classes: dict[str, Any] = {
-            "owlv2": Owlv2ForObjectDetection,
-            "owlvit": OwlViTForObjectDetection,
-        }
-        if config.model_type not in classes:
-            raise DetectorError(f"{model} is a {config.model_type!r} model, not OWLv2 or OWL-ViT")
-        net = classes[config.model_type].from_pretrained(str(model), local_files_only=True)
-        tokenizer = AutoTokenizer.from_pretrained(str(model), local_files_only=True)
-    except DetectorError:
-        raise
-    except OSError as exc:
-        raise DetectorError(
-            f"no OWLv2 checkpoint at {model} (a folder, or a model id in the local Hugging Face "
-            f"cache): {exc}. On a machine with internet run `mmitf detector fetch {model}`"
-        ) from exc
-    return net.eval(), tokenizer
-
-
-class TransformersObjectDetector:
-    """The checkpoint run by transformers (torch): the reference for the ONNX graphs."""
-
-    def __init__(
-        self,
-        model: str | Path,
-        *,
-        queries: Sequence[str] = DEFAULT_QUERIES,
-        threshold: float = 0.1,
-        iou: float = 0.3,
-        max_objects: int = 32,
-    ) -> None:
-        self.model, self.tokenizer = load_transformers(model)
-        self.size = int(self.model.config.vision_config.image_size)
-        self.queries = _check_queries(queries)
-        self.threshold, self.iou, self.max_objects = threshold, iou, max_objects
-
-    def raw(
-        self, pixels: npt.NDArray[np.float32], queries: Sequence[str]
-    ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
-        """Class logits (P, Q) and boxes (P, 4) for preprocessed pixels."""
-        import torch
-
-        text = self.tokenizer(
-            [prompt(q) for q in queries], padding="max_length", truncation=True,
-            max_length=int(self.model.config.text_config.max_position_embeddings),
-            return_tensors="pt",
-        )  # fmt: skip
-        with torch.no_grad():
-            out = self.model(
-                input_ids=text["input_ids"],
-                attention_mask=text["attention_mask"],
-                pixel_values=torch.from_numpy(pixels),
-            )
-        return out.logits[0].numpy(), out.pred_boxes[0].numpy()
-
-    def detect(
-        self, rgb: npt.NDArray[np.uint8], queries: Sequence[str] | None = None
-    ) -> list[DetectedObject]:
-        labels = _check_queries(queries) if queries else self.queries
-        pixels, scale = preprocess(rgb, self.size)
-        logits, boxes = self.raw(pixels, labels)
-        h, w = rgb.shape[:2]
-        return postprocess(
-            logits, boxes, scale, w, h, labels,
-            threshold=self.threshold, iou=self.iou, max_objects=self.max_objects,
-        )  # fmt: skip
-
-
 def load_detector(folder: Path, **options: Any) -> tuple[OnnxObjectDetector | None, str]:
     """The served detector and a line on its state. A folder that does not exist means no
     detector is installed (``None``); one that exists but cannot be loaded raises
-    :class:`DetectorError`, so the service refuses to start rather than serve without it."""
+    :class:`DetectorError`, so the service refuses to start rather than serve without it.
+    The line reaches clients (``GET /info``, the 422 ``objects_required``): it names the
+    setting, ``MMITF_DETECTOR_DIR``, never the folder, which only the log shows."""
     folder = Path(folder)
     if not folder.exists():
+        log.info("no object detector at %s (MMITF_DETECTOR_DIR)", folder)
         return None, (
-            f"no object detector installed (nothing at {folder}): send `objects` with every "
-            "image, or install one with `mmitf detector fetch` on a machine with internet "
+            "no object detector installed (nothing in MMITF_DETECTOR_DIR): send `objects` with "
+            "every image, or install one with `mmitf detector fetch` on a machine with internet "
             "(or `mmitf detector export` from a local checkpoint)"
         )
     detector = OnnxObjectDetector(folder, **options)  # the options of OnnxObjectDetector
     kind = "int8" if detector.int8 else "fp32"
-    return detector, f"{detector.name}, exported to ONNX ({kind}) at {folder}"
+    log.info("object detector %s (%s) from %s", detector.name, kind, folder)
+    return detector, f"{detector.name}, exported to ONNX ({kind}), from MMITF_DETECTOR_DIR"
+
+
+def _checkpoint(name: str) -> str:
+    """The checkpoint's name as a client may see it: a hub id (``google/owlv2-...``) as it is,
+    a local checkpoint folder (``mmitf detector export`` from one) by its last part only."""
+    if name.startswith(("/", ".", "~")) or name.count("/") > 1 or "\\" in name:
+        return Path(name).name or name
+    return name
