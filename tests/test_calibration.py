@@ -44,6 +44,7 @@ def test_logits_of_scores() -> None:
     assert np.isfinite(baseline_logits([0.0])).all()
 
 
+@pytest.mark.slow
 def test_fit_recovers_a_known_temperature() -> None:
     rng = np.random.default_rng(0)
     true_t = 2.5
@@ -74,6 +75,7 @@ VALIDATION_FIT = sorted(n for n, e in MANIFEST["files"].items()
 
 
 @pytest.mark.parametrize("name", VALIDATION_FIT)
+@pytest.mark.slow
 def test_the_shipped_temperature_is_the_fit_on_the_validation_scenes(name: str) -> None:
     """Regenerate the shipped models' validation scenes from the manifest's data configuration
     and fit again, on the ONNX file's own logits: the temperature the service applies is that

@@ -55,6 +55,7 @@ def service(tmp_path_factory):  # type: ignore[no-untyped-def]
         yield run
 
 
+@pytest.mark.system
 def test_sync_and_async_predictions_are_typed_and_match_the_json(service) -> None:  # type: ignore[no-untyped-def]
     _, port = service
     url = f"http://127.0.0.1:{port}"
@@ -83,6 +84,7 @@ def raw_ranking(raw):  # type: ignore[no-untyped-def]
     return [RankedObject.of(o) for o in raw["hands"][0]["ranking"]]
 
 
+@pytest.mark.system
 def test_a_frame_is_predicted_raw_or_with_its_objects(service) -> None:  # type: ignore[no-untyped-def]
     need(TABLETOP)
     _, port = service
@@ -99,6 +101,7 @@ def test_a_frame_is_predicted_raw_or_with_its_objects(service) -> None:  # type:
             c.predict_image(b"GIF89a...")
 
 
+@pytest.mark.system
 def test_errors_carry_the_services_code_and_4xx_is_never_retried(service) -> None:  # type: ignore[no-untyped-def]
     _, port = service
     url = f"http://127.0.0.1:{port}"
@@ -118,6 +121,7 @@ def _count(url: str, status: str) -> float:
     return float(m.group(1)) if m else 0.0
 
 
+@pytest.mark.system
 def test_503_is_retried_honouring_retry_after_until_it_serves(tmp_path) -> None:  # type: ignore[no-untyped-def]
     faults = tmp_path / "faults.json"
     env = {"MMITF_LOG_LEVEL": "warning", "MMITF_TEST_FAULTS": str(faults)}
@@ -150,6 +154,7 @@ def test_retry_policy_waits_the_retry_after_and_backs_off() -> None:
     assert waits[0] <= 0.1 and max(waits) <= 2.0 and waits[4] >= 0.8
 
 
+@pytest.mark.system
 def test_a_key_is_sent_and_a_wrong_one_is_unauthorized(tmp_path) -> None:  # type: ignore[no-untyped-def]
     with running_service(tmp_path, MMITF_LOG_LEVEL="warning", MMITF_API_KEYS="k-1") as (_, port):
         url = f"http://127.0.0.1:{port}"
@@ -182,6 +187,7 @@ def test_a_key_is_sent_and_a_wrong_one_is_unauthorized(tmp_path) -> None:  # typ
         assert time.monotonic() - start < 10
 
 
+@pytest.mark.system
 def test_a_stream_reconnects_when_the_service_restarts(tmp_path) -> None:  # type: ignore[no-untyped-def]
     """The service drains (SIGTERM: the stream gets 1001) and a new one starts on the same port:
     the stream reconnects, sends its objects and config again, and its frames are answered."""
@@ -214,6 +220,7 @@ def test_a_stream_reconnects_when_the_service_restarts(tmp_path) -> None:  # typ
     asyncio.run(main())
 
 
+@pytest.mark.system
 def test_the_readmes_controller_loop_picks_the_target(service, capsys) -> None:  # type: ignore[no-untyped-def]
     """The loop of client/README.md, run as it is written on the real tabletop frame (its
     objects put in for the README's placeholders): it prints the object pointed at."""

@@ -36,7 +36,7 @@ SELECTED = (57, 255, 20)  # the selected object's ring
 WAIT_S = 60.0  # this machine can be slow; a page that works answers in well under a second
 
 pytestmark = [
-    pytest.mark.slow,
+    pytest.mark.system,
     pytest.mark.skipif(
         CHROMIUM is None,
         reason="no Chromium installed: `apt-get install chromium` (.ci/run installs it)",

@@ -124,6 +124,7 @@ def fanned_batch(b: int, n: int, seed: int) -> tuple[torch.Tensor, ...]:
     return tuple(torch.from_numpy(v) for v in f.as_inputs().values())
 
 
+@pytest.mark.slow
 def test_the_model_overfits_a_tiny_batch() -> None:
     torch.manual_seed(0)
     model = MMITF(MMITFConfig(dropout=0.0))

@@ -41,6 +41,7 @@ def test_a_provider_that_is_not_installed_says_what_to_install() -> None:
         resolve_providers(["OpenVINOExecutionProvider"], CPU_BUILD)
 
 
+@pytest.mark.system
 def test_the_service_falls_back_to_the_cpu_and_says_so(tmp_path: Path) -> None:
     """The default (auto) on this onnxruntime: every session on the CPU, as /info reports."""
     assert "CUDAExecutionProvider" not in ort.get_available_providers()  # a CPU build here
@@ -53,6 +54,7 @@ def test_the_service_falls_back_to_the_cpu_and_says_so(tmp_path: Path) -> None:
     )
 
 
+@pytest.mark.system
 def test_asking_for_cuda_on_a_cpu_build_refuses_to_start() -> None:
     serve = [sys.executable, "-m", "app.cli", "serve", "--host", "127.0.0.1",
              "--port", str(free_port())]  # fmt: skip

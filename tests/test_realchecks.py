@@ -75,6 +75,7 @@ def test_a_shape_case_puts_an_object_on_the_asked_line(kind: str, line: str) -> 
         assert ("pointing" in tags) == pointing and ("resting" in tags) != pointing
 
 
+@pytest.mark.slow
 def test_shape_cases_are_every_clean_row_of_the_asked_recorders(hand_shapes) -> None:
     recorders = ["Djerry11/NeuroRaceML", "huyg1108/hand-gesture-recognition-mediapipe-for-car"]
     cases = shape_cases(hand_shapes, recorders=recorders)

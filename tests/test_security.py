@@ -242,6 +242,7 @@ def client():  # type: ignore[no-untyped-def]
         yield c
 
 
+@pytest.mark.system
 def test_json_logs_carry_the_request_id(tmp_path) -> None:  # type: ignore[no-untyped-def]
     faults = tmp_path / "faults.json"
     env = {"MMITF_LOG_FORMAT": "json", "MMITF_LOG_LEVEL": "info", "MMITF_TEST_FAULTS": str(faults)}

@@ -19,13 +19,14 @@ import time
 from typing import Any
 
 import httpx
+import pytest
 import websockets
 
-from bench.soak import resources
-
+from .load import resources
 from .test_api import body
 from .test_serve import running_service
 
+pytestmark = pytest.mark.system
 # the error codes a stream message may get (docs/api.md): every one but "internal" (a bug)
 CODES = {"bad_message", "too_large", "invalid_input", "invalid_coordinates", "invalid_landmarks",
          "unknown_model", "objects_required", "invalid_image", "image_too_large",

@@ -44,6 +44,7 @@ def as_json(samples: list[Sample]) -> str:
     return json.dumps([s.to_json() for s in samples])
 
 
+@pytest.mark.slow
 def test_same_seed_same_data(small) -> None:
     _, samples, split = small
     _, again, split_again = generate(SMALL)
@@ -53,6 +54,7 @@ def test_same_seed_same_data(small) -> None:
     assert as_json(samples) != as_json(other)
 
 
+@pytest.mark.slow
 def test_a_scene_does_not_change_when_scenes_are_added(small) -> None:
     _, samples, _ = small
     _, more, _ = generate(SimConfig(**{**SMALL.__dict__, "n_scenes": 12}))
@@ -95,6 +97,7 @@ def test_frames_of_a_scene_share_camera_and_layout(small) -> None:
             assert {o.label for o in s.objects if not o.spurious} <= labels
 
 
+@pytest.mark.slow
 def test_the_mix_of_frames_over_a_full_dataset() -> None:
     _, samples, _ = generate(SimConfig(real_shapes=0.0))
     hands = [h for s in samples for h in s.hands]
@@ -120,6 +123,7 @@ def test_the_mix_of_frames_over_a_full_dataset() -> None:
     assert any(h > w for w, h in sizes) and any(w > h for w, h in sizes)  # portrait and landscape
 
 
+@pytest.mark.slow
 def test_raised_hands_and_the_first_generator() -> None:
     """Hands raised before the camera are a share of the hard negatives (fists the most of
     them); ``raised=0`` draws none, with generator 2's seeds (the first models' data)."""
@@ -246,6 +250,7 @@ def test_real_shapes_in_test_scenes_come_from_the_test_pool(hand_shapes) -> None
     assert used > 20
 
 
+@pytest.mark.slow
 def test_generator_3_s_data_regenerates_from_its_stored_config(hand_shapes) -> None:
     """A config stored before generator 4 (no ``shape_sources``) draws kinivi's shapes alone,
     row for row as generator 3 drew them; generator 4 lays out the same scenes with shapes of
@@ -281,6 +286,7 @@ def test_generator_3_s_data_regenerates_from_its_stored_config(hand_shapes) -> N
     )
 
 
+@pytest.mark.slow
 def test_hard_negatives_with_real_shapes_keep_their_finger_lines_on_objects(hand_shapes) -> None:
     cfg = SimConfig(n_scenes=12, frames_per_scene=20, n_test=2, n_folds=4, real_shapes=0.6)
     _, samples, _ = generate(cfg, hand_shapes)
@@ -416,6 +422,7 @@ def test_aim_at_turns_the_hand_about_its_wrist() -> None:
     assert np.degrees(relation_angles(turned, point[None])[0]) < 1e-6
 
 
+@pytest.mark.slow
 def test_generator_4_s_views_bent_fingers_and_index_out_negatives() -> None:
     """A camera beside the person for a share of the scenes, pointing hands whose last joint is
     bent off the finger's line, and hard negatives with the index finger out with others."""

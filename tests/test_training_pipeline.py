@@ -15,6 +15,8 @@ from model_export.train import load_checkpoint
 from .conftest import HAND_SHAPES, TABLETOP
 from .test_realchecks import STAND_IN
 
+pytestmark = pytest.mark.slow  # trains, exports and evaluates
+
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):

@@ -89,6 +89,7 @@ def test_onnx_agrees_with_the_model_rebuilt_from_its_checkpoint(name: str) -> No
         assert engine.scores(random_batch(b, t, np.random.default_rng(b))).shape == (b, t)
 
 
+@pytest.mark.slow
 def test_the_manifest_figures_on_the_regenerated_test_scenes() -> None:
     need(HAND_SHAPES)
     from model_export.dataset import hand_items
@@ -110,6 +111,7 @@ def test_the_manifest_figures_on_the_regenerated_test_scenes() -> None:
             assert got[key] == pytest.approx(e["evaluation"]["test"][key], abs=1e-3)
 
 
+@pytest.mark.slow
 def test_the_manifest_real_hand_figures_reproduce() -> None:
     """The real shapes of the recorders each file did not learn from, and the real photos,
     scored again with the shipped files, give the manifest's rates (what docs/model.md
