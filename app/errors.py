@@ -11,20 +11,14 @@
     └── DeadlineExceeded    504       the request's deadline passed before it was served
 
 Library errors are translated into these where they arise: ``FeatureError`` in
-``app/scene.py``, the batcher's in ``app/inference/predictor.py``.
+``app/scene.py``, the batcher's in ``app/inference/predictor.py``. How an error is answered, on
+each protocol, is ``app/http/errors.py``'s one decision.
 """
 
 from __future__ import annotations
 
 import contextvars
 from typing import Any
-
-import orjson
-from fastapi import FastAPI, Request
-from fastapi.exceptions import RequestValidationError
-from starlette.exceptions import HTTPException as StarletteHTTPException
-from starlette.responses import Response
-from starlette.types import Send
 
 # the running request's id (app/http/auth.py sets it): in every error body and log line
 request_id: contextvars.ContextVar[str | None] = contextvars.ContextVar("request_id", default=None)
@@ -104,70 +98,7 @@ def _describe(errors: list[Any]) -> str:
     return "; ".join(parts) + more
 
 
-class HTTPError(ServiceError):
-    """Starlette's ``HTTPException`` (the router's 404 and 405, and the like) in the same shape as
-    every other error, with its own headers (a 405's Allow: RFC 9110 requires it)."""
-
-    def __init__(self, exc: StarletteHTTPException) -> None:
-        super().__init__(str(exc.detail), code=_HTTP_CODES.get(exc.status_code, "http_error"))
-        self.status = exc.status_code
-        self._headers = dict(exc.headers or {})
-
-    def headers(self) -> dict[str, str]:
-        return self._headers
-
-
-def error_response(err: ServiceError) -> Response:
-    return Response(
-        orjson.dumps(err.body()),
-        status_code=err.status,
-        headers=err.headers(),
-        media_type="application/json",
-    )
-
-
-async def send_error(send: Send, err: ServiceError, kind: str = "http") -> None:
-    """``err`` as a whole response, straight onto the ASGI connection (for refusals made before
-    routing: the same bytes ``error_response`` would give). ``kind="websocket.http"`` refuses
-    a websocket handshake (the ASGI denial-response extension)."""
-    payload = orjson.dumps(err.body())
-    headers = [
-        (b"content-type", b"application/json"),
-        (b"content-length", str(len(payload)).encode()),
-        *((k.lower().encode(), v.encode()) for k, v in err.headers().items()),
-    ]
-    await send({"type": f"{kind}.response.start", "status": err.status, "headers": headers})
-    await send({"type": f"{kind}.response.body", "body": payload})
-
-
-def install_handlers(app: FastAPI) -> None:
-    @app.exception_handler(ServiceError)
-    async def _service_error(_request: Request, exc: ServiceError) -> Response:
-        return error_response(exc)
-
-    @app.exception_handler(RequestValidationError)
-    async def _validation_error(_request: Request, exc: RequestValidationError) -> Response:
-        errors = list(exc.errors())
-        json_broken = any(e.get("type") == "json_invalid" for e in errors)
-        err: ServiceError = (
-            BadRequest(f"the body is not valid JSON: {_describe(errors)}")
-            if json_broken
-            else InvalidInput(_describe(errors))
-        )
-        return error_response(err)
-
-    @app.exception_handler(StarletteHTTPException)
-    async def _http_error(_request: Request, exc: StarletteHTTPException) -> Response:
-        return error_response(HTTPError(exc))
-
-    @app.exception_handler(ClientGone)
-    async def _client_gone(_request: Request, exc: ClientGone) -> Response:
-        return Response(status_code=499)
-
-    @app.exception_handler(Exception)
-    async def _unexpected(_request: Request, exc: Exception) -> Response:
-        # a bug of ours: answered as a 500 in the documented shape, and logged by the server
-        return error_response(ServiceError(f"internal error: {type(exc).__name__}"))
-
-
-_HTTP_CODES = {404: "not_found", 405: "method_not_allowed"}
+def internal(exc: BaseException) -> ServiceError:
+    """A bug of ours as the documented 500, naming the exception's type and nothing of its text
+    (which may hold paths or values); the traceback goes to the log where it was caught."""
+    return ServiceError(f"internal error: {type(exc).__name__}")

@@ -12,7 +12,6 @@ from __future__ import annotations
 import asyncio
 import gc
 import logging
-import time
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Any
@@ -20,16 +19,14 @@ from typing import Any
 from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.routing import APIRoute, iter_route_contexts
-from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from app.errors import install_handlers
 from app.http.auth import Guard
-from app.http.front import PredictFront
+from app.http.errors import install_handlers
+from app.http.request_metrics import RequestMetrics
 from app.http.requests import DEADLINE_HEADER
 from app.http.routes import api_router
 from app.inference.engine import load_models, resolve_default
 from app.inference.predictor import Predictor
-from app.keepawake import KeepAwake
 from app.pipeline import Pipeline
 from app.settings import Settings, get_settings
 from app.state import ServiceState
@@ -101,9 +98,6 @@ async def start_service(state: ServiceState) -> None:
     # (in one A/B at 32 concurrent, full collections went from 55 to 5 ms each)
     gc.collect()
     gc.freeze()
-    keep_awake = KeepAwake(settings.idle_spin_ms)
-    keep_awake.start()
-    state.keep_awake = keep_awake
     state.ready = True
     log.info("mmitf ready: %s", ", ".join(f"{m.name} {m.version}" for m in models.values()))
 
@@ -120,73 +114,6 @@ async def stop_service(state: ServiceState) -> None:
         state.pipeline.scenes.close()
     if state.objects is not None:
         state.objects.close()
-    if state.keep_awake is not None:
-        state.keep_awake.close()
-
-
-CLOSE = (b"connection", b"close")
-
-
-class RequestMetrics:
-    """Counts and times every HTTP request by route and status; no keep-alive while draining.
-    Every request, and every message a stream gets or sends, tells the idle spinners when the
-    service is busy and when it is idle again (``app/keepawake.py``)."""
-
-    def __init__(self, app: ASGIApp, state: ServiceState, paths: frozenset[str]) -> None:
-        self.app = app
-        self.state = state
-        self.paths = paths
-
-    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        spin = self.state.keep_awake
-        if spin is not None and not spin.running:
-            spin = None
-        if scope["type"] != "http":
-            if spin is None or scope["type"] != "websocket":
-                await self.app(scope, receive, send)
-                return
-            busy, idle = spin.busy, spin.idle
-
-            async def received() -> Message:
-                message = await receive()
-                busy(False)
-                return message
-
-            async def sent(message: Message) -> None:
-                await send(message)
-                idle(False)
-
-            await self.app(scope, received, sent)
-            return
-        if spin is not None:
-            spin.busy()
-        start = time.perf_counter()
-        status = 500
-
-        async def capture(message: Message) -> None:
-            nonlocal status
-            if message["type"] == "http.response.start":
-                status = message["status"]
-                if self.state.draining:
-                    # no keep-alive while draining: a client's next request opens a new
-                    # connection (answered 503, or refused once the listener closes) instead of
-                    # racing the server closing an idle one
-                    message = {**message, "headers": [*message.get("headers", []), CLOSE]}
-            await send(message)
-
-        try:
-            await self.app(scope, receive, capture)
-        finally:
-            route = scope.get("route")
-            # refused before routing (401, 429, an early 503): the path, when it is a route's
-            path = (
-                getattr(route, "path", None)
-                or scope.get("mmitf.route")
-                or (scope["path"] if scope["path"] in self.paths else "unmatched")
-            )
-            self.state.metrics.request(path, status, time.perf_counter() - start)
-            if spin is not None:
-                spin.idle()
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -212,16 +139,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         telemetry={"tracing": settings.otel, "metrics": settings.otel, "logs": settings.otel},
     )
     app.state.service = state
-    install_handlers(app)
+    install_handlers(app, settings.max_body_bytes)
     app.include_router(api_router)
     if settings.bench_routes:
         from app.http import bench
 
         app.include_router(bench.router)
-    # outermost last: metrics and keep-awake see everything, CORS answers a browser's
-    # preflight (which carries no key) before the keys are asked for, POST /predict's front
-    # (the early shed, and keypoints served before the routing) comes after the keys and limits
-    app.add_middleware(PredictFront, state=state)
+    # outermost last: the request metrics see everything, CORS answers a browser's preflight
+    # (which carries no key) before the keys are asked for
     app.add_middleware(Guard, state=state)
     if settings.cors_origins:
         app.add_middleware(
@@ -244,8 +169,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
 
 def _document_request_bodies(app: FastAPI) -> None:
-    """/predict reads its body itself (three content types); put the JSON body's schema, which
-    its openapi_extra refers to, among the components; and the optional API keys' schemes."""
+    """/predict and the Open Inference Protocol's infer routes read their bodies themselves;
+    put the JSON bodies' schemas, which their openapi_extra refer to, among the components
+    (with the models they refer to); and the optional API keys' schemes."""
+    from app.http.v2 import V2InferRequest
     from app.schemas import PredictRequest
 
     build = app.openapi
@@ -254,10 +181,11 @@ def _document_request_bodies(app: FastAPI) -> None:
         if app.openapi_schema is not None:
             return app.openapi_schema
         spec = build()
-        schema = PredictRequest.model_json_schema(ref_template="#/components/schemas/{model}")
         components = spec.setdefault("components", {}).setdefault("schemas", {})
-        components.update(schema.pop("$defs", {}))
-        components["PredictRequest"] = schema
+        for model in (PredictRequest, V2InferRequest):
+            schema = model.model_json_schema(ref_template="#/components/schemas/{model}")
+            components.update(schema.pop("$defs", {}))
+            components[model.__name__] = schema
         # optional API keys (app/http/auth.py): none needed unless the service sets some
         spec["components"]["securitySchemes"] = {
             "bearer": {"type": "http", "scheme": "bearer",

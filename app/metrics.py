@@ -52,7 +52,8 @@ class Metrics:
         )
         self.inference = Histogram(
             "mmitf_inference_seconds",
-            "ONNX Runtime time per batch",
+            "time a batch ran on the inference thread (its features, ONNX Runtime, the "
+            "probabilities), by model",
             ["model"],
             buckets=LATENCY_BUCKETS,
             registry=r,
@@ -77,7 +78,19 @@ class Metrics:
             registry=r,
         )
         self.rejected = Counter(
-            "mmitf_rejected_total", "requests refused or dropped, by reason", ["reason"], registry=r
+            "mmitf_rejected_total",
+            "requests answered with a refusal (by the reason their status gives: unavailable, "
+            "deadline, client_gone, client_<status>), and streams refused or closed, by reason",
+            ["reason"],
+            registry=r,
+        )
+        self.queue_dropped = Counter(
+            "mmitf_queue_dropped_total",
+            "queued requests a batching queue dropped before inference: their deadline passed "
+            "(deadline) or their client went away (client_gone); each is also answered, and "
+            "counted in mmitf_rejected_total as such",
+            ["model", "reason"],
+            registry=r,
         )
 
         # each (route, status)'s children, looked up once: ``labels()`` costs a few µs a call
@@ -120,6 +133,7 @@ class QueueObserver:
         self._size = metrics.batch_size.labels(model)
         self._inference = metrics.inference.labels(model)
         self._wait = metrics.queue_wait.labels(model)
+        self._model = model
 
     def queue_depth(self, units: int) -> None:
         self._depth.set(units)
@@ -131,4 +145,4 @@ class QueueObserver:
             self._wait.observe(w)
 
     def dropped(self, reason: str, count: int) -> None:
-        self.m.rejected.labels(reason).inc(count)
+        self.m.queue_dropped.labels(self._model, reason).inc(count)

@@ -13,7 +13,7 @@ from typing import Any, TypeVar
 import numpy as np
 import numpy.typing as npt
 
-from app.errors import InvalidInput, PayloadTooLarge, Unavailable
+from app.errors import InvalidInput, Unavailable
 from app.gone import Gone
 from app.inference.engine import LoadedModel
 from app.inference.predictor import Predictor
@@ -107,11 +107,6 @@ class Pipeline:
         frame waits for the detector."""
         start = time.perf_counter()
         chosen = self.predictor.model(model)
-        if len(data) > self.settings.max_body_bytes:
-            raise PayloadTooLarge(
-                f"the image is {len(data)} bytes; at most {self.settings.max_body_bytes} are taken "
-                "(MMITF_MAX_BODY_BYTES)"
-            )
         if objects is None and not self.objects.available:
             raise InvalidInput(
                 f"{self.objects.status}. Send the objects with the image: a multipart field "

@@ -4,11 +4,22 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, model_validator
 
 from app.inference.engine import ModelName
 
-Finite = Annotated[float, Field(allow_inf_nan=False)]
+
+def _a_number(value: Any) -> Any:
+    """A JSON number, not a boolean or a string that reads as one (pydantic's lax mode would
+    take ``true`` as 1 and ``"480"`` as 480); a whole float (``640.0``) stays a valid int."""
+    if isinstance(value, bool | str):
+        raise ValueError("must be a number")
+    return value
+
+
+# coordinates: finite numbers, integers taken (strict: no booleans, no strings)
+Finite = Annotated[float, Field(allow_inf_nan=False, strict=True)]
+Whole = Annotated[int, BeforeValidator(_a_number)]  # a count or a size
 Point = tuple[Finite, Finite]
 Box = tuple[Finite, Finite, Finite, Finite]
 
@@ -18,8 +29,8 @@ class _Strict(BaseModel):
 
 
 class ImageSize(_Strict):
-    width: int = Field(gt=0, le=100_000)
-    height: int = Field(gt=0, le=100_000)
+    width: Whole = Field(gt=0, le=100_000)
+    height: Whole = Field(gt=0, le=100_000)
 
 
 class HandIn(_Strict):
@@ -47,7 +58,7 @@ class PredictRequest(_Strict):
     image: ImageSize
     hands: list[HandIn]
     objects: list[ObjectIn]
-    top_k: int | None = Field(None, ge=1, description="ranking length (all objects when absent)")
+    top_k: Whole | None = Field(None, ge=1, description="ranking length (all objects when absent)")
     model: ModelName | None = Field(
         None,
         description="the model to answer with (GET /info lists those served; default: its "
@@ -212,15 +223,6 @@ class StreamInfo(BaseModel):
     )
 
 
-class IdleSpinInfo(BaseModel):
-    window_ms: float = Field(
-        description="how long after each request the service's CPUs are kept from halting "
-        "(MMITF_IDLE_SPIN_MS)"
-    )
-    cpus: list[int] = Field(description="the CPUs with a spinner; empty when it is off")
-    off: str | None = Field(description="why it is off, or null")
-
-
 class ProvidersInfo(BaseModel):
     requested: list[str] = Field(description="MMITF_EXECUTION_PROVIDERS")
     available: list[str] = Field(description="those the installed onnxruntime has")
@@ -237,9 +239,6 @@ class InfoResponse(BaseModel):
     limits: LimitsInfo
     batching: BatchingInfo
     stream: StreamInfo
-    idle_spin: IdleSpinInfo | None = Field(
-        None, description="the idle spinners (app/keepawake.py); null before start-up"
-    )
     execution_providers: ProvidersInfo
 
 

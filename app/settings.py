@@ -181,18 +181,22 @@ class Settings(BaseSettings):
     # serving
     host: str = Field("0.0.0.0", description="address to listen on")
     port: int = Field(8000, ge=0, le=65535, description="port to listen on")
-    workers: int = Field(1, ge=1, description="processes (uvicorn's supervisor above 1)")
-    idle_spin_ms: float = Field(
-        0.0,
-        ge=0,
-        le=1000,
-        description="opt-in, for a machine that runs this service alone and needs its latency: "
-        "while a client keeps the service busy at least this often (its requests, or a "
-        "stream's messages, less than this apart), keep the CPUs the service may run on from "
-        "halting in the gaps, this long after each, with a lowest-priority (SCHED_IDLE) "
-        "spinner per CPU that any other work takes over at once (app/keepawake.py; gain and "
-        "cost in docs/operations.md). It costs power and shows as busy CPU. Linux, at most 8 "
-        "CPUs (pin the service). 0, the default: off",
+    backlog: int = Field(
+        2048,
+        ge=1,
+        description="connections the listener holds before they are accepted (uvicorn's backlog)",
+    )
+    keep_alive_s: int = Field(
+        5,
+        ge=1,
+        description="how long an idle HTTP connection stays open (uvicorn's timeout_keep_alive)",
+    )
+    limit_concurrency: int | None = Field(
+        None,
+        ge=1,
+        description="connections and requests at once, past which uvicorn itself "
+        "answers 503 (plain text, without Retry-After); unset, the default: no such limit, the "
+        "batching queue's admission refuses first, with Retry-After",
     )
     log_level: str = Field("info", description="uvicorn's and the service's log level")
     log_format: Literal["text", "json"] = Field(

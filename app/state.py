@@ -1,4 +1,5 @@
-"""What the running service holds: its settings, models, queues and connections (one per app)."""
+"""What the running service holds: its settings, models, queues and connections (one per app),
+and the one answer to "does it serve now?" (:meth:`ServiceState.serving`, :attr:`status`)."""
 
 from __future__ import annotations
 
@@ -6,11 +7,12 @@ import contextlib
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
-from app.keepawake import KeepAwake
+from app.errors import Unavailable
 from app.metrics import Metrics
 from app.settings import Settings
 
 if TYPE_CHECKING:
+    from app.http.auth import Guard
     from app.inference.predictor import Predictor
     from app.pipeline import Pipeline
     from app.vision.finders import HandFinder, ObjectFinder
@@ -27,8 +29,8 @@ class ServiceState:
     ready: bool = False  # models loaded, warmed up, queues running
     draining: bool = False  # shutting down: new work is refused
     streams: set[Any] = field(default_factory=set)  # open websockets
-    keep_awake: KeepAwake | None = None  # the idle spinners (app/keepawake.py)
-    guard: Any = None  # the keys and limits' middleware, once built (app/http/auth.py)
+    requests_in_flight: int = 0  # HTTP requests not yet answered (app/http/request_metrics.py)
+    guard: Guard | None = None  # the keys and limits (app/http/auth.py), once built
 
     async def close_streams(self) -> None:
         """Close every open stream with 1001 (going away), each handler then ending as on a
@@ -51,3 +53,12 @@ class ServiceState:
         if not self.ready:
             return "starting"
         return "degraded" if self.trouble else "ready"
+
+    def serving(self) -> Pipeline:
+        """The pipeline, when the service serves; else the 503 every route answers while it
+        starts or drains (a stream closes with 1013 on it)."""
+        if self.draining:
+            raise Unavailable("the service is shutting down", code="draining", retry_after_s=2)
+        if not self.ready or self.pipeline is None:
+            raise Unavailable("the service is starting: models are loading", code="not_ready")
+        return self.pipeline

@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from app.errors import ServiceError, send_error
 from app.http.predict import FORM_FIELDS
 from app.main import create_app
 from app.schemas import PredictResponse
@@ -194,11 +193,21 @@ def test_too_large_and_unsupported_bodies(client) -> None:  # type: ignore[no-un
     assert error_of(r) == (415, "unsupported_media_type")
 
 
-def test_a_passed_deadline_is_504(client) -> None:  # type: ignore[no-untyped-def]
-    r = client.post("/predict", json=body(), headers={"X-Request-Deadline-Ms": "0.001"})
-    assert error_of(r) == (504, "deadline_exceeded")
-    ok = client.post("/predict", json=body(), headers={"X-Request-Deadline-Ms": "5000"})
-    assert ok.status_code == 200
+def test_a_passed_deadline_is_504(tmp_path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """A deadline that passes while the request is served is a 504 at the deadline (its batch
+    hangs, ``app/inference/faults.py``: the header's 1 ms minimum is no longer a deadline that
+    has passed on arrival); a deadline the service can meet is served."""
+    faults = tmp_path / "faults.json"
+    monkeypatch.setenv("MMITF_TEST_FAULTS", str(faults))
+    deadline = "X-Request-Deadline-Ms"
+    with TestClient(create_app(settings())) as c:
+        faults.write_text(json.dumps({"mode": "hang", "seconds": 0.6, "model": DEFAULT}))
+        t = time.monotonic()
+        r = c.post("/predict", json=body(), headers={deadline: "150"})
+        assert error_of(r) == (504, "deadline_exceeded")
+        assert time.monotonic() - t < 0.55  # answered at its deadline, not after the batch
+        faults.write_text("")
+        assert c.post("/predict", json=body(), headers={deadline: "5000"}).status_code == 200
 
 
 @pytest.mark.parametrize(
@@ -216,6 +225,10 @@ def test_a_passed_deadline_is_504(client) -> None:  # type: ignore[no-untyped-de
         ("", {"X-Request-Deadline-Ms": "-5"}, "header.x-request-deadline-ms"),
         ("", {"X-Request-Deadline-Ms": "soon"}, "header.x-request-deadline-ms"),
         ("", {"X-Request-Deadline-Ms": "inf"}, "header.x-request-deadline-ms"),
+        # under the 1 ms minimum no service can answer in time; over an hour is no deadline
+        ("", {"X-Request-Deadline-Ms": "0.001"}, "header.x-request-deadline-ms"),
+        ("", {"X-Request-Deadline-Ms": "5e-324"}, "header.x-request-deadline-ms"),
+        ("", {"X-Request-Deadline-Ms": "3600001"}, "header.x-request-deadline-ms"),
     ],
 )
 def test_bad_query_parameters_and_headers_are_422_naming_them(
@@ -430,54 +443,6 @@ def test_a_raw_image_without_objects_says_to_send_them(client, annotations) -> N
     assert "objects" in r.json()["error"]["message"]
 
 
-def test_frames_are_served_before_the_routing_as_the_route_serves_them(  # type: ignore[no-untyped-def]
-    annotations, monkeypatch
-) -> None:
-    """PredictFront serves a frame (multipart, or a raw JPEG) with the route's own function:
-    with the routing behind the front answering "routed" to everything, frames are still
-    answered, errors included, and a content type the front does not take goes on to the
-    routing; with frames passed on to the routing instead, the route answers each the same."""
-    from app.http import front as front_module
-
-    async def no_routes(scope, receive, send):  # type: ignore[no-untyped-def]
-        await send_error(send, ServiceError("routed", code="not_found"))
-
-    objects = json.dumps([{"label": o["label"], "box": o["box"]}
-                          for o in annotations["frame1.jpg"]["objects"]])  # fmt: skip
-    image = ("frame1.jpg", jpeg(TABLETOP / "frame1.jpg"), "image/jpeg")
-    requests = [
-        {"files": {"image": image}, "data": {"objects": objects}},
-        {"files": {"image": image}, "data": {"objcts": objects}},
-        {"content": image[1], "headers": {"content-type": "image/jpeg"}},
-    ]
-
-    def answers(c):  # type: ignore[no-untyped-def]
-        out = []
-        for kw in requests:
-            r = c.post("/predict", **kw)
-            body = r.json()
-            body.pop("timings_ms", None)
-            body.get("error", {}).pop("request_id", None)
-            out.append((r.status_code, body))
-        return out
-
-    with TestClient(create_app(settings())) as c:
-        front = c.app.middleware_stack  # type: ignore[attr-defined]
-        while not isinstance(front, front_module.PredictFront):
-            front = front.app
-        routing, front.app = front.app, no_routes
-        served = answers(c)
-        (ok, hands), (bad, error), (raw, needs) = served
-        assert ok == 200 and hands["hands"][0]["target"]["label"] == "red", hands
-        assert (bad, error["error"]["code"]) == (422, "invalid_input") and "'objcts'" in str(error)
-        assert (raw, needs["error"]["code"]) == (422, "objects_required")
-        r = c.post("/predict", content=b"x", headers={"content-type": "text/plain"})
-        assert r.json()["error"]["message"] == "routed"
-        front.app = routing
-        monkeypatch.setattr(front_module, "FRAME_TYPES", frozenset())  # frames to the route
-        assert answers(c) == served
-
-
 def test_a_frame_whose_answer_fails_midway_is_not_answered_twice(annotations) -> None:  # type: ignore[no-untyped-def]
     """A send that fails once a frame's answer has started (the connection broke) reaches the
     server as it is: no error answer is started after it."""
@@ -498,29 +463,25 @@ def test_a_frame_whose_answer_fails_midway_is_not_answered_twice(annotations) ->
         c.post("/predict", files={"image": image}, data={"objects": objects})
 
 
-def test_an_http_exception_from_a_frame_is_answered_as_the_routes_answer_it(  # type: ignore[no-untyped-def]
+def test_an_http_exception_from_a_frame_is_answered_in_the_error_shape(  # type: ignore[no-untyped-def]
     annotations, monkeypatch
 ) -> None:
     """Starlette's HTTPException raised while a frame is served gets its own status, headers
-    and the error shape, before the routing as through it (nothing raises one there today)."""
+    and the error shape (nothing raises one there today)."""
     from starlette.exceptions import HTTPException
 
-    from app.http import front, predict
+    from app.http import predict
 
-    async def teapot(request):  # type: ignore[no-untyped-def]
+    async def teapot(*_args):  # type: ignore[no-untyped-def]
         raise HTTPException(418, "a teapot", headers={"X-Teapot": "yes"})
 
-    monkeypatch.setattr(front, "frame_answer", teapot)
-    monkeypatch.setattr(predict, "frame_answer", teapot)
+    monkeypatch.setattr(predict, "_frame", teapot)
     image = ("frame1.jpg", jpeg(TABLETOP / "frame1.jpg"), "image/jpeg")
-    seen = []
     with TestClient(create_app(settings())) as c:
-        for frame_types in (front.FRAME_TYPES, frozenset()):  # served by the front, routed
-            monkeypatch.setattr(front, "FRAME_TYPES", frame_types)
-            r = c.post("/predict", files={"image": image}, data={"objects": "[]"})
-            assert error_of(r) == (418, "http_error") and r.headers["x-teapot"] == "yes"
-            seen.append(r.json()["error"]["message"])
-    assert seen == ["a teapot", "a teapot"]
+        r = c.post("/predict", files={"image": image}, data={"objects": "[]"})
+        assert error_of(r) == (418, "http_error") and r.headers["x-teapot"] == "yes"
+        assert r.json()["error"]["message"] == "a teapot"
+        assert r.headers["x-request-id"] == r.json()["error"]["request_id"]
 
 
 def png_of(width: int, height: int) -> bytes:
@@ -636,6 +597,52 @@ def test_metrics_count_each_request_by_route_status_and_rejection_reason() -> No
     assert got[("mmitf_requests_total", (("route", "unmatched"), ("status", "404")))] == 1
     assert (("mmitf_rejected_total", (("reason", "client_404"),))) not in got  # not a rejection
     assert (("mmitf_rejected_total", (("reason", "client_200"),))) not in got
+
+
+def test_a_request_dropped_in_the_queue_is_counted_once_as_rejected_and_once_as_dropped(  # type: ignore[no-untyped-def]
+    tmp_path, monkeypatch
+) -> None:
+    """One request served, one whose deadline passes while it waits behind a batch that hangs
+    (``app/inference/faults.py``), one refused while draining: each outcome has exactly its
+    counts, the queue's drop in ``mmitf_queue_dropped_total`` and the answer in
+    ``mmitf_rejected_total``, each once; the inference time is the batch's own."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from prometheus_client.parser import text_string_to_metric_families
+
+    faults = tmp_path / "faults.json"
+    monkeypatch.setenv("MMITF_TEST_FAULTS", str(faults))
+    deadline = "X-Request-Deadline-Ms"
+    with TestClient(create_app(settings())) as c:
+        faults.write_text(json.dumps({"mode": "hang", "seconds": 0.6, "model": DEFAULT}))
+        with ThreadPoolExecutor(2) as pool:
+            slow = pool.submit(c.post, "/predict", json=body(), headers={deadline: "10000"})
+            time.sleep(0.2)  # its batch hangs on the inference thread now
+            late = pool.submit(c.post, "/predict", json=body(), headers={deadline: "150"})
+            assert error_of(late.result()) == (504, "deadline_exceeded")
+            assert slow.result().status_code == 200
+        faults.write_text("")
+        state = c.app.state.service  # type: ignore[attr-defined]
+        state.draining = True
+        assert error_of(c.post("/predict", json=body())) == (503, "draining")
+        state.draining = False
+        families = {f.name: f for f in text_string_to_metric_families(c.get("/metrics").text)}
+
+    def values(name: str) -> dict[tuple[tuple[str, str], ...], float]:
+        return {tuple(sorted(s.labels.items())): s.value for s in families[name].samples
+                if s.name == name + "_total" or s.name == name}  # fmt: skip
+
+    assert values("mmitf_rejected") == {
+        (("reason", "deadline"),): 1.0, (("reason", "unavailable"),): 1.0
+    }  # fmt: skip
+    assert values("mmitf_queue_dropped") == {(("model", DEFAULT), ("reason", "deadline")): 1.0}
+    requests = values("mmitf_requests")
+    assert requests[(("route", "/predict"), ("status", "200"))] == 1
+    assert requests[(("route", "/predict"), ("status", "504"))] == 1
+    assert requests[(("route", "/predict"), ("status", "503"))] == 1
+    inference = {s.labels["model"]: s.value for s in families["mmitf_inference_seconds"].samples
+                 if s.name == "mmitf_inference_seconds_sum"}  # fmt: skip
+    assert 0.6 <= inference[DEFAULT] < 1.5  # the hang, on the inference thread
 
 
 def test_not_ready_before_startup() -> None:

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from app.inference.batcher import Batcher
-from app.inference.queue_contract import DeadlineExceeded, Draining, QueueFull
+from app.inference.queue_contract import Draining, Expired, QueueFull
 from app.inference.worker import Worker
 
 
@@ -149,7 +149,7 @@ def test_a_request_past_its_deadline_is_answered_504_and_never_run() -> None:
         await asyncio.sleep(0.05)
         rec.release()
         assert await first == 2 and await ok == 6
-        with pytest.raises(DeadlineExceeded):
+        with pytest.raises(Expired):
             await late
         assert rec.batches == [[1], [3]]
         await b.stop()
@@ -410,7 +410,7 @@ def test_callers_get_their_results_before_the_batcher_goes_on() -> None:
 
 
 def test_a_request_whose_batch_runs_past_its_deadline_is_answered_then() -> None:
-    """A batch that hangs does not hang its callers: each gets DeadlineExceeded at its deadline,
+    """A batch that hangs does not hang its callers: each gets Expired at its deadline,
     and the result that comes later is dropped."""
 
     async def main() -> None:
@@ -420,7 +420,7 @@ def test_a_request_whose_batch_runs_past_its_deadline_is_answered_then() -> None
         rec.hold()
         running = b.submit(1, deadline=time.monotonic() + 0.1)
         await until(lambda: len(rec.batches) == 1)
-        with pytest.raises(DeadlineExceeded):
+        with pytest.raises(Expired):
             await running
         assert b.busy and b.stalled  # still held, past stall_s
         rec.release()
@@ -432,8 +432,9 @@ def test_a_request_whose_batch_runs_past_its_deadline_is_answered_then() -> None
 
 
 def test_admission_sheds_what_would_wait_too_long_at_once() -> None:
-    """The queue learns what a unit costs from back-to-back batches and refuses, at submit, a
-    request whose expected wait is over ``max_queue_wait_ms`` or its own deadline."""
+    """The queue learns what a unit costs from back-to-back batches and its admission refuses a
+    request whose expected wait is over ``max_queue_wait_ms`` or its own deadline; what it
+    admits, submitted, is held only to the bound."""
     from app.inference.queue_contract import Overloaded
 
     async def main() -> None:
@@ -451,16 +452,19 @@ def test_admission_sheds_what_would_wait_too_long_at_once() -> None:
         accepted, refused = [], []
         for k in range(60):  # 60 units ≈ 240 ms: the tail would wait longer than 100 ms
             try:
-                accepted.append(b.submit(k))
+                b.admit()
             except Overloaded as exc:
                 refused.append(exc)
+            else:
+                accepted.append(b.submit(k))
         # admitted: as many as fit in 100 ms at the learned cost (no batch ran meanwhile)
         assert abs(len(accepted) - 0.1 / b.unit_cost_s) <= 2 and refused, len(accepted)
         assert all(exc.expected_wait_s > 0.1 for exc in refused)
         # a tighter deadline than max_queue_wait refuses sooner
         with pytest.raises(Overloaded, match="over the"):
-            b.submit(99, deadline=time.monotonic() + 0.01)
-        assert len(await asyncio.gather(*accepted)) == len(accepted)  # every admitted one served
+            b.admit(1, deadline=time.monotonic() + 0.01)
+        late = b.submit(99, deadline=time.monotonic() + 10)  # submit itself holds the bound only
+        assert len(await asyncio.gather(*accepted, late)) == len(accepted) + 1  # all served
         assert await b(100) == 100  # drained: admitted again
         await b.stop()
 

@@ -672,7 +672,7 @@ def test_the_pods_environment_is_the_services_settings(monkeypatch: pytest.Monke
                 monkeypatch.setenv(name, value)
             settings = Settings()
             port = spec["containers"][0]["ports"][0]["containerPort"]
-            assert (settings.host, settings.port, settings.workers) == ("0.0.0.0", port, 1)
+            assert (settings.host, settings.port) == ("0.0.0.0", port)
             assert settings.drain_s == float(settings_of(objects)["MMITF_DRAIN_S"])
     monkeypatch.setenv("MMITF_PORT", "tcp://10.96.0.10:80")  # what a Service link would set
     with pytest.raises(ValidationError, match="port"):
@@ -765,7 +765,7 @@ READ_ONLY_PREFIX = ["unshare", "--user", "--map-root-user", "--mount", "sh", "-c
                     "sh"]  # fmt: skip
 
 
-@pytest.mark.slow
+@pytest.mark.system
 def test_the_service_serves_on_a_read_only_root_filesystem(tmp_path: Path) -> None:
     """The service with the Deployment's environment (HOME and MPLCONFIGDIR in /tmp) in a user
     and mount namespace where every filesystem is read-only (the checkout and the virtualenv
@@ -808,7 +808,7 @@ def mebibytes(quantity: str) -> float:
     return int(number) * (1024 if unit == "Gi" else 1)
 
 
-@pytest.mark.slow
+@pytest.mark.system
 def test_one_pod_fits_its_memory_request(tmp_path: Path) -> None:
     """The service on one core, with the Deployment's environment, after keypoints, frames and
     two image streams (20 frames each, left open): its resident memory is under the container's
@@ -956,7 +956,7 @@ async def stream_across_a_drain(pods: dict[int, subprocess.Popen[bytes]]) -> Non
     assert all(a.hands[0].target.label == "below" for _, a in answers)
 
 
-@pytest.mark.slow
+@pytest.mark.system
 def test_a_stream_moves_to_the_other_pod_when_its_pod_drains(tmp_path: Path) -> None:
     """Two pods behind a round-robin TCP proxy (what a Service does). A stream through it, sent
     30 keypoint frames a second with the project's client, is answered by one pod; that pod is

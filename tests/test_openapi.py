@@ -31,10 +31,9 @@ def test_info_describes_the_settings_a_client_meets() -> None:
     schemas = spec["components"]["schemas"]
     assert set(schemas["InfoResponse"]["properties"]) == {
         "status", "default_model", "models", "hands", "objects", "limits", "batching", "stream",
-        "idle_spin", "execution_providers",
+        "execution_providers",
     }  # fmt: skip
     assert set(schemas["ProvidersInfo"]["properties"]) == {"requested", "available"}
-    assert set(schemas["IdleSpinInfo"]["properties"]) == {"window_ms", "cpus", "off"}
     assert set(schemas["StreamInfo"]["properties"]) == {
         "max_streams", "tracking", "backlog", "palm_every"
     }  # fmt: skip

@@ -15,11 +15,12 @@ from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 
 import httpx
-
-from app.keepawake import MAX_CPUS, cpu_quota
+import pytest
 
 from .conftest import ROOT
 from .test_api import body
+
+pytestmark = pytest.mark.system
 
 
 def free_port() -> int:
@@ -80,8 +81,7 @@ def running_service(
 
 
 def test_sigterm_drains_and_every_request_gets_one_answer(tmp_path) -> None:  # type: ignore[no-untyped-def]
-    # idle spinning asked for (it is off by default), so that its processes' exit is checked too
-    settings = {"MMITF_DRAIN_S": "5", "MMITF_LOG_LEVEL": "info", "MMITF_IDLE_SPIN_MS": "40"}
+    settings = {"MMITF_DRAIN_S": "5", "MMITF_LOG_LEVEL": "info"}
     with running_service(tmp_path, **settings) as (proc, port):
         url = f"http://127.0.0.1:{port}"
         outcomes: list[str] = []
@@ -130,7 +130,6 @@ def test_sigterm_drains_and_every_request_gets_one_answer(tmp_path) -> None:  # 
         for t in threads:
             t.start()
         time.sleep(1.5)
-        spinners = children(proc.pid)  # the idle spinners (app/keepawake.py)
         before = len(outcomes)
         proc.send_signal(signal.SIGTERM)
         for t in threads:
@@ -141,8 +140,5 @@ def test_sigterm_drains_and_every_request_gets_one_answer(tmp_path) -> None:  # 
         assert set(outcomes) <= {"200", "503", "refused"}, outcomes
         assert "503" in outcomes  # the drain answered, rather than dropping connections
         assert closed == [1001]
-        assert not any(Path(f"/proc/{pid}").exists() for pid in spinners)
         text = (tmp_path / "serve.log").read_text()
         assert "mmitf ready: mmitf3" in text  # the service's own log lines are shown
-        if len(os.sched_getaffinity(0)) <= MAX_CPUS and cpu_quota() is None:  # else it is off
-            assert spinners and "idle spinning on CPU" in text

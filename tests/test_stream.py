@@ -300,21 +300,21 @@ def test_config_max_hands_tracks_fewer_hands_and_keeps_the_spare(client) -> None
 
 
 def _connection(backlog: int):  # type: ignore[no-untyped-def]
-    from app.http.stream import _Connection
+    from app.http.stream_connection import Connection
     from app.state import ServiceState
 
     state = ServiceState(Settings(weights_dir=WEIGHTS, stream_backlog=backlog))
-    return _Connection(ws=None, state=state)  # type: ignore[arg-type]  # nothing is sent here
+    return Connection(ws=None, state=state)  # type: ignore[arg-type]  # nothing is sent here
 
 
 def _paced(conn, frames: int, took: float, interval: float = 1 / 30) -> float:  # type: ignore[no-untyped-def]
     """``frames`` frames from the client every ``interval`` s, each processed in ``took`` s
     before the next came; the clock after them."""
-    from app.http.stream import _Frame
+    from app.http.stream_connection import Frame
 
     now = 0.0
     for _ in range(frames):
-        conn.offer(_Frame(seq=conn.seq), now=now)
+        conn.offer(Frame(seq=conn.seq), now=now)
         conn.seq += 1
         assert conn.take() is not None
         conn.took.append(took)
@@ -323,10 +323,10 @@ def _paced(conn, frames: int, took: float, interval: float = 1 / 30) -> float:  
 
 
 def _burst(conn, n: int, now: float) -> None:  # type: ignore[no-untyped-def]
-    from app.http.stream import _Frame
+    from app.http.stream_connection import Frame
 
     for _ in range(n):
-        conn.offer(_Frame(seq=conn.seq), now=now)
+        conn.offer(Frame(seq=conn.seq), now=now)
         conn.seq += 1
 
 
@@ -362,11 +362,11 @@ def test_the_backlog_is_left_when_the_stream_stops_keeping_up() -> None:
 
 
 def test_without_history_or_backlog_the_newest_frame_wins() -> None:
-    from app.http.stream import _Frame
+    from app.http.stream_connection import Frame
 
     conn = _connection(backlog=3)
     for seq in range(3):  # a new connection: not yet known to keep up
-        conn.offer(_Frame(seq=seq), now=0.0)
+        conn.offer(Frame(seq=seq), now=0.0)
     assert [f.seq for f in conn.pending] == [2] and conn.dropped == 2
     one = _connection(backlog=1)
     now = _paced(one, 12, took=0.001)

@@ -5,6 +5,8 @@ batching of many requests' tensors in one run."""
 
 from __future__ import annotations
 
+import json
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -19,6 +21,7 @@ from tritonclient.utils import InferenceServerException
 from app.features import encode_batch
 from app.inference.predictor import TensorJob, tensor_batch
 from app.inference.tensors import graph_signature
+from app.main import openapi_spec
 
 from .conftest import ROOT
 from .test_api import pointing_hand
@@ -40,8 +43,17 @@ SCENE: dict[str, Any] = {
 
 
 @pytest.fixture(scope="module")
-def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, Any]]:
-    with running_service(tmp_path_factory.mktemp("v2"), MMITF_LOG_LEVEL="warning") as (_, port):
+def faults(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The service's fault control file (``app/inference/faults.py``): empty, no fault."""
+    path = tmp_path_factory.mktemp("v2-faults") / "faults.json"
+    path.write_text("")
+    return path
+
+
+@pytest.fixture(scope="module")
+def service(tmp_path_factory: pytest.TempPathFactory, faults: Path) -> Iterator[tuple[str, Any]]:
+    with running_service(tmp_path_factory.mktemp("v2"), MMITF_LOG_LEVEL="warning",
+                         MMITF_TEST_FAULTS=str(faults)) as (_, port):  # fmt: skip
         url = f"127.0.0.1:{port}"
         yield url, triton.InferenceServerClient(url=url)
 
@@ -76,6 +88,7 @@ def keypoint_inputs(binary: bool) -> list[Any]:
     return inputs
 
 
+@pytest.mark.system
 def test_server_and_model_metadata_and_readiness(service) -> None:  # type: ignore[no-untyped-def]
     """Server metadata, liveness and readiness; every served model's graph and keypoints model
     listed with its version, ready, and its tensors named, typed and shaped as the graph has
@@ -108,6 +121,7 @@ def test_server_and_model_metadata_and_readiness(service) -> None:  # type: igno
 
 @pytest.mark.parametrize("binary", [True, False], ids=["binary", "json"])
 @pytest.mark.parametrize("model", ["mmitf3-hand-loc", "mmitf3", "baseline"])
+@pytest.mark.system
 def test_keypoints_model_answers_as_predict_does(service, model: str, binary: bool) -> None:  # type: ignore[no-untyped-def]
     """Two hands and three objects as a controller has them, in raw tensors or JSON: each hand's
     scores and probabilities equal ``/predict``'s (within float32)."""
@@ -135,6 +149,7 @@ def graph_inputs(names: list[str]) -> dict[str, np.ndarray[Any, Any]]:
 
 
 @pytest.mark.parametrize("model", ["mmitf3-hand-loc", "mmitf2"])
+@pytest.mark.system
 def test_graph_answers_its_own_tensors_as_predict_does(service, model: str) -> None:  # type: ignore[no-untyped-def]
     """The graph itself, fed the features of the scene: its scores are ``/predict``'s; asking
     for no outputs gets them all, raw (as Triton does)."""
@@ -155,10 +170,11 @@ def test_graph_answers_its_own_tensors_as_predict_does(service, model: str) -> N
     )
 
 
-def test_protocol_errors(service) -> None:  # type: ignore[no-untyped-def]
+@pytest.mark.system
+def test_protocol_errors(service, faults) -> None:  # type: ignore[no-untyped-def]
     """A wrong shape, a wrong datatype, a missing input, NaN, an all-padding mask, an unknown
-    model or version and a passed deadline: each the protocol's ``{"error": ...}`` with its
-    status, through the real client."""
+    model or version, a deadline under the header's minimum and a passed deadline: each the
+    protocol's ``{"error": ...}`` with its status, through the real client."""
     url, client = service
 
     def status_of(call: Any) -> tuple[str | None, str]:
@@ -192,11 +208,22 @@ def test_protocol_errors(service) -> None:  # type: ignore[no-untyped-def]
     status, _ = status_of(lambda: client.infer("mmitf3-keypoints", keypoint_inputs(True),
                                                model_version="0000"))  # fmt: skip
     assert status == "404"
-    passed = {"X-Request-Deadline-Ms": "0.001"}
+    too_short = {"X-Request-Deadline-Ms": "0.001"}  # under 1 ms: no deadline to meet
     status, message = status_of(
-        lambda: client.infer("mmitf3-keypoints", keypoint_inputs(True), headers=passed)
+        lambda: client.infer("mmitf3-keypoints", keypoint_inputs(True), headers=too_short)
     )
-    assert status == "504"
+    assert status == "422" and "x-request-deadline-ms" in message
+    # a deadline that passes while its batch hangs (app/inference/faults.py) is a 504
+    faults.write_text(json.dumps({"mode": "hang", "seconds": 0.6, "model": "mmitf3"}))
+    try:
+        passed = {"X-Request-Deadline-Ms": "150"}
+        status, message = status_of(
+            lambda: client.infer("mmitf3-keypoints", keypoint_inputs(True), headers=passed)
+        )
+        assert status == "504"
+    finally:
+        faults.write_text("")
+    time.sleep(0.6)  # the hanging batch ends before the next requests
     # a graph's mask that hides every token: nothing to score, refused before the model
     meta = client.get_model_metadata("mmitf3")
     feeds = graph_inputs([t["name"] for t in meta["inputs"]])
@@ -221,6 +248,41 @@ def test_protocol_errors(service) -> None:  # type: ignore[no-untyped-def]
     metrics = httpx.get(f"http://{url}/metrics", timeout=10).text
     assert 'route="/v2/models/{name}/infer",status="400"' in metrics
     assert 'route="/v2/models/{name}/infer",status="504"' in metrics
+
+
+def test_the_infer_routes_document_their_body_and_the_deadline_header() -> None:
+    """The infer routes' JSON body is among the components (every ``$ref`` of the document
+    resolves), and they declare ``X-Request-Deadline-Ms`` as ``/predict`` does, with its
+    range: a deadline under 1 ms is a 422, not a 504."""
+    spec = openapi_spec()
+    schemas = spec["components"]["schemas"]
+
+    def refs(node: Any) -> Iterator[str]:
+        if isinstance(node, dict):
+            for key, value in node.items():
+                yield from [value] if key == "$ref" else refs(value)
+        elif isinstance(node, list):
+            for value in node:
+                yield from refs(value)
+
+    assert {r.rsplit("/", 1)[1] for r in refs(spec)} <= set(schemas)
+    assert schemas["V2InferRequest"]["properties"]["inputs"]["minItems"] == 1
+
+    def header(op: dict[str, Any]) -> dict[str, Any]:
+        (found,) = [p for p in op["parameters"] if p["in"] == "header"]
+        return found
+
+    predict = header(spec["paths"]["/predict"]["post"])
+    assert predict["name"] == "x-request-deadline-ms" and predict["schema"]["minimum"] == 1
+    for path in ("/v2/models/{name}/infer", "/v2/models/{name}/versions/{version}/infer"):
+        op = spec["paths"][path]["post"]
+        body = op["requestBody"]["content"]["application/json"]["schema"]
+        assert body == {"$ref": "#/components/schemas/V2InferRequest"}
+        v2 = header(op)
+        assert v2["name"] == predict["name"]
+        assert {k: v2["schema"][k] for k in ("type", "minimum", "maximum")} == {
+            k: predict["schema"][k] for k in ("type", "minimum", "maximum")
+        }
 
 
 def test_requests_with_different_objects_share_one_run() -> None:
@@ -248,6 +310,7 @@ def test_requests_with_different_objects_share_one_run() -> None:
         np.testing.assert_allclose(outputs["scores"], alone["scores"], rtol=1e-6, atol=1e-7)
 
 
+@pytest.mark.system
 def test_probes_are_open_and_models_need_a_key(tmp_path: Path) -> None:
     """With API keys on, the V2 health probes stay open (as /healthz, /readyz) and everything
     else under /v2 asks for a key."""

@@ -21,7 +21,6 @@ def register(sub: Any) -> None:
     p = sub.add_parser("serve", help="run the service on the shipped weights")
     p.add_argument("--host", help="default 0.0.0.0 ($MMITF_HOST)")
     p.add_argument("--port", type=int, help="default 8000 ($MMITF_PORT)")
-    p.add_argument("--workers", type=int, help="processes, default 1 ($MMITF_WORKERS)")
     p.add_argument("--weights", type=Path, help="weights folder ($MMITF_WEIGHTS_DIR)")
     p.set_defaults(func=cmd_serve)
 
@@ -58,7 +57,6 @@ def _settings(args: argparse.Namespace) -> Settings:
         for k, v in {
             "host": getattr(args, "host", None),
             "port": getattr(args, "port", None),
-            "workers": getattr(args, "workers", None),
             "weights_dir": getattr(args, "weights", None),
         }.items()
         if v is not None

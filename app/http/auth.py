@@ -18,8 +18,12 @@
   ``A-Za-z0-9._:-``), else made; it is echoed on the response, put in every error body and in
   every log line written while the request runs.
 
-One pure ASGI middleware, :class:`Guard`, does all three in front of the routes (FastAPI's own
-dependencies would run after routing, and would have to be remembered on every new route).
+One pure ASGI middleware, :class:`Guard`, checks keys and rate limits and sets the request id in
+front of the routes (FastAPI's own dependencies would run after routing, and would have to be
+remembered on every new route); a refusal is the error's response (``app/http/errors.py``),
+which also refuses a websocket's handshake. :meth:`Guard.authenticate` is the one check of a key,
+for headers and a stream's auth message; the stream claims its key's place
+(:meth:`Guard.claim_stream`) once it knows the key, however it was sent.
 """
 
 from __future__ import annotations
@@ -38,14 +42,16 @@ from typing import Any
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from app.errors import ServiceError, request_id, send_error
+from app.errors import ServiceError, request_id
+from app.http.errors import error_response
 
 REQUEST_ID_HEADER = b"x-request-id"
+KEY_SCOPE_KEY = "mmitf.key"  # the name of the key a request presented in its headers
 _SANE_ID = re.compile(rb"[A-Za-z0-9._:-]{1,128}")
 OPEN_PROBES = ("/healthz", "/readyz", "/v2/health/live", "/v2/health/ready")
 OPEN_METRICS = ("/metrics",)
 DEMO_FILES = ("/demo", "/demo/demo.js", "/demo/demo.css")  # app/http/demo.py (MMITF_DEMO)
-AUTH_SCOPE_KEY = "mmitf.auth"  # the websocket route reads the outcome here
+AUTH_SCOPE_KEY = "mmitf.auth"  # a websocket that must still send its key in a message
 
 
 class Unauthorized(ServiceError):
@@ -193,7 +199,7 @@ class Guard:
         self.bucket = Bucket(s.rate_limit, s.rate_burst) if s.rate_limit > 0 else None
         self.streams_per_key = s.streams_per_key
         self.streams: dict[str, int] = {}
-        state.guard = self  # app/shed.py asks it before it refuses in the HTTP protocol
+        state.guard = self  # the stream asks it for the key of an auth message, and its place
         # ids made for requests that bring none: 32 hex digits as a uuid4's, a random prefix per
         # process and a counter (a uuid4 a request was a measurable share of the loop's time)
         self._id_prefix = os.urandom(8).hex()
@@ -207,13 +213,6 @@ class Guard:
                     return v.decode()
                 break
         return f"{self._id_prefix}{next(self._ids):016x}"
-
-    def sheds_before_keys(self, presented: bytes | None) -> bool:
-        """Whether a refusal may come before this guard has looked at a request: no rate limit
-        (its 429 and its count come first) and, with API keys, a valid one presented."""
-        if self.bucket is not None:
-            return False
-        return not self.keys.enabled or self.keys.check(presented) is not None
 
     def identity(self, scope: Scope, key_name: str | None) -> str:
         if key_name is not None:
@@ -245,17 +244,16 @@ class Guard:
         path = scope["path"]
         key_name = None
         if self.keys.enabled and path not in self.open:
-            key_name = self.keys.check(presented_key(scope["headers"]))
+            presented = presented_key(scope["headers"])
+            key_name = self.authenticate(presented)
             if key_name is None:
-                if kind != "websocket" or presented_key(scope["headers"]) is not None:
-                    if kind == "websocket":
-                        await _deny_websocket(receive, send_with_id, Unauthorized())
-                    else:
-                        await send_error(send_with_id, Unauthorized())
+                if kind != "websocket" or presented is not None:
+                    await _refuse(Unauthorized(), scope, receive, send_with_id)
                     return
                 # a browser cannot send headers on a websocket: the stream asks for an auth
                 # message first (app/http/stream.py)
-                scope[AUTH_SCOPE_KEY] = self
+                scope[AUTH_SCOPE_KEY] = True
+            scope[KEY_SCOPE_KEY] = key_name
         if self.bucket is not None and path not in self.open:
             wait = self.bucket.take(self.identity(scope, key_name))
             if wait > 0:
@@ -264,32 +262,14 @@ class Guard:
                     f"{'key' if key_name else 'client'} (MMITF_RATE_LIMIT)",
                     wait,
                 )
-                if kind == "websocket":
-                    await _deny_websocket(receive, send_with_id, err)
-                else:
-                    await send_error(send_with_id, err)
+                await _refuse(err, scope, receive, send_with_id)
                 return
-        if kind != "websocket" or not self.streams_per_key or AUTH_SCOPE_KEY in scope:
-            # (a stream that authenticates by message claims its key's place once it has)
-            await self.app(scope, receive, send_with_id)
-            return
-        who = self.identity(scope, key_name)
-        if not self.claim_stream(who):
-            err = TooManyRequests(
-                f"{self.streams_per_key} streams are open for this "
-                f"{'key' if key_name else 'client'} (MMITF_STREAMS_PER_KEY)",
-                1,
-            )
-            await _deny_websocket(receive, send_with_id, err)
-            return
-        try:
-            await self.app(scope, receive, send_with_id)
-        finally:
-            self.release_stream(who)
+        await self.app(scope, receive, send_with_id)
 
     def authenticate(self, key: object) -> str | None:
-        """The name of a websocket's auth-message key, if it is one (see :class:`Guard`)."""
-        raw = key.encode() if isinstance(key, str) else None
+        """The name of the key presented, if it is one: the one check of a key, for a request's
+        headers and a stream's auth message alike (bytes, or a message's string)."""
+        raw = key.encode() if isinstance(key, str) else key if isinstance(key, bytes) else None
         return self.keys.check(raw)
 
     def claim_stream(self, who: str) -> bool:
@@ -327,9 +307,9 @@ async def websocket_authenticated(ws: Any, guard: Guard, wait_s: float = 10.0) -
     return None
 
 
-async def _deny_websocket(receive: Receive, send: Send, err: ServiceError) -> None:
-    """Refuse a websocket handshake with ``err`` as an HTTP response (the ASGI websocket denial
-    response extension, which uvicorn implements)."""
-    message = await receive()
-    assert message["type"] == "websocket.connect"
-    await send_error(send, err, kind="websocket.http")
+async def _refuse(err: ServiceError, scope: Scope, receive: Receive, send: Send) -> None:
+    """``err`` as the response; a websocket's handshake is refused with it (the ASGI websocket
+    denial response, which uvicorn implements), once its ``websocket.connect`` is read."""
+    if scope["type"] == "websocket":
+        await receive()
+    await error_response(err)(scope, receive, send)

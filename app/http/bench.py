@@ -14,7 +14,7 @@ import time
 import orjson
 from fastapi import APIRouter, Request, Response
 
-from app.http.deps import serving
+from app.http.deps import state_of
 from app.http.requests import loads
 from app.inference.predictor import Job, batch_features, batch_function
 from app.scene import Scene, build_scene, new_timings, objects_from_request, response
@@ -33,7 +33,8 @@ async def _scene(request: Request, state: ServiceState) -> tuple[PredictRequest,
 
 @router.post("/_bench/features")
 async def features(request: Request) -> Response:
-    state, _ = serving(request)  # as /predict does
+    state = state_of(request)
+    state.serving()  # as /predict does
     _, scene = await _scene(request, state)
     batch = batch_features([Job(scene)])  # the model's inputs, as the batch function makes them
     return Response(b'{"hands": %d}' % len(batch.pose), media_type="application/json")
@@ -43,7 +44,8 @@ async def features(request: Request) -> Response:
 async def direct(request: Request) -> Response:
     # the model runs right here, on the event loop: no queue, no thread hop
     start = time.perf_counter()
-    state, pipeline = serving(request)
+    state = state_of(request)
+    pipeline = state.serving()
     req, scene = await _scene(request, state)
     model = pipeline.predictor.model(req.model)
     ((scores, took),) = batch_function(model)([Job(scene)])

@@ -6,8 +6,6 @@ from typing import Annotated
 
 from fastapi import Depends, Request
 
-from app.errors import Unavailable
-from app.pipeline import Pipeline
 from app.state import ServiceState
 
 
@@ -19,18 +17,9 @@ async def get_state(request: Request) -> ServiceState:
 StateDep = Annotated[ServiceState, Depends(get_state)]
 
 
-def ready_pipeline(state: ServiceState) -> Pipeline:
-    """The pipeline, or a 503 while the service starts or drains."""
-    if state.draining:
-        raise Unavailable("the service is shutting down", code="draining", retry_after_s=2)
-    if not state.ready or state.pipeline is None:
-        raise Unavailable("the service is starting: models are loading", code="not_ready")
-    return state.pipeline
-
-
-def serving(request: Request) -> tuple[ServiceState, Pipeline]:
-    """The state and the ready pipeline, called directly rather than declared as dependencies:
-    for ``POST /predict`` (and the benchmark routes measured against it), where FastAPI's
-    dependency resolution is a measurable share of a request (``bench/overheads.py``)."""
+def state_of(request: Request) -> ServiceState:
+    """The service's state, read directly rather than declared as a dependency: for the routes
+    a robot calls at video rates (``POST /predict``, the V2 infer), where FastAPI's dependency
+    resolution is a measurable share of a request (``bench/overheads.py``)."""
     state: ServiceState = request.app.state.service
-    return state, ready_pipeline(state)
+    return state

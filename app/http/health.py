@@ -8,7 +8,6 @@ from app.http.deps import StateDep
 from app.schemas import (
     BatchingInfo,
     HandsInfo,
-    IdleSpinInfo,
     InfoResponse,
     LimitsInfo,
     ObjectsInfo,
@@ -103,7 +102,4 @@ async def info(state: StateDep) -> InfoResponse:
             backlog=s.stream_backlog,
             palm_every=s.stream_palm_every,
         ),
-        idle_spin=None
-        if (spin := state.keep_awake) is None
-        else IdleSpinInfo(window_ms=s.idle_spin_ms, cpus=spin.spinning_cpus, off=spin.why_off),
     )

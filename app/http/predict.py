@@ -1,4 +1,12 @@
-"""POST /predict: which object each hand points at, from keypoints or from an image."""
+"""POST /predict: which object each hand points at, from keypoints or from an image.
+
+One route for three bodies: keypoints as JSON, a frame as multipart with its objects, or a raw
+JPEG / PNG frame. It is admitted from its head first (``app/http/admission.py``), then read by
+its content type. The query parameters and the deadline header are read by hand
+(``app/http/requests.py``) from the same model the OpenAPI document shows them from: FastAPI
+would validate each declared parameter on its own even when a request sends none, as robots
+mostly do (``bench/overheads.py`` times both).
+"""
 
 from __future__ import annotations
 
@@ -9,29 +17,21 @@ import orjson
 from fastapi import APIRouter, Request, Response
 from pydantic import TypeAdapter, ValidationError
 from starlette.datastructures import FormData, UploadFile
-from starlette.requests import ClientDisconnect
 
-from app.errors import (
-    BadRequest,
-    ClientGone,
-    InvalidInput,
-    PayloadTooLarge,
-    UnsupportedMedia,
-    _describe,
-)
-from app.http.deps import serving
+from app.errors import InvalidInput, UnsupportedMedia, _describe
+from app.http.admission import Admitted, admit
+from app.http.deps import state_of
+from app.http.errors import ServiceRoute
 from app.http.requests import (
-    DEADLINE,
-    DEADLINE_HEADER,
-    DEADLINE_TEXT,
+    body,
     content_type,
+    deadline_parameter,
     disconnected,
-    keypoints_answer,
+    form,
+    header,
     loads,
-    read_body,
-    wants_drawing,
+    query,
 )
-from app.http.requests import params as read_params
 from app.inference.engine import ModelName
 from app.schemas import (
     MAX_QUERIES,
@@ -39,15 +39,28 @@ from app.schemas import (
     ErrorResponse,
     ObjectIn,
     PredictParams,
+    PredictRequest,
     PredictResponse,
 )
 
-router = APIRouter(tags=["predict"])
+router = APIRouter(tags=["predict"], route_class=ServiceRoute)
+_NO_PARAMS = PredictParams()
 
 _OBJECTS = TypeAdapter(list[ObjectIn])
 _IMAGE_TYPES = ("image/jpeg", "image/png")
-FRAME_TYPES = frozenset(("multipart/form-data", *_IMAGE_TYPES))  # served by frame_answer
+FRAME_TYPES = frozenset(("multipart/form-data", *_IMAGE_TYPES))
 
+_ANNOTATED: dict[str, Any] = {
+    "description": "the answer as JSON; with annotate (or an Accept of image/jpeg and not "
+    "JSON) on a frame, the frame as a JPEG with the answer drawn on it",
+    "content": {"image/jpeg": {"schema": {"type": "string", "format": "binary"}}},
+    "headers": {
+        "X-MMITF-Hands": {
+            "description": "with the JPEG: each hand's index, pointing and target, as JSON",
+            "schema": {"type": "string"},
+        }
+    },
+}
 _ERRORS: dict[int | str, dict[str, Any]] = {
     code: {"model": ErrorResponse, "description": text}
     for code, text in {
@@ -69,9 +82,7 @@ def _parameters() -> list[dict[str, Any]]:
          "description": prop["description"]}
         for name, prop in schema["properties"].items()
     ]  # fmt: skip
-    deadline = {**DEADLINE.json_schema(), "description": DEADLINE_TEXT}
-    out.append({"name": DEADLINE_HEADER, "in": "header", "required": False, "schema": deadline,
-                "description": DEADLINE_TEXT})  # fmt: skip
+    out.append(deadline_parameter())
     return out
 
 
@@ -92,20 +103,19 @@ _BODY = {
                             "format": "binary",
                             "description": "a JPEG or PNG frame",
                         },
+                        # a part holding JSON (the encoding below): a JSON text that is not
+                        # such a list is refused, 400 or 422 as the JSON body's would be
                         "objects": {
-                            "type": "string",
+                            "type": "array",
+                            "items": {"$ref": "#/components/schemas/ObjectIn"},
                             "description": "JSON list of {label, centroid | box}, as in the "
                             "JSON body's `objects`",
-                            "contentMediaType": "application/json",
-                            "contentSchema": {
-                                "type": "array",
-                                "items": {"$ref": "#/components/schemas/ObjectIn"},
-                            },
                         },
                         "top_k": {"type": "integer", "minimum": 1},
                         "model": {"type": "string", "enum": list(get_args(ModelName))},
                     },
-                }
+                },
+                "encoding": {"objects": {"contentType": "application/json"}},
             },
             "image/jpeg": {"schema": {"type": "string", "format": "binary"}},
             "image/png": {"schema": {"type": "string", "format": "binary"}},
@@ -130,24 +140,24 @@ FORM_FIELDS = ("image", "objects", "model", "top_k")
 
 
 async def _read_form(
-    form: FormData, limit: int
+    fields: FormData, limit: int
 ) -> tuple[bytes, list[ObjectIn] | None, str | None, int | None]:
     """The multipart fields: image bytes, objects, model and top_k. Any other field, or one of
     these twice, is refused, as the JSON body refuses unknown keys: a misspelt ``objects`` would
     otherwise send the frame to the object detector, and a second image would go unanswered."""
-    image = form.get("image")
+    image = fields.get("image")
     if not isinstance(image, UploadFile):
         raise InvalidInput(
             "the multipart body needs a file field `image` (JPEG or PNG)", code="image_required"
         )
-    unknown = sorted(set(form.keys()) - set(FORM_FIELDS))
+    unknown = sorted(set(fields.keys()) - set(FORM_FIELDS))
     if unknown:
         raise InvalidInput(
             f"the multipart body has unknown fields {', '.join(map(repr, unknown))}; it takes "
             f"{', '.join(FORM_FIELDS)}"
         )
     for name in FORM_FIELDS:
-        if (count := len(form.getlist(name))) > 1:
+        if (count := len(fields.getlist(name))) > 1:
             hint = " (one frame a request: a camera's frames go to WS /stream)"
             raise InvalidInput(
                 f"the multipart body has {count} `{name}` fields; send one"
@@ -155,7 +165,7 @@ async def _read_form(
             )
     data = await image.read(limit + 1)
     objects = None
-    raw_objects = form.get("objects")
+    raw_objects = fields.get("objects")
     if raw_objects is not None:
         # a file part's bytes go to orjson as they are: it refuses any that are not UTF-8
         text = raw_objects if isinstance(raw_objects, str) else await raw_objects.read()
@@ -163,9 +173,9 @@ async def _read_form(
             objects = _OBJECTS.validate_python(loads(text, "the objects field"))
         except ValidationError as exc:
             raise InvalidInput(f"objects: {_describe(exc.errors())}") from exc
-    model = form.get("model")
+    model = fields.get("model")
     chosen = model if isinstance(model, str) and model else None
-    return data, objects, chosen, _int_field(form.get("top_k"), "top_k")
+    return data, objects, chosen, _int_field(fields.get("top_k"), "top_k")
 
 
 def _queries(raw: str | None) -> list[str] | None:
@@ -182,10 +192,16 @@ def _queries(raw: str | None) -> list[str] | None:
     return out
 
 
+def wants_drawing(request: Request, params: PredictParams) -> bool:
+    """``annotate=true``, or an ``Accept`` that takes a JPEG and not JSON."""
+    accept = header(request.scope, b"accept") or ""
+    return params.annotate or ("image/jpeg" in accept and "application/json" not in accept)
+
+
 @router.post(
     "/predict",
     response_model=PredictResponse,
-    responses=_ERRORS,
+    responses={200: _ANNOTATED, **_ERRORS},
     openapi_extra=_BODY,
     summary="Which object each hand points at",
 )
@@ -195,55 +211,53 @@ async def predict(request: Request) -> Response:
     Each hand's objects come back ranked by score; the top token is the answer, the non-object
     token meaning "not pointing".
     """
-    if content_type(request.scope) == "application/json":  # PredictFront serves these before
-        state, _ = serving(request)
-        answer = await keypoints_answer(state, request.scope, request.receive)
-        return Response(answer, media_type="application/json")
-    return await frame_answer(request)
-
-
-async def frame_answer(request: Request) -> Response:
-    """The answer to a frame: multipart with its objects, or a raw JPEG / PNG body (for any
-    other content type, the 415). ``PredictFront`` serves frames with it before the routing, on
-    a bare Starlette request; the route does when called without the front."""
-    state, pipeline = serving(request)
-    settings = state.settings
-    params, deadline_ms = read_params(request.scope)
-    model, top_k, scene = params.model, params.top_k, params.scene
-    deadline = pipeline.deadline(deadline_ms)
-    wanted = _queries(params.queries)
-    drawn = wants_drawing(request.scope, params)
+    params = query(request.scope, PredictParams, _NO_PARAMS)
+    admitted = admit(state_of(request), request.scope, params.model)
     kind = content_type(request.scope)
-    if kind == "multipart/form-data":
-        declared = request.headers.get("content-length")
-        if declared is not None and declared.isdigit() and int(declared) > settings.max_body_bytes:
-            raise PayloadTooLarge(
-                f"the body is {declared} bytes; at most "
-                f"{settings.max_body_bytes} are taken (MMITF_MAX_BODY_BYTES)"
-            )
-        try:
-            form = await request.form(
-                max_files=2, max_fields=8, max_part_size=settings.max_body_bytes
-            )
-        except ClientDisconnect as exc:
-            raise ClientGone("the client disconnected while it sent the body") from exc
-        except Exception as exc:  # python-multipart's and Starlette's parse errors
-            raise BadRequest(f"the multipart body cannot be read: {exc}") from exc
-        try:  # the form's files are closed however this ends
-            data, objects, chosen, k = await _read_form(form, settings.max_body_bytes)
-        finally:
-            await form.close()
-        chosen, k = model or chosen, top_k or k
-    elif kind in _IMAGE_TYPES:
-        data = await read_body(request.scope, request.receive, settings.max_body_bytes)
-        objects, chosen, k = None, model, top_k
-    else:
-        raise UnsupportedMedia(
-            f"content type {kind or '(none)'!r} is not taken: send application/json, "
-            "multipart/form-data, image/jpeg or image/png"
+    if kind == "application/json":
+        return await _keypoints(request, params, admitted)
+    if kind in FRAME_TYPES:
+        return await _frame(request, kind, params, admitted)
+    raise UnsupportedMedia(
+        f"content type {kind or '(none)'!r} is not taken: send application/json, "
+        "multipart/form-data, image/jpeg or image/png"
+    )
+
+
+async def _keypoints(request: Request, params: PredictParams, admitted: Admitted) -> Response:
+    if wants_drawing(request, params):
+        raise InvalidInput(
+            "annotate draws on an image: send a JPEG or PNG frame, or leave annotate out",
+            code="annotate_needs_image",
         )
-    args = (data, objects, k, chosen, deadline, disconnected(request.receive), wanted, scene)
-    if not drawn:
+    data = await body(request, state_of(request).settings.max_body_bytes)
+    try:
+        req = PredictRequest.model_validate(loads(data, "the body"))
+    except ValidationError as exc:
+        raise InvalidInput(_describe(exc.errors())) from exc
+    gone = disconnected(request.receive)
+    result = await admitted.pipeline.predict_keypoints(req, params.model, admitted.deadline, gone)
+    return Response(orjson.dumps(result), media_type="application/json")
+
+
+async def _frame(
+    request: Request, kind: str, params: PredictParams, admitted: Admitted
+) -> Response:
+    """A frame: multipart with its objects, or a raw JPEG / PNG body."""
+    limit = state_of(request).settings.max_body_bytes
+    if kind == "multipart/form-data":
+        fields = await form(request, limit, max_files=2, max_fields=8)
+        try:  # the form's files are closed however this ends
+            data, objects, chosen, k = await _read_form(fields, limit)
+        finally:
+            await fields.close()
+        chosen, k = params.model or chosen, params.top_k or k
+    else:
+        data, objects, chosen, k = await body(request, limit), None, params.model, params.top_k
+    args = (data, objects, k, chosen, admitted.deadline, disconnected(request.receive),
+            _queries(params.queries), params.scene)  # fmt: skip
+    pipeline = admitted.pipeline
+    if not wants_drawing(request, params):
         result = await pipeline.predict_image(*args)
         return Response(orjson.dumps(result), media_type="application/json")
     result, jpeg = await pipeline.predict_image_annotated(*args)

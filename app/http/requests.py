@@ -1,50 +1,38 @@
-"""``POST /predict`` before routing: a request's head read from the ASGI scope, a refusal decided
-from it (the early shed), and a keypoints body (JSON) served from here, straight off the ASGI
-connection (``app/http/front.py``); frames are served there too, by the route's own function
-(``app/http/predict.py``, whose route documents the operation and reads its head with the same
-functions).
+"""Reading a request: its head (headers, query parameters, the deadline) and its body.
 
-Why a keypoints request skips the framework: at 32 concurrent requests on one core, Starlette's
-and FastAPI's routing, request objects, dependency resolution and exception middleware took
-about 30 % of the event loop's time per request (py-spy, ``docs/benchmarks.md``), more than the
-parsing, validation and features together. Everything a client sees is the same: the errors and
-their bodies (``app.errors.send_error``), the 499 of a client gone, the limits and checks.
+Every body is read through :func:`limited`, the one place that holds it to
+``MMITF_MAX_BODY_BYTES``: a 413 from the declared length before anything is read, or once the
+bytes read pass it (a chunked body declares none). A client that disconnects while it sends the
+body is :class:`~app.errors.ClientGone`. (The framework's own limit, ``FastAPI(max_body_size=)``,
+answers a declared length over it in plain text, whatever the route answers.)
 """
 
 from __future__ import annotations
 
 import json
-import logging
-import time
 from collections.abc import Awaitable, Callable
-from typing import Annotated, Any
+from typing import Annotated, Any, TypeVar
 
 import orjson
-from pydantic import Field, TypeAdapter, ValidationError
-from starlette.datastructures import QueryParams
-from starlette.types import Receive, Scope
+from pydantic import BaseModel, Field, TypeAdapter, ValidationError
+from starlette.datastructures import FormData, QueryParams
+from starlette.requests import ClientDisconnect, Request
+from starlette.types import Message, Receive, Scope
 
-from app.errors import (
-    BadRequest,
-    ClientGone,
-    DeadlineExceeded,
-    InvalidInput,
-    PayloadTooLarge,
-    ServiceError,
-    Unavailable,
-    _describe,
-)
-from app.http.deps import ready_pipeline
-from app.schemas import PredictParams, PredictRequest
-
-log = logging.getLogger("mmitf")
+from app.errors import BadRequest, ClientGone, InvalidInput, PayloadTooLarge, _describe
 
 DEADLINE_HEADER = "x-request-deadline-ms"
-DEADLINE_TEXT = "serve within this many ms, or answer 504"
-DEADLINE = TypeAdapter(Annotated[float, Field(gt=0, allow_inf_nan=False)])
+# a deadline under a millisecond cannot be met by any network service, and one past an hour is
+# no deadline (nothing waits that long in a queue): both are the client's mistake, a 422
+DEADLINE_MIN_MS, DEADLINE_MAX_MS = 1, 3_600_000
+DEADLINE_TEXT = (
+    f"serve within this many ms ({DEADLINE_MIN_MS} to {DEADLINE_MAX_MS:,}), or answer 504"
+)
+DEADLINE = TypeAdapter(
+    Annotated[float, Field(ge=DEADLINE_MIN_MS, le=DEADLINE_MAX_MS, allow_inf_nan=False)]
+)
 _DEADLINE_KEY = DEADLINE_HEADER.encode()
-_NO_PARAMS = PredictParams()
-_JSON_HEADERS = (b"content-type", b"application/json")
+P = TypeVar("P", bound=BaseModel)
 
 
 def header(scope: Scope, name: bytes) -> str | None:
@@ -59,53 +47,81 @@ def content_type(scope: Scope) -> str:
     return (header(scope, b"content-type") or "").split(";")[0].strip().lower()
 
 
-def params(scope: Scope) -> tuple[PredictParams, float | None]:
-    """The query parameters and the deadline header, checked (422 naming the parameter).
+def query(scope: Scope, model: type[P], empty: P) -> P:
+    """The query parameters as ``model`` (a 422 naming the parameter); ``empty`` when there are
+    none, as robots mostly send (validated once, not per request)."""
+    raw = scope.get("query_string")
+    if not raw:
+        return empty
+    try:
+        return model.model_validate(dict(QueryParams(raw)))
+    except ValidationError as exc:
+        errors = [{**e, "loc": ("query", *e["loc"])} for e in exc.errors()]
+        raise InvalidInput(_describe(errors)) from exc
 
-    Parsed here rather than declared to FastAPI, which validates each declared parameter on its
-    own even when a request sends none, as robots mostly do (``bench/overheads.py`` times
-    both)."""
-    parsed = _NO_PARAMS
-    if query := scope.get("query_string"):
-        try:
-            parsed = PredictParams.model_validate(dict(QueryParams(query)))
-        except ValidationError as exc:
-            errors = [{**e, "loc": ("query", *e["loc"])} for e in exc.errors()]
-            raise InvalidInput(_describe(errors)) from exc
+
+def deadline_parameter(text: str = DEADLINE_TEXT) -> dict[str, Any]:
+    """The header as an OpenAPI parameter, from the constraint :func:`deadline_ms` checks: every
+    route that reads the header declares it so."""
+    schema = {**DEADLINE.json_schema(), "description": text}
+    return {"name": DEADLINE_HEADER, "in": "header", "required": False, "schema": schema,
+            "description": text}  # fmt: skip
+
+
+def deadline_ms(scope: Scope) -> float | None:
+    """``X-Request-Deadline-Ms``, checked (a 422 naming the header), or ``None`` when absent: the
+    one reading of it, for every route that takes it."""
     raw = header(scope, _DEADLINE_KEY)
     if raw is None:
-        return parsed, None
+        return None
     try:
-        return parsed, DEADLINE.validate_python(raw, strict=False)
+        return DEADLINE.validate_python(raw, strict=False)
     except ValidationError as exc:
         errors = [{**e, "loc": ("header", DEADLINE_HEADER)} for e in exc.errors()]
         raise InvalidInput(_describe(errors)) from exc
 
 
-def wants_drawing(scope: Scope, parsed: PredictParams) -> bool:
-    """``annotate=true``, or an ``Accept`` that takes a JPEG and not JSON."""
-    accept = header(scope, b"accept") or ""
-    return parsed.annotate or ("image/jpeg" in accept and "application/json" not in accept)
-
-
-async def read_body(scope: Scope, receive: Receive, limit: int) -> bytes:
-    declared = header(scope, b"content-length")
+def limited(request: Request, limit: int) -> Request:
+    """``request`` whose body is held to ``limit`` bytes (see the module)."""
+    declared = header(request.scope, b"content-length")
     if declared is not None and declared.isdigit() and int(declared) > limit:
         raise PayloadTooLarge(
             f"the body is {declared} bytes; at most {limit} are taken (MMITF_MAX_BODY_BYTES)"
         )
-    chunks, size = [], 0
-    while True:
+    size = 0
+    receive = request.receive
+
+    async def counted() -> Message:
+        nonlocal size
         message = await receive()
-        if message["type"] == "http.disconnect":
-            raise ClientGone("the client disconnected while it sent the body")
-        chunk = message.get("body", b"")
-        size += len(chunk)
+        size += len(message.get("body", b""))
         if size > limit:
             raise PayloadTooLarge(f"the body is over {limit} bytes (MMITF_MAX_BODY_BYTES)")
-        chunks.append(chunk)
-        if not message.get("more_body", False):
-            return b"".join(chunks)
+        return message
+
+    return Request(request.scope, counted)
+
+
+async def body(request: Request, limit: int) -> bytes:
+    """The whole body, at most ``limit`` bytes."""
+    try:
+        return await limited(request, limit).body()
+    except ClientDisconnect as exc:
+        raise ClientGone("the client disconnected while it sent the body") from exc
+
+
+async def form(request: Request, limit: int, *, max_files: int, max_fields: int) -> FormData:
+    """The multipart body, at most ``limit`` bytes in all (a 400 when it cannot be parsed)."""
+    try:
+        return await limited(request, limit).form(
+            max_files=max_files, max_fields=max_fields, max_part_size=limit
+        )
+    except ClientDisconnect as exc:
+        raise ClientGone("the client disconnected while it sent the body") from exc
+    except PayloadTooLarge:
+        raise
+    except Exception as exc:  # python-multipart's and Starlette's parse errors
+        raise BadRequest(f"the multipart body cannot be read: {exc}") from exc
 
 
 def loads(data: bytes | str, what: str) -> Any:
@@ -149,53 +165,3 @@ def disconnected(receive: Receive) -> Callable[[], Awaitable[None]]:
                 return
 
     return wait
-
-
-def shed_early(scope: Scope, state: Any) -> ServiceError | None:
-    """The 503 a ``POST /predict`` would get from the batching queue's admission, decided from
-    the request's head alone, before routing, body or validation: under overload most requests
-    are refused, and a refusal must cost a fraction of a served request, or refusing them
-    would itself take the CPU the admitted ones need (``tests/test_faults.py``). ``None``: let
-    the request go on (not started, draining, another model asked for by name, a malformed
-    deadline: it is answered those with their own errors)."""
-    predictor = state.predictor
-    if (
-        predictor is None
-        or not state.ready
-        or state.draining
-        or scope["method"] != "POST"
-        or b"model=" in scope.get("query_string", b"")
-    ):
-        return None
-    ms = state.settings.deadline_ms
-    if (raw := header(scope, _DEADLINE_KEY)) is not None:
-        try:
-            ms = float(raw)
-        except ValueError:
-            return None
-        if not 0 < ms < float("inf"):
-            return None
-    try:
-        predictor.admit(None, 1, time.monotonic() + ms / 1000.0)
-    except (Unavailable, DeadlineExceeded) as err:
-        return err
-    return None
-
-
-async def keypoints_answer(state: Any, scope: Scope, receive: Receive) -> bytes:
-    """The JSON answer to a keypoints body (the one implementation: the route calls it too)."""
-    pipeline = ready_pipeline(state)
-    parsed, deadline_ms = params(scope)
-    deadline = pipeline.deadline(deadline_ms)
-    if wants_drawing(scope, parsed):
-        raise InvalidInput(
-            "annotate draws on an image: send a JPEG or PNG frame, or leave annotate out",
-            code="annotate_needs_image",
-        )
-    body = await read_body(scope, receive, state.settings.max_body_bytes)
-    try:
-        req = PredictRequest.model_validate(loads(body, "the body"))
-    except ValidationError as exc:
-        raise InvalidInput(_describe(exc.errors())) from exc
-    result = await pipeline.predict_keypoints(req, parsed.model, deadline, disconnected(receive))
-    return orjson.dumps(result)

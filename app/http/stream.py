@@ -43,140 +43,78 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-import statistics
 import time
-from collections import deque
-from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
 from typing import Any
 
-import orjson
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
-from app.errors import InvalidInput, PayloadTooLarge, ServiceError
-from app.events import EventTracker
+from app.errors import InvalidInput, PayloadTooLarge, ServiceError, Unavailable, internal
 from app.http import stream_messages
-from app.http.auth import AUTH_SCOPE_KEY, TokenBucket, websocket_authenticated
+from app.http.auth import (
+    AUTH_SCOPE_KEY,
+    KEY_SCOPE_KEY,
+    Guard,
+    TokenBucket,
+    TooManyRequests,
+    websocket_authenticated,
+)
+from app.http.errors import error_response
+from app.http.stream_connection import Connection, Frame
 from app.pipeline import Pipeline
 from app.scene import build_scene, ms, new_timings, objects_from_request
-from app.schemas import ObjectIn, PredictRequest
+from app.schemas import PredictRequest
 from app.state import ServiceState
-from app.vision.detection_cache import SceneObjects
 from app.vision.finders import HandFinder, decode_and_detect
-from app.vision.hands import HandDetector
 
 router = APIRouter(tags=["stream"])
 log = logging.getLogger("mmitf")
-
-
-# A connection keeps up when its last KEEP_UP_WINDOW frames (1 s at 30 fps) took, on average,
-# less than KEEP_UP_MARGIN of the time between the client's frames.
-KEEP_UP_WINDOW, KEEP_UP_MARGIN = 30, 0.9
-
-
-@dataclass
-class _Frame:
-    seq: int
-    data: bytes | None = None  # an encoded image
-    request: PredictRequest | None = None  # or keypoints
-    arrived: float = field(default_factory=time.monotonic)  # the events' clock
-
-
-@dataclass
-class _Connection:
-    ws: WebSocket
-    state: ServiceState
-    objects: list[ObjectIn] | None = None
-    model: str | None = None
-    top_k: int | None = None
-    seq: int = 0
-    dropped: int = 0
-    pending: deque[_Frame] = field(default_factory=deque)  # oldest first
-    arrived: deque[float] = field(default_factory=lambda: deque(maxlen=KEEP_UP_WINDOW))
-    took: deque[float] = field(default_factory=lambda: deque(maxlen=KEEP_UP_WINDOW))
-    wake: asyncio.Event = field(default_factory=asyncio.Event)
-    closed: bool = False
-    detector: HandDetector | None = None
-    max_hands: int | None = None  # the connection's own, below MMITF_MAX_HANDS; None: that
-    detector_hands: int | None = None  # the max_hands ``detector`` was made for
-    scene: SceneObjects | None = None  # the detector's objects, when the client sends none
-    events: EventTracker = field(default_factory=EventTracker)  # app/events.py
-    pending_events: list[dict[str, Any]] = field(default_factory=list)  # sent with the next
-    executor: ThreadPoolExecutor = field(
-        default_factory=lambda: ThreadPoolExecutor(max_workers=1, thread_name_prefix="stream")
-    )
-
-    async def send(self, message: dict[str, Any]) -> None:
-        await self.ws.send_text(orjson.dumps(message).decode())
-
-    async def error(self, err: ServiceError, seq: int | None = None) -> None:
-        self.state.metrics.stream_errors.labels(err.code).inc()
-        body: dict[str, Any] = {"type": "error", **err.body()}
-        if seq is not None:
-            body["seq"] = seq
-        await self.send(body)
-
-    def set_max_hands(self, max_hands: int | None) -> None:
-        """Track at most this many hands from the next frame on (``None``: ``MMITF_MAX_HANDS``).
-        MediaPipe fixes the count when its graph is made, so the next frame takes a new
-        instance (:func:`_process`)."""
-        self.max_hands = None if max_hands == self.state.settings.max_hands else max_hands
-
-    def keeps_up(self) -> bool:
-        """Whether the last ``KEEP_UP_WINDOW`` frames took less than ``KEEP_UP_MARGIN`` of the
-        time between the client's frames, on average (``False`` until 8 of each are known)."""
-        arrived, took = self.arrived, self.took
-        if len(arrived) < 8 or len(took) < 8:
-            return False
-        interval = (arrived[-1] - arrived[0]) / (len(arrived) - 1)
-        return statistics.fmean(took) < KEEP_UP_MARGIN * interval
-
-    def _trim(self) -> None:
-        """Drop the oldest waiting frames beyond what may wait: ``stream_backlog`` while the
-        connection keeps up, else only the newest."""
-        keep = self.state.settings.stream_backlog if self.keeps_up() else 1
-        while len(self.pending) > keep:
-            self.pending.popleft()
-            self.dropped += 1
-            self.state.metrics.stream_dropped.inc()
-
-    def offer(self, frame: _Frame, now: float | None = None) -> None:
-        """A frame from the client, to wait for the worker (see the module's doc)."""
-        self.arrived.append(time.perf_counter() if now is None else now)
-        self.pending.append(frame)
-        self._trim()
-        self.wake.set()
-
-    def take(self) -> _Frame | None:
-        """The next frame to process, oldest first, of those still worth it."""
-        self._trim()  # the connection may have stopped keeping up since they came
-        return self.pending.popleft() if self.pending else None
 
 
 @router.websocket("/stream")
 async def stream(ws: WebSocket) -> None:
     """A camera's frames in, a prediction per processed frame out (see the module's doc)."""
     state: ServiceState = ws.app.state.service
-    await ws.accept()
-    guard = ws.scope.get(AUTH_SCOPE_KEY)
-    key_name = None if guard is None else await websocket_authenticated(ws, guard)
-    if guard is not None and key_name is None:
-        state.metrics.rejected.labels("unauthorized").inc()
-        await ws.close(code=1008, reason="unauthorized: send the API key in a header, or as "
-                       'the first message {"type": "auth", "key": ...}')  # fmt: skip
-        return
-    if state.draining or not state.ready or state.pipeline is None:
-        await ws.close(code=1013, reason="the service is not ready")  # try again later
-        return
-    if guard is not None and key_name is not None and not guard.claim_stream(key_name):
-        await ws.close(code=1013, reason="this key's streams are open, the most it may "
-                       "(MMITF_STREAMS_PER_KEY); try again later")  # fmt: skip
+    guard = state.guard
+    key_name: str | None = ws.scope.get(KEY_SCOPE_KEY)
+    by_message = bool(ws.scope.get(AUTH_SCOPE_KEY))  # keys are asked for; the handshake had none
+    who = None if guard is None or by_message else guard.identity(ws.scope, key_name)
+    if guard is not None and who is not None and not guard.claim_stream(who):
+        state.metrics.rejected.labels("streams_per_key").inc()
+        await ws.send_denial_response(error_response(_too_many_streams(guard, key_name)))
         return
     try:
+        await ws.accept()
+        if by_message:
+            assert guard is not None  # (it marks the handshake)
+            key_name = await websocket_authenticated(ws, guard)
+            if key_name is None:
+                state.metrics.rejected.labels("unauthorized").inc()
+                await ws.close(code=1008, reason="unauthorized: send the API key in a header, or "
+                               'as the first message {"type": "auth", "key": ...}')  # fmt: skip
+                return
+            if not guard.claim_stream(key_name):
+                state.metrics.rejected.labels("streams_per_key").inc()
+                reason = _too_many_streams(guard, key_name).message + "; try again later"
+                await ws.close(code=1013, reason=reason)
+                return
+            who = key_name
+        try:
+            state.serving()
+        except Unavailable:
+            await ws.close(code=1013, reason="the service is not ready")  # try again later
+            return
         await _serve(ws, state)
     finally:
-        if guard is not None and key_name is not None:
-            guard.release_stream(key_name)
+        if guard is not None and who is not None:
+            guard.release_stream(who)
+
+
+def _too_many_streams(guard: Guard, key_name: str | None) -> TooManyRequests:
+    return TooManyRequests(
+        f"{guard.streams_per_key} streams are open for this {'key' if key_name else 'client'}, "
+        "the most it may (MMITF_STREAMS_PER_KEY)",
+        1,
+    )
 
 
 async def _serve(ws: WebSocket, state: ServiceState) -> None:
@@ -186,7 +124,7 @@ async def _serve(ws: WebSocket, state: ServiceState) -> None:
         await ws.close(code=1013, reason=f"{limit} streams are open, the most served "
                                          "(MMITF_MAX_STREAMS); try again later")  # fmt: skip
         return
-    conn, pipeline = _Connection(ws, state), state.pipeline
+    conn, pipeline = Connection(ws, state), state.pipeline
     assert pipeline is not None  # ready (checked by the caller)
     state.streams.add(ws)
     worker = asyncio.create_task(_work(conn, pipeline))
@@ -207,7 +145,7 @@ async def _serve(ws: WebSocket, state: ServiceState) -> None:
         conn.executor.shutdown(wait=False)
 
 
-async def _read(conn: _Connection) -> None:
+async def _read(conn: Connection) -> None:
     rate = conn.state.settings.stream_max_rate
     # the rate, in bursts of a quarter second's; past it a flood: over twice it for a second
     pace, flood = TokenBucket(rate, rate / 4), TokenBucket(rate, rate)
@@ -242,7 +180,7 @@ async def _read(conn: _Connection) -> None:
                 await conn.error(err)
             continue
         if data is not None:
-            conn.offer(_Frame(seq=conn.seq, data=data))
+            conn.offer(Frame(seq=conn.seq, data=data))
             conn.seq += 1
             continue
         if text is None:
@@ -253,11 +191,11 @@ async def _read(conn: _Connection) -> None:
             await conn.error(err)
 
 
-def _handle_text(conn: _Connection, text: str) -> None:
+def _handle_text(conn: Connection, text: str) -> None:
     served = conn.state.predictor.models if conn.state.predictor else {}
     message = stream_messages.parse(text, conn.state.settings, served)
     if isinstance(message, PredictRequest):
-        conn.offer(_Frame(seq=conn.seq, request=message))
+        conn.offer(Frame(seq=conn.seq, request=message))
         conn.seq += 1
     elif isinstance(message, stream_messages.Config):
         conn.model, conn.top_k = message.model, message.top_k
@@ -268,7 +206,7 @@ def _handle_text(conn: _Connection, text: str) -> None:
         conn.pending_events += conn.events.reset_objects()
 
 
-async def _work(conn: _Connection, pipeline: Pipeline) -> None:
+async def _work(conn: Connection, pipeline: Pipeline) -> None:
     while not conn.closed:
         frame = conn.take()
         if frame is None:
@@ -284,7 +222,7 @@ async def _work(conn: _Connection, pipeline: Pipeline) -> None:
             continue
         except Exception as exc:  # a bug of ours: this frame fails, the stream goes on
             log.exception("stream frame %d failed", frame.seq)
-            await conn.error(ServiceError(f"internal error: {type(exc).__name__}"), seq=frame.seq)
+            await conn.error(internal(exc), seq=frame.seq)
             continue
         conn.state.metrics.stream_frames.inc()
         events, conn.pending_events = conn.pending_events, []
@@ -302,7 +240,7 @@ async def _work(conn: _Connection, pipeline: Pipeline) -> None:
         conn.took.append(time.perf_counter() - start)
 
 
-def _take_detector(conn: _Connection, hands: HandFinder) -> None:
+def _take_detector(conn: Connection, hands: HandFinder) -> None:
     """The connection's detector for its ``max_hands`` (one it had for another count goes back
     first), set on the connection's thread, as the only place besides
     :func:`_release_detector`: a take still running when the client goes away is seen by the
@@ -313,18 +251,20 @@ def _take_detector(conn: _Connection, hands: HandFinder) -> None:
     conn.detector_hands = wanted
 
 
-def _release_detector(conn: _Connection, hands: HandFinder) -> None:
+def _release_detector(conn: Connection, hands: HandFinder) -> None:
     """The connection's detector, if any, goes back (closed, the spares refilled)."""
     detector, conn.detector = conn.detector, None
     if detector is not None:
         hands.release_stream_detector(detector)
 
 
-async def _process(conn: _Connection, pipeline: Pipeline, frame: _Frame) -> dict[str, Any]:
+async def _process(conn: Connection, pipeline: Pipeline, frame: Frame) -> dict[str, Any]:
     settings = conn.state.settings
     if frame.request is not None:
         whole = frame.request.model_copy(update={"top_k": None})  # ranked whole for the events
-        return await pipeline.predict_keypoints(whole, conn.model, pipeline.deadline(None))
+        deadline = pipeline.deadline(None)
+        pipeline.predictor.admit(conn.model or whole.model, 1, deadline)  # the frame's admission
+        return await pipeline.predict_keypoints(whole, conn.model, deadline)
     assert frame.data is not None
     start = time.perf_counter()
     chosen = pipeline.predictor.model(conn.model)
@@ -345,6 +285,7 @@ async def _process(conn: _Connection, pipeline: Pipeline, frame: _Frame) -> dict
     # from here: the stream's own MediaPipe instance, made for its first frame (≈0.2 s, seconds
     # when several streams start at once on one core), is no part of a frame's time to serve
     deadline = pipeline.deadline(None)
+    pipeline.predictor.admit(chosen.name, 1, deadline)  # the frame's admission
 
     # one hop to the connection's thread for both
     decoded, found, decode_s, took = await loop.run_in_executor(

@@ -2,32 +2,32 @@
 (``app/inference/tensors.py``
 says what each model takes and gives). Every request goes through the same batching queues,
 deadlines (``X-Request-Deadline-Ms``, or the request's ``parameters.timeout`` in µs) and limits
-as ``/predict``; errors are the protocol's ``{"error": "..."}`` with the service's status
+as ``/predict``; errors are the protocol's ``{"error": "..."}`` (``app/http/errors.py`` renders
+every error under ``/v2/`` so) with the service's status
 (400 a malformed request, 404 an unknown model or version, 413, 422 an unusable tensor, 503
 with ``Retry-After``, 504)."""
 
 from __future__ import annotations
 
-from collections.abc import Awaitable, Callable
 from typing import Any
 
 import numpy as np
-import orjson
 from fastapi import APIRouter, Request, Response
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, Field, ValidationError
-from starlette.types import Receive, Scope
 
-from app.errors import ClientGone, InvalidInput, ServiceError, _describe
-from app.http.deps import ready_pipeline
-from app.http.requests import disconnected, header, params, read_body
+from app.errors import InvalidInput, ServiceError, _describe
+from app.http.admission import admit
+from app.http.deps import state_of
+from app.http.errors import ServiceRoute
+from app.http.requests import DEADLINE_TEXT, body, deadline_parameter, disconnected, header
 from app.inference import tensors as oip
 from app.inference.engine import LoadedModel
 from app.pipeline import Pipeline
 from app.schemas import PredictRequest
 from app.state import ServiceState
 
-router = APIRouter(prefix="/v2", tags=["open inference protocol"])
+router = APIRouter(prefix="/v2", tags=["open inference protocol"], route_class=ServiceRoute)
 
 
 class NotFound(ServiceError):
@@ -56,7 +56,7 @@ class V2RequestedOutput(BaseModel):
 class V2InferRequest(BaseModel):
     id: str | None = None
     parameters: dict[str, Any] | None = None
-    inputs: list[V2Tensor]
+    inputs: list[V2Tensor] = Field(min_length=1)  # tensors.parse refuses none (400)
     outputs: list[V2RequestedOutput] | None = None
 
 
@@ -94,28 +94,9 @@ ERRORS: dict[int | str, dict[str, Any]] = {
 }
 
 
-def _error(err: ServiceError) -> JSONResponse:
-    return JSONResponse({"error": err.message}, status_code=err.status, headers=err.headers())
-
-
-async def _protocol(work: Callable[[], Awaitable[Response]]) -> Response:
-    """``work``'s response, or its error in the protocol's shape (a client gone: a 499)."""
-    try:
-        return await work()
-    except ServiceError as err:
-        return _error(err)
-    except ClientGone:
-        return Response(status_code=499)
-
-
-def _state(request: Request) -> ServiceState:
-    state: ServiceState = request.app.state.service
-    return state
-
-
 def _resolve(state: ServiceState, name: str, version: str | None) -> tuple[LoadedModel, bool]:
     """The loaded model a V2 name means, and whether it is its keypoints model."""
-    predictor = ready_pipeline(state).predictor
+    predictor = state.serving().predictor
     base, keypoints = name, False
     if name not in predictor.models and name.endswith(oip.KEYPOINTS_SUFFIX):
         base, keypoints = name[: -len(oip.KEYPOINTS_SUFFIX)], True
@@ -151,7 +132,7 @@ async def live() -> dict[str, bool]:
 
 @router.get("/health/ready", summary="Server ready", responses={503: {"model": V2Error}})
 async def ready(request: Request) -> Response:
-    state = _state(request)
+    state = state_of(request)
     if state.status != "ready":
         return JSONResponse({"ready": False}, status_code=503, headers={"Retry-After": "1"})
     return JSONResponse({"ready": True})
@@ -160,17 +141,17 @@ async def ready(request: Request) -> Response:
 @router.get("/models/{name}", summary="Model metadata", response_model=V2ModelMetadata,
             responses=ERRORS)  # fmt: skip
 async def model_metadata(request: Request, name: str) -> Response:
-    return await _protocol(lambda: _metadata(request, name, None))
+    return _metadata(request, name, None)
 
 
 @router.get("/models/{name}/versions/{version}", summary="Model metadata, one version",
             response_model=V2ModelMetadata, responses=ERRORS)  # fmt: skip
 async def model_version_metadata(request: Request, name: str, version: str) -> Response:
-    return await _protocol(lambda: _metadata(request, name, version))
+    return _metadata(request, name, version)
 
 
-async def _metadata(request: Request, name: str, version: str | None) -> Response:
-    state = _state(request)
+def _metadata(request: Request, name: str, version: str | None) -> Response:
+    state = state_of(request)
     model, keypoints = _resolve(state, name, version)
     platform = "mmitf_keypoints" if keypoints else "onnxruntime_onnx"
     sig = _signature(state, model, keypoints)
@@ -179,17 +160,17 @@ async def _metadata(request: Request, name: str, version: str | None) -> Respons
 
 @router.get("/models/{name}/ready", summary="Model ready", responses=ERRORS)
 async def model_ready(request: Request, name: str) -> Response:
-    return await _protocol(lambda: _ready(request, name, None))
+    return _ready(request, name, None)
 
 
 @router.get("/models/{name}/versions/{version}/ready", summary="Model ready, one version",
             responses=ERRORS)  # fmt: skip
 async def model_version_ready(request: Request, name: str, version: str) -> Response:
-    return await _protocol(lambda: _ready(request, name, version))
+    return _ready(request, name, version)
 
 
-async def _ready(request: Request, name: str, version: str | None) -> Response:
-    _resolve(_state(request), name, version)  # 503 unless ready, 404 unless served
+def _ready(request: Request, name: str, version: str | None) -> Response:
+    _resolve(state_of(request), name, version)  # 503 unless ready, 404 unless served
     return JSONResponse({"name": name, "ready": True})
 
 
@@ -198,6 +179,10 @@ _INFER: dict[str, Any] = {
     "response_model": V2InferResponse,
     "responses": ERRORS,
     "openapi_extra": {
+        # read by admit() as /predict reads it; it wins over the request's parameters.timeout
+        "parameters": [
+            deadline_parameter(DEADLINE_TEXT + "; it takes precedence over parameters.timeout")
+        ],
         "requestBody": {
             "required": True,
             "content": {
@@ -208,81 +193,55 @@ _INFER: dict[str, Any] = {
                     "in Inference-Header-Content-Length), then the raw tensors",
                 },
             },
-        }
+        },
     },
 }
 
 
 @router.post("/models/{name}/infer", **_INFER)
 async def infer(request: Request, name: str) -> Response:
-    return _response(*await answer_infer(_state(request), request.scope, request.receive, name))
+    return await _infer(request, name, None)
 
 
 @router.post("/models/{name}/versions/{version}/infer", **_INFER)
 async def infer_version(request: Request, name: str, version: str) -> Response:
-    state, scope, receive = _state(request), request.scope, request.receive
-    return _response(*await answer_infer(state, scope, receive, name, version))
-
-
-def _response(status: int, body: bytes, headers: list[tuple[bytes, bytes]]) -> Response:
-    r = Response(body, status_code=status)
-    r.raw_headers = [*headers, (b"content-length", str(len(body)).encode())]
-    return r
-
-
-INFER_ROUTE = "/v2/models/{name}/infer"
-
-
-def infer_target(path: str) -> tuple[str, str | None] | None:
-    """The model and version of an infer path (``/v2/models/{name}[/versions/{v}]/infer``)."""
-    if not (path.startswith("/v2/models/") and path.endswith("/infer")):
-        return None
-    parts = path[len("/v2/models/") : -len("/infer")].split("/")
-    if len(parts) == 1 and parts[0]:
-        return parts[0], None
-    if len(parts) == 3 and parts[1] == "versions" and parts[0] and parts[2]:
-        return parts[0], parts[2]
-    return None
-
-
-async def answer_infer(
-    state: ServiceState, scope: Scope, receive: Receive, name: str, version: str | None = None
-) -> tuple[int, bytes, list[tuple[bytes, bytes]]]:
-    """An infer request's answer: its status, body and headers (errors in the protocol's shape,
-    a client gone a bodiless 499). The one implementation: ``app/http/requests.py``'s front
-    serves infer requests with it before the routing, the routes above when called directly."""
-    try:
-        return await _infer(state, scope, receive, name, version)
-    except ServiceError as err:
-        headers = [(k.lower().encode(), v.encode()) for k, v in err.headers().items()]
-        return err.status, orjson.dumps({"error": err.message}), [_JSON, *headers]
-    except ClientGone:
-        return 499, b"", []
+    return await _infer(request, name, version)
 
 
 _JSON = (b"content-type", b"application/json")
 
 
-async def _infer(
-    state: ServiceState, scope: Scope, receive: Receive, name: str, version: str | None
-) -> tuple[int, bytes, list[tuple[bytes, bytes]]]:
+async def _infer(request: Request, name: str, version: str | None) -> Response:
+    """An infer request: admitted from its head (``app/http/admission.py``), its tensors parsed
+    and checked against the model's signature (``app/inference/tensors.py``), then served by
+    the model's queue: ``{name}-keypoints`` as ``/predict`` serves keypoints, ``{name}`` by
+    its graph's own queue."""
+    state, scope = state_of(request), request.scope
     model, keypoints = _resolve(state, name, version)
-    pipeline = ready_pipeline(state)
-    _, deadline_ms = params(scope)
-    body = await read_body(scope, receive, state.settings.max_body_bytes)
+    admitted = admit(state, scope, model.name, tensors=not keypoints)
     sig = _signature(state, model, keypoints)
-    req = oip.parse(body, header(scope, oip.HEADER_LENGTH.encode()), sig)
-    deadline = pipeline.deadline(deadline_ms if deadline_ms is not None else req.timeout_ms)
-    gone = disconnected(receive)
+    data = await body(request, state.settings.max_body_bytes)
+    req = oip.parse(data, header(scope, oip.HEADER_LENGTH.encode()), sig)
+    deadline = admitted.deadline
+    if admitted.header_ms is None and req.timeout_ms is not None:  # the header wins
+        deadline = admitted.pipeline.deadline(req.timeout_ms)
+    pipeline, gone = admitted.pipeline, disconnected(request.receive)
     if keypoints:
         results = await _keypoints(pipeline, model, req.tensors, deadline, gone)
     else:
         results, _ = await pipeline.predictor.infer_tensors(model.name, req.tensors, deadline, gone)
     payload, head = oip.encode(name, model.version, req, results, sig)
-    if head is None:
-        return 200, payload, [_JSON]
-    return 200, payload, [(b"content-type", b"application/octet-stream"),
-                          (b"inference-header-content-length", str(head).encode())]  # fmt: skip
+    headers = (
+        [_JSON]
+        if head is None
+        else [
+            (b"content-type", b"application/octet-stream"),
+            (b"inference-header-content-length", str(head).encode()),
+        ]
+    )
+    response = Response(payload)
+    response.raw_headers = [*headers, (b"content-length", str(len(payload)).encode())]
+    return response
 
 
 async def _keypoints(

@@ -10,9 +10,11 @@ thread so the event loop keeps serving). Its promises (``shared/DESIGN.md``):
   and waits up to ``max_wait_ms`` for more only when that pays, i.e. when items were arriving while
   the previous batch ran (under load); at low load a lone request goes straight in;
 - admission by the expected wait (the units ahead times the measured cost of one,
-  :class:`~app.inference.worker.UnitCost`, and the event loop's lag): over the request's deadline or
-  ``max_queue_wait_ms``, :class:`Overloaded` at once, so the caller can retry elsewhere now;
-- a request gets :class:`DeadlineExceeded` when its deadline passes, whether it still waits
+  :class:`~app.inference.worker.UnitCost`, and the event loop's lag), :meth:`Batcher.admit`:
+  over the request's deadline or ``max_queue_wait_ms``, :class:`Overloaded` at once, so the
+  caller can retry elsewhere now; asked once per request, by whoever takes it, before it spends
+  any work on it (``submit`` then only holds to the bound);
+- a request gets :class:`Expired` when its deadline passes, whether it still waits
   (it is then never run) or its batch runs too long (its result is dropped); one whose caller
   has gone (its future cancelled) is dropped before inference;
 - results are set only on futures still waiting; an exception in the batch function fails every
@@ -34,14 +36,14 @@ import functools
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
 from typing import Any, Generic, TypeVar
 
+from app.inference.entries import Entry, deliver, expire, timed
 from app.inference.queue_contract import (
     BatcherError,
     BatchObserver,
-    DeadlineExceeded,
     Draining,
+    Expired,
     Overloaded,
     QueueFull,
     Stalled,
@@ -51,46 +53,6 @@ from app.inference.worker import UnitCost, Worker
 
 T = TypeVar("T")
 R = TypeVar("R")
-
-
-def _deliver(batch: Sequence[_Entry[Any, Any]], outcome: Any, ok: bool) -> None:
-    """A batch's results, one to each caller still waiting, or its failure to all of them."""
-    if ok:
-        try:
-            count = len(outcome)
-        except TypeError:
-            count = -1
-        if count != len(batch):
-            outcome = RuntimeError(f"batch function gave {count} results for {len(batch)}")
-            ok = False
-    if not ok:  # (each entry's deadline timer is cancelled by its future's done callback)
-        for e in batch:
-            if not e.future.done():
-                e.future.set_exception(outcome)
-        return
-    for e, r in zip(batch, outcome, strict=True):
-        if not e.future.done():
-            e.future.set_result(r)
-
-
-@dataclass
-class _Entry(Generic[T, R]):
-    item: T
-    units: int
-    future: asyncio.Future[R]
-    deadline: float | None  # time.monotonic()
-    enqueued: float = field(default_factory=time.monotonic)
-    timer: asyncio.TimerHandle | None = None  # fails the future when the deadline passes
-    expired: bool = False
-    queued: bool = True  # counted in the queue's units
-
-
-def _expire(entry: _Entry[Any, Any], observer: BatchObserver) -> None:
-    """The deadline has passed: the caller gets its 504 now, queued or running."""
-    if not entry.future.done():
-        entry.expired = True
-        entry.future.set_exception(DeadlineExceeded("the request's deadline passed"))
-        observer.dropped("deadline", 1)
 
 
 class Batcher(Generic[T, R]):
@@ -121,13 +83,13 @@ class Batcher(Generic[T, R]):
         self._worker = worker or Worker("batcher")
         self._own_worker = worker is None
         self._observer: BatchObserver = observer or _NoObserver()
-        self._queue: deque[_Entry[T, R]] = deque()
+        self._queue: deque[Entry[T, R]] = deque()
         self._units = 0
         self._wake = asyncio.Event()
         self._task: asyncio.Task[None] | None = None
         self._accepting = False
         self._arrived_while_running = 0
-        self._inflight: list[_Entry[T, R]] = []
+        self._inflight: list[Entry[T, R]] = []
         self._inflight_units = 0
         self._cost = UnitCost()
         self.failures_in_row = 0  # batches whose function raised, since the last that did not
@@ -173,21 +135,28 @@ class Batcher(Generic[T, R]):
             ahead + self._inflight_units) * self._cost.seconds  # fmt: skip
         return self._worker.lag_s + queued
 
-    def admit(self, units: int = 1, deadline: float | None = None) -> None:
-        """Raise what ``submit`` would for ``units`` arriving now (:class:`Draining`,
-        :class:`Stalled`, :class:`QueueFull`, :class:`DeadlineExceeded`, :class:`Overloaded`):
-        a caller may ask before it spends work on a request that would be refused."""
+    def hold(self, units: int = 1, deadline: float | None = None) -> None:
+        """Raise what :meth:`submit` raises for ``units`` arriving now: the queue takes no work
+        (:class:`Draining`), a batch has stalled (:class:`Stalled`), the units would not fit
+        (:class:`QueueFull`), or the deadline has passed (:class:`Expired`)."""
         if not self._accepting:
             raise Draining("the service is shutting down" if self._task else "not started")
         if self.stalled:
             raise Stalled(f"a batch has run for {self.running_for_s:.1f} s, over {self.stall_s} s")
         if self._units + units > self.max_queue:
             raise QueueFull(f"the queue holds {self._units} of {self.max_queue}")
+        if deadline is not None and deadline <= time.monotonic():
+            raise Expired("the request's deadline had passed when it arrived")
+
+    def admit(self, units: int = 1, deadline: float | None = None) -> None:
+        """The admission decision for ``units`` arriving now, asked once per request by the
+        one who takes it (before any work is spent on it): what :meth:`hold` raises, and
+        :class:`Overloaded` when the expected wait (:meth:`expected_wait_s`) is longer than
+        the deadline leaves, or than ``max_queue_wait_ms``."""
+        self.hold(units, deadline)
         budget = self.max_queue_wait_s
         if deadline is not None:
             left = deadline - time.monotonic()
-            if left <= 0:
-                raise DeadlineExceeded("the request's deadline had passed when it arrived")
             budget = left if budget is None else min(budget, left)
         if budget is None:
             return
@@ -228,15 +197,16 @@ class Batcher(Generic[T, R]):
 
     def submit(self, item: T, *, deadline: float | None = None) -> asyncio.Future[R]:
         """Queue ``item``; its future gets the result or a :class:`BatcherError`. ``deadline`` is
-        a ``time.monotonic()`` instant. Raises what :meth:`admit` raises, at once."""
+        a ``time.monotonic()`` instant. Raises what :meth:`hold` raises, at once: whether to
+        take the request (:meth:`admit`) was decided before."""
         units = max(1, int(self._size_of(item)))
-        self.admit(units, deadline)
+        self.hold(units, deadline)
         loop = asyncio.get_running_loop()
         future: asyncio.Future[R] = loop.create_future()
-        entry = _Entry(item, units, future, deadline)
+        entry = Entry(item, units, future, deadline)
         if deadline is not None:
             entry.timer = loop.call_later(
-                max(0.0, deadline - time.monotonic()), _expire, entry, self._observer
+                max(0.0, deadline - time.monotonic()), expire, entry, self._observer
             )
         future.add_done_callback(functools.partial(self._settled_early, entry))
         self._queue.append(entry)
@@ -286,19 +256,22 @@ class Batcher(Generic[T, R]):
 
             # the callers get their results in the worker's own callback, so they answer a loop
             # step before this task goes on (≈30 µs of a request at one request a batch)
+            ran = [0.0]  # the batch function's own time, on the worker's thread
             try:
-                done = self._worker.run(self._fn, items, then=functools.partial(self._done, batch))
+                done = self._worker.run(
+                    timed, self._fn, items, ran, then=functools.partial(self._done, batch)
+                )
             except Exception as exc:  # the worker is closed
-                _deliver(batch, exc, False)
+                deliver(batch, exc, False)
             else:
                 with contextlib.suppress(Exception):  # delivered to the callers already
                     await done
             self._inflight, self._inflight_units = [], 0
             ended = time.monotonic()
-            self._observer.batch(len(batch), units, waits, ended - started)
+            self._observer.batch(len(batch), units, waits, ran[0])
             self._cost.ended(started, ended, units, more=bool(self._queue))
 
-    def _settled_early(self, entry: _Entry[T, R], _future: asyncio.Future[R]) -> None:
+    def _settled_early(self, entry: Entry[T, R], _future: asyncio.Future[R]) -> None:
         """Every entry's future, when done: its deadline timer cancelled; one answered while it
         still waits (its caller gone, or its deadline passed) leaves the count at once: the
         units ahead of a new request, and the depth metric, are what will run."""
@@ -309,21 +282,21 @@ class Batcher(Generic[T, R]):
             self._units -= entry.units
             self._observer.queue_depth(self._units)
 
-    def _done(self, batch: Sequence[_Entry[T, R]], outcome: Any, ok: bool) -> None:
+    def _done(self, batch: Sequence[Entry[T, R]], outcome: Any, ok: bool) -> None:
         """A batch's outcome: counted, then delivered to its callers."""
         whole = ok and hasattr(outcome, "__len__") and len(outcome) == len(batch)
         self.failures_in_row = 0 if whole else self.failures_in_row + 1
-        _deliver(batch, outcome, ok)
+        deliver(batch, outcome, ok)
 
-    def _dequeued(self, e: _Entry[T, R]) -> None:
+    def _dequeued(self, e: Entry[T, R]) -> None:
         if e.queued:
             e.queued = False
             self._units -= e.units
 
-    def _take(self) -> list[_Entry[T, R]]:
+    def _take(self) -> list[Entry[T, R]]:
         """Entries from the head of the queue, whole, up to ``max_batch_size`` units (a single
         entry larger than that forms a batch of its own)."""
-        batch: list[_Entry[T, R]] = []
+        batch: list[Entry[T, R]] = []
         units = 0
         while self._queue:
             e = self._queue[0]
@@ -336,9 +309,9 @@ class Batcher(Generic[T, R]):
         self._observer.queue_depth(self._units)
         return batch
 
-    async def _wait_for_more(self, batch: list[_Entry[T, R]]) -> list[_Entry[T, R]]:
+    async def _wait_for_more(self, batch: list[Entry[T, R]]) -> list[Entry[T, R]]:
         until = batch[0].enqueued + self.max_wait_s
-        more: list[_Entry[T, R]] = []
+        more: list[Entry[T, R]] = []
         units = sum(e.units for e in batch)
         while units < self.max_batch_size and self._accepting:
             left = until - time.monotonic()
@@ -358,7 +331,7 @@ class Batcher(Generic[T, R]):
         self._observer.queue_depth(self._units)
         return more
 
-    def _prune(self, batch: list[_Entry[T, R]]) -> list[_Entry[T, R]]:
+    def _prune(self, batch: list[Entry[T, R]]) -> list[Entry[T, R]]:
         """Drop entries whose caller has gone and fail those whose deadline has passed."""
         now = time.monotonic()
         kept = []
@@ -370,9 +343,7 @@ class Batcher(Generic[T, R]):
                 if e.timer is not None:
                     e.timer.cancel()
                 e.expired = True
-                e.future.set_exception(
-                    DeadlineExceeded("the request's deadline passed in the queue")
-                )
+                e.future.set_exception(Expired("the request's deadline passed in the queue"))
                 late += 1
             else:
                 kept.append(e)

@@ -287,10 +287,14 @@ class Predictor:
             return f"inference failing: the last batch of {', '.join(failing)} raised"
         return None
 
-    def admit(self, name: str | None, units: int, deadline: float) -> None:
-        """Refuse at once (503) what the queue would refuse, before any work is spent on it
-        (an unknown model is left to the request's own check, which names the models)."""
-        q = self.queues.get(name or self.default or "")
+    def admit(
+        self, name: str | None, units: int, deadline: float, *, tensors: bool = False
+    ) -> None:
+        """The admission decision (``Batcher.admit``) of ``name``'s queue, or of its graph's
+        own with ``tensors``: a 503 or 504 at once, before any work is spent on the request.
+        An unknown model is left to the request's own check, which names the models."""
+        queues = self.tensor_queues if tensors else self.queues
+        q = queues.get(name or self.default or "")
         try:
             if q is not None:
                 q.admit(units, deadline)
@@ -321,10 +325,9 @@ class Predictor:
         gone: Gone | None = None,
     ) -> TensorResult:  # fmt: skip
         """A graph's outputs for its inputs as a client sent them (checked against its
-        signature by :func:`app.inference.tensors.parse`), through the graph's own batching queue:
-        the
-        limits of a request are the service's (rows per batch, objects per frame), and every
-        row must have a token that is not padding."""
+        signature by :func:`app.inference.tensors.parse`), through the graph's own batching
+        queue: the limits of a request are the service's (rows per batch, objects per frame),
+        and every row must have a token that is not padding."""
         sig = self.signatures[name]
         first = sig.inputs[0]
         rows = int(tensors[first.name].shape[0]) if first.dims[:1] == ("B",) else 1
@@ -367,7 +370,7 @@ async def _queued(
 
 def _unavailable(exc: contract.BatcherError) -> ServiceError:
     """The queue's refusals as the service's errors."""
-    if isinstance(exc, contract.DeadlineExceeded):
+    if isinstance(exc, contract.Expired):
         return DeadlineExceeded(str(exc))
     if isinstance(exc, contract.Overloaded):
         return Unavailable(

@@ -18,7 +18,7 @@ class Draining(BatcherError):
     """The queue is stopping or stopped and takes no new work (503)."""
 
 
-class DeadlineExceeded(BatcherError):
+class Expired(BatcherError):
     """The request's deadline passed before it could be served (504)."""
 
 

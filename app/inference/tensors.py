@@ -127,7 +127,7 @@ def parse(body: bytes, header_length: str | None, signature: Signature) -> Infer
     for k, item in enumerate(doc["inputs"]):
         item = _object(item, f"inputs[{k}]")
         name = item.get("name")
-        if name not in expected:
+        if not isinstance(name, str) or name not in expected:
             raise BadRequest(f"inputs[{k}]: {name!r} is not an input; the model takes "
                              f"{', '.join(expected)}")  # fmt: skip
         if name in tensors:

@@ -10,7 +10,6 @@ data:
   MMITF_HOST: "0.0.0.0"
   MMITF_PORT: "8000"
   # one process on one core (the pod's CPU request and limit); more load means more pods
-  MMITF_WORKERS: "1"
   MMITF_INTRA_OP_THREADS: "1"
   # SIGTERM: queued work may take this long; terminationGracePeriodSeconds is sized from it
   MMITF_DRAIN_S: "10"
