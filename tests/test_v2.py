@@ -19,7 +19,7 @@ import tritonclient.http as triton
 from tritonclient.utils import InferenceServerException
 
 from app.features import encode_batch
-from app.inference.predictor import TensorJob, tensor_batch
+from app.inference.batches import TensorJob, tensor_batch
 from app.inference.tensors import graph_signature
 from app.main import openapi_spec
 

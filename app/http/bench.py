@@ -16,7 +16,7 @@ from fastapi import APIRouter, Request, Response
 
 from app.http.deps import state_of
 from app.http.requests import loads
-from app.inference.predictor import Job, batch_features, batch_function
+from app.inference.batches import Job, batch_features, batch_function
 from app.scene import Scene, build_scene, new_timings, objects_from_request, response
 from app.schemas import PredictRequest
 from app.state import ServiceState
