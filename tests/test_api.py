@@ -645,6 +645,34 @@ def test_a_request_dropped_in_the_queue_is_counted_once_as_rejected_and_once_as_
     assert 0.6 <= inference[DEFAULT] < 1.5  # the hang, on the inference thread
 
 
+def test_every_served_request_passes_the_router_and_its_span_names_the_route() -> None:
+    """With MMITF_OTEL, FastAPI's own spans name each request by its route: the keypoints and
+    frame POST /predict and the V2 infer route, errors included, as every other route."""
+    from opentelemetry import trace
+    from opentelemetry.sdk.trace import TracerProvider
+    from opentelemetry.sdk.trace.export import SimpleSpanProcessor
+    from opentelemetry.sdk.trace.export.in_memory_span_exporter import InMemorySpanExporter
+
+    spans = InMemorySpanExporter()
+    provider = trace.get_tracer_provider()
+    if not isinstance(provider, TracerProvider):  # the process's first: set once, kept
+        provider = TracerProvider()
+        trace.set_tracer_provider(provider)
+    provider.add_span_processor(SimpleSpanProcessor(spans))
+    image = ("f.png", png_of(64, 48), "image/png")
+    with TestClient(create_app(settings(otel=True))) as c:
+        assert c.post("/predict", json=body()).status_code == 200
+        assert c.post("/predict", files={"image": image}, data={"objects": "[]"}).status_code
+        assert c.post(f"/v2/models/{DEFAULT}-keypoints/infer", json={"inputs": []}
+                      ).status_code == 400  # fmt: skip
+        assert c.get("/nowhere").status_code == 404
+    routes = [dict(s.attributes or {}).get("http.route") for s in spans.get_finished_spans()
+              if s.name.startswith(("POST", "GET"))]  # fmt: skip
+    spans.shutdown()
+    # (the unknown path: a span with no route, as the framework names one)
+    assert routes == ["/predict", "/predict", "/v2/models/{name}/infer", None], routes
+
+
 def test_not_ready_before_startup() -> None:
     app = create_app(settings())
     c = TestClient(app)  # no `with`: the lifespan has not run
