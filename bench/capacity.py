@@ -1,9 +1,11 @@
-"""Capacity and fleet sizing: the CPU time and memory each kind of work costs the service, measured
-on the machine this runs on, and from them the cores and pods a fleet of streaming robots needs.
+"""Capacity: the CPU time and memory each kind of work costs, and the fleet they size.
 
-    python bench/capacity.py [--rounds 2] [--seconds 5] [--stream-seconds 6]
+    python -m bench capacity [--rounds 2] [--seconds 5] [--stream-seconds 6]
                              [--detector base|tiny|none] [--detector-size 960] [--detections 1]
                              [--refresh-s 30] [--target 0.6] [--out bench/results/capacity.json]
+
+The CPU time and memory each kind of work costs the service, measured on the machine this runs
+on, and from them the cores and pods a fleet of streaming robots needs.
 
 CPU time is the server process's own: utime + stime of all its threads (``/proc/PID/stat``) over
 the measured window, divided by the requests, frames or stream-seconds in it; not wall time, so a
@@ -42,7 +44,7 @@ added to the hands-only stream's.
 
 The fleet table: for 10, 100 and 1,000 robots at 15 and 30 frames/s, keypoints streams, image
 streams hands only, and image streams with re-detection. A pod is one worker process
-(``mmitf serve``, ``--workers 1``) on one core, or on two with re-detection (the worker's one
+(``mmitf serve``) on one core, or on two with re-detection (the worker's one
 detector thread runs beside the streams' threads); it holds as many streams as keep its cores
 at most ``--target`` busy (60 %: a slow spell of the machine, a burst, or a lost pod's streams
 landing on the rest do not overload them), at least one (``pod busy`` shows where that one is
@@ -73,6 +75,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench import write_results  # noqa: E402
 from bench.load import (  # noqa: E402
     CLIENT_CORE,
     SERVER_CORE,
@@ -85,7 +88,7 @@ from bench.load import (  # noqa: E402
     open_loop,
     stream,
 )
-from bench.workers import Window, cpu_model, load_now, memory_mb, wait_quiet, window  # noqa: E402
+from bench.procfs import Window, cpu_model, load_now, memory_mb, wait_quiet, window  # noqa: E402
 
 ROBOTS = (10, 100, 1000)
 RATES = (15, 30)
@@ -114,8 +117,7 @@ def detector_folder(kind: str, size: int) -> tuple[Path | None, str]:
     if (folder / "onnx" / "detector.json").exists():
         return folder / "onnx", what
     try:
-        # bench/detector.py's base checkpoint and queries (imported by name: it imports
-        # bench/load.py as ``load``, which a type checker would then see twice)
+        # bench/detector.py's base checkpoint and queries (it needs torch: imported here)
         detector_bench = importlib.import_module("bench.detector")
         from model_export.detector import build_tiny_checkpoint, export
     except ImportError as exc:  # torch and transformers: the train extra
@@ -468,8 +470,6 @@ def main() -> None:
         )
     took_s = round(time.perf_counter() - began)
     result = {
-        "command": "python bench/capacity.py " + " ".join(sys.argv[1:]),
-        "date": time.strftime("%Y-%m-%d %H:%M %Z"),
         "machine": {
             "cpus": os.cpu_count(),
             "model": cpu_model(),
@@ -489,9 +489,8 @@ def main() -> None:
         "fleet": fleet,
         "rounds": rounds,
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=1) + "\n")
-    print(f"\ntook {took_s} s; wrote {args.out}")
+    print(f"\ntook {took_s} s")
+    write_results(args.out, result)
 
 
 if __name__ == "__main__":

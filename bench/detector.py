@@ -1,6 +1,6 @@
 """Object detector speed: ONNX Runtime against transformers, int8, and a stream while it runs.
 
-    python bench/detector.py [--sizes 960 480] [--repeats 3] [--out bench/results/detector.json]
+    python -m bench detector [--sizes 960 480] [--repeats 3] [--out bench/results/detector.json]
 
 The base OWLv2 configuration (ViT-B/16, as google/owlv2-base-patch16-ensemble) with random
 weights, since the checkpoint cannot be downloaded here (timing does not depend on the weights);
@@ -31,6 +31,9 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from bench import write_results  # noqa: E402
+
 TABLETOP = ROOT.parent / "shared" / "data" / "images" / "tabletop"
 QUERIES = ["red cube", "green cube", "yellow cube", "mug", "banana", "apple", "bowl", "pitcher",
            "scissors", "soup can"]  # fmt: skip
@@ -158,8 +161,7 @@ async def stream_latency(port: int, jpeg: bytes, objects: list[dict[str, Any]] |
 def bench_stream(detector_dir: Path, frames: int) -> dict[str, Any]:
     import cv2
 
-    sys.path.insert(0, str(ROOT / "bench"))
-    from load import Server
+    from bench.load import Server
 
     img = frame()  # the tabletop frame, fitted into 640 x 480
     h, w = img.shape[:2]
@@ -219,8 +221,7 @@ def main() -> None:
               f"{_found(err.get('detections')):>24}")  # fmt: skip
     s = result["stream"]
     print(f"\nstream of 640x480 frames, per-frame p50: {s['p50_ms']} -> ratio {s['ratio']}")
-    args.out.write_text(json.dumps(result, indent=1) + "\n")
-    print(f"wrote {args.out}")
+    write_results(args.out, result)
 
 
 if __name__ == "__main__":

@@ -1,7 +1,9 @@
-"""Event latency: a stream points steadily at one object at 30 frames a second; how long from its
-first frame until the answer that carries ``selected`` arrives (``app/events.py``).
+"""Event latency: how long a stream that points steadily takes to get its ``selected`` event.
 
-    python bench/events.py [--runs 20] [--out bench/results/events.json]
+    python -m bench events [--runs 20] [--out bench/results/events.json]
+
+A stream points steadily at one object at 30 frames a second; measured: how long from its
+first frame until the answer that carries ``selected`` arrives (``app/events.py``).
 
 Starts ``mmitf serve`` (pinned to core 0, this client on core 1). Each run opens a stream, sends
 keypoints messages (a pointing hand of the simulator and its ten objects) at 30 a second, and
@@ -24,6 +26,7 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench import write_results  # noqa: E402
 from bench.load import CLIENT_CORE, Server, keypoints_body  # noqa: E402
 
 FPS = 30.0
@@ -86,9 +89,7 @@ def main() -> None:
               f"{r['over_hold_ms_median']:>14} {r['over_hold_ms_max']:>8} "
               f"{r['answer_latency_ms_mean']:>10} "
               f"{r['within_hold_plus_two_frames']!s:>19}")  # fmt: skip
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"fps": FPS, "results": results}, indent=1))
-    print(f"wrote {args.out}")
+    write_results(args.out, {"fps": FPS, "results": results})
 
 
 if __name__ == "__main__":

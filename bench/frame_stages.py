@@ -1,18 +1,15 @@
-"""Where a frame's ``POST /predict`` spends the time its pipeline does not: served before the
-routing (``PredictFront``, as the service runs) against through FastAPI's routing (the route
-calls the same ``frame_answer``), side by side.
+"""Where a frame's ``POST /predict`` spends the time its pipeline does not, stage by stage.
 
-    python bench/frame_stages.py [--pairs 8] [--slice 2.0] [--out bench/results/frame_stages.json]
+    python -m bench frame_stages [--seconds 16] [--out bench/results/frame_stages.json]
 
-Two servers (``bench/load.py``'s ``Server``, both pinned to the server's core, each idle while
-the other is measured): one as the service runs, one with frames passed on to the routing. One
-connection from the client's core sends bench/load.py's 640 x 480 JPEG with its objects
-(multipart) to each in turn, in slices of ``--slice`` seconds, the order turned every pair.
-Each server stamps every request from its outermost ASGI call (a middleware added outside the
-service's own): when the form's parse begins and ends, when the pipeline
-(``Pipeline.predict_image``) begins and ends, when the answer starts and is sent. The table gives
-each stage's median in ms (the first 20 requests of each server left out) and the client's
-median; both servers must give the same answer.
+One server (``bench/load.py``'s ``Server``, pinned to the server's core) as the service runs,
+with a middleware added outside the service's own that stamps every ``POST /predict`` from its
+outermost ASGI call: when the form's parse begins and ends, when the pipeline
+(``Pipeline.predict_image``) begins and ends, when the answer starts and is sent. One connection
+from the client's core sends bench/load.py's 640 x 480 JPEG with its objects (multipart) for
+``--seconds``. The table gives each stage's median in ms after the request reached the app (the
+first 20 requests left out) and the client's median: what is left of it beside the pipeline is
+HTTP, the routing, admission, the multipart parse and the answer.
 """
 
 from __future__ import annotations
@@ -32,21 +29,20 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench import load  # noqa: E402
+from bench import load, write_results  # noqa: E402
 
 STAGES = ("form_start", "form_end", "pipe_start", "pipe_end", "answer_start", "answer_end")
 SKIP = 20  # each server's first requests (its warm-up)
 
 
-# -- the server side: `python bench/frame_stages.py --serve STAMPS [--routed] serve ...`
+# -- the server side: `python bench/frame_stages.py --serve STAMPS serve ...`
 
 
-def serve(stamps_path: str, routed: bool, cli_args: list[str]) -> int:
+def serve(stamps_path: str, cli_args: list[str]) -> int:
     from starlette.requests import Request
 
     import app.main
     from app.cli import main
-    from app.http import front
     from app.pipeline import Pipeline
 
     current: contextvars.ContextVar[dict[str, float]] = contextvars.ContextVar("stamps")
@@ -114,8 +110,6 @@ def serve(stamps_path: str, routed: bool, cli_args: list[str]) -> int:
             stamp("pipe_end")
 
     Pipeline.predict_image = timed_predict_image  # type: ignore[method-assign]
-    if routed:  # frames go on to the routing, whose route calls the same frame_answer
-        front.FRAME_TYPES = frozenset()  # type: ignore[attr-defined]
     return main(cli_args)
 
 
@@ -156,57 +150,42 @@ ROWS = [
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--pairs", type=int, default=8)
-    parser.add_argument("--slice", type=float, default=2.0, help="seconds per slice")
+    parser.add_argument("--seconds", type=float, default=16.0)
     parser.add_argument("--out", type=Path, default=ROOT / "bench/results/frame_stages.json")
     args = parser.parse_args()
     os.sched_setaffinity(0, {load.CLIENT_CORE})
     jpeg, objects = load.frame_640x480()
     body, content_type = load.multipart(jpeg, objects)
     request = load.http_request("/predict", body, content_type)
-    names = ("front", "routed")
     with tempfile.TemporaryDirectory() as tmp:
-        paths = {n: str(Path(tmp) / f"{n}.json") for n in names}
-        servers: dict[str, load.Server] = {}
+        stamps = str(Path(tmp) / "stamps.json")
+        argv = [__file__, "--serve", stamps, "serve", "--host", "127.0.0.1", "--port", "{port}"]
+        server = load.Server({}, argv=argv)
+        latencies: list[float] = []
+        answers: list[bytes] = []
         try:
-            for n in names:
-                argv = [__file__, "--serve", paths[n], *(["--routed"] if n == "routed" else []),
-                        "serve", "--host", "127.0.0.1", "--port", "{port}"]  # fmt: skip
-                # one process: with MMITF_WORKERS > 1 the workers would not carry the hooks
-                servers[n] = load.Server({"MMITF_WORKERS": "1"}, argv=argv)
-            latencies: dict[str, list[float]] = {n: [] for n in names}
-            answers: dict[str, list[bytes]] = {n: [] for n in names}
-            for pair in range(args.pairs):
-                for n in names if pair % 2 == 0 else names[::-1]:
-                    asyncio.run(load.closed_loop(servers[n].port, request, 1, args.slice,
-                                                 answers[n], latencies[n]))  # fmt: skip
+            asyncio.run(load.closed_loop(server.port, request, 1, args.seconds, answers,
+                                         latencies))  # fmt: skip
             time.sleep(0.5)
         finally:
-            for s in servers.values():
-                s.stop()
-        hands = {n: [json.loads(a)["hands"] for a in answers[n][-3:]] for n in names}
-        if hands["front"] != hands["routed"]:
-            raise SystemExit(f"the two servers answered differently: {hands}")
-        records = {n: json.loads(Path(paths[n]).read_text()) for n in names}
-    table = {n: summary(records[n], latencies[n]) for n in names}
+            server.stop()
+        if not answers or not json.loads(answers[-1])["hands"]:
+            raise SystemExit("the frame was not answered with its hand")
+        records = json.loads(Path(stamps).read_text())
+    table = summary(records, latencies)
     result = {
-        "command": "python " + " ".join(["bench/frame_stages.py", *sys.argv[1:]]),
-        "pairs": args.pairs,
-        "slice_s": args.slice,
+        "seconds": args.seconds,
         "jpeg_bytes": len(jpeg),
         "ms_after_the_request_reached_the_app": table,
     }
-    print(f"{'ms (medians)':45s} {'front':>9s} {'routed':>9s}")
+    print(f"{'ms (medians)':45s} {'':>9s}")
     for label, key in ROWS:
-        print(f"{label:45s} {table['front'][key]!s:>9s} {table['routed'][key]!s:>9s}")
-    print(f"requests: front {table['front']['requests']}, routed {table['routed']['requests']}")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=1) + "\n")
-    print(f"wrote {args.out}")
+        print(f"{label:45s} {table[key]!s:>9s}")
+    print(f"requests: {table['requests']}")
+    write_results(args.out, result)
 
 
 if __name__ == "__main__":
     if len(sys.argv) > 2 and sys.argv[1] == "--serve":
-        routed = sys.argv[3:4] == ["--routed"]
-        sys.exit(serve(sys.argv[2], routed, sys.argv[4 if routed else 3 :]))
+        sys.exit(serve(sys.argv[2], sys.argv[3:]))
     main()

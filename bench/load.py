@@ -1,11 +1,11 @@
-"""Load benchmark of the service: the server on one core, this load generator on the other.
+"""The service under load: keypoints at 1 to 64 connections and at set rates, images, streams.
 
-    python bench/load.py [--seconds 4] [--rounds 2] [--out bench/results/load.json]
+    python -m bench load [--seconds 4] [--rounds 2] [--out bench/results/load.json]
 
 Starts ``mmitf serve`` pinned to core 0 (``taskset``) with the benchmark routes on, and drives it
-from core 1 with a small asyncio HTTP/1.1 client that records every request's latency (wrk's
-percentiles are skewed at low concurrency, shared/FACTS.md). Measured, interleaved over
-``--rounds`` rounds since this machine is noisy:
+from core 1 with the small asyncio HTTP/1.1 client of ``tests/load.py``, which records every
+request's latency (wrk's percentiles are skewed at low concurrency, shared/FACTS.md). Measured,
+interleaved over ``--rounds`` rounds since this machine is noisy:
 
 - keypoints JSON (21 landmarks, 10 objects), closed loop at 1 … 64 connections, on
   ``POST /predict`` with batching on (the defaults: 64 hands, no wait), on with a 2 ms wait (spent
@@ -39,6 +39,12 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from bench import write_results  # noqa: E402
+
+# the raw HTTP/1.1 client is the test suite's (tests/load.py), shared with the benchmarks
+from tests.load import closed_loop, http_request, open_loop, response  # noqa: E402, F401
+
 TABLETOP = ROOT.parent / "shared" / "data" / "images" / "tabletop"
 SERVER_CORE, CLIENT_CORE = 0, 1
 CONCURRENCY = (1, 2, 4, 8, 16, 32, 64)
@@ -87,14 +93,6 @@ def frame_640x480() -> tuple[bytes, list[dict[str, Any]]]:
     return jpeg.tobytes(), objects
 
 
-def http_request(path: str, body: bytes, content_type: str) -> bytes:
-    head = (
-        f"POST {path} HTTP/1.1\r\nHost: bench\r\nContent-Type: {content_type}\r\n"
-        f"Content-Length: {len(body)}\r\n\r\n"
-    )
-    return head.encode() + body
-
-
 def multipart(jpeg: bytes, objects: list[dict[str, Any]]) -> tuple[bytes, str]:
     boundary = "mmitfbench"
     parts = [
@@ -110,115 +108,6 @@ def multipart(jpeg: bytes, objects: list[dict[str, Any]]) -> tuple[bytes, str]:
 
 
 # ----------------------------------------------------------------------------- client
-
-
-async def response(reader: asyncio.StreamReader) -> tuple[int, bytes, bytes]:
-    """One HTTP/1.1 response: its status, body and head (status line and headers)."""
-    head = await reader.readuntil(b"\r\n\r\n")
-    status = int(head.split(b" ", 2)[1])
-    length = 0
-    for line in head.split(b"\r\n"):
-        if line[:15].lower() == b"content-length:":
-            length = int(line[15:])
-    return status, await reader.readexactly(length), head
-
-
-async def closed_loop(
-    port: int,
-    request: bytes,
-    connections: int,
-    seconds: float,
-    bodies: list[bytes] | None = None,
-    latencies: list[float] | None = None,
-) -> dict[str, Any]:
-    """``connections`` clients each sending the next request when the last is answered; the
-    answers' bodies go to ``bodies`` when given, and every latency to ``latencies``."""
-    latencies = [] if latencies is None else latencies
-    first = len(latencies)
-    errors = 0
-    end = time.perf_counter() + seconds
-
-    async def worker() -> None:
-        nonlocal errors
-        reader, writer = await asyncio.open_connection("127.0.0.1", port)
-        try:
-            while time.perf_counter() < end:
-                t = time.perf_counter()
-                writer.write(request)
-                status, body, _ = await response(reader)
-                latencies.append(time.perf_counter() - t)
-                if status != 200:
-                    errors += 1
-                elif bodies is not None:
-                    bodies.append(body)
-        finally:
-            writer.close()
-
-    start = time.perf_counter()
-    await asyncio.gather(*(worker() for _ in range(connections)))
-    return _summary(latencies[first:], time.perf_counter() - start, errors)
-
-
-async def open_loop(
-    port: int,
-    request: bytes,
-    rate: float,
-    seconds: float,
-    *,
-    connections: int = 64,
-    answers: list[tuple[int, float, bytes, bytes, float]] | None = None,
-) -> dict[str, Any]:
-    """Requests scheduled at a constant rate over a pool of connections; a request's latency runs
-    from its scheduled time, so a stall counts against every request it delays. Each answer's
-    status, latency, head, body and the seconds from its write to its answer (what the server,
-    not this client falling behind its schedule, took) go to ``answers`` when given."""
-    pool: asyncio.Queue[tuple[asyncio.StreamReader, asyncio.StreamWriter]] = asyncio.Queue()
-    for _ in range(connections):
-        pool.put_nowait(await asyncio.open_connection("127.0.0.1", port))
-    latencies: list[float] = []
-    errors = 0
-    start = time.perf_counter()
-    n = int(rate * seconds)
-
-    async def one(at: float) -> None:
-        nonlocal errors
-        reader, writer = await pool.get()
-        sent = time.perf_counter()
-        writer.write(request)
-        status, body, head = await response(reader)
-        if status != 200:
-            errors += 1
-        done = time.perf_counter()
-        latencies.append(done - at)
-        if answers is not None:
-            answers.append((status, latencies[-1], head, body, done - sent))
-        pool.put_nowait((reader, writer))
-
-    tasks = []
-    for k in range(n):
-        at = start + k / rate
-        delay = at - time.perf_counter()
-        if delay > 0:
-            await asyncio.sleep(delay)
-        tasks.append(asyncio.create_task(one(at)))
-    await asyncio.gather(*tasks)
-    while not pool.empty():
-        pool.get_nowait()[1].close()
-    return _summary(latencies, time.perf_counter() - start, errors)
-
-
-def _summary(latencies: list[float], elapsed: float, errors: int) -> dict[str, Any]:
-    if not latencies:
-        return {"requests": 0, "rps": 0.0, "errors": errors}
-    q = np.quantile(latencies, [0.5, 0.95, 0.99])
-    return {
-        "requests": len(latencies),
-        "rps": round(len(latencies) / elapsed, 1),
-        "p50_ms": round(float(q[0]) * 1e3, 3),
-        "p95_ms": round(float(q[1]) * 1e3, 3),
-        "p99_ms": round(float(q[2]) * 1e3, 3),
-        "errors": errors,
-    }
 
 
 async def stream(
@@ -287,12 +176,14 @@ def free_port() -> int:
 class Server:
     """``mmitf serve`` (or, with ``argv``, another server run by this Python or by ``python``:
     its arguments, ``{port}`` filled in), pinned to the server's core, once ``GET /readyz``
-    answers 200 (within ``start_s``)."""
+    answers 200 (within ``start_s``); run from ``cwd`` (this checkout, or another revision's
+    worktree: ``bench/revisions.py``)."""
 
     def __init__(
         self,
         env: dict[str, str],
         *,
+        cwd: Path = ROOT,
         pin: bool = True,
         argv: list[str] | None = None,
         python: str | None = None,
@@ -313,7 +204,7 @@ class Server:
             **env,
         }
         self.proc = subprocess.Popen(
-            cmd, cwd=ROOT, env=full_env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+            cmd, cwd=cwd, env=full_env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
         )
         deadline = time.monotonic() + start_s
         while True:
@@ -600,9 +491,7 @@ def main() -> None:
     }
     print(f"\nchecks (median over rounds): {result['checks']}")
     print(f"per round: {per_round}")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=1) + "\n")
-    print(f"wrote {args.out}")
+    write_results(args.out, result)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """How much MediaPipe's landmarks move when a real photo changes a little.
 
-    python bench/mediapipe_jitter.py [--repeats 20] [--out bench/results/mediapipe_jitter.json]
+    python -m bench mediapipe_jitter [--repeats 20] [--out bench/results/mediapipe_jitter.json]
 
 Each photo of ../shared/data/images (the tabletop frames and the first hand photos) is shifted by up
 to 8 px, scaled by ±5 %, turned by ±2°, brightened or darkened by up to 10 %, given pixel noise
@@ -13,7 +13,6 @@ translation of the whole hand. The simulator's landmark noise (model_export/synt
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -24,6 +23,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from app.vision.hands import HandDetector  # noqa: E402
+from bench import write_results  # noqa: E402
 
 IMAGES = ROOT.parent / "shared" / "data" / "images"
 
@@ -88,9 +88,7 @@ def main() -> None:
     summary = {k: float(np.median([r[k] for r in rows]))
                for k in ("landmark_std_px", "dip_tip_std_deg", "shared_share")}  # fmt: skip
     print("median", {k: round(v, 2) for k, v in summary.items()})
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"hands": rows, "median": summary}, indent=1) + "\n")
-    print(f"wrote {args.out}")
+    write_results(args.out, {"hands": rows, "median": summary})
 
 
 if __name__ == "__main__":

@@ -1,10 +1,10 @@
-"""The resident memory of one `mmitf serve` process, the figure deploy/base/deployment.yaml's
-memory request and limit are sized from: ready, after keypoint and image requests, and with N
-image streams open (each holds a MediaPipe instance of its own).
+"""The resident memory of one ``mmitf serve`` process: ready, after requests, with N streams.
 
-    .venv/bin/python bench/memory.py --streams 2 16
+    python -m bench memory [--streams 2 16] [--frames 20] [--out bench/results/memory.json]
 
-Prints a table and writes the figures as JSON (``--out``). VmRSS from /proc (Linux).
+The figure deploy/base/deployment.yaml's memory request and limit are sized from: ready, after
+keypoint and image requests, and with N image streams open (each holds a MediaPipe instance of
+its own). Prints a table; VmRSS from /proc (Linux).
 """
 
 from __future__ import annotations
@@ -22,8 +22,9 @@ from websockets.sync.client import connect
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench import write_results  # noqa: E402
 from bench.load import Server, keypoints_body  # noqa: E402
-from bench.workers import memory_mb  # noqa: E402
+from bench.procfs import memory_mb  # noqa: E402
 
 FRAME = ROOT / "tests" / "data" / "hand_photos" / "demo_pointing.png"  # a hand, committed
 OBJECTS = [{"label": "left", "centroid": [100, 100]}, {"label": "right", "centroid": [300, 300]}]
@@ -66,7 +67,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--streams", type=int, nargs="+", default=[2, 16])
     parser.add_argument("--frames", type=int, default=20, help="image frames sent per stream")
-    parser.add_argument("--out", type=Path, help="write the figures here as JSON")
+    parser.add_argument("--out", type=Path, default=ROOT / "bench/results/memory.json")
     args = parser.parse_args()
     runs = {n: measure(n, args.frames) for n in args.streams}
     print("| streams | start (s) | ready (MiB) | after 50 keypoints + 20 images (MiB) | "
@@ -75,8 +76,7 @@ def main() -> None:
     for n, r in runs.items():
         print(f"| {n} | {r['start_s']:.1f} | {r['ready_mib']:.0f} | {r['requests_mib']:.0f} | "
               f"{r[f'streams_{n}_mib']:.0f} |")  # fmt: skip
-    if args.out:
-        args.out.write_text(json.dumps({str(n): r for n, r in runs.items()}, indent=1) + "\n")
+    write_results(args.out, {"streams": {str(n): r for n, r in runs.items()}})
 
 
 if __name__ == "__main__":

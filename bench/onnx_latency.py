@@ -1,8 +1,9 @@
 """ONNX Runtime latency of the shipped models, one intra-op thread.
 
-    python bench/onnx_latency.py [--weights weights] [--repeats 500]
+    python -m bench onnx_latency [--weights weights] [--repeats 500] [--reference FILE]
+                                 [--out bench/results/onnx_latency.json]
 
-Targets (issue 3): MM-ITF B=1 ≤ 0.5 ms, B=64 with T=11 (10 objects and the non-object token)
+Targets: MM-ITF B=1 ≤ 0.5 ms, B=64 with T=11 (10 objects and the non-object token)
 ≤ 10 ms. Medians and 95th percentiles over ``--repeats`` runs after a warm-up, each case measured in
 three interleaved rounds on this noisy 2-core machine.
 
@@ -29,6 +30,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from app.inference.engine import BaselineEngine, MMITFEngine  # noqa: E402
+from bench import write_results  # noqa: E402
 from model_export.export import random_batch  # noqa: E402
 
 CASES = ((1, 11), (8, 11), (16, 11), (32, 11), (64, 11), (64, 13))
@@ -122,11 +124,9 @@ def main() -> None:
             ratio = r["median_ms"] / ref[(r["B"], r["T"])]
             ratios.append({"model": r["model"], "B": r["B"], "T": r["T"], "ratio": round(ratio, 3)})
             print(f"{r['model']:22} {r['B']:3d} {r['T']:3d} {ratio:10.2f}")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
     result = {"threads": 1, "nodes": nodes, "rows": rows, "reference": str(args.reference),
               "ratios": ratios}  # fmt: skip
-    args.out.write_text(json.dumps(result, indent=1) + "\n")
-    print(f"wrote {args.out}")
+    write_results(args.out, result)
 
 
 if __name__ == "__main__":

@@ -1,9 +1,10 @@
-"""ONNX Runtime session options that might pay, measured: the served session's
-(app.inference.engine:
-one intra-op thread, ORT_ENABLE_ALL) against the extended and basic graph optimisation levels,
-no memory pattern, no CPU arena, and intra-op spinning off, on the keypoints body's features.
+"""ONNX Runtime session options against the served session's, on the keypoints body.
 
-    python bench/ort_options.py [--rounds 5] [--out bench/results/ort_options.json]
+    python -m bench ort_options [--rounds 5] [--out bench/results/ort_options.json]
+
+The served session's options (``app.inference.engine``: one intra-op thread, ORT_ENABLE_ALL)
+against the extended and basic graph optimisation levels, no memory pattern, no CPU arena, and
+intra-op spinning off, on the keypoints body's features.
 
 Pinned to core 0; per model and batch size (1 and 32) every variant runs 200 timed calls after
 20 warm ones, round after round; each variant's ratio to the served options is the median of the
@@ -27,6 +28,7 @@ sys.path.insert(0, str(ROOT))
 import onnxruntime as ort  # noqa: E402
 
 from app.features import collate, encode_hand  # noqa: E402
+from bench import write_results  # noqa: E402
 from bench.peers import body_1280x720  # noqa: E402
 
 LEVELS = ort.GraphOptimizationLevel
@@ -69,7 +71,7 @@ def main() -> None:
     hand = encode_hand(
         body["hands"][0]["landmarks"], [o["centroid"] for o in body["objects"]], size
     )
-    results: dict[str, Any] = {"command": "python bench/ort_options.py " + " ".join(sys.argv[1:])}
+    results: dict[str, Any] = {}
     for model in ("mmitf3.onnx", "mmitf3-hand-loc.onnx"):
         sessions = {name: session(ROOT / "weights" / model, **kw) for name, kw in VARIANTS.items()}
         for batch in (1, 32):
@@ -102,8 +104,7 @@ def main() -> None:
             print(f"\n{model}, batch {batch}:  median ms, ratio to the served options")
             for name, row in rows.items():
                 print(f"  {name:24} {row['median_ms']:8.3f}  {row['ratio']:.3f}")
-    args.out.write_text(json.dumps(results, indent=1) + "\n")
-    print(f"wrote {args.out}")
+    write_results(args.out, results)
 
 
 if __name__ == "__main__":

@@ -1,11 +1,11 @@
 """The per-request overheads behind the service's design choices, on one core.
 
-    python bench/overheads.py [--only SECTION] [--out bench/results/overheads.json]
+    python -m bench overheads [--only SECTION] [--out bench/results/overheads.json]
 
 - FastAPI validating ``POST /predict``'s six query / header parameters declared on the route,
-  against the route parsing them itself (``app.http.predict._params``), for a request that sends
+  against the route parsing them itself (``app.http.requests.query``), for a request that sends
   none; and the service state and pipeline as declared dependencies against one call
-  (``app.http.deps.serving``): a bare ASGI call of each, no network;
+  (``app.http.deps.state_of``): a bare ASGI call of each, no network;
 - a round trip to the inference thread with the real MM-ITF batch function (one hand, ten
   objects): ``app.inference.worker.Worker`` against ``loop.run_in_executor``, less the function's
   own time;
@@ -59,7 +59,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 IMAGES = ROOT.parent / "shared" / "data" / "images"
 
-from app.http.deps import StateDep, ready_pipeline, serving  # noqa: E402
+from app.http.deps import StateDep, state_of  # noqa: E402
+from bench import write_results  # noqa: E402
 
 
 def median_us(fn: Callable[[], Any], repeats: int = 2000) -> float:
@@ -73,20 +74,22 @@ def median_us(fn: Callable[[], Any], repeats: int = 2000) -> float:
     return round(statistics.median(times) * 1e6, 1)
 
 
-async def _stand_in_pipeline(state: StateDep) -> Any:  # as /predict's dependency was declared
-    return ready_pipeline(state)
+async def _stand_in_pipeline(state: StateDep) -> Any:  # the pipeline as a declared dependency
+    return state.serving()
 
 
 def fastapi_overheads() -> dict[str, dict[str, float]]:
     """Bare ASGI calls of routes that differ in one thing: six query / header parameters declared
     to FastAPI or parsed in the route; the service state and pipeline as declared dependencies or
-    fetched by one call (``app.http.deps.serving``)."""
+    fetched by one call (``app.http.deps.state_of(request).serving()``)."""
     from types import SimpleNamespace
 
-    from app.http.requests import params as _params
+    from app.http.requests import query
+    from app.schemas import PredictParams
 
+    no_params = PredictParams()
     app = FastAPI()
-    app.state.service = SimpleNamespace(draining=False, ready=True, pipeline="ready")
+    app.state.service = SimpleNamespace(serving=lambda: "ready")
 
     @app.post("/declared")
     async def declared(  # the six parameters as /predict declared them before
@@ -102,7 +105,7 @@ def fastapi_overheads() -> dict[str, dict[str, float]]:
 
     @app.post("/parsed")
     async def parsed(request: Request) -> Response:
-        _params(request.scope)
+        query(request.scope, PredictParams, no_params)
         return Response(b"{}", media_type="application/json")
 
     @app.post("/dependencies")
@@ -115,7 +118,7 @@ def fastapi_overheads() -> dict[str, dict[str, float]]:
 
     @app.post("/called")
     async def called(request: Request) -> Response:
-        serving(request)
+        state_of(request).serving()
         return Response(b"{}", media_type="application/json")
 
     async def call(path: str) -> None:
@@ -477,8 +480,7 @@ def main() -> None:
             print(f"{section}:")
             for name, value in figures.items():
                 print(f"  {name:36} {value}")
-    args.out.write_text(json.dumps(result, indent=1) + "\n")
-    print(f"wrote {args.out}")
+    write_results(args.out, result)
 
 
 def _fastapi() -> dict[str, Any]:

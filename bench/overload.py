@@ -1,14 +1,6 @@
-"""Overload: keypoints at four times the measured capacity, admission by the expected wait on
-and off, interleaved.
+"""Keypoints at four times the measured capacity, admission by the expected wait on and off.
 
-    python bench/overload.py [--seconds 10] [--rounds 2] [--out bench/results/overload.json]
-    python bench/overload.py --refusals [--rounds 3]
-
-``--refusals`` measures instead what a refusal costs the server's core against a served request:
-requests/s at 32 connections for a keypoints request served, and for one refused from its head
-(a deadline already passed, ``X-Request-Deadline-Ms: 0.001``: the same early path, and the
-same bytes, as an ``overloaded`` 503), 3 s each, interleaved; written to
-``bench/results/refusals.json``.
+    python -m bench overload [--seconds 10] [--rounds 2] [--out bench/results/overload.json]
 
 The server is pinned to core 0 and this load to core 1 (as ``bench/load.py``). Each round, for
 each configuration: the capacity is measured closed-loop at 32 connections for 3 s, then
@@ -16,9 +8,9 @@ requests are scheduled open-loop at four times it for ``--seconds`` over 1024 co
 (latency counted from the scheduled send). Configurations:
 
 - ``admission``: the defaults (``MMITF_MAX_QUEUE_WAIT_MS=250``): what would wait longer is
-  refused at once with 503 and Retry-After;
+  refused at once with 503 and Retry-After (``app/http/admission.py``, at the head of the route);
 - ``deadline only``: ``MMITF_MAX_QUEUE_WAIT_MS=0``, only each request's deadline (2 s) refuses:
-  how the service behaved before admission (everything admitted waits).
+  everything admitted waits.
 
 Printed per configuration: the capacity, the 200s a second (goodput) and its share of the
 capacity, the 503s and 504s, the admitted p50 / p99, the p50 of a refusal, and how many
@@ -41,7 +33,15 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.load import CLIENT_CORE, Server, closed_loop, http_request, keypoints_body, open_loop  # noqa: E402
+from bench import write_results  # noqa: E402
+from bench.load import (  # noqa: E402
+    CLIENT_CORE,
+    Server,
+    closed_loop,
+    http_request,
+    keypoints_body,
+    open_loop,
+)
 
 CONFIGS = {"admission": {}, "deadline only": {"MMITF_MAX_QUEUE_WAIT_MS": "0"}}
 
@@ -74,40 +74,13 @@ async def run(port: int, seconds: float) -> dict[str, Any]:
     }
 
 
-async def refusals(port: int) -> dict[str, float]:
-    body = keypoints_body()
-    served = http_request("/predict", body, "application/json")
-    refused = served.replace(b"\r\n\r\n", b"\r\nX-Request-Deadline-Ms: 0.001\r\n\r\n", 1)
-    await closed_loop(port, served, 16, 1.0)  # warm
-    out = {}
-    for name, request in (("served", served), ("refused", refused)):
-        run = await closed_loop(port, request, 32, 3.0)
-        out[f"{name}_rps"] = run["rps"]
-        out[f"{name}_ms_per_request"] = round(1e3 / run["rps"], 3)
-    out["refusal_share_of_served"] = round(out["served_rps"] / out["refused_rps"], 3)
-    return out
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--seconds", type=float, default=10.0)
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "overload.json")
-    parser.add_argument("--refusals", action="store_true", help="the cost of a refusal instead")
     args = parser.parse_args()
     os.sched_setaffinity(0, {CLIENT_CORE})
-    if args.refusals:
-        server = Server({"MMITF_LOG_LEVEL": "warning"})
-        try:
-            rows = [asyncio.run(refusals(server.port)) for _ in range(args.rounds)]
-        finally:
-            server.stop()
-        for row in rows:
-            print(json.dumps(row))
-        out = ROOT / "bench" / "results" / "refusals.json"
-        out.write_text(json.dumps({"rounds": rows}, indent=1))
-        print(f"wrote {out}")
-        return
     results: dict[str, list[dict[str, Any]]] = {name: [] for name in CONFIGS}
     for r in range(args.rounds):
         for name, env in CONFIGS.items():
@@ -126,9 +99,7 @@ def main() -> None:
                   f"{row['goodput_share']:>6} {row['503']:>6} {row['504']:>6} "
                   f"{row['admitted_p50_ms']!s:>8} {row['admitted_p99_ms']!s:>8} "
                   f"{row['refused_p50_ms']!s:>8} {row['run_s']:>6}")  # fmt: skip
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"seconds": args.seconds, "results": results}, indent=1))
-    print(f"wrote {args.out}")
+    write_results(args.out, {"seconds": args.seconds, "results": results})
 
 
 if __name__ == "__main__":

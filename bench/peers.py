@@ -1,14 +1,19 @@
-"""mmitf beside its peers, in one interleaved run: keypoints ``POST /predict`` against servers that
-differ from it only in the serving layer (``bench/peer_servers.py``), on the same body, model
-(``weights/mmitf3.onnx``) and feature code.
+"""Keypoints ``POST /predict`` beside servers that differ from mmitf only in the serving layer.
 
-    python bench/peers.py [--rounds 3] [--seconds 20] [--warmup 5] [--only NAME ...]
+    python -m bench peers [--rounds 3] [--seconds 20] [--warmup 5] [--only NAME ...]
                           [--slices 10] [--slice 1.0] [--ray-python PATH]
                           [--out bench/results/peers.json]
 
+The peers (``bench/peer_servers.py``) take the same body, run the same model
+(``weights/mmitf3.onnx``) with the same feature code and ONNX Runtime options, and answer each
+object's score. Before anything is timed, every server is sent the body once and must answer
+200 with the scores mmitf's ``POST /predict`` gives (within 1e-6; the ``minimal`` peer, which
+runs no model, a ranking of every object): a comparison of serving layers holds only while the
+servers compute the same thing. The Ray Serve peers are checked the same way when they start.
+
 Each server runs pinned to core 0; the load comes from core 1: wrk (Debian's ``wrk``; one
 thread, 32 connections, ``bench/wrk_post.lua``) for throughput, and a client that times every
-request (``bench/load.py``'s closed loop: wrk's percentiles are skewed at low concurrency) for the
+request (``tests/load.py``'s closed loop: wrk's percentiles are skewed at low concurrency) for the
 median at one connection. Per round every configuration is started, warmed for ``--warmup`` s,
 measured and stopped, in an order turned by one each round; this machine's speed moves by up to
 2x within an hour, so the table reports each figure's median over the rounds (min..max) and the
@@ -43,16 +48,19 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench import write_results  # noqa: E402
 from bench.load import (  # noqa: E402
     CLIENT_CORE,
     Server,
     closed_loop,
     http_request,
     keypoints_body,
+    response,
 )
 
 LUA = ROOT / "bench" / "wrk_post.lua"
 SIZE = (1280, 720)
+TOLERANCE = 1e-6  # float32 scores: the same graph and inputs, perhaps another kernel order
 
 
 def body_1280x720() -> bytes:
@@ -91,8 +99,7 @@ class Config:
             return Server(self.peer or {}, argv=RAY_ARGV, python=ray_python, start_s=180)
         if self.peer is not None:
             return Server(self.peer, argv=PEER_ARGV)
-        # the peers' model, with idle spinning off (the default)
-        return Server({"MMITF_DEFAULT_MODEL": "mmitf3", "MMITF_IDLE_SPIN_MS": "0", **self.mmitf})
+        return Server({"MMITF_DEFAULT_MODEL": "mmitf3", **self.mmitf})  # the peers' model
 
     def stop(self, server: Server | None, ray_python: str | None) -> None:
         if server is not None:
@@ -169,7 +176,81 @@ def answers(port: int, request: bytes, within_s: float) -> bool:
         time.sleep(1.0)
 
 
-def measure(cfg: Config, body: bytes, body_file: Path, args: argparse.Namespace) -> dict[str, Any]:
+def post(port: int, path: str, body: bytes) -> tuple[int, Any]:
+    """One ``POST`` of the keypoints body: the status and the parsed answer."""
+
+    async def once() -> tuple[int, bytes]:
+        reader, writer = await asyncio.open_connection("127.0.0.1", port)
+        try:
+            writer.write(http_request(path, body, "application/json"))
+            status, answer, _ = await response(reader)
+        finally:
+            writer.close()
+        return status, answer
+
+    status, answer = asyncio.run(once())
+    return status, json.loads(answer) if answer else None
+
+
+def scores(cfg: Config, answer: dict[str, Any]) -> dict[int, float] | None:
+    """Each object's score, and the non-object token's (-1), from a server's answer; ``None``
+    for the ceiling route, which answers how many hands it computed features for."""
+    if cfg.path == "/_bench/features":
+        return None
+    if cfg.path == "/predict":  # mmitf's
+        hand = answer["hands"][0]
+        return {e["index"]: e["score"] for e in hand["ranking"]} | {-1: hand["no_object_score"]}
+    return {e["index"]: e["score"] for e in answer["ranking"]} | {-1: answer["none_score"]}
+
+
+def check(cfg: Config, port: int, body: bytes, want: dict[int, float]) -> None:
+    """Raise unless the server answers the body with 200 and mmitf's scores (``want``), ranked
+    highest first; the servers that run no model, 200 and every object."""
+    status, answer = post(port, cfg.path, body)
+    if status != 200:
+        raise SystemExit(f"{cfg.name}: {cfg.path} answered {status}: {answer}")
+    got = scores(cfg, answer)
+    if got is None:
+        return
+    if got.keys() != want.keys():
+        raise SystemExit(f"{cfg.name}: scored objects {sorted(got)}, mmitf {sorted(want)}")
+    if cfg.peer == {"PEER": "minimal"}:  # no model: a ranking of every object is all it gives
+        return
+    off = {i: (got[i], want[i]) for i in want if abs(got[i] - want[i]) > TOLERANCE}
+    if off:
+        raise SystemExit(f"{cfg.name} scores objects otherwise than mmitf: {off}")
+    ranking = answer["hands"][0]["ranking"] if cfg.path == "/predict" else answer["ranking"]
+    ranked = [e["index"] for e in ranking]
+    if ranked != sorted((i for i in want if i >= 0), key=lambda i: -want[i]):
+        raise SystemExit(f"{cfg.name} ranks the objects otherwise than mmitf: {ranked}")
+
+
+def verify(configs: list[Config], body: bytes) -> dict[int, float]:
+    """mmitf's scores of the body, every configuration that runs in this Python checked against
+    them (``check``) before anything is timed."""
+    mmitf = next(c for c in CONFIGS if c.name == MMITF)
+    server = mmitf.start(None)
+    try:
+        status, answer = post(server.port, mmitf.path, body)
+    finally:
+        server.stop()
+    if status != 200:
+        raise SystemExit(f"mmitf's POST /predict answered {status}: {answer}")
+    want = scores(mmitf, answer)
+    assert want is not None
+    for cfg in (c for c in configs if not c.ray):
+        server = cfg.start(None)
+        try:
+            check(cfg, server.port, body, want)
+        finally:
+            server.stop()
+        print(f"checked: {cfg.name}", flush=True)
+    return want
+
+
+def measure(
+    cfg: Config, body: bytes, body_file: Path, args: argparse.Namespace, want: dict[int, float]
+) -> dict[str, Any]:
     try:
         server = cfg.start(args.ray_python)
     except RuntimeError:
@@ -180,6 +261,8 @@ def measure(cfg: Config, body: bytes, body_file: Path, args: argparse.Namespace)
         request = http_request(cfg.path, body, "application/json")
         if not answers(server.port, request, 30.0 if cfg.ray else 0.0):
             raise RuntimeError(f"{cfg.name}: {cfg.path} does not answer 200")
+        if cfg.ray:  # started here only: checked as the others were before the rounds
+            check(cfg, server.port, body, want)
         wrk(server.port, cfg.path, body_file, args.warmup)
         loaded = wrk(server.port, cfg.path, body_file, args.seconds)
         single = one_connection(server.port, cfg.path, body, args.seconds / 2)
@@ -244,13 +327,14 @@ def main() -> None:
     body = body_1280x720()
     body_file = ROOT / "bench" / "results" / ".peers_body.json"
     body_file.write_bytes(body)
+    want = verify(configs, body)
     rounds: list[dict[str, dict[str, Any]]] = []
     try:
         for r in range(args.rounds):
             order = configs[r % len(configs) :] + configs[: r % len(configs)]
             got: dict[str, dict[str, Any]] = {}
             for cfg in order:
-                got[cfg.name] = measure(cfg, body, body_file, args)
+                got[cfg.name] = measure(cfg, body, body_file, args, want)
                 print(f"round {r + 1}: {cfg.name}: {got[cfg.name]}", flush=True)
             rounds.append(got)
     finally:
@@ -300,16 +384,16 @@ def main() -> None:
     for k, v in summary.items():
         print(f"  {k}: {v}")
     result = {
-        "command": "python bench/peers.py " + " ".join(sys.argv[1:]),
         "ray_python": args.ray_python,
+        "checked": "every server answered the body with mmitf's scores (within 1e-6) first",
+        "mmitf_scores": {str(k): v for k, v in want.items()},
         "body": {"image": list(SIZE), "landmarks": 21, "objects": 10, "bytes": len(body)},
         "rounds": rounds,
         "table": table,
         "side_by_side_1": {"slices": args.slices, "slice_s": args.slice, "servers": paired},
         "ratios": summary,
     }
-    args.out.write_text(json.dumps(result, indent=1) + "\n")
-    print(f"wrote {args.out}")
+    write_results(args.out, result)
 
 
 if __name__ == "__main__":

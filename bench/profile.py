@@ -1,18 +1,20 @@
-"""Where a ``POST /predict`` request's CPU time goes, in the running server: py-spy samples the
-server (pinned to core 0) while wrk loads it from core 1, and every sample is put in one part of
-the request by its innermost frame that names one.
+"""Where a ``POST /predict`` request's CPU time goes in the running server, sampled by py-spy.
 
-    python bench/profile.py [--connections 1 32] [--seconds 15] [--path /predict]
+    python -m bench profile [--connections 1 32] [--seconds 15] [--path /predict]
                             [--image] [--out bench/results/profile.json]
 
-The parts: HTTP parsing and writing (uvicorn, httptools), the framework (Starlette, FastAPI: the
-routing, request objects, exception middleware), the service's middleware (keys and request
-ids, metrics, the early shed), metrics (prometheus_client), body parsing and validation (orjson,
-pydantic), the scene's checks and the features, the queue and the thread hop (the batcher, the
-worker, asyncio's own steps), ONNX Runtime, the answer's construction and its encoding; for
-``--image`` also decoding and MediaPipe. Samples where the event loop waits for work are counted
-apart (idle). A part's time per request is its share of the samples times the wall time per
-request (one core: the server's threads share it). Needs py-spy (a dev dependency) and wrk.
+py-spy samples the server (pinned to core 0) while wrk loads it from core 1, and every sample is
+put in one part of the request by its innermost frame that names one. The parts: HTTP parsing
+and writing (uvicorn, httptools), the framework (Starlette, FastAPI: the routing, request
+objects, exception middleware), the service's own code around the request (its middleware: keys
+and request ids; the route, its admission and the pipeline), metrics (prometheus_client), body
+parsing and validation (orjson, pydantic), the scene's checks and the features, the queue and
+the thread hop (the batcher, the worker, asyncio's own steps), ONNX Runtime, the answer's
+construction and its encoding; for ``--image`` also decoding and MediaPipe. Samples where the
+event loop waits for work are counted apart (idle). A part's time per request is its share of
+the samples times the wall time per request (one core: the server's threads share it). Each
+kind of request (keypoints, ``--image``) is a section of the results file, the other kept.
+Needs py-spy (a dev dependency) and wrk.
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench import write_results  # noqa: E402
 from bench.load import CLIENT_CORE, Server, frame_640x480, multipart  # noqa: E402
 from bench.peers import body_1280x720, wrk  # noqa: E402
 
@@ -72,7 +75,7 @@ PARTS: list[tuple[str, tuple[str, ...]]] = [
         ),
     ),
     (
-        "service middleware",
+        "the service: middleware, route, admission, pipeline",
         ("app/http/auth.py", "app/main.py", "app/http/", "app/pipeline.py", "app/errors.py"),
     ),
     ("framework (Starlette, FastAPI)", ("starlette/", "fastapi/", "opentelemetry")),
@@ -123,8 +126,6 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=15.0)
     parser.add_argument("--path", default="/predict")
     parser.add_argument("--image", action="store_true", help="a 640 x 480 JPEG, multipart")
-    parser.add_argument("--refused", action="store_true",
-                        help="requests with a deadline of 1 µs: what a refusal costs")  # fmt: skip
     parser.add_argument("--rate", type=int, default=250, help="py-spy samples a second")
     parser.add_argument("--out", type=Path, default=ROOT / "bench/results/profile.json")
     args = parser.parse_args()
@@ -138,11 +139,11 @@ def main() -> None:
         body, ctype = multipart(jpeg, objects)
     else:
         body, ctype = body_1280x720(), "application/json"
-    results: dict[str, Any] = {"command": "python bench/profile.py " + " ".join(sys.argv[1:])}
+    results: dict[str, Any] = {"path": args.path}
     with tempfile.TemporaryDirectory() as tmp:
         body_file = Path(tmp) / "body"
         body_file.write_bytes(body)
-        server = Server({"MMITF_DEFAULT_MODEL": "mmitf3", "MMITF_IDLE_SPIN_MS": "0"})
+        server = Server({"MMITF_DEFAULT_MODEL": "mmitf3"})
         try:
             for c in args.connections:
                 wrk(server.port, args.path, body_file, 3, c, ctype)  # warm
@@ -151,8 +152,7 @@ def main() -> None:
                     ["taskset", "-c", str(CLIENT_CORE), "wrk", "-t1", f"-c{c}",
                      f"-d{round(args.seconds) + 3}s", "-s", str(ROOT / "bench" / "wrk_post.lua"),
                      f"http://127.0.0.1:{server.port}{args.path}"],
-                    env={**os.environ, "BODY": str(body_file), "CONTENT_TYPE": ctype,
-                         **({"DEADLINE_MS": "0.001"} if args.refused else {})},
+                    env={**os.environ, "BODY": str(body_file), "CONTENT_TYPE": ctype},
                     stdout=subprocess.PIPE, text=True,
                 )  # fmt: skip
                 time.sleep(1.0)
@@ -188,8 +188,10 @@ def main() -> None:
                     print(f"  {k:40} {v:12.4f} {100 * got['parts'][k] / busy:6.1f}%")
         finally:
             server.stop()
-    args.out.write_text(json.dumps(results, indent=1) + "\n")
-    print(f"wrote {args.out}")
+    section = "image" if args.image else "keypoints"
+    if args.path != "/predict":
+        section += f" {args.path}"
+    write_results(args.out, results, section=section)
 
 
 if __name__ == "__main__":

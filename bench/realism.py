@@ -1,6 +1,6 @@
 """Simulated frames against the real tabletop frames, on the measures a person judges by eye.
 
-    python bench/realism.py [--out bench/results/realism.json]
+    python -m bench realism [--out bench/results/realism.json]
 
 Per pointing hand: palm length (wrist -> middle MCP) and index finger length (MCP -> TIP along the
 joints) as shares of the image's short side, fingertip-to-target distance in palm lengths, where
@@ -11,7 +11,6 @@ Real: MediaPipe on ../shared/data/images/tabletop/*.jpg, objects from its annota
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -21,6 +20,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from app.vision.hands import HandDetector  # noqa: E402
+from bench import write_results  # noqa: E402
 from model_export.dataset import Sample  # noqa: E402
 from model_export.realframes import real_frame_paths, real_sample  # noqa: E402
 from model_export.shapes import HandShapes  # noqa: E402
@@ -99,9 +99,7 @@ def main() -> None:
     result["finger_offset_deg_3d"] = {"sim": offsets, "real": []}
     print(f"{'finger offset 3D°':16} {offsets['p10']:8.3f} {offsets['median']:8.3f} "
           f"{offsets['p90']:8.3f}   (simulated only)")  # fmt: skip
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=1) + "\n")
-    print(f"wrote {args.out}")
+    write_results(args.out, result)
 
 
 if __name__ == "__main__":

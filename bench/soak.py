@@ -1,6 +1,6 @@
-"""Soak: mixed traffic for a long while, the service's resources printed every minute.
+"""Soak: mixed traffic for minutes, the service's resources printed every minute.
 
-    python bench/soak.py [--minutes 10] [--out bench/results/soak.json]
+    python -m bench soak [--minutes 10] [--out bench/results/soak.json]
 
 Starts ``mmitf serve`` (pinned to core 0, this load on core 1, as ``bench/load.py``) and runs at
 once, for ``--minutes``:
@@ -33,6 +33,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench import write_results  # noqa: E402
 from bench.load import (  # noqa: E402
     CLIENT_CORE,
     Server,
@@ -200,10 +201,7 @@ def main() -> None:
     else:
         drift = {}
     print("change from minute 2 to the last:", drift)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"minutes": args.minutes, "rows": rows, "drift": drift},
-                                   indent=1))  # fmt: skip
-    print(f"wrote {args.out}")
+    write_results(args.out, {"minutes": args.minutes, "rows": rows, "drift": drift})
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """Streams that come and go: the server's memory and threads as connections open and close.
 
-    python bench/stream_churn.py [--streams 180] [--every 15] [--out FILE]
+    python -m bench stream_churn [--streams 180] [--every 15] [--out FILE]
 
 (``FILE`` defaults to ``bench/results/stream_churn.json``.)
 
@@ -28,9 +28,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import load  # bench/load.py: the server, the frame, the cores
+from bench import load, write_results  # bench/load.py: the server, the frame, the cores
 
 
 def _proc(pid: int) -> tuple[float, int]:
@@ -135,9 +135,7 @@ def main() -> None:
         print(f"{'':28}frames answered with an error: {result[mode]['errors'] or 'none'}")
         print(f"{'':28}then eight open at once: RSS {last['rss_mb']:.0f} MB, "
               f"{last['threads']} threads, errors: {last['errors'] or 'none'}")  # fmt: skip
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=1) + "\n")
-    print(f"wrote {args.out}")
+    write_results(args.out, result)
 
 
 if __name__ == "__main__":

@@ -1,11 +1,10 @@
-"""Issues 4's and 18's latency and throughput targets, each measured as an A/B in short
-interleaved slices, and one stream at 30 frames/s.
+"""The service's latency and throughput targets, each as an A/B in short interleaved slices.
 
-    python bench/targets.py [--pairs 12] [--slice 1.0] [--only image]
+    python -m bench targets [--pairs 12] [--slice 1.0] [--stream-s 10] [--only image]
                             [--out bench/results/targets.json]
 
-``bench/load.py`` runs each route for 4 s in turn, so a stall of this VM's core (tens of ms, a
-few times a second on a bad stretch) lands in one route's run and not the other's, and the
+``python -m bench load`` runs each route for 4 s in turn, so a stall of this VM's core (tens of
+ms, a few times a second on a bad stretch) lands in one route's run and not the other's, and the
 targets it checks flip from run to run. Here the two sides of each target alternate in slices of
 ``--slice`` seconds, ``--pairs`` times, on one server (``mmitf serve`` pinned to core 0 with the
 benchmark routes on; this client on core 1), and each side's latencies are pooled over its
@@ -15,20 +14,21 @@ slices, so both meet the same stretch of the machine:
   ``/_bench/features`` (parse, validate, features): the throughput share and ``/predict``'s p99
   (targets: at least 0.8, at most 50 ms), and the ceiling's own p99;
 - keypoints at 1 connection: ``/predict``'s median against ``/_bench/direct`` (the model run in
-  the handler, no queue; target: at most 1.1 times), and against the ceiling route (issue 18:
-  at most 0.5 ms above it);
+  the handler, no queue; target: at most 1.1 times), and against the ceiling route (target: at
+  most 0.5 ms above it);
 - the 640 x 480 JPEG with its objects (multipart, 1 connection) against MediaPipe alone on that
   frame: a detector with the server's settings made on the server's core, run back to back
-  there between the image slices while the servers idle (target: the image path's median at
-  most MediaPipe's plus 5 ms, issue 18: plus 3 ms); also against MediaPipe's time inside those
+  there between the image slices while the servers idle (targets: the image path's median at
+  most MediaPipe's plus 5 ms, and plus 3 ms); also against MediaPipe's time inside those
   requests (``timings_ms.hands``), and against the floor: the same frame to the ``frame`` peer
   of ``bench/peer_servers.py`` (form, decode, MediaPipe, the service's default model, an orjson
   answer, and nothing else), started beside the service on its core and sent its slices in
   turn with it, so that its median over MediaPipe alone is what any server on this stack adds
-  here;
+  here. Before it is timed the floor must score the frame's objects as the service does
+  (within 1e-6): a floor that computed something else would be no floor;
 - one websocket stream of that frame and its objects at 30 frames/s for ``--stream-s`` seconds
-  (issue 18: answered at 30 frames/s from its second second on, ``bench/load.py``'s
-  ``stream``), with its answers' lag behind their frames.
+  (target: answered at 30 frames/s from its second second on, ``bench/load.py``'s ``stream``),
+  with its answers' lag behind their frames.
 
 A busy loop on the server's core for 3 s, first and last, says how much of it the machine took.
 """
@@ -47,9 +47,11 @@ from typing import Any
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import load  # bench/load.py: the server, the client, the request bodies, the stall meter
+# bench/load.py: the server, the client, the request bodies, the stall meter
+from bench import load, write_results
+from bench.peers import PEER_ARGV, TOLERANCE
 
 
 def _q(values: list[float], q: float) -> float:
@@ -98,6 +100,7 @@ def image_against_mediapipe(
     for _ in range(5):
         detector.detect(rgb)
     os.sched_setaffinity(0, {load.CLIENT_CORE})
+    check_floor(port, floor_port, request, floor_request, len(objects))
     image: list[float] = []
     floor: list[float] = []
     alone: list[float] = []
@@ -137,6 +140,27 @@ def image_against_mediapipe(
     }
 
 
+def check_floor(
+    port: int, floor_port: int, request: bytes, floor_request: bytes, objects: int
+) -> None:
+    """The floor finds the hand and scores every object of the frame as the service does."""
+    answers: dict[str, list[bytes]] = {"mmitf": [], "floor": []}
+    asyncio.run(load.closed_loop(port, request, 1, 0.01, answers["mmitf"]))
+    asyncio.run(load.closed_loop(floor_port, floor_request, 1, 0.01, answers["floor"]))
+    if not answers["mmitf"] or not answers["floor"]:
+        raise SystemExit(f"the service or the floor did not answer the frame with 200: {answers}")
+    hand = json.loads(answers["mmitf"][0])["hands"][0]
+    want = {e["index"]: e["score"] for e in hand["ranking"]} | {-1: hand["no_object_score"]}
+    answer = json.loads(answers["floor"][0])
+    if not answer["ranking"]:
+        raise SystemExit("the floor server found no hand on the frame: its figure is no floor")
+    got = {e["index"]: e["score"] for e in answer["ranking"]} | {-1: answer["none_score"]}
+    off = {i: (got.get(i), want[i]) for i in want if abs(got.get(i, 1e9) - want[i]) > TOLERANCE}
+    if got.keys() != want.keys() or len(want) != objects + 1 or off:
+        raise SystemExit(f"the floor scores the frame otherwise than the service: {off or got}")
+    print("checked: the floor scores the frame as the service does", flush=True)
+
+
 def image_checks(img: dict[str, Any]) -> dict[str, float]:
     alone, hands = img["mediapipe_alone_p50_ms"], img["in_request_timings_p50_ms"]["hands"]
     return {
@@ -151,8 +175,6 @@ def floor_server(port: int) -> load.Server:
     """``bench/peer_servers.py``'s ``frame`` peer on the file of the model the service on
     ``port`` serves frames with (its default, from ``GET /info``)."""
     from urllib.request import urlopen
-
-    from peers import PEER_ARGV
 
     with urlopen(f"http://127.0.0.1:{port}/info", timeout=10) as answer:
         info = json.loads(answer.read())
@@ -222,14 +244,14 @@ def main() -> None:
     finally:
         server.stop()
     stalls_after = load.stalls(load.SERVER_CORE)
-    # (the bar's name, the figure it is on, its test): issue 4's bars, then issue 18's
+    # (the bar's name, the figure it is on, its test)
     bars = [
         ("c32_share_of_ceiling", "c32_share_of_ceiling", lambda v: v >= 0.8),
         ("c32_p99_ms", "c32_p99_ms", lambda v: v <= 50),
         ("c1_median_vs_direct", "c1_median_vs_direct", lambda v: v <= 1.1),
         ("image_median_minus_mediapipe_ms", "image_median_minus_mediapipe_ms", lambda v: v <= 5),
         ("c1_median_minus_ceiling_ms", "c1_median_minus_ceiling_ms", lambda v: v <= 0.5),
-        ("image_median_minus_mediapipe_ms_issue_18", "image_median_minus_mediapipe_ms",
+        ("image_median_minus_mediapipe_ms_3", "image_median_minus_mediapipe_ms",
          lambda v: v <= 3),
         ("stream_30fps_answered_fps", "stream_30fps_answered_fps",
          lambda v: v >= 29.7),  # ≥ 99 % of the frames
@@ -248,9 +270,7 @@ def main() -> None:
         "checks": checks,
         "met": targets,
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=1) + "\n")
-    print(f"wrote {args.out}")
+    write_results(args.out, result)
 
 
 if __name__ == "__main__":

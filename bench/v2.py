@@ -1,5 +1,9 @@
-"""The Open Inference Protocol's cost beside ``POST /predict``, and whether its binary tensor
-extension pays: one scene (21 landmarks, 10 objects, 1280 x 720) sent as
+"""The Open Inference Protocol's cost beside ``POST /predict``, JSON and binary tensors.
+
+    python -m bench v2 [--seconds 4] [--rounds 3] [--out bench/results/v2.json]
+
+Whether the protocol's binary tensor extension pays: one scene (21 landmarks, 10 objects,
+1280 x 720) sent as
 
 - ``/predict``, keypoints JSON (the service's own API);
 - ``/v2/models/{default}-keypoints/infer``, its tensors as JSON, the outputs as JSON;
@@ -10,8 +14,6 @@ extension pays: one scene (21 landmarks, 10 objects, 1280 x 720) sent as
 
 closed loop at 1 and 32 connections, every variant in each round (interleaved), the server
 pinned to core 0 and this load to core 1 (``bench/load.py``).
-
-    python bench/v2.py [--seconds 4] [--rounds 3] [--out bench/results/v2.json]
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench import write_results  # noqa: E402
 from bench.load import CLIENT_CORE, Server, closed_loop, http_request  # noqa: E402
 from bench.peers import body_1280x720  # noqa: E402
 
@@ -89,7 +92,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "v2.json")
     args = parser.parse_args()
     os.sched_setaffinity(0, {CLIENT_CORE})
-    server = Server({"MMITF_IDLE_SPIN_MS": "0"})
+    server = Server({})
     try:
         import httpx
 
@@ -131,10 +134,7 @@ def main() -> None:
         print(f"{name:28} {sizes[name]:6d} {statistics.median(p50):8.3f} "
               f"({min(p50):.3f}..{max(p50):.3f}) {statistics.median(rps):8.0f} "
               f"({min(rps):.0f}..{max(rps):.0f}) {ratio:9.2f}x")  # fmt: skip
-    out = {"command": "python bench/v2.py " + " ".join(sys.argv[1:]), "model": model,
-           "bytes": sizes, "rounds": figures}  # fmt: skip
-    args.out.write_text(json.dumps(out, indent=1) + "\n")
-    print(f"wrote {args.out}")
+    write_results(args.out, {"model": model, "bytes": sizes, "rounds": figures})
 
 
 if __name__ == "__main__":

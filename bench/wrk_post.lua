@@ -5,9 +5,6 @@ wrk.method = "POST"
 wrk.body = f:read("*a")
 f:close()
 wrk.headers["Content-Type"] = os.getenv("CONTENT_TYPE") or "application/json"
-if os.getenv("DEADLINE_MS") then  -- a deadline the service refuses at once: a refusal's cost
-  wrk.headers["X-Request-Deadline-Ms"] = os.getenv("DEADLINE_MS")
-end
 
 function done(summary, latency, requests)
   local e = summary.errors

@@ -1,15 +1,14 @@
 """How fast the simulator writes a dataset and the augmentation streams training batches.
 
-    python bench/synth_bench.py [--repeats 3] [--out bench/results/synth.json]
+    python -m bench synth [--repeats 3] [--out bench/results/synth.json]
 
-Targets (issue 2, this 2-core machine): 30 scenes of about 20 base samples in under 30 s;
+Targets (on a 2-core machine): 30 scenes of about 20 base samples in under 30 s;
 augmentation streaming at least 50,000 samples a second into training batches.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics
@@ -20,6 +19,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench import write_results  # noqa: E402
 from model_export.augment import AugmentedStream  # noqa: E402
 from model_export.dataset import hand_items  # noqa: E402
 from model_export.shapes import HandShapes  # noqa: E402
@@ -91,9 +91,7 @@ def main() -> None:
     print(f"{'what':34} {'median':>14} {'worst':>14} {'target':>14}")
     for row in rows:
         print(f"{row[0]:34} {row[1]:>14} {row[2]:>14} {row[3]:>14}")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=1) + "\n")
-    print(f"wrote {args.out}")
+    write_results(args.out, result)
 
 
 if __name__ == "__main__":
