@@ -43,17 +43,7 @@ from bench.load import (  # noqa: E402
     multipart,
     response,
 )
-
-
-def resources(pid: int) -> dict[str, float]:
-    status = dict(
-        line.split(":", 1) for line in Path(f"/proc/{pid}/status").read_text().splitlines()
-    )
-    return {
-        "rss_mb": round(int(status["VmRSS"].split()[0]) / 1024, 1),
-        "threads": int(status["Threads"]),
-        "open_files": len(list(Path(f"/proc/{pid}/fd").iterdir())),
-    }
+from tests.load import resources  # noqa: E402
 
 
 class Window:
