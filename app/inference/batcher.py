@@ -38,7 +38,7 @@ from collections import deque
 from collections.abc import Callable, Sequence
 from typing import Any, Generic, TypeVar
 
-from app.inference.entries import Entry, deliver, expire, timed
+from app.inference.entries import Entry, deliver, expire, fail, prune, timed
 from app.inference.queue_contract import (
     BatcherError,
     BatchObserver,
@@ -243,7 +243,7 @@ class Batcher(Generic[T, R]):
                 and sum(e.units for e in batch) < self.max_batch_size
             ):
                 batch += await self._wait_for_more(batch)
-            batch = self._prune(batch)
+            batch = prune(batch, self._observer)
             if not batch:
                 continue
             self._arrived_while_running = 0
@@ -331,41 +331,11 @@ class Batcher(Generic[T, R]):
         self._observer.queue_depth(self._units)
         return more
 
-    def _prune(self, batch: list[Entry[T, R]]) -> list[Entry[T, R]]:
-        """Drop entries whose caller has gone and fail those whose deadline has passed."""
-        now = time.monotonic()
-        kept = []
-        gone = late = 0
-        for e in batch:
-            if e.future.done():  # cancelled by a caller that went away, or expired
-                gone += not e.expired
-            elif e.deadline is not None and now > e.deadline:
-                if e.timer is not None:
-                    e.timer.cancel()
-                e.expired = True
-                e.future.set_exception(Expired("the request's deadline passed in the queue"))
-                late += 1
-            else:
-                kept.append(e)
-        if gone:
-            self._observer.dropped("client_gone", gone)
-        if late:
-            self._observer.dropped("deadline", late)
-        return kept
-
     def _fail_all(self, exc: BatcherError) -> None:
-        for e in self._inflight:  # a batch still running when the drain ran out of time
-            if e.timer is not None:
-                e.timer.cancel()
-            if not e.future.done():
-                e.future.set_exception(exc)
+        """Every entry still running or queued fails with ``exc`` (the drain ran out of time)."""
+        fail(self._inflight, exc)
+        fail(self._queue, exc)
         self._inflight, self._inflight_units = [], 0
-        while self._queue:
-            e = self._queue.popleft()
-            e.queued = False
-            if e.timer is not None:
-                e.timer.cancel()
-            if not e.future.done():
-                e.future.set_exception(exc)
+        self._queue.clear()
         self._units = 0
         self._observer.queue_depth(0)

@@ -1,16 +1,17 @@
-"""A request in a batching queue (``app/inference/batcher.py``): its entry, its deadline's
-expiry, a batch's answers delivered to the callers still waiting, and the batch function timed on
-the worker's thread."""
+"""A request in a batching queue (``app/inference/batcher.py``) and what becomes of it: its entry,
+its deadline's expiry, the entries dropped before a batch runs (caller gone, deadline passed), a
+batch's answers delivered to the callers still waiting, the entries failed when a drain runs out
+of time, and the batch function timed on the worker's thread."""
 
 from __future__ import annotations
 
 import asyncio
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Generic, TypeVar
 
-from app.inference.queue_contract import BatchObserver, Expired
+from app.inference.queue_contract import BatcherError, BatchObserver, Expired
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -64,3 +65,37 @@ def expire(entry: Entry[Any, Any], observer: BatchObserver) -> None:
         entry.expired = True
         entry.future.set_exception(Expired("the request's deadline passed"))
         observer.dropped("deadline", 1)
+
+
+def prune(batch: list[Entry[T, R]], observer: BatchObserver) -> list[Entry[T, R]]:
+    """The entries of ``batch`` still to run: those whose caller has gone are dropped, those
+    whose deadline has passed failed with :class:`Expired`; each kind reported once."""
+    now = time.monotonic()
+    kept = []
+    gone = late = 0
+    for e in batch:
+        if e.future.done():  # cancelled by a caller that went away, or expired
+            gone += not e.expired
+        elif e.deadline is not None and now > e.deadline:
+            if e.timer is not None:
+                e.timer.cancel()
+            e.expired = True
+            e.future.set_exception(Expired("the request's deadline passed in the queue"))
+            late += 1
+        else:
+            kept.append(e)
+    if gone:
+        observer.dropped("client_gone", gone)
+    if late:
+        observer.dropped("deadline", late)
+    return kept
+
+
+def fail(entries: Iterable[Entry[Any, Any]], exc: BatcherError) -> None:
+    """Each entry's caller still waiting gets ``exc``; none is queued any more."""
+    for e in entries:
+        e.queued = False
+        if e.timer is not None:
+            e.timer.cancel()
+        if not e.future.done():
+            e.future.set_exception(exc)
