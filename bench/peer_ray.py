@@ -1,5 +1,5 @@
 """Ray Serve as a peer of ``bench/peers.py``: the body, features, model run and answer of
-``bench/peer_servers.py`` (``weights/mmitf3.onnx``, mmitf's own ``app/features.py`` and ONNX
+``bench/peer_servers.py`` (``weights/mmitf3.onnx``, mmitf's own ``app/features/`` and ONNX
 Runtime options) behind Ray Serve's FastAPI ingress, batched by ``@serve.batch`` (up to
 ``MAX_BS``, 32, or ``WAIT_S``, 0.002 s, after the first), one ``session.run`` a batch in a
 worker thread: the same policy as the asyncio batcher peer, in Ray Serve's serving layer.

@@ -1,5 +1,5 @@
 """The peer servers ``bench/peers.py`` measures mmitf against: each takes mmitf's keypoints body
-on ``POST /rank``, runs ``weights/mmitf3.onnx`` with mmitf's own feature code (``app/features.py``)
+on ``POST /rank``, runs ``weights/mmitf3.onnx`` with mmitf's own feature code (``app/features/``)
 and ONNX Runtime options (``app.inference.engine.make_session``), and answers each object's score,
 ranked.
 They differ from mmitf only in the serving layer, and answer much less (no labels, landmarks,

@@ -55,7 +55,7 @@ PARTS: list[tuple[str, tuple[str, ...]]] = [
     (
         "scene checks and features",
         (
-            "app/features.py",
+            "app/features/",
             "build_scene",
             "objects_from_request",
             "batch_features",

@@ -9,7 +9,7 @@ Whether the protocol's binary tensor extension pays: one scene (21 landmarks, 10
 - ``/v2/models/{default}-keypoints/infer``, its tensors as JSON, the outputs as JSON;
 - the same with the tensors and the outputs raw (``Inference-Header-Content-Length``), as
   ``tritonclient`` sends them by default;
-- ``/v2/models/{default}/infer``, the graph's own feature tensors (``app/features.py``), JSON and
+- ``/v2/models/{default}/infer``, the graph's own feature tensors (``app/features/``), JSON and
   raw;
 
 closed loop at 1 and 32 connections, every variant in each round (interleaved), the server

@@ -1,6 +1,6 @@
 """MM-ITF in PyTorch: the Multi-Modality Inter-TransFormer of Müller et al.
 
-Inputs (``app/features.py`` makes them): ``pose`` (B, 21, 2) normalised landmarks, ``objects``
+Inputs (``app/features/`` makes them): ``pose`` (B, 21, 2) normalised landmarks, ``objects``
 (B, T, 2) normalised centroids with the non-object token last among the real ones, ``relation``
 (B, T, 1) finger-to-object angles, ``mask`` (B, T) true at padding; for the variants that are not
 the paper's (``MMITFConfig.hand_shape``, ``finger_angles``; ``model_export/variants.py``) also

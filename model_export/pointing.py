@@ -13,7 +13,7 @@ the camera could see it:
 
 Rows are drawn so that each recorder's pointing and not-pointing rows weigh the same (a recorder
 with 3,000 frames of one gesture counts as much as one with 100), and pointing and not-pointing
-hands half each. Its input is the ``hand`` feature (``app/features.py``); ``model.gate`` combines
+hands half each. Its input is the ``hand`` feature (``app/features/``); ``model.gate`` combines
 it with the transformer's ranking.
 """
 

@@ -139,7 +139,7 @@ def test_keypoints_model_answers_as_predict_does(service, model: str, binary: bo
 
 
 def graph_inputs(names: list[str]) -> dict[str, np.ndarray[Any, Any]]:
-    """The scene's features, as ``app/features.py`` computes them for the service."""
+    """The scene's features, as ``app/features/`` computes them for the service."""
     hands = np.array([h["landmarks"] for h in SCENE["hands"]], dtype=np.float64)
     n = len(SCENE["objects"])
     centroids = np.tile(np.array([o["centroid"] for o in SCENE["objects"]]), (len(hands), 1, 1))
