@@ -56,6 +56,12 @@ class HTTPError(ServiceError):
         return self._headers
 
 
+def documented(model: type, texts: dict[int, str]) -> dict[int | str, dict[str, Any]]:
+    """A route's error answers for its OpenAPI ``responses``: each status with its body's model
+    and what it means."""
+    return {code: {"model": model, "description": text} for code, text in texts.items()}
+
+
 def render(err: ServiceError, protocol: Protocol = "http") -> dict[str, Any]:
     """The error's body as ``protocol`` has it (its status is ``err.status``, its headers
     ``err.headers()``)."""

@@ -21,7 +21,7 @@ from starlette.datastructures import FormData, UploadFile
 from app.errors import InvalidInput, UnsupportedMedia, _describe
 from app.http.admission import Admitted, admit
 from app.http.deps import state_of
-from app.http.errors import ServiceRoute
+from app.http.errors import ServiceRoute, documented
 from app.http.requests import (
     body,
     content_type,
@@ -61,17 +61,17 @@ _ANNOTATED: dict[str, Any] = {
         }
     },
 }
-_ERRORS: dict[int | str, dict[str, Any]] = {
-    code: {"model": ErrorResponse, "description": text}
-    for code, text in {
+_ERRORS = documented(
+    ErrorResponse,
+    {
         400: "the body is not valid JSON",
         413: "the body or the image is over a limit",
         415: "a content type other than JSON, multipart, JPEG or PNG",
         422: "the input cannot be used (landmarks, coordinates, objects, image)",
         503: "starting, draining, or the queue is full (see Retry-After)",
         504: "the request's deadline passed before it was served",
-    }.items()
-}
+    },
+)
 
 
 def _parameters() -> list[dict[str, Any]]:

@@ -19,7 +19,7 @@ from pydantic import BaseModel, Field, ValidationError
 from app.errors import InvalidInput, ServiceError, _describe
 from app.http.admission import admit
 from app.http.deps import state_of
-from app.http.errors import ServiceRoute
+from app.http.errors import ServiceRoute, documented
 from app.http.requests import DEADLINE_TEXT, body, deadline_parameter, disconnected, header
 from app.inference import tensors as oip
 from app.inference.engine import LoadedModel
@@ -81,17 +81,17 @@ class V2ModelMetadata(BaseModel):
     outputs: list[V2TensorMetadata]
 
 
-ERRORS: dict[int | str, dict[str, Any]] = {
-    code: {"model": V2Error, "description": text}
-    for code, text in {
+ERRORS = documented(
+    V2Error,
+    {
         400: "a malformed request or tensor",
         404: "no such model or version",
         413: "the body is over MMITF_MAX_BODY_BYTES",
         422: "a tensor the model cannot use (NaN, too many objects, ...)",
         503: "not ready, draining or overloaded (Retry-After)",
         504: "the deadline passed",
-    }.items()
-}
+    },
+)
 
 
 def _resolve(state: ServiceState, name: str, version: str | None) -> tuple[LoadedModel, bool]:
