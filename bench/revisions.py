@@ -1,12 +1,14 @@
 """Two revisions of the service side by side in one interleaved run: what a change cost or gained.
 
     python -m bench revisions --before REV [--rounds 2] [--seconds 4] [--overload-s 8]
-                              [--spin-ms 40] [--out bench/results/revisions.json]
+                              [--spin-ms 40] [--busy-loop] [--out bench/results/revisions.json]
 
 ``REV`` (a commit) is checked out in a git worktree of its own (``bench/.revisions/REV``, left for
 the next run) and served from there by this checkout's virtual environment, beside this checkout
 (``after``); with ``--spin-ms``, also ``REV`` with ``MMITF_IDLE_SPIN_MS`` set (for a revision that
-still had the idle spinners). Each server runs pinned to core 0, the load from core 1; per round
+still had the idle spinners); with ``--busy-loop``, also this checkout beside a busy loop at
+``SCHED_IDLE`` pinned to the server's core (what ``docs/operations.md`` suggests where the kernel
+has no cpuidle driver). Each server runs pinned to core 0, the load from core 1; per round
 every configuration is started, warmed, measured and stopped, in an order turned by one each round.
 Per configuration, on ``bench/load.py``'s keypoints body:
 
@@ -40,7 +42,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.load import Server, keypoints_body  # noqa: E402
+from bench.load import SERVER_CORE, Server, keypoints_body  # noqa: E402
 from tests.load import closed_loop, http_request, response  # noqa: E402
 
 QUEUE_WAIT_MS = 100
@@ -109,6 +111,8 @@ def main() -> None:
     ap.add_argument("--overload-s", type=float, default=8.0)
     ap.add_argument("--spin-ms", type=float, default=None,
                     help="also the revision with MMITF_IDLE_SPIN_MS set to this")  # fmt: skip
+    ap.add_argument("--busy-loop", action="store_true",
+                    help="also this checkout beside a SCHED_IDLE busy loop")  # fmt: skip
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "revisions.json")
     args = ap.parse_args()
     before = worktree(args.before)
@@ -122,6 +126,8 @@ def main() -> None:
             before,
             {**env, "MMITF_IDLE_SPIN_MS": str(args.spin_ms)},
         )
+    if args.busy_loop:
+        configs["after, busy loop beside"] = (ROOT, env)
     request = http_request("/predict", keypoints_body(), "application/json")
     rounds: list[dict[str, dict[str, Any]]] = []
     names = list(configs)
@@ -130,12 +136,19 @@ def main() -> None:
         got: dict[str, dict[str, Any]] = {}
         for name in order:
             cwd, extra = configs[name]
+            loop = None
+            if name.endswith("busy loop beside"):
+                loop = subprocess.Popen(["taskset", "-c", str(SERVER_CORE), "chrt", "--idle", "0",
+                                         sys.executable, "-c", "while True: pass"])  # fmt: skip
             server = Server(extra, cwd=cwd)
             try:
                 got[name] = asyncio.run(measure(server.port, request, args.seconds,
                                                 args.overload_s))  # fmt: skip
             finally:
                 server.stop()
+                if loop is not None:
+                    loop.kill()
+                    loop.wait()
             print(f"round {r + 1} {name}: {json.dumps(got[name])}", flush=True)
         rounds.append(got)
     table: dict[str, dict[str, Any]] = {}
