@@ -48,6 +48,39 @@ def register(sub: Any) -> None:
                    "detections with fp32's; the figures go to detector.json")  # fmt: skip
     p.set_defaults(func=cmd_detector)
 
+    p = sub.add_parser("hands", help="MediaPipe's hand models: export them to ONNX")
+    p.add_argument("action", choices=["export"],
+                   help="export: convert the palm detector and landmark model of the mediapipe "
+                   "0.10.21 wheel to ONNX, check them against TFLite, write the manifest "
+                   "(needs the hands-export extra, in an environment of its own)")  # fmt: skip
+    p.add_argument("--wheel", type=Path,
+                   help="the mediapipe 0.10.21 wheel (pip download mediapipe==0.10.21 "
+                   "--no-deps); "
+                   "default: the installed mediapipe's files")  # fmt: skip
+    p.add_argument("--out", type=Path, help="default weights/hands")
+    p.add_argument("--sets", nargs="+", choices=["full", "lite"], default=["full", "lite"])
+    p.set_defaults(func=cmd_hands)
+
+
+def cmd_hands(args: argparse.Namespace) -> int:
+    from app.settings import DEFAULT_WEIGHTS
+
+    try:
+        from model_export.hand_models import ExportError, export
+    except ImportError as exc:  # pragma: no cover - the extra is missing
+        print(f"mmitf hands: {exc}; install the hands-export extra", file=sys.stderr)
+        return 2
+    out = args.out or DEFAULT_WEIGHTS / "hands"
+    try:
+        manifest = export(out, args.wheel, tuple(args.sets))
+    except (ExportError, ImportError) as exc:
+        print(f"mmitf hands export: {exc}", file=sys.stderr)
+        return 2
+    for name, entry in manifest["files"].items():
+        worst = max(entry["checks"]["max_abs_diff"].values())
+        print(f"{out / name}: {entry['bytes']:,} bytes, within {worst:.1e} of TFLite")
+    return 0
+
 
 def _settings(args: argparse.Namespace) -> Settings:
     from app.settings import Settings
