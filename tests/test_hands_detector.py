@@ -1,4 +1,5 @@
-"""The real MediaPipe hand model on real photos from ../shared/data."""
+"""MediaPipe's hand models on ONNX Runtime (app/vision/tracker.py) on real photos from
+../shared/data, beside mediapipe 0.10.21's own runtime where it is installed."""
 
 from __future__ import annotations
 
@@ -66,33 +67,50 @@ def test_read_rgb_refuses_a_file_that_is_not_an_image(tmp_path) -> None:
         read_rgb(str(bad))
 
 
-def _pixels(result, width: int, height: int) -> list[np.ndarray]:
+def _mediapipe_pixels(result, width: int, height: int) -> list[np.ndarray]:
     return [
         np.array([[p.x * width, p.y * height] for p in lm.landmark])
         for lm in result.multi_hand_landmarks or []
     ]
 
 
-def test_the_gated_graph_finds_what_mediapipe_hands_finds() -> None:
-    """The graph with the palm detector's extra gate, let through on every frame, is MediaPipe's
-    own: the same landmarks on photos, and frame after frame in tracking mode."""
+def _photos() -> list:
+    need(HAND_PHOTOS)
     need(TABLETOP)
-    from mediapipe.python.solutions import hands as mp_hands
+    return sorted(HAND_PHOTOS.glob("*.jpg")) + sorted(TABLETOP.glob("frame*.jpg"))
 
+
+def test_the_onnx_tracker_finds_what_mediapipe_finds_on_every_photo() -> None:
+    """On every real photo and tabletop frame: the same hands as mediapipe 0.10.21's own
+    runtime finds, their landmarks within 1.5 % of the hand's size (median) and 4 % (95th
+    percentile), the same handedness (issue 29's bar; measured: 0.003 % and 0.013 %)."""
+    mp_hands = pytest.importorskip("mediapipe.python.solutions.hands")
+    errors = []
     with (
         HandDetector(max_hands=2) as ours,
-        mp_hands.Hands(
-            static_image_mode=True, max_num_hands=2, min_detection_confidence=0.3
-        ) as theirs,
+        mp_hands.Hands(static_image_mode=True, max_num_hands=2, min_detection_confidence=0.3) as mp,
     ):
-        for name in ("frame1.jpg", "frame13.jpg", "frame15.jpg"):
-            rgb = read_rgb(str(TABLETOP / name))
+        for path in _photos():
+            rgb = read_rgb(str(path))
             h, w = rgb.shape[:2]
-            mine = [hand.landmarks for hand in ours.detect(rgb)]
-            ref = _pixels(theirs.process(rgb), w, h)
-            assert len(mine) == len(ref) > 0
-            for a, b in zip(mine, ref, strict=True):
-                np.testing.assert_allclose(a, b, atol=1e-3)
+            mine = ours.detect(rgb)
+            result = mp.process(rgb)
+            ref = _mediapipe_pixels(result, w, h)
+            assert len(mine) == len(ref), path.name
+            labels = [c.classification[0].label for c in result.multi_handedness or []]
+            for hand, points, label in zip(mine, ref, labels, strict=True):
+                size = np.linalg.norm(points.max(axis=0) - points.min(axis=0))
+                errors.append(np.linalg.norm(hand.landmarks - points, axis=1) / size)
+                assert hand.handedness == {"Left": "Right", "Right": "Left"}[label], path.name
+    errors = np.concatenate(errors)
+    assert np.median(errors) <= 0.015 and np.percentile(errors, 95) <= 0.04
+
+
+def test_tracking_finds_what_mediapipe_tracking_finds() -> None:
+    """Frame after frame in video mode, the palm detector on every frame (MediaPipe's way): the
+    same two hands and landmarks within half a pixel, on every frame."""
+    mp_hands = pytest.importorskip("mediapipe.python.solutions.hands")
+    need(TABLETOP)
     rgb = read_rgb(str(TABLETOP / "frame15.jpg"))
     h, w = rgb.shape[:2]
     with (
@@ -103,10 +121,10 @@ def test_the_gated_graph_finds_what_mediapipe_hands_finds() -> None:
     ):
         for _ in range(4):
             mine = [hand.landmarks for hand in ours.detect(rgb)]
-            ref = _pixels(theirs.process(rgb), w, h)
+            ref = _mediapipe_pixels(theirs.process(rgb), w, h)
             assert len(mine) == len(ref) == 2
             for a, b in zip(mine, ref, strict=True):
-                np.testing.assert_allclose(a, b, atol=1e-3)
+                np.testing.assert_allclose(a, b, atol=0.5)
 
 
 def test_a_stream_looks_for_more_hands_on_every_palm_every_th_frame() -> None:
@@ -188,16 +206,3 @@ def test_a_hand_lost_where_the_palm_detector_did_not_look_is_looked_for_again() 
         for _ in range(3):
             assert len(d.detect(two)) == 2
         assert d.palm_frames == before + 1  # two frames tracked, the third looked
-
-
-def test_closing_a_detector_gives_its_memory_back_to_the_os(monkeypatch) -> None:  # type: ignore[no-untyped-def]
-    """glibc keeps what a closed MediaPipe graph freed (≈50–75 MB) for reuse: a server whose
-    streams come and go levelled off near 1 GB (``bench/stream_churn.py``). ``close`` trims."""
-    import app.vision.hands as hands
-
-    trim = hands._malloc_trim()
-    assert trim is not None  # this machine's libc is glibc, as the Docker image's is
-    calls: list[int] = []
-    monkeypatch.setattr(hands, "_malloc_trim", lambda: lambda pad: calls.append(pad) or 1)
-    HandDetector(tracking=True).close()
-    assert calls == [0]

@@ -172,7 +172,7 @@ class Predictor:
         queue (never run) and :class:`ClientGone` raised, for there is nobody to answer."""
         if not scene.hands:
             return [], 0.0
-        return cast(Scored, await _queued(self.queues[name], Job(scene), deadline, gone))
+        return cast(Scored, await queued(self.queues[name], Job(scene), deadline, gone))
 
     async def infer_tensors(
         self, name: str, tensors: dict[str, npt.NDArray[Any]], deadline: float,
@@ -198,13 +198,14 @@ class Predictor:
         if mask is not None and mask.all(axis=-1).any():
             raise InvalidInput("a row of mask is all padding (True): it has no token to score")
         job = TensorJob(tensors, rows, tokens)
-        return cast(TensorResult, await _queued(self.tensor_queues[name], job, deadline, gone))
+        return cast(TensorResult, await queued(self.tensor_queues[name], job, deadline, gone))
 
 
-async def _queued(
-    q: batcher.Batcher[Any, Any], item: Any, deadline: float, gone: Gone | None
+async def queued(
+    q: batcher.Batcher[Any, Any], item: Any, deadline: float | None, gone: Gone | None
 ) -> Any:
-    """``item`` through its queue; the queue's refusals and failures as the service's errors."""
+    """``item`` through its queue; the queue's refusals and failures as the service's errors
+    (the transformer's queues and the hand models', :mod:`app.vision.hand_batches`)."""
     try:
         waits = q.busy or q.queued_units > 0  # an idle queue runs it at once: nothing to watch
         future = q.submit(item, deadline=deadline)

@@ -54,8 +54,9 @@ class Region:
     def transformed(self, scale: float, shift_y: float) -> Region:
         """MediaPipe's ``RectTransformationCalculator`` with ``square_long``: shifted by
         ``shift_y`` of its height along its own y axis, squared to its long side, scaled."""
-        dx, dy = -self.height * shift_y * math.sin(self.rotation), self.height * shift_y * math.cos(
-            self.rotation
+        dx, dy = (
+            -self.height * shift_y * math.sin(self.rotation),
+            self.height * shift_y * math.cos(self.rotation),
         )
         side = max(self.width, self.height) * scale
         return Region(self.cx + dx, self.cy + dy, side, side, self.rotation)
@@ -96,7 +97,7 @@ def palm_anchors() -> FloatArray:
         ys, xs = np.meshgrid(np.arange(cells), np.arange(cells), indexing="ij")
         grid = np.stack([(xs + 0.5) / cells, (ys + 0.5) / cells], axis=-1).reshape(-1, 2)
         centres.append(np.repeat(grid, per_cell, axis=0))
-    return np.concatenate(centres).astype(np.float32)
+    return np.concatenate(centres).astype(np.float32)  # type: ignore[no-any-return]
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,6 @@
-"""Hand landmarks from a camera frame with MediaPipe's offline hand model.
+"""The old image path, kept one release behind ``MMITF_HANDS=mediapipe`` for comparison: hand
+landmarks from MediaPipe 0.10.21's own runtime (the ``mediapipe`` extra, Python 3.11 and 3.12
+only). The service's path is :mod:`app.vision.tracker`, the same models on ONNX Runtime.
 
 mediapipe 0.10.21 ships the palm detector and the landmark model inside its wheel, so this runs
 with no download (``shared/FACTS.md``).
@@ -25,7 +27,6 @@ detector on every image.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 from typing import Any
@@ -33,14 +34,9 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from app.vision.tracker import DetectedHand
+
 _SWAP = {"Left": "Right", "Right": "Left"}
-
-
-@dataclass(frozen=True)
-class DetectedHand:
-    landmarks: npt.NDArray[np.float64]  # (21, 2) pixels
-    handedness: str | None  # the person's own hand, "Left" or "Right"
-    score: float  # MediaPipe's handedness confidence
 
 
 _PALM_GATE = "palm_allowed"  # the graph input added in front of the palm detector
@@ -106,7 +102,7 @@ def _hands_graph(**kwargs: Any) -> Any:
     return HandsGraph(**kwargs)
 
 
-class HandDetector:
+class MediaPipeHandDetector:
     """MediaPipe Hands. ``tracking=False`` treats every frame as a new photo; ``tracking=True``
     follows hands from frame to frame (one instance per video stream), and while it tracks a
     hand looks for more on every ``palm_every``-th frame (module docstring)."""
@@ -182,7 +178,7 @@ class HandDetector:
         self._hands.close()
         _return_freed_memory()
 
-    def __enter__(self) -> HandDetector:
+    def __enter__(self) -> MediaPipeHandDetector:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -208,13 +204,3 @@ def _return_freed_memory() -> None:
     trim = _malloc_trim()
     if trim is not None:
         trim(0)
-
-
-def read_rgb(path: str) -> npt.NDArray[np.uint8]:
-    """An image file as RGB uint8."""
-    import cv2
-
-    bgr = cv2.imread(path, cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise ValueError(f"cannot read an image from {path}")
-    return np.asarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), dtype=np.uint8)

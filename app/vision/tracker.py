@@ -193,14 +193,16 @@ class DirectRunner:
 
 @dataclass
 class Track:
-    """One stream's hands from frame to frame (module docstring)."""
+    """What :func:`find_hands` keeps from frame to frame: a stream's hands (module docstring);
+    with ``follows=False``, only its settings and counts (every frame is a new photo)."""
 
     max_hands: int
     palm_every: int = 1
     regions: list[Region] = field(default_factory=list)  # from the last frame's landmarks
     without_palm: int = 0  # frames since the palm detector was last let look
     frames: int = 0
-    palm_frames: int = 0  # frames on which the palm detector ran
+    palm_frames: int = 0  # frames on which the palm detector ran and found a palm
+    follows: bool = True  # False: every frame is a new photo (MMITF_STREAM_TRACKING off)
 
     def __post_init__(self) -> None:
         if self.palm_every < 1:
@@ -210,40 +212,38 @@ class Track:
 async def find_hands(
     runner: ModelRunner,
     rgb: Image,
-    *,
-    max_hands: int,
-    track: Track | None = None,
+    track: Track,
     deadline: float | None = None,
     min_presence: float = MIN_PRESENCE,
 ) -> list[DetectedHand]:
-    """The hands in an RGB frame (H, W, 3), uint8: a photo's, or with ``track`` a stream's next
-    frame's (``track`` is updated)."""
+    """The hands in an RGB frame (H, W, 3), uint8: a stream's next frame (``track`` follows its
+    hands and is updated), or a photo's (a ``Track`` with ``follows=False``)."""
     if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
         raise ValueError(f"expected an RGB uint8 image (H, W, 3), got {rgb.dtype} {rgb.shape}")
-    if track is not None:
-        max_hands = track.max_hands
-    tracked = track.regions if track is not None else []
-    allowed = track is None or not tracked or track.without_palm + 1 >= track.palm_every
+    max_hands, tracked = track.max_hands, track.regions
+    allowed = not tracked or track.without_palm + 1 >= track.palm_every
     looks = allowed and len(tracked) < max_hands  # MediaPipe's own gate: enough hands tracked
-    regions = await _palm_regions(runner, rgb, max_hands, deadline) if looks else []
-    regions = associate(regions, tracked)
+    palms = await _palm_regions(runner, rgb, max_hands, deadline) if looks else []
+    found_palm = bool(palms)
+    regions = associate(palms, tracked)
     readings = dict(zip(regions, await _read(runner, rgb, regions, deadline), strict=True))
     kept = [r for r in regions if readings[r].presence >= min_presence]
-    ran = looks
+    looked_again = False
     if not allowed and len(kept) < len(tracked) and len(tracked) < max_hands:
         # a tracked hand was lost (it moved fast, or the view changed) on a frame where the
         # palm detector did not look: look again, as MediaPipe would have; the tracked regions'
         # readings stay (the same crops give the same answers)
-        ran = True
-        regions = associate(await _palm_regions(runner, rgb, max_hands, deadline), tracked)
+        palms = await _palm_regions(runner, rgb, max_hands, deadline)
+        found_palm, looked_again = bool(palms), True
+        regions = associate(palms, tracked)
         new = [r for r in regions if r not in readings]
         readings.update(zip(new, await _read(runner, rgb, new, deadline), strict=True))
         kept = [r for r in regions if readings[r].presence >= min_presence]
     hands = [readings[r].hand() for r in kept]
-    if track is not None:
-        track.without_palm = 0 if allowed or ran else track.without_palm + 1
-        track.frames += 1
-        track.palm_frames += ran
+    track.without_palm = 0 if allowed or looked_again else track.without_palm + 1
+    track.frames += 1
+    track.palm_frames += found_palm
+    if track.follows:
         track.regions = [landmarks_region(h.landmarks) for h in hands]
     return hands
 
@@ -260,44 +260,3 @@ async def _read(
     if len(regions) == 1:
         return [await runner.landmarks(rgb, regions[0], deadline)]
     return list(await asyncio.gather(*(runner.landmarks(rgb, r, deadline) for r in regions)))
-
-
-class HandDetector:
-    """Hands in frames one at a time, in the calling thread (the command line, training): the
-    same :func:`find_hands` as the service's, on :class:`DirectRunner`. ``tracking=True``
-    follows hands from frame to frame (one instance per video)."""
-
-    def __init__(
-        self,
-        folder: Path | None = None,
-        *,
-        max_hands: int = 2,
-        min_detection_confidence: float = 0.3,
-        model_complexity: int = 1,
-        tracking: bool = False,
-        palm_every: int = 1,
-        providers: Sequence[str] = (CPU,),
-    ) -> None:
-        from app.settings import DEFAULT_WEIGHTS
-
-        self.models = HandModels(
-            folder or DEFAULT_WEIGHTS / "hands",
-            complexity=model_complexity,
-            min_score=min_detection_confidence,
-            providers=providers,
-        )
-        self.runner = DirectRunner(self.models)
-        self.max_hands = max_hands
-        self.track = Track(max_hands, palm_every) if tracking else None
-
-    def detect(self, rgb: Image) -> list[DetectedHand]:
-        return asyncio.run(find_hands(self.runner, rgb, max_hands=self.max_hands, track=self.track))
-
-    def close(self) -> None:
-        pass
-
-    def __enter__(self) -> HandDetector:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()

@@ -1,0 +1,72 @@
+"""The old image path (``MMITF_HANDS=mediapipe``, app/vision/mediapipe_hands.py): MediaPipe
+0.10.21's own runtime, with the palm detector's extra gate. Skipped where mediapipe is not
+installed (Python 3.13, or without the ``mediapipe`` extra)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from app.vision.hands import read_rgb
+
+from .conftest import TABLETOP, need
+
+pytest.importorskip("mediapipe")
+
+from app.vision.mediapipe_hands import MediaPipeHandDetector as HandDetector
+
+
+def _pixels(result, width: int, height: int) -> list[np.ndarray]:
+    return [
+        np.array([[p.x * width, p.y * height] for p in lm.landmark])
+        for lm in result.multi_hand_landmarks or []
+    ]
+
+
+def test_the_gated_graph_finds_what_mediapipe_hands_finds() -> None:
+    """The graph with the palm detector's extra gate, let through on every frame, is MediaPipe's
+    own: the same landmarks on photos, and frame after frame in tracking mode."""
+    need(TABLETOP)
+    from mediapipe.python.solutions import hands as mp_hands
+
+    with (
+        HandDetector(max_hands=2) as ours,
+        mp_hands.Hands(
+            static_image_mode=True, max_num_hands=2, min_detection_confidence=0.3
+        ) as theirs,
+    ):
+        for name in ("frame1.jpg", "frame13.jpg", "frame15.jpg"):
+            rgb = read_rgb(str(TABLETOP / name))
+            h, w = rgb.shape[:2]
+            mine = [hand.landmarks for hand in ours.detect(rgb)]
+            ref = _pixels(theirs.process(rgb), w, h)
+            assert len(mine) == len(ref) > 0
+            for a, b in zip(mine, ref, strict=True):
+                np.testing.assert_allclose(a, b, atol=1e-3)
+    rgb = read_rgb(str(TABLETOP / "frame15.jpg"))
+    h, w = rgb.shape[:2]
+    with (
+        HandDetector(max_hands=4, tracking=True, palm_every=1) as ours,
+        mp_hands.Hands(
+            static_image_mode=False, max_num_hands=4, min_detection_confidence=0.3
+        ) as theirs,
+    ):
+        for _ in range(4):
+            mine = [hand.landmarks for hand in ours.detect(rgb)]
+            ref = _pixels(theirs.process(rgb), w, h)
+            assert len(mine) == len(ref) == 2
+            for a, b in zip(mine, ref, strict=True):
+                np.testing.assert_allclose(a, b, atol=1e-3)
+
+
+def test_closing_a_detector_gives_its_memory_back_to_the_os(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """glibc keeps what a closed MediaPipe graph freed (≈50–75 MB) for reuse: a server whose
+    streams come and go levelled off near 1 GB (``bench/stream_churn.py``). ``close`` trims."""
+    import app.vision.mediapipe_hands as hands
+
+    trim = hands._malloc_trim()
+    assert trim is not None  # this machine's libc is glibc, as the Docker image's is
+    calls: list[int] = []
+    monkeypatch.setattr(hands, "_malloc_trim", lambda: lambda pad: calls.append(pad) or 1)
+    HandDetector(tracking=True).close()
+    assert calls == [0]
