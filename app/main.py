@@ -80,11 +80,12 @@ async def start_service(state: ServiceState) -> None:
         max_waiting=settings.max_image_queue,
     )
     predictor = Predictor(models, settings, state.metrics.observer)
-    hands = HandFinder(settings)
+    hands = await loop.run_in_executor(None, lambda: HandFinder(settings, state.metrics.observer))
     await loop.run_in_executor(None, predictor.warm_up)
     await loop.run_in_executor(None, hands.warm_up)
     await loop.run_in_executor(None, objects.warm_up)
     await predictor.start()
+    await hands.start()
     state.predictor, state.hands, state.objects = predictor, hands, objects
     state.pipeline = Pipeline(
         predictor,
@@ -93,7 +94,7 @@ async def start_service(state: ServiceState) -> None:
         on_detect=state.metrics.detector.labels("hands").observe,
         objects=objects,
     )
-    # start-up objects (models, MediaPipe, FastAPI's routes) never become garbage: moving them
+    # start-up objects (models, sessions, FastAPI's routes) never become garbage: moving them
     # out of the collector's reach makes each full collection scan only what requests allocate
     # (in one A/B at 32 concurrent, full collections went from 55 to 5 ms each)
     gc.collect()
@@ -109,6 +110,7 @@ async def stop_service(state: ServiceState) -> None:
     if state.predictor is not None:
         await state.predictor.stop(state.settings.drain_s)
     if state.hands is not None:
+        await state.hands.stop(state.settings.drain_s)
         state.hands.close()
     if state.pipeline is not None:
         state.pipeline.scenes.close()

@@ -21,7 +21,7 @@ from app.scene import Scene, build_scene, ms, new_timings, objects_from_request,
 from app.schemas import ObjectIn, PredictRequest
 from app.settings import Settings
 from app.vision.detection_cache import SceneCache
-from app.vision.finders import HandFinder, ObjectFinder, decode_frame
+from app.vision.finders import HandFinder, ObjectFinder
 
 _T = TypeVar("_T")
 
@@ -115,18 +115,13 @@ class Pipeline:
             )
         client_objects = None if objects is None else objects_from_request(objects, self.settings)
         if client_objects is not None or scene is not None:  # hands first, objects from them
-            decoded, found, decode_s, took = await self.hands.decode_and_detect_async(
-                data, deadline, gone
-            )
+            decoded, found, decode_s, took = await self.hands.decode_and_find(data, deadline, gone)
             timings = new_timings(decode=ms(decode_s))
-        else:  # decode, then hands and objects at once, each in its own thread
-            t = time.perf_counter()
-            decoded = await asyncio.get_running_loop().run_in_executor(
-                None, lambda: decode_frame(data, self.settings)
-            )
-            timings = new_timings(decode=ms(time.perf_counter() - t))
+        else:  # decode, then hands and objects at once
+            decoded, decode_s = await self.hands.decode(data, deadline, gone)
+            timings = new_timings(decode=ms(decode_s))
             (found, took), (detected, objects_took) = await asyncio.gather(
-                _timed(self.hands.detect_async(decoded.rgb, deadline, gone)),
+                self.hands.find(decoded.rgb, deadline),
                 _timed(self.objects.detect(decoded.rgb, queries, deadline, gone)),
             )
             client_objects = detected[: self.settings.max_objects]

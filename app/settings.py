@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 from functools import lru_cache
 from pathlib import Path
 from typing import Annotated, Literal
@@ -14,7 +15,22 @@ from app.inference.engine import ModelName
 from app.vision.decode import MAX_PIXELS_CAP
 from app.vision.objects import DEFAULT_QUERIES
 
-DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "weights"
+
+def default_weights_dir() -> Path:
+    """The shipped weights: a checkout's ``weights/`` beside the package, else the installed copy.
+
+    ``pip install .`` puts them into ``<prefix>/share/mmitf/weights`` (pyproject.toml's data-files);
+    an editable install or a checkout reads the repository's own folder.
+    """
+    checkout = Path(__file__).resolve().parents[1] / "weights"
+    installed = Path(sys.prefix) / "share" / "mmitf" / "weights"
+    for folder in (checkout, installed):
+        if (folder / "manifest.json").is_file():
+            return folder
+    return checkout
+
+
+DEFAULT_WEIGHTS = default_weights_dir()
 
 
 class Settings(BaseSettings):
@@ -62,7 +78,7 @@ class Settings(BaseSettings):
     max_image_queue: int = Field(
         64,
         ge=1,
-        description="requests' images waiting for hand detection (MediaPipe), and apart for the "
+        description="requests' images waiting to be decoded, and apart for the "
         "object detector; beyond this: 503",
     )
     deadline_ms: float = Field(
@@ -88,9 +104,26 @@ class Settings(BaseSettings):
         "further out: a hand partly out of the frame)",
     )
 
-    # hands in images (MediaPipe)
+    # hands in images (MediaPipe's hand models, exported to ONNX: app/vision/tracker.py)
+    hands: Literal["onnx", "mediapipe"] = Field(
+        "onnx",
+        description="what runs the hand models: onnx (the models in MMITF_HANDS_DIR on ONNX "
+        "Runtime, batched across streams and requests, on MMITF_EXECUTION_PROVIDERS) or "
+        "mediapipe (mediapipe 0.10.21's own runtime, the `mediapipe` extra, Python 3.11 and 3.12 "
+        "only: the old path, kept one release for comparison)",
+    )
+    hands_dir: Path = Field(
+        DEFAULT_WEIGHTS / "hands",
+        description="folder of the hand models and their manifest (`mmitf hands export`)",
+    )
+    hand_max_batch_size: int = Field(
+        16, ge=1, le=256, description="frames per palm detector run, crops per landmark model run"
+    )
+    decode_threads: int = Field(
+        2, ge=1, le=64, description="threads that decode requests' and streams' frames"
+    )
     hand_min_confidence: float = Field(
-        0.3, ge=0, le=1, description="MediaPipe's lowest hand detection confidence kept"
+        0.3, ge=0, le=1, description="the palm detector's lowest score kept"
     )
     hand_model_complexity: int = Field(
         1,
@@ -99,7 +132,9 @@ class Settings(BaseSettings):
         description="MediaPipe's hand models: 1 full, 0 lite (faster, its finger direction a "
         "few degrees off the full model's; docs/benchmarks.md)",
     )
-    stream_tracking: bool = Field(True, description="video-mode MediaPipe per websocket")
+    stream_tracking: bool = Field(
+        True, description="each websocket follows its hands from frame to frame (video mode)"
+    )
     stream_palm_every: int = Field(
         3,
         ge=1,
@@ -113,8 +148,7 @@ class Settings(BaseSettings):
         16,
         ge=1,
         le=1024,
-        description="websocket streams open at once; more are closed with 1013 (try again "
-        "later): each holds a MediaPipe instance of its own",
+        description="websocket streams open at once; more are closed with 1013 (try again later)",
     )
     stream_backlog: int = Field(
         3,
@@ -137,14 +171,7 @@ class Settings(BaseSettings):
         gt=0,
         description="a stream is pinged this often, and closed (1011) when its pong takes longer "
         "than this: a half-open connection (a client gone without a close) gives back its "
-        "MediaPipe instance and its place among MMITF_MAX_STREAMS",
-    )
-    stream_spare_detectors: int = Field(
-        1,
-        ge=0,
-        le=16,
-        description="MediaPipe instances kept initialised for streams that connect next (a "
-        "fresh one is slow on its first frame)",
+        "place among MMITF_MAX_STREAMS",
     )
 
     # objects in images (OWLv2 exported to ONNX: `mmitf detector export` / `fetch`)

@@ -122,9 +122,8 @@ def sample_pose(kind: str, rng: np.random.Generator) -> HandPose:
         thumb = (_u(rng, 30, 55), _u(rng, 40, 65), (_u(rng, 15, 35), _u(rng, 10, 30)))
         spread = _u(rng, 0.0, 0.3)
     elif kind in _OUT_FINGERS:
-        out = _OUT_FINGERS[kind]
         flexion = np.stack([_u(rng, 50, 95, 4), _u(rng, 70, 110, 4), _u(rng, 25, 65, 4)], axis=1)
-        for f in out:  # the fingers out, nearly straight
+        for f in _OUT_FINGERS[kind]:  # the fingers out, nearly straight
             flexion[f] = [_u(rng, -5, 20), _u(rng, 0, 15), _u(rng, 0, 10)]
         if kind == "horns" and rng.random() < 1 / 3:  # "I love you": the thumb out as well
             thumb = (_u(rng, 45, 75), _u(rng, 5, 25), (_u(rng, 0, 15), _u(rng, 0, 15)))

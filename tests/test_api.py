@@ -343,20 +343,20 @@ def until_waiting(line: Any) -> None:
 
 
 @pytest.mark.timeout(120)
-def test_images_waiting_for_mediapipe_are_bounded_and_a_late_one_is_not_run(annotations) -> None:  # type: ignore[no-untyped-def]
-    """While MediaPipe's thread is busy (a job holding it here), one image waits
+def test_images_waiting_to_be_decoded_are_bounded_and_a_late_one_is_not_run(annotations) -> None:  # type: ignore[no-untyped-def]
+    """While the decode thread is busy (a job holding it here), one image waits
     (MMITF_MAX_IMAGE_QUEUE=1) and the next is a 503 with Retry-After; an image whose deadline
-    passed while it waited is a 504 without MediaPipe running on it."""
-    with TestClient(create_app(settings(max_image_queue=1))) as c:
+    passed while it waited is a 504, neither decoded nor shown to the hand models."""
+    with TestClient(create_app(settings(max_image_queue=1, decode_threads=1))) as c:
         hands = c.app.state.service.hands  # type: ignore[attr-defined]
         runs: list[int] = []
-        real = hands._get
+        real = hands.engine.find
 
-        def counted():  # type: ignore[no-untyped-def]
+        async def counted(*args, **kwargs):  # type: ignore[no-untyped-def]
             runs.append(1)
-            return real()
+            return await real(*args, **kwargs)
 
-        hands._get = counted
+        hands.engine.find = counted
         answers: dict[str, Any] = {}
 
         def send(name: str, **kw: Any) -> None:
@@ -384,8 +384,8 @@ def test_images_waiting_for_mediapipe_are_bounded_and_a_late_one_is_not_run(anno
         free.set()
         late.join()
         assert error_of(answers["late"]) == (504, "deadline_exceeded")
-        assert "while it waited for hand detection" in answers["late"].text
-        assert runs == [1]  # MediaPipe never saw it
+        assert "while it waited for image decoding" in answers["late"].text
+        assert runs == [1]  # the hand models never saw it
 
 
 def test_multipart_options_and_baseline(client, annotations) -> None:  # type: ignore[no-untyped-def]

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 
-import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
@@ -132,159 +131,66 @@ def test_the_stream_is_refused_before_the_service_is_ready() -> None:
     assert info.value.code == 1013
 
 
-def test_a_stream_takes_an_initialised_detector_and_the_spares_refill_when_it_ends(
-    client, cubes
-) -> None:  # type: ignore[no-untyped-def]
+def test_a_stream_keeps_one_track_and_ends_it_when_it_closes(client, cubes, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """A connection makes its track on its first frame, keeps it for the frames after, and
+    gives it back to the engine when it closes."""
     import time
 
     hands = client.app.state.service.hands
-    deadline = time.monotonic() + 30
-    while len(hands._spares) < 1 and time.monotonic() < deadline:  # refilled after earlier tests
-        time.sleep(0.05)
-    spare = hands._spares[-1]
+    made, ended = [], []
+    real_new, real_end = hands.engine.new_track, hands.engine.end_track
+
+    def new_track(max_hands, stream):  # type: ignore[no-untyped-def]
+        made.append(real_new(max_hands, stream))
+        return made[-1]
+
+    def end_track(track):  # type: ignore[no-untyped-def]
+        ended.append(track)
+        real_end(track)
+
+    monkeypatch.setattr(hands.engine, "new_track", new_track)
+    monkeypatch.setattr(hands.engine, "end_track", end_track)
     frame = (TABLETOP / "frame1.jpg").read_bytes()
     with client.websocket_connect("/stream") as ws:
         ws.send_text(json.dumps({"type": "objects", "objects": cubes}))
-        ws.send_bytes(frame)
-        assert ws.receive_json()["hands"][0]["target"]["label"] == "red"
-        assert spare not in hands._spares  # this connection took it
-        assert not hands._spares  # and none is made while the stream runs
-    while not hands._spares and time.monotonic() < deadline:
-        time.sleep(0.05)
-    assert hands._spares and hands._spares[-1] is not spare  # a new one once it ended
+        for _ in range(3):
+            ws.send_bytes(frame)
+            assert ws.receive_json()["hands"][0]["target"]["label"] == "red"
+        assert len(made) == 1 and not ended
+        assert made[0].frames == 3 and made[0].palm_frames == 1  # tracked after the first
+    deadline = time.monotonic() + 10
+    while not ended and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert ended == made
 
 
-@pytest.mark.timeout(120)
-def test_a_detector_being_taken_when_the_client_goes_away_is_released(monkeypatch, cubes) -> None:  # type: ignore[no-untyped-def]
-    """The stream's task was cancelled while its detector was taken on the connection's thread,
-    so the detector (a MediaPipe graph: ≈75 MB and two threads) was never closed: a client that
-    dropped its connection in its first frames leaked one each time."""
-    import threading
-    import time
-
-    from app.vision.finders import HandFinder
-    from app.vision.hands import HandDetector
-
-    taking, go = threading.Event(), threading.Event()
-    taken: list[HandDetector] = []
-    closed: list[HandDetector] = []
-    real_take, real_close = HandFinder.take_stream_detector, HandDetector.close
-
-    def slow_take(self, max_hands=None):  # type: ignore[no-untyped-def]
-        taking.set()
-        go.wait(30)
-        taken.append(real_take(self, max_hands))
-        return taken[-1]
-
-    def close(self) -> None:  # type: ignore[no-untyped-def]
-        closed.append(self)
-        real_close(self)
-
-    monkeypatch.setattr(HandFinder, "take_stream_detector", slow_take)
-    monkeypatch.setattr(HandDetector, "close", close)
-    with TestClient(create_app(Settings(weights_dir=WEIGHTS))) as c:
-        with c.websocket_connect("/stream") as ws:
-            ws.send_text(json.dumps({"type": "objects", "objects": cubes}))
-            ws.send_bytes((TABLETOP / "frame1.jpg").read_bytes())
-            assert taking.wait(30)
-        # the client has gone while its detector is being taken
-        state = c.app.state.service  # type: ignore[attr-defined]
-        deadline = time.monotonic() + 10
-        while state.streams and time.monotonic() < deadline:
-            time.sleep(0.02)
-        assert not state.streams
-        go.set()
-        deadline = time.monotonic() + 30
-        while not (taken and taken[0] in closed) and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert taken and taken[0] in closed
-
-
-def test_making_a_streams_detector_does_not_count_against_its_first_frames_deadline(
-    monkeypatch, cubes
-) -> None:  # type: ignore[no-untyped-def]
-    """With eight streams starting at once on one core, one's first frame came back "deadline
-    passed in the queue": its clock ran while its MediaPipe instance was made."""
-    import time
-
-    from app.vision.finders import HandFinder
-
-    real_take = HandFinder.take_stream_detector
-
-    def slow_take(self, max_hands=None):  # type: ignore[no-untyped-def]
-        time.sleep(0.6)  # longer than the deadline
-        return real_take(self, max_hands)
-
-    monkeypatch.setattr(HandFinder, "take_stream_detector", slow_take)
-    app = create_app(Settings(weights_dir=WEIGHTS, deadline_ms=400))
-    with TestClient(app) as c, c.websocket_connect("/stream") as ws:
-        ws.send_text(json.dumps({"type": "objects", "objects": cubes}))
-        ws.send_bytes((TABLETOP / "frame1.jpg").read_bytes())
-        msg = ws.receive_json()
-    assert msg["type"] == "prediction", msg
-    assert msg["hands"][0]["target"]["label"] == "red"
-
-
-def test_a_stream_that_connects_while_the_spare_is_made_waits_for_it(monkeypatch) -> None:  # type: ignore[no-untyped-def]
-    """One MediaPipe start-up, not two side by side, when a stream comes right after another."""
-    from app.vision.finders import HandFinder
-
-    hands = HandFinder(Settings(weights_dir=WEIGHTS))
-    made = []
-    real = hands.stream_detector
-
-    def counted():  # type: ignore[no-untyped-def]
-        made.append(1)
-        return real()
-
-    monkeypatch.setattr(hands, "stream_detector", counted)
-    try:
-        hands.fill_spares()
-        first = hands.take_stream_detector()
-        hands.release_stream_detector(first)  # the refill starts in the background
-        second = hands.take_stream_detector()  # ... and is waited for, not duplicated
-        assert second is not first and len(made) == 2 and not hands._spares
-        second.close()
-    finally:
-        hands.close()
-
-
-def test_streams_detectors_look_for_more_hands_as_often_as_set() -> None:
-    """``MMITF_STREAM_PALM_EVERY`` reaches every stream's MediaPipe, the spares and those made
-    for another ``max_hands``; the photo detector runs its palm detector on every image."""
+def test_streams_tracks_look_for_more_hands_as_often_as_set() -> None:
+    """``MMITF_STREAM_PALM_EVERY`` reaches every stream's track, those made for another
+    ``max_hands`` too; a photo runs the palm detector on every image."""
     from app.vision.finders import HandFinder
 
     hands = HandFinder(Settings(weights_dir=WEIGHTS, stream_palm_every=3))
     try:
-        hands.fill_spares()
-        for detector in (hands.take_stream_detector(), hands.take_stream_detector(max_hands=1)):
-            assert detector.palm_every == 3
-            detector.close()
-        hands.detect(np.zeros((64, 64, 3), dtype=np.uint8))
-        assert hands._detector is not None and hands._detector.palm_every == 1
+        for track in (hands.new_track(), hands.new_track(max_hands=1)):
+            assert track.palm_every == 3 and track.follows
+        assert hands.new_track(max_hands=1).max_hands == 1
+        photo = hands.engine.new_track(4, stream=False)
+        assert photo.palm_every == 1 and not photo.follows
     finally:
         hands.close()
 
 
-def test_config_max_hands_tracks_fewer_hands_and_keeps_the_spare(client) -> None:  # type: ignore[no-untyped-def]
-    import time
-
+def test_config_max_hands_tracks_fewer_hands(client) -> None:  # type: ignore[no-untyped-def]
     need(TABLETOP)
     notes = json.loads((TABLETOP / "annotations.json").read_text())["frame15.jpg"]
     objects = [{"label": o["label"], "box": o["box"]} for o in notes["objects"]]
     frame = (TABLETOP / "frame15.jpg").read_bytes()  # two hands, neither pointing
-    hands = client.app.state.service.hands
-    deadline = time.monotonic() + 30
-    while len(hands._spares) < 1 and time.monotonic() < deadline:  # refilled after earlier tests
-        time.sleep(0.05)
-    spare = hands._spares[-1]
     with client.websocket_connect("/stream") as ws:
         ws.send_text(json.dumps({"type": "objects", "objects": objects}))
         ws.send_text(json.dumps({"type": "config", "max_hands": 1}))
         ws.send_bytes(frame)
         msg = ws.receive_json()
         assert msg["type"] == "prediction" and len(msg["hands"]) == 1, msg
-        assert hands._spares == [spare]  # a detector of its own: the spare tracks up to four
         for bad in (0, 5, "1", True, 1.5):
             ws.send_text(json.dumps({"type": "config", "max_hands": bad}))
             err = ws.receive_json()
@@ -296,7 +202,6 @@ def test_config_max_hands_tracks_fewer_hands_and_keeps_the_spare(client) -> None
         ws.send_bytes(frame)
         msg = ws.receive_json()
         assert len(msg["hands"]) == 2 and not any(h["pointing"] for h in msg["hands"])
-        assert spare not in hands._spares  # now it took the spare
 
 
 def _connection(backlog: int):  # type: ignore[no-untyped-def]

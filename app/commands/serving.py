@@ -101,7 +101,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from app.http.auth import KeyRing, KeysError
     from app.inference.engine import WeightsError, load_models, resolve_default
     from app.server import serve
+    from app.vision.finders import hands_engine
     from app.vision.objects import DetectorError, verify
+    from app.vision.tracker import HandModelsError
 
     settings = _settings(args)
     try:  # the checks the lifespan makes, so a bad weights or detector folder fails with its reason
@@ -110,7 +112,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
         if settings.detector_dir.exists():
             verify(settings.detector_dir)
         KeyRing.load(settings.api_keys, settings.api_keys_file)
-    except (WeightsError, DetectorError, KeysError) as exc:
+        hands_engine(settings).close()  # the hand models load and match their manifest
+    except (WeightsError, DetectorError, KeysError, HandModelsError) as exc:
         print(f"mmitf serve: refusing to start: {exc}", file=sys.stderr)
         return 2
     serve(settings)
@@ -142,6 +145,7 @@ def cmd_predict(args: argparse.Namespace) -> int:
     from app.schemas import ObjectIn
     from app.vision.finders import HandFinder, ObjectFinder
     from app.vision.objects import DetectorError
+    from app.vision.tracker import HandModelsError
 
     settings = _settings(args)
     objects = None
@@ -164,6 +168,7 @@ def cmd_predict(args: argparse.Namespace) -> int:
         predictor = Predictor(load_models(settings.weights_dir), settings)
         hands = HandFinder(settings)
         await predictor.start()
+        await hands.start()
         try:
             pipeline = Pipeline(predictor, hands, settings, objects=finder)
             image_args = (Path(args.image).read_bytes(), objects, args.top_k, args.model,
@@ -178,13 +183,14 @@ def cmd_predict(args: argparse.Namespace) -> int:
             return json.dumps(result, indent=2)
         finally:
             await predictor.stop(1.0)
+            await hands.stop(1.0)
             hands.close()
             if finder is not None:
                 finder.close()
 
     try:
         print(asyncio.run(run()))
-    except (ServiceError, DetectorError) as exc:
+    except (ServiceError, DetectorError, HandModelsError) as exc:
         print(f"mmitf predict: {getattr(exc, 'message', exc)}", file=sys.stderr)
         return 2
     return 0

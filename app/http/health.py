@@ -88,7 +88,7 @@ async def info(state: StateDep) -> InfoResponse:
         default_model=s.default_model,
         models=models,
         hands=HandsInfo(
-            detector="mediapipe",
+            detector=state.hands.name if state.hands is not None else s.hands,
             max_hands=s.max_hands,
             handedness="the person's own hand, as they would name it",
         ),

@@ -13,8 +13,8 @@ Messages from the client:
   (browsers cannot send headers here; ``app/http/auth.py``); else it is closed with 1008;
 - text, ``{"type": "config", "model": ..., "top_k": ..., "max_hands": ...}`` (each message sets
   all three; one left out takes its default). ``max_hands`` (1 to ``MMITF_MAX_HANDS``) is how
-  many hands the connection's MediaPipe tracks: fewer is faster, but a hand beyond them in view
-  is not seen while the others are tracked.
+  many hands the connection tracks: fewer is faster, but a hand beyond them in view is not seen
+  while the others are tracked.
 
 Every processed frame is answered with the ``POST /predict`` response plus ``"type":
 "prediction"``, ``"seq"`` (the frame's number on this connection, from 0) and ``"dropped"`` (frames
@@ -32,10 +32,11 @@ messages beyond ``stream_max_rate`` a second (bursts of a quarter second's) are 
 counted in the next answer's ``dropped``; one sending over twice that for a second is closed with
 1008 (policy violation): one client cannot take the event loop from the others.
 
-Each connection has its own MediaPipe instance in tracking (video) mode, taken from a few kept
-initialised (``stream_spare_detectors``); while it tracks fewer than ``max_hands`` its palm
-detector looks for more on every ``stream_palm_every``-th frame only (:mod:`app.vision.hands`).
-The costs of these choices: ``docs/benchmarks.md``.
+Each connection follows its hands from frame to frame (a :class:`~app.vision.tracker.Track`):
+a tracked hand costs one landmark model run a frame, and while it tracks fewer than
+``max_hands`` the palm detector looks for more on every ``stream_palm_every``-th frame only
+(:mod:`app.vision.tracker`). Every stream's landmark runs that are ready together go to the model
+as one batch (:mod:`app.vision.hand_batches`). The costs of these choices: ``docs/benchmarks.md``.
 """
 
 from __future__ import annotations
@@ -64,7 +65,6 @@ from app.pipeline import Pipeline
 from app.scene import build_scene, ms, new_timings, objects_from_request
 from app.schemas import PredictRequest
 from app.state import ServiceState
-from app.vision.finders import HandFinder, decode_and_detect
 
 router = APIRouter(tags=["stream"])
 log = logging.getLogger("mmitf")
@@ -119,7 +119,7 @@ def _too_many_streams(guard: Guard, key_name: str | None) -> TooManyRequests:
 
 async def _serve(ws: WebSocket, state: ServiceState) -> None:
     limit = state.settings.max_streams
-    if len(state.streams) >= limit:  # each holds a MediaPipe instance (≈55 MB) and a thread
+    if len(state.streams) >= limit:
         state.metrics.rejected.labels("streams_full").inc()
         await ws.close(code=1013, reason=f"{limit} streams are open, the most served "
                                          "(MMITF_MAX_STREAMS); try again later")  # fmt: skip
@@ -139,10 +139,8 @@ async def _serve(ws: WebSocket, state: ServiceState) -> None:
         state.streams.discard(ws)
         if conn.scene is not None:
             conn.scene.close()
-        # on the connection's thread, after whatever runs there: a detector being taken when the
-        # client went away is released once it is taken (the cancelled await never saw it)
-        conn.executor.submit(_release_detector, conn, pipeline.hands)
-        conn.executor.shutdown(wait=False)
+        if conn.track is not None:
+            pipeline.hands.end_track(conn.track)
 
 
 async def _read(conn: Connection) -> None:
@@ -240,24 +238,6 @@ async def _work(conn: Connection, pipeline: Pipeline) -> None:
         conn.took.append(time.perf_counter() - start)
 
 
-def _take_detector(conn: Connection, hands: HandFinder) -> None:
-    """The connection's detector for its ``max_hands`` (one it had for another count goes back
-    first), set on the connection's thread, as the only place besides
-    :func:`_release_detector`: a take still running when the client goes away is seen by the
-    release queued after it."""
-    _release_detector(conn, hands)
-    wanted = conn.max_hands
-    conn.detector = hands.take_stream_detector(wanted)
-    conn.detector_hands = wanted
-
-
-def _release_detector(conn: Connection, hands: HandFinder) -> None:
-    """The connection's detector, if any, goes back (closed, the spares refilled)."""
-    detector, conn.detector = conn.detector, None
-    if detector is not None:
-        hands.release_stream_detector(detector)
-
-
 async def _process(conn: Connection, pipeline: Pipeline, frame: Frame) -> dict[str, Any]:
     settings = conn.state.settings
     if frame.request is not None:
@@ -274,22 +254,17 @@ async def _process(conn: Connection, pipeline: Pipeline, frame: Frame) -> dict[s
             "the frames",
             code="objects_required",
         )
-    loop = asyncio.get_running_loop()
-    data, hands = frame.data, pipeline.hands
-    if conn.detector is None or conn.detector_hands != conn.max_hands:
-        # the connection's own, from the initialised spares; or a config message changed
-        # max_hands and the one it has goes back first
-        await loop.run_in_executor(conn.executor, _take_detector, conn, hands)
-    detector = conn.detector
-    assert detector is not None
-    # from here: the stream's own MediaPipe instance, made for its first frame (≈0.2 s, seconds
-    # when several streams start at once on one core), is no part of a frame's time to serve
+    hands = pipeline.hands
+    wanted = conn.max_hands or settings.max_hands
+    if conn.track is None or conn.track.max_hands != wanted:
+        # the connection's first frame, or a config message changed max_hands
+        if conn.track is not None:
+            hands.end_track(conn.track)
+        conn.track = hands.new_track(wanted)
     deadline = pipeline.deadline(None)
     pipeline.predictor.admit(chosen.name, 1, deadline)  # the frame's admission
-
-    # one hop to the connection's thread for both
-    decoded, found, decode_s, took = await loop.run_in_executor(
-        conn.executor, decode_and_detect, detector, data, settings
+    decoded, found, decode_s, took = await hands.decode_and_find(
+        frame.data, deadline, None, conn.track
     )
     timings = new_timings(decode=ms(decode_s), hands=ms(took))
     conn.state.metrics.detector.labels("hands").observe(took)

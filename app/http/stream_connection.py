@@ -1,5 +1,5 @@
 """A stream's connection (``app/http/stream.py``): the frames that wait for its worker, whether it
-keeps up with its client, and what it holds (its objects, settings, MediaPipe instance, events)."""
+keeps up with its client, and what it holds (its objects, settings, tracked hands, events)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,6 @@ import asyncio
 import statistics
 import time
 from collections import deque
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -20,7 +19,7 @@ from app.http.errors import render
 from app.schemas import ObjectIn, PredictRequest
 from app.state import ServiceState
 from app.vision.detection_cache import SceneObjects
-from app.vision.hands import HandDetector
+from app.vision.tracker import Track
 
 # A connection keeps up when its last KEEP_UP_WINDOW frames (1 s at 30 fps) took, on average,
 # less than KEEP_UP_MARGIN of the time between the client's frames.
@@ -49,15 +48,11 @@ class Connection:
     took: deque[float] = field(default_factory=lambda: deque(maxlen=KEEP_UP_WINDOW))
     wake: asyncio.Event = field(default_factory=asyncio.Event)
     closed: bool = False
-    detector: HandDetector | None = None
+    track: Track | None = None  # its hands from frame to frame (from its first frame)
     max_hands: int | None = None  # the connection's own, below MMITF_MAX_HANDS; None: that
-    detector_hands: int | None = None  # the max_hands ``detector`` was made for
     scene: SceneObjects | None = None  # the detector's objects, when the client sends none
     events: EventTracker = field(default_factory=EventTracker)  # app/events.py
     pending_events: list[dict[str, Any]] = field(default_factory=list)  # sent with the next
-    executor: ThreadPoolExecutor = field(
-        default_factory=lambda: ThreadPoolExecutor(max_workers=1, thread_name_prefix="stream")
-    )
 
     async def send(self, message: dict[str, Any]) -> None:
         await self.ws.send_text(orjson.dumps(message).decode())
@@ -70,9 +65,8 @@ class Connection:
         await self.send(body)
 
     def set_max_hands(self, max_hands: int | None) -> None:
-        """Track at most this many hands from the next frame on (``None``: ``MMITF_MAX_HANDS``).
-        MediaPipe fixes the count when its graph is made, so the next frame takes a new
-        instance (:func:`_process`)."""
+        """Track at most this many hands from the next frame on (``None``: ``MMITF_MAX_HANDS``;
+        the next frame starts a new track, :func:`app.http.stream._process`)."""
         self.max_hands = None if max_hands == self.state.settings.max_hands else max_hands
 
     def keeps_up(self) -> bool:

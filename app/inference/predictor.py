@@ -96,7 +96,7 @@ class Predictor:
         self._worker.close()
 
     def _probe_scene(self) -> Scene:
-        lm = np.tile([[100.0, 100.0]], (21, 1)) + np.arange(21)[:, None]
+        lm = np.tile([[100.0, 100.0]], (21, 1)) + np.arange(21, dtype=np.float64)[:, None]
         return build_scene(
             640,
             480,

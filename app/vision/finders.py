@@ -1,28 +1,28 @@
 """The image side: frames decoded and checked against the limits, and the models that read
-them, MediaPipe's hands (:class:`HandFinder`, also each stream's own detector) and the object
-detector (:class:`ObjectFinder`), each on its own thread behind an :class:`ImageLine` that bounds
-how many requests' images wait (503 beyond it; 504 for one whose deadline passed)."""
+them: the hands (:class:`HandFinder`, photos and streams' tracked frames) and the object detector
+(:class:`ObjectFinder`). Decoding and the object detector run behind an :class:`ImageLine` that
+bounds how many requests' images wait (503 beyond it; 504 for one whose deadline passed); the
+hand models behind batching queues of their own (:mod:`app.vision.hand_batches`)."""
 
 from __future__ import annotations
 
 import asyncio
-import contextlib
-import threading
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import Future, ThreadPoolExecutor
-from typing import TypeVar
+from concurrent.futures import ThreadPoolExecutor
+from typing import Protocol, TypeVar
 
 import numpy as np
 import numpy.typing as npt
 
 from app.errors import ClientGone, DeadlineExceeded, InvalidInput, ServiceError, Unavailable
 from app.gone import Gone, unless_gone
+from app.inference.queue_contract import BatchObserver
 from app.scene import SceneObject
 from app.settings import Settings
 from app.vision.decode import Decoded, decode
-from app.vision.hands import DetectedHand, HandDetector
 from app.vision.objects import OnnxObjectDetector
+from app.vision.tracker import DetectedHand, HandModelsError, Track
 
 _T = TypeVar("_T")
 
@@ -32,32 +32,19 @@ def decode_frame(data: bytes, settings: Settings) -> Decoded:
     return decode(data, max_pixels=settings.max_image_pixels, max_side=settings.max_image_side)
 
 
-def decode_and_detect(
-    detector: HandDetector, data: bytes, settings: Settings
-) -> tuple[Decoded, list[DetectedHand], float, float]:
-    """Decode a frame and find its hands in one go, so one hop to the thread that owns
-    ``detector`` does both (a bad image raises before MediaPipe runs): the frame, its hands, and
-    the seconds each step took."""
-    t = time.perf_counter()
-    decoded = decode_frame(data, settings)
-    t_hands = time.perf_counter()
-    found = detector.detect(decoded.rgb)
-    return decoded, found, t_hands - t, time.perf_counter() - t_hands
-
-
 class ImageLine:
-    """One thread that runs a model on requests' images one at a time (MediaPipe's photo
-    detector, the object detector). At most ``limit`` requests' images wait for it, each holding
+    """Threads (one, unless ``threads``) that run a step on requests' images (their decoding,
+    the object detector). At most ``limit`` requests' images wait for it, each holding
     its frame: one more is a 503. One whose deadline (``time.monotonic()``) has passed by its turn
     is a 504 without running, so the model's time goes to the next image instead. Work without a
     deadline (the background re-detections of streams and scenes) is neither counted nor
     refused."""
 
-    def __init__(self, what: str, thread: str, limit: int) -> None:
-        self.what = what  # "hand detection", "the object detector": named in the errors
+    def __init__(self, what: str, thread: str, limit: int, threads: int = 1) -> None:
+        self.what = what  # "image decoding", "the object detector": named in the errors
         self.limit = limit
-        self.waiting = 0  # requests' images waiting for, or in, the model (event loop only)
-        self.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix=thread)
+        self.waiting = 0  # requests' images waiting for, or in, the step (event loop only)
+        self.executor = ThreadPoolExecutor(max_workers=threads, thread_name_prefix=thread)
 
     async def run(
         self, job: Callable[[], _T], deadline: float | None, gone: Gone | None = None
@@ -93,129 +80,118 @@ class ImageLine:
         self.executor.shutdown(wait=False, cancel_futures=True)
 
 
+class HandsEngine(Protocol):
+    """What finds the hands in a decoded frame: :class:`app.vision.hand_batches.OnnxHands`, or
+    the old path's :class:`app.vision.mediapipe_hands.MediaPipeHands` (``MMITF_HANDS``)."""
+
+    name: str
+
+    def warm_up(self) -> None: ...
+    async def start(self) -> None: ...
+    async def stop(self, drain_s: float) -> None: ...
+    def new_track(self, max_hands: int, stream: bool) -> Track: ...
+    def end_track(self, track: Track) -> None: ...
+    async def find(
+        self, rgb: npt.NDArray[np.uint8], track: Track, deadline: float | None
+    ) -> list[DetectedHand]: ...
+    def close(self) -> None: ...
+
+
+def hands_engine(
+    settings: Settings, observer: Callable[[str], BatchObserver] | None = None
+) -> HandsEngine:
+    """The engine ``MMITF_HANDS`` names, its models loaded and checked (:class:`HandModelsError`
+    with what to do when they cannot be)."""
+    if settings.hands == "mediapipe":
+        try:
+            from app.vision.mediapipe_hands import MediaPipeHands
+        except ImportError as exc:
+            raise HandModelsError(
+                f"MMITF_HANDS=mediapipe needs mediapipe 0.10.21 ({exc}): install the `mediapipe` "
+                "extra (Python 3.11 or 3.12), or unset MMITF_HANDS to serve the same models on "
+                "ONNX Runtime"
+            ) from exc
+        return MediaPipeHands(settings)
+    from app.vision.hand_batches import OnnxHands
+
+    return OnnxHands(settings, observer)
+
+
 class HandFinder:
-    """MediaPipe on request images: one static-mode detector shared by all requests, used by one
-    thread at a time (MediaPipe's graph is not re-entrant). Also hands out each stream's own
-    detector, from a few kept initialised (``stream_spare_detectors``): made at start-up and
-    again when a stream ends, not while one starts (on one core, making one beside a new
-    stream's first frames slows them)."""
+    """The hands of requests' and streams' frames: each frame decoded on the decode line's
+    threads (at most ``max_image_queue`` requests' frames wait there: 503 beyond), then its
+    hands found by the engine (:func:`hands_engine`). A stream keeps a :class:`Track` of its
+    hands from frame to frame (:meth:`new_track`)."""
 
-    def __init__(self, settings: Settings) -> None:
+    def __init__(
+        self, settings: Settings, observer: Callable[[str], BatchObserver] | None = None
+    ) -> None:
         self.settings = settings
-        self._detector: HandDetector | None = None
-        self._lock = threading.Lock()
-        self.line = ImageLine("hand detection", "hands", settings.max_image_queue)
-        self._spares: list[HandDetector] = []
-        self._spares_lock = threading.Lock()
-        self._refill = ThreadPoolExecutor(max_workers=1, thread_name_prefix="spare-hands")
-        self._refilling: Future[None] | None = None
-        self._closed = False
-
-    def _new(self, tracking: bool, max_hands: int | None = None) -> HandDetector:
-        return HandDetector(
-            max_hands=max_hands or self.settings.max_hands,
-            min_detection_confidence=self.settings.hand_min_confidence,
-            model_complexity=self.settings.hand_model_complexity,
-            tracking=tracking,
-            palm_every=self.settings.stream_palm_every,
+        self.engine = hands_engine(settings, observer)
+        self.line = ImageLine(
+            "image decoding", "decode", settings.max_image_queue, threads=settings.decode_threads
         )
 
-    def _get(self) -> HandDetector:
-        if self._detector is None:
-            self._detector = self._new(tracking=False)
-        return self._detector
+    @property
+    def name(self) -> str:
+        return self.engine.name
 
     def warm_up(self) -> None:
         from app.vision import decode as imaging
 
         imaging.warm_up()
-        self.detect(np.zeros((64, 64, 3), dtype=np.uint8))
-        self.fill_spares()
+        self.engine.warm_up()
 
-    def detect(self, rgb: npt.NDArray[np.uint8]) -> list[DetectedHand]:
-        with self._lock:
-            return self._get().detect(rgb)
+    async def start(self) -> None:
+        await self.engine.start()
 
-    async def detect_async(
-        self, rgb: npt.NDArray[np.uint8], deadline: float | None = None, gone: Gone | None = None
-    ) -> list[DetectedHand]:
-        return await self.line.run(lambda: self.detect(rgb), deadline, gone)
+    async def stop(self, drain_s: float) -> None:
+        await self.engine.stop(drain_s)
 
-    async def decode_and_detect_async(
+    def new_track(self, max_hands: int | None = None) -> Track:
+        """A stream's track (``max_hands``: the stream's own, else ``MMITF_MAX_HANDS``)."""
+        return self.engine.new_track(max_hands or self.settings.max_hands, stream=True)
+
+    def end_track(self, track: Track) -> None:
+        self.engine.end_track(track)
+
+    async def decode(
         self, data: bytes, deadline: float | None = None, gone: Gone | None = None
-    ) -> tuple[Decoded, list[DetectedHand], float, float]:
-        """:func:`decode_and_detect` with the shared photo detector, on its thread; not run
-        when the client has gone by its turn (``gone``, :meth:`ImageLine.run`)."""
+    ) -> tuple[Decoded, float]:
+        """The frame, decoded and checked against the limits on the decode line, and the
+        seconds that took; not decoded when the client has gone by its turn (``gone``)."""
 
-        def job() -> tuple[Decoded, list[DetectedHand], float, float]:
-            with self._lock:
-                return decode_and_detect(self._get(), data, self.settings)
+        def job() -> tuple[Decoded, float]:
+            t = time.perf_counter()
+            return decode_frame(data, self.settings), time.perf_counter() - t
 
         return await self.line.run(job, deadline, gone)
 
-    # -- streams
+    async def find(
+        self, rgb: npt.NDArray[np.uint8], deadline: float | None = None, track: Track | None = None
+    ) -> tuple[list[DetectedHand], float]:
+        """The hands in a decoded frame (a stream's, with its ``track``), and the seconds."""
+        t = time.perf_counter()
+        if track is None:
+            track = self.engine.new_track(self.settings.max_hands, stream=False)
+        found = await self.engine.find(rgb, track, deadline)
+        return found, time.perf_counter() - t
 
-    def stream_detector(self, max_hands: int | None = None) -> HandDetector:
-        """A new detector for one stream (video mode unless ``stream_tracking`` is off), run once
-        on a blank frame, since a fresh MediaPipe graph is slow on its first frame. A blank frame
-        has no hand, so nothing is tracked from it."""
-        detector = self._new(tracking=self.settings.stream_tracking, max_hands=max_hands)
-        detector.detect(np.zeros((480, 640, 3), dtype=np.uint8))
-        return detector
-
-    def fill_spares(self) -> None:
-        """Initialise detectors until ``stream_spare_detectors`` are ready."""
-        while True:
-            with self._spares_lock:
-                if self._closed or len(self._spares) >= self.settings.stream_spare_detectors:
-                    return
-            detector = self.stream_detector()
-            if not self._keep(detector):  # closed meanwhile
-                detector.close()
-                return
-
-    def _keep(self, detector: HandDetector) -> bool:
-        with self._spares_lock:
-            if self._closed:
-                return False
-            self._spares.append(detector)
-            return True
-
-    def take_stream_detector(self, max_hands: int | None = None) -> HandDetector:
-        """A stream's own detector (blocking: call it off the event loop): a spare when one is
-        ready, or the one being made when a refill runs (it is nearly done, and a second
-        MediaPipe start-up beside it would slow both), else a new one. A stream that asks
-        for another ``max_hands`` than the spares track (``MMITF_MAX_HANDS``) gets a new one."""
-        if max_hands is not None and max_hands != self.settings.max_hands:
-            return self.stream_detector(max_hands)
-        with self._spares_lock:
-            detector = self._spares.pop() if self._spares else None
-            refill = self._refilling
-        if detector is None and refill is not None and not refill.done():
-            with contextlib.suppress(Exception):  # a failed refill: make one here instead
-                refill.result(timeout=10.0)
-            with self._spares_lock:
-                detector = self._spares.pop() if self._spares else None
-        return detector or self.stream_detector()
-
-    def release_stream_detector(self, detector: HandDetector) -> None:
-        """A stream has ended: close its detector (it tracks that stream's hands) and make the
-        spares whole again, in the background."""
-        detector.close()
-        with self._spares_lock:
-            if not self._closed and self.settings.stream_spare_detectors:
-                self._refilling = self._refill.submit(self.fill_spares)
+    async def decode_and_find(
+        self,
+        data: bytes,
+        deadline: float | None = None,
+        gone: Gone | None = None,
+        track: Track | None = None,
+    ) -> tuple[Decoded, list[DetectedHand], float, float]:
+        """:meth:`decode`, then :meth:`find`: the frame, its hands, the seconds of each."""
+        decoded, decode_s = await self.decode(data, deadline, gone)
+        found, took = await self.find(decoded.rgb, deadline, track)
+        return decoded, found, decode_s, took
 
     def close(self) -> None:
-        with self._spares_lock:
-            self._closed = True
-            spares, self._spares = self._spares, []
         self.line.close()
-        self._refill.shutdown(wait=False, cancel_futures=True)
-        for detector in spares:
-            detector.close()
-        if self._detector is not None:
-            self._detector.close()
+        self.engine.close()
 
 
 class ObjectFinder:

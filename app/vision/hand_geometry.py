@@ -97,7 +97,8 @@ def palm_anchors() -> FloatArray:
         ys, xs = np.meshgrid(np.arange(cells), np.arange(cells), indexing="ij")
         grid = np.stack([(xs + 0.5) / cells, (ys + 0.5) / cells], axis=-1).reshape(-1, 2)
         centres.append(np.repeat(grid, per_cell, axis=0))
-    return np.concatenate(centres).astype(np.float32)  # type: ignore[no-any-return]
+    anchors: npt.NDArray[np.float32] = np.concatenate(centres).astype(np.float32)
+    return anchors
 
 
 @dataclass(frozen=True)

@@ -27,14 +27,21 @@ detector on every image.
 
 from __future__ import annotations
 
+import asyncio
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
 
-from app.vision.tracker import DetectedHand
+from app.vision.tracker import DetectedHand, Track
+
+if TYPE_CHECKING:
+    from app.settings import Settings
 
 _SWAP = {"Left": "Right", "Right": "Left"}
 
@@ -204,3 +211,93 @@ def _return_freed_memory() -> None:
     trim = _malloc_trim()
     if trim is not None:
         trim(0)
+
+
+@dataclass
+class MediaPipeTrack(Track):
+    """A stream's own MediaPipe graph (made on its first frame, on the engine's threads)."""
+
+    detector: MediaPipeHandDetector | None = None
+    ended: bool = False
+    lock: threading.Lock = field(default_factory=threading.Lock)  # one thread in its graph
+
+
+class MediaPipeHands:
+    """The hands of ``MMITF_HANDS=mediapipe``: one static-mode graph for every request's photo,
+    used by one thread at a time (a graph is not re-entrant), and a graph of its own for each
+    stream (a stream's frames come one at a time), run on a small pool of threads."""
+
+    name = "mediapipe"
+
+    def __init__(self, settings: Settings) -> None:
+        self.settings = settings
+        self._photos = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mediapipe")
+        self._streams = ThreadPoolExecutor(
+            max_workers=settings.decode_threads, thread_name_prefix="mediapipe-streams"
+        )
+        self._photo: MediaPipeHandDetector | None = None
+
+    def _new(self, max_hands: int, tracking: bool) -> MediaPipeHandDetector:
+        s = self.settings
+        return MediaPipeHandDetector(
+            max_hands=max_hands,
+            min_detection_confidence=s.hand_min_confidence,
+            model_complexity=s.hand_model_complexity,
+            tracking=tracking,
+            palm_every=s.stream_palm_every,
+        )
+
+    def _detect_photo(self, rgb: npt.NDArray[np.uint8]) -> list[DetectedHand]:
+        if self._photo is None:
+            self._photo = self._new(self.settings.max_hands, tracking=False)
+        return self._photo.detect(rgb)
+
+    def warm_up(self) -> None:
+        self._detect_photo(np.zeros((64, 64, 3), dtype=np.uint8))
+
+    async def start(self) -> None:
+        pass
+
+    async def stop(self, drain_s: float) -> None:
+        pass
+
+    def new_track(self, max_hands: int, stream: bool) -> Track:
+        return MediaPipeTrack(max_hands, follows=stream and self.settings.stream_tracking)
+
+    def end_track(self, track: Track) -> None:
+        """A stream's graph is closed on the pool, after any frame of it still running there."""
+        if isinstance(track, MediaPipeTrack):
+            self._streams.submit(self._end, track)
+
+    @staticmethod
+    def _end(track: MediaPipeTrack) -> None:
+        with track.lock:
+            track.ended = True
+            if track.detector is not None:
+                track.detector.close()
+                track.detector = None
+
+    async def find(
+        self, rgb: npt.NDArray[np.uint8], track: Track, deadline: float | None
+    ) -> list[DetectedHand]:
+        """A stream's frame on its own graph (:meth:`new_track`), a photo on the shared one."""
+        loop = asyncio.get_running_loop()
+        if isinstance(track, MediaPipeTrack):
+            return await loop.run_in_executor(self._streams, self._stream_frame, track, rgb)
+        return await loop.run_in_executor(self._photos, self._detect_photo, rgb)
+
+    def _stream_frame(
+        self, track: MediaPipeTrack, rgb: npt.NDArray[np.uint8]
+    ) -> list[DetectedHand]:
+        with track.lock:
+            if track.ended:  # the stream has gone meanwhile
+                return []
+            if track.detector is None:
+                track.detector = self._new(track.max_hands, tracking=track.follows)
+            return track.detector.detect(rgb)
+
+    def close(self) -> None:
+        self._photos.shutdown(wait=False, cancel_futures=True)
+        self._streams.shutdown(wait=False, cancel_futures=True)
+        if self._photo is not None:
+            self._photo.close()

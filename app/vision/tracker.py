@@ -34,7 +34,7 @@ from typing import Any, Protocol
 import numpy as np
 import numpy.typing as npt
 
-from app.inference.engine import CPU, check_files, make_session
+from app.inference.engine import CPU, check_files, make_session, resolve_providers
 from app.vision.hand_geometry import (
     LANDMARK_SIZE,
     PALM_SIZE,
@@ -119,7 +119,11 @@ class HandModels:
                 f"(MMITF_HAND_MODEL_COMPLEXITY={complexity}): {exc}; {_REMEDY}"
             ) from exc
         check_files(Path(folder), files, HandModelsError, str(manifest_path), _REMEDY)
-        options: dict[str, Any] = {"threads": threads, "optimize": optimize, "providers": providers}
+        options: dict[str, Any] = {
+            "threads": threads,
+            "optimize": optimize,
+            "providers": resolve_providers(providers),  # MMITF_EXECUTION_PROVIDERS, as the models'
+        }
         self.palm = make_session(Path(folder) / palm, **options)
         self.landmark = make_session(Path(folder) / landmark, **options)
         self.min_score = min_score
