@@ -1,26 +1,26 @@
 # mmitf: CPU image serving the shipped weights on 0.0.0.0:8000.
 # The install is the README's: pip install of the project with its pinned dependencies
-# (no training extras: the service imports no torch).
-FROM python:3.11-slim
+# (no extras: the service imports no torch, no mediapipe; the hand models run on ONNX Runtime,
+# and opencv-python-headless needs no libGL).
+FROM python:3.13-slim
 
-# opencv-contrib-python (which mediapipe 0.10.21 requires) links libGL and glib
 RUN apt-get update \
- && apt-get install -y --no-install-recommends libgl1 libglib2.0-0 curl \
+ && apt-get install -y --no-install-recommends curl \
  && rm -rf /var/lib/apt/lists/*
 
 RUN useradd --create-home --uid 10001 mmitf
 WORKDIR /srv/mmitf
 
+# the shipped weights go into the package's data (<prefix>/share/mmitf/weights), found with no
+# setting; the training checkpoints stay out
 COPY pyproject.toml README.md ./
 COPY app ./app
 COPY model_export ./model_export
-RUN pip install --no-cache-dir .
-
 COPY weights ./weights
-ENV MMITF_WEIGHTS_DIR=/srv/mmitf/weights \
-    MMITF_HOST=0.0.0.0 \
-    MMITF_PORT=8000 \
-    MPLCONFIGDIR=/tmp/matplotlib
+RUN pip install --no-cache-dir . && rm -rf weights
+
+ENV MMITF_HOST=0.0.0.0 \
+    MMITF_PORT=8000
 
 # numeric, so that Kubernetes' runAsNonRoot can check it (deploy/, docs/deployment.md)
 USER 10001

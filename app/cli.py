@@ -32,6 +32,15 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+# the extras (pyproject.toml) whose modules a serving install lacks, by top-level module
+TRAIN = ("torch", "onnx", "onnxscript", "tqdm", "matplotlib", "transformers", "safetensors")
+EXTRAS = {
+    **dict.fromkeys((*TRAIN, "huggingface_hub"), "train"),
+    **dict.fromkeys(("tensorflow", "tf2onnx"), "hands-export"),
+    "mediapipe": "mediapipe",
+}
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
@@ -40,6 +49,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         code: int = args.func(args)
     except (OSError, ValueError, KeyError) as exc:  # a file that is missing or bad
         print(f"mmitf {args.command}: {exc}", file=sys.stderr)
+        return 2
+    except ModuleNotFoundError as exc:  # a command of an extra this install does not have
+        extra = EXTRAS.get((exc.name or "").split(".")[0])
+        if extra is None:
+            raise
+        print(
+            f"mmitf {args.command}: needs {exc.name}, which this install does not have: "
+            f"pip install 'mmitf[{extra}]'",
+            file=sys.stderr,
+        )
         return 2
     return code
 

@@ -32,6 +32,7 @@ def test_data_without_hand_shapes_says_what_to_do(tmp_path, capsys) -> None:
 
 
 def test_synth_preview_draws_a_png(tmp_path) -> None:
+    pytest.importorskip("matplotlib", reason="needs the train extra")
     out = tmp_path / "preview.png"
     assert main(["synth", "--preview", str(out), "--n", "4", "--scenes", "10", "--frames", "2",
                  "--real-shapes", "0", "--test", "2", "--folds", "2"]) == 0  # fmt: skip
@@ -39,6 +40,7 @@ def test_synth_preview_draws_a_png(tmp_path) -> None:
 
 
 def test_synth_preview_of_a_written_dataset(tmp_path) -> None:
+    pytest.importorskip("matplotlib", reason="needs the train extra")
     ds = tmp_path / "ds"
     main(["data", str(ds), "--real-shapes", "0", "--scenes", "10", "--frames", "2",
           "--test", "2", "--folds", "2"])  # fmt: skip
@@ -48,6 +50,7 @@ def test_synth_preview_of_a_written_dataset(tmp_path) -> None:
 
 
 def test_synth_real_draws_mediapipe_on_the_tabletop_frames(tmp_path, capsys) -> None:
+    pytest.importorskip("matplotlib", reason="needs the train extra")
     need(TABLETOP)
     out = tmp_path / "real.png"
     assert main(["synth", "--preview", str(out), "--real", str(TABLETOP)]) == 0
@@ -201,6 +204,7 @@ def test_every_setting_can_be_given_as_its_environment_variable(monkeypatch) -> 
 
 
 def test_the_service_takes_the_names_of_every_model_the_training_side_makes() -> None:
+    pytest.importorskip("torch", reason="needs the train extra")
     from typing import get_args
 
     from app.inference.engine import ModelName
@@ -213,3 +217,14 @@ def test_the_service_takes_the_names_of_every_model_the_training_side_makes() ->
 
     for fields in MODELS.values():
         MMITFConfig(**fields)
+
+
+def test_a_command_of_an_extra_this_install_lacks_says_which_extra(monkeypatch, capsys) -> None:  # type: ignore[no-untyped-def]
+    """``mmitf train`` on a serving install (no torch): one line naming the extra, exit 2."""
+    import sys
+
+    monkeypatch.setitem(sys.modules, "torch", None)  # import torch raises ModuleNotFoundError
+    for name in [m for m in sys.modules if m.startswith("model_export.train")]:
+        monkeypatch.delitem(sys.modules, name)
+    assert main(["train", "--data", "nowhere", "--out", "nowhere.pt"]) == 2
+    assert "pip install 'mmitf[train]'" in capsys.readouterr().err

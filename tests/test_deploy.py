@@ -593,9 +593,8 @@ def mounted_from(spec: Manifest, container: Manifest, path: str) -> Manifest | N
 def test_the_pods_run_as_the_images_user_on_a_read_only_root() -> None:
     """Every pod spec: non-root as the Dockerfile's user (uid 10001), seccomp RuntimeDefault, no
     service account token; its container: no privilege escalation, every capability dropped, a
-    read-only root filesystem, with an emptyDir on /tmp (tempfile's default) that HOME and
-    MPLCONFIGDIR (matplotlib, which MediaPipe imports: it refuses to start without a writable
-    folder) point into."""
+    read-only root filesystem, with an emptyDir on /tmp (tempfile's default) that HOME (ONNX
+    Runtime's device id) points into."""
     _, uid = image_user()
     for overlay in OVERLAYS:
         for where, spec in pod_specs(rendered(overlay)):
@@ -610,7 +609,8 @@ def test_the_pods_run_as_the_images_user_on_a_read_only_root() -> None:
             assert sc["capabilities"] == {"drop": ["ALL"]}, where
             assert not sc.get("privileged") and sc.get("runAsUser", uid) == uid, where
             env = {e["name"]: e["value"] for e in container["env"] if "value" in e}
-            for path in ("/tmp", env["HOME"], env["MPLCONFIGDIR"]):
+            assert "MPLCONFIGDIR" not in env  # no matplotlib in the serving install
+            for path in ("/tmp", env["HOME"]):
                 volume = mounted_from(spec, container, path)
                 assert volume is not None and "emptyDir" in volume, (where, path)
 
@@ -767,13 +767,12 @@ READ_ONLY_PREFIX = ["unshare", "--user", "--map-root-user", "--mount", "sh", "-c
 
 @pytest.mark.system
 def test_the_service_serves_on_a_read_only_root_filesystem(tmp_path: Path) -> None:
-    """The service with the Deployment's environment (HOME and MPLCONFIGDIR in /tmp) in a user
+    """The service with the Deployment's environment (HOME in /tmp) in a user
     and mount namespace where every filesystem is read-only (the checkout and the virtualenv
     checked unwritable) but a tmpfs on /tmp, as readOnlyRootFilesystem with the emptyDir leaves
     a pod: it starts, answers keypoints, frames (one spooled to /tmp), an annotated frame and a
-    stream, writes nothing but matplotlib's font cache (in MPLCONFIGDIR) and ONNX Runtime's
-    files to /tmp, logs no failed write, and drains to exit 0. Skipped where user namespaces
-    or read-only remounts are not allowed."""
+    stream, writes nothing but ONNX Runtime's files to /tmp, logs no failed write, and drains
+    to exit 0. Skipped where user namespaces or read-only remounts are not allowed."""
     checks = {**os.environ, "CHECK_ROOT": str(ROOT), "CHECK_PREFIX": sys.prefix}
     if shutil.which("unshare") is None:
         pytest.skip("no unshare")
@@ -794,8 +793,7 @@ def test_the_service_serves_on_a_read_only_root_filesystem(tmp_path: Path) -> No
     for failure in ("Read-only file system", "Errno 30", "Matplotlib created a temporary",
                     "Failed to persist", "mkdir -p failed"):  # fmt: skip
         assert failure not in text, text
-    assert any(p.startswith("tmp/matplotlib/fontlist") for p in written), written
-    assert all(p.startswith(("tmp/matplotlib", "tmp/.cache", "tmp/.ses")) for p in written), written
+    assert all(p.startswith(("tmp/.cache", "tmp/.ses")) for p in written), written
 
 
 def rss_mib(pid: int) -> float:

@@ -3,11 +3,16 @@ PyTorch model computes, for every configuration the model takes."""
 
 from __future__ import annotations
 
+import pytest
+
+# the training side: a serving install (no train extra) skips these
+pytest.importorskip("torch", reason="needs the train extra")
+pytest.importorskip("onnx", reason="needs the train extra")
+
 from collections import Counter
 
 import numpy as np
 import onnx
-import pytest
 import torch
 
 from app.inference.engine import MMITFEngine

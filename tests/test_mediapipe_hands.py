@@ -70,3 +70,53 @@ def test_closing_a_detector_gives_its_memory_back_to_the_os(monkeypatch) -> None
     monkeypatch.setattr(hands, "_malloc_trim", lambda: lambda pad: calls.append(pad) or 1)
     HandDetector(tracking=True).close()
     assert calls == [0]
+
+
+def test_the_service_serves_photos_and_streams_on_the_old_path() -> None:
+    """``MMITF_HANDS=mediapipe``: a photo and a stream's frames answered, the stream's graph
+    closed when it ends."""
+    import json
+    import time
+
+    from fastapi.testclient import TestClient
+
+    from app.main import create_app
+    from app.settings import Settings
+
+    from .conftest import ROOT
+
+    need(TABLETOP)
+    notes = json.loads((TABLETOP / "annotations.json").read_text())["frame1.jpg"]
+    objects = [{"label": o["label"], "box": o["box"]} for o in notes["objects"]]
+    frame = (TABLETOP / "frame1.jpg").read_bytes()
+    settings = Settings(weights_dir=ROOT / "weights", hands="mediapipe")
+    with TestClient(create_app(settings)) as c:
+        hands = c.app.state.service.hands  # type: ignore[attr-defined]
+        assert hands.name == "mediapipe"
+        made = []
+        real_new = hands.engine.new_track
+
+        def new_track(max_hands: int, stream: bool):  # type: ignore[no-untyped-def]
+            track = real_new(max_hands, stream)
+            if stream:
+                made.append(track)
+            return track
+
+        hands.engine.new_track = new_track
+        r = c.post(
+            "/predict",
+            files={"image": ("f.jpg", frame, "image/jpeg")},
+            data={"objects": json.dumps(objects)},
+        )
+        assert r.status_code == 200 and r.json()["hands"][0]["target"]["label"] == "red"
+        with c.websocket_connect("/stream") as ws:
+            ws.send_text(json.dumps({"type": "objects", "objects": objects}))
+            for _ in range(3):
+                ws.send_bytes(frame)
+                assert ws.receive_json()["hands"][0]["target"]["label"] == "red"
+            (track,) = made
+            assert track.detector is not None  # a graph of its own
+        deadline = time.monotonic() + 10
+        while track.detector is not None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert track.ended and track.detector is None

@@ -1,7 +1,11 @@
 from __future__ import annotations
 
-import numpy as np
 import pytest
+
+# the training side: a serving install (no train extra) skips these
+pytest.importorskip("torch", reason="needs the train extra")
+
+import numpy as np
 import torch
 
 from app.features import encode_batch

@@ -3,8 +3,12 @@ recorders, and the gate's probabilities in PyTorch and in the exported graph."""
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
+
+# the training side: a serving install (no train extra) skips these
+pytest.importorskip("torch", reason="needs the train extra")
+
+import numpy as np
 import torch
 
 from app.features import hand_shape

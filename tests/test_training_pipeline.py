@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import pytest
+
+# the training side: a serving install (no train extra) skips these
+pytest.importorskip("torch", reason="needs the train extra")
+
 import json
 
 import numpy as np
-import pytest
 
 from app.cli import main
 from app.inference.engine import MMITFEngine, sha256

@@ -3,11 +3,15 @@ models rebuilt from their checkpoints, and reproduce the manifest's figures."""
 
 from __future__ import annotations
 
+import pytest
+
+# the training side: a serving install (no train extra) skips these
+pytest.importorskip("torch", reason="needs the train extra")
+
 import json
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from app.inference.engine import BaselineEngine, MMITFEngine, sha256
 from model_export.export import (

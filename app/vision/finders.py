@@ -104,6 +104,8 @@ def hands_engine(
     with what to do when they cannot be)."""
     if settings.hands == "mediapipe":
         try:
+            import mediapipe  # noqa: F401  # the old path's runtime, imported by its graphs
+
             from app.vision.mediapipe_hands import MediaPipeHands
         except ImportError as exc:
             raise HandModelsError(

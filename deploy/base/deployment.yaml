@@ -53,13 +53,10 @@ spec:
             - configMapRef:
                 name: mmitf-settings
           env:
-            # the root filesystem is read-only: matplotlib (imported by MediaPipe) wants a
-            # writable config and font cache folder, ONNX Runtime a home for its device id;
-            # both go to the emptyDir on /tmp
+            # the root filesystem is read-only: ONNX Runtime wants a home for its device id,
+            # on the emptyDir on /tmp
             - name: HOME
               value: /tmp
-            - name: MPLCONFIGDIR
-              value: /tmp/matplotlib
           # nothing listens before the models are loaded, checked and warmed (6-15 s measured
           # on one core): up to 2 minutes before the liveness probe takes over
           startupProbe:
@@ -114,7 +111,7 @@ spec:
             - name: tmp
               mountPath: /tmp
       volumes:
-        # matplotlib's font cache and ONNX Runtime's files take 76 KiB; a multipart frame over
+        # ONNX Runtime's files take a few KiB; a multipart frame over
         # 1 MiB is spooled here while it is read (up to MMITF_MAX_BODY_BYTES, 10 MiB, each):
         # room for a hundred at once (past sizeLimit the kubelet evicts the pod)
         - name: tmp

@@ -43,8 +43,6 @@ spec:
             value: v2
           - name: HOME
             value: /tmp
-          - name: MPLCONFIGDIR
-            value: /tmp/matplotlib
         startupProbe:
           httpGet:
             path: /v2/health/live
