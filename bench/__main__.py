@@ -22,6 +22,7 @@ ORDER = (
     "targets",
     "overload",
     "capacity",
+    "hands",
     "frame_stages",
     "profile",
     "overheads",

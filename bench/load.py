@@ -76,20 +76,37 @@ def keypoints_body() -> bytes:
 
 def frame_640x480() -> tuple[bytes, list[dict[str, Any]]]:
     """frame1 of the real tabletop photos scaled to 640 x 480, and its cubes scaled with it."""
+    return frame(640, 480)
+
+
+# frame1's rows from above the pointing hand's wrist to the cubes: what a 16:9 crop keeps
+FRAME1_BAND_TOP = 256
+
+
+def frame(width: int, height: int, crop: bool = False) -> tuple[bytes, list[dict[str, Any]]]:
+    """frame1 of the real tabletop photos scaled to ``width`` x ``height`` (JPEG quality 90), and
+    its cubes scaled with it. ``crop``: first cut to the frame's aspect (its full width, the rows
+    from ``FRAME1_BAND_TOP``), so that the hand keeps its shape; the portrait photo stretched to
+    16:9, or letterboxed into it, leaves a hand that neither MediaPipe nor its models on ONNX
+    Runtime find."""
     import cv2
 
     img = cv2.imread(str(TABLETOP / "frame1.jpg"))
+    top = 0
+    if crop:
+        rows = round(img.shape[1] * height / width)
+        top = FRAME1_BAND_TOP
+        img = img[top : top + rows]
     h, w = img.shape[:2]
-    sx, sy = 640 / w, 480 / h
-    jpeg = cv2.imencode(".jpg", cv2.resize(img, (640, 480)), [cv2.IMWRITE_JPEG_QUALITY, 90])[1]
+    sx, sy = width / w, height / h
+    resized = cv2.resize(img, (width, height))
+    jpeg = cv2.imencode(".jpg", resized, [cv2.IMWRITE_JPEG_QUALITY, 90])[1]
     notes = json.loads((TABLETOP / "annotations.json").read_text())["frame1.jpg"]
-    objects = [
-        {
-            "label": o["label"],
-            "box": [o["box"][0] * sx, o["box"][1] * sy, o["box"][2] * sx, o["box"][3] * sy],
-        }
-        for o in notes["objects"]
-    ]
+    objects = []
+    for o in notes["objects"]:
+        x0, y0, x1, y1 = o["box"]
+        y0, y1 = max(0, y0 - top), min(h, y1 - top)
+        objects.append({"label": o["label"], "box": [x0 * sx, y0 * sy, x1 * sx, y1 * sy]})
     return jpeg.tobytes(), objects
 
 

@@ -255,7 +255,11 @@ def test_the_readmes_controller_loop_picks_the_target(service, capsys) -> None: 
 
 
 def test_the_client_builds_as_a_package_of_its_own(tmp_path) -> None:  # type: ignore[no-untyped-def]
-    pytest.importorskip("setuptools", reason="building the wheel here uses this venv's setuptools")
+    # the wheel is built with this venv's setuptools: bdist_wheel is its own from 70.1 on (a
+    # Python 3.11 venv starts with 65.5, which needs the wheel package for it)
+    pytest.importorskip(
+        "setuptools", minversion="70.1", reason="building the wheel uses this venv's setuptools"
+    )
     build = subprocess.run(
         [sys.executable, "-m", "pip", "wheel", "--quiet", "--no-deps", "--no-build-isolation",
          str(ROOT / "client"), "-w", str(tmp_path)],

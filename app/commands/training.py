@@ -195,11 +195,11 @@ def cmd_synth(args: argparse.Namespace) -> int:
     from model_export.preview import draw_grid, pick_for_preview
 
     if args.real:
-        from app.vision.hands import HandDetector
+        from app.vision.hands import detector_for
         from model_export.realframes import real_frame_paths, real_sample
 
         paths = [p for path in args.real for p in real_frame_paths(path)]
-        with HandDetector() as detector:
+        with detector_for() as detector:
             real = [real_sample(p, detector) for p in paths]
         out = draw_grid(real, args.preview, cols=min(4, len(real)), title="real frames: MediaPipe")
         print(f"drew {len(real)} real frames to {out}")

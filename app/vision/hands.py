@@ -14,7 +14,7 @@ import numpy.typing as npt
 from app.inference.engine import CPU
 from app.vision.tracker import DetectedHand, DirectRunner, HandModels, Track, find_hands
 
-__all__ = ["DetectedHand", "HandDetector", "read_rgb"]
+__all__ = ["DetectedHand", "HandDetector", "detector_for", "read_rgb"]
 
 
 class HandDetector:
@@ -69,6 +69,22 @@ class HandDetector:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def detector_for(hands: str | None = None, **options: object) -> HandDetector:
+    """A :class:`HandDetector` on what ``hands`` names (``MMITF_HANDS`` when ``None``): ``onnx``,
+    or ``mediapipe``, the old path's :class:`app.vision.mediapipe_hands.MediaPipeHandDetector`
+    (the same constructor and ``detect``), so that ``MMITF_HANDS=mediapipe mmitf evaluate``
+    scores the real photos on MediaPipe's own runtime for comparison."""
+    if hands is None:
+        from app.settings import Settings
+
+        hands = Settings().hands
+    if hands == "mediapipe":
+        from app.vision.mediapipe_hands import MediaPipeHandDetector
+
+        return MediaPipeHandDetector(**options)  # type: ignore[arg-type,return-value]
+    return HandDetector(**options)  # type: ignore[arg-type]
 
 
 def read_rgb(path: str) -> npt.NDArray[np.uint8]:
