@@ -184,6 +184,9 @@ class ServedModel(BaseModel):
 
 class HandsInfo(BaseModel):
     detector: str
+    # the hand models' ONNX Runtime execution providers (MMITF_EXECUTION_PROVIDERS, as the
+    # models'); empty for MMITF_HANDS=mediapipe, which runs on MediaPipe's own runtime
+    providers: list[str] = []
     max_hands: int
     handedness: str
 

@@ -190,3 +190,18 @@ def test_mmitf_hands_mediapipe_without_mediapipe_says_what_to_install() -> None:
         engine = hands_engine(Settings(weights_dir=WEIGHTS, hands="mediapipe"))
         assert engine.name == "mediapipe"
         engine.close()
+
+
+def test_the_hand_models_take_the_execution_providers_the_models_do() -> None:
+    """``MMITF_EXECUTION_PROVIDERS`` serves the hand models too (a CPU build here: the CPU);
+    one this onnxruntime lacks stops them with what to install."""
+    from app.inference.engine import WeightsError
+
+    assert HandModels(HANDS, providers=["auto"]).providers == ["CPUExecutionProvider"]
+    assert HandModels(HANDS, providers=["cpu"]).providers == ["CPUExecutionProvider"]
+    with pytest.raises(WeightsError, match="onnxruntime-gpu"):
+        HandModels(HANDS, providers=["cuda"])
+    with TestClient(create_app(Settings(weights_dir=WEIGHTS, execution_providers=["cpu"]))) as c:
+        info = c.get("/info").json()
+    assert info["hands"]["detector"] == "mediapipe-models-onnxruntime"
+    assert info["hands"]["providers"] == ["CPUExecutionProvider"]

@@ -89,6 +89,7 @@ async def info(state: StateDep) -> InfoResponse:
         models=models,
         hands=HandsInfo(
             detector=state.hands.name if state.hands is not None else s.hands,
+            providers=state.hands.providers if state.hands is not None else [],
             max_hands=s.max_hands,
             handedness="the person's own hand, as they would name it",
         ),

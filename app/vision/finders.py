@@ -85,6 +85,7 @@ class HandsEngine(Protocol):
     the old path's :class:`app.vision.mediapipe_hands.MediaPipeHands` (``MMITF_HANDS``)."""
 
     name: str
+    providers: list[str]  # ONNX Runtime's execution providers of its models, if it runs on it
 
     def warm_up(self) -> None: ...
     async def start(self) -> None: ...
@@ -137,6 +138,10 @@ class HandFinder:
     @property
     def name(self) -> str:
         return self.engine.name
+
+    @property
+    def providers(self) -> list[str]:
+        return self.engine.providers
 
     def warm_up(self) -> None:
         from app.vision import decode as imaging

@@ -96,6 +96,7 @@ class OnnxHands:
             providers=settings.execution_providers,
         )
         self.runner = BatchedRunner(self.models, settings, observer)
+        self.providers = self.models.providers
 
     def warm_up(self) -> None:
         """A run of each model (ONNX Runtime's first run allocates its buffers)."""
