@@ -4,9 +4,10 @@ The palm detector (``palm_detection_*.tflite``: one 192 × 192 RGB image in [0, 
 out 2016 anchors' boxes and 7 keypoints, and their scores) and the hand landmark model
 (``hand_landmark_*.tflite``: one 224 × 224 RGB crop in [0, 1]; out 21 landmarks in the crop's
 pixels, the hand's presence, its handedness and world landmarks) are converted with tf2onnx
-(opset 17), given a dynamic batch, checked against the TFLite originals on fixed inputs, and
+(opset 17), given a dynamic batch, their PRelu activations rewritten as depthwise convolutions
+(:func:`prelu_as_convs`), checked against the TFLite originals on fixed inputs, and
 written to ``weights/hands/`` with the wheel's licence (Apache-2.0) and a manifest of their hashes,
-which the service checks when it loads them (:mod:`app.vision.hand_models`).
+which the service checks when it loads them (:mod:`app.vision.tracker`).
 
 This is export-time only: it needs ``tensorflow-cpu`` and ``tf2onnx`` (the ``hands-export``
 extra), which pull protobuf 6+, so it runs in its own environment, never the service's. The
@@ -105,7 +106,7 @@ def convert(tflite: bytes, opset: int = OPSET) -> Any:
         path = Path(tmp) / "model.tflite"
         path.write_bytes(tflite)
         model, _ = tf2onnx.convert.from_tflite(str(path), opset=opset)
-    return dynamic_batch(model)
+    return prelu_as_convs(dynamic_batch(model))
 
 
 def dynamic_batch(model: Any) -> Any:
@@ -131,6 +132,55 @@ def dynamic_batch(model: Any) -> Any:
             shape[0] = 0  # copy the input's batch
             inits[node.input[1]].CopyFrom(numpy_helper.from_array(shape, node.input[1]))
     del graph.value_info[:]
+    onnx.checker.check_model(model)
+    return model
+
+
+def prelu_as_convs(model: Any) -> Any:
+    """Each PRelu with a per-channel constant slope ``a`` (the palm detector's 31), as
+    ``a * x + (1 - a) * relu(x)``: two depthwise 1 x 1 convolutions and their sum, the same
+    function (exactly, for either sign of ``x``; up to float rounding).
+
+    ONNX Runtime's CPU provider runs convolutions in a blocked channel layout (NCHWc) that has no
+    PRelu: each one costs a reorder out of the layout and back, and a broadcast multiply, 38 %
+    of the palm detector's time on this project's machine. Rewritten, its convolutions and adds
+    stay in the layout (the add fused into the second convolution): the palm detector ran in 0.6
+    of the time, as fast as TFLite's XNNPACK (docs/benchmarks.md). The landmark models have no
+    PRelu (their activations are Clip, which ONNX Runtime fuses)."""
+    import onnx
+    from onnx import helper, numpy_helper
+
+    graph = model.graph
+    inits = {init.name: init for init in graph.initializer}
+    nodes = []
+    for i, node in enumerate(graph.node):
+        slope = inits.get(node.input[1]) if node.op_type == "PRelu" else None
+        a = numpy_helper.to_array(slope) if slope is not None else None
+        if a is None or a.ndim not in (3, 4) or a.size != max(a.shape) or a.shape[-3] != a.size:
+            nodes.append(node)  # not a per-channel slope of an NCHW tensor: left as it is
+            continue
+        x, (y,) = node.input[0], node.output
+        c, p = a.size, f"prelu{i}"
+        graph.initializer.extend(
+            [
+                numpy_helper.from_array(a.reshape(c, 1, 1, 1).astype(np.float32), f"{p}_a"),
+                numpy_helper.from_array((1 - a).reshape(c, 1, 1, 1).astype(np.float32), f"{p}_b"),
+            ]
+        )
+        nodes += [
+            helper.make_node("Relu", [x], [f"{p}_relu"]),
+            helper.make_node("Conv", [x, f"{p}_a"], [f"{p}_ax"], group=c, kernel_shape=[1, 1]),
+            helper.make_node(
+                "Conv", [f"{p}_relu", f"{p}_b"], [f"{p}_br"], group=c, kernel_shape=[1, 1]
+            ),
+            helper.make_node("Add", [f"{p}_ax", f"{p}_br"], [y]),
+        ]
+    del graph.node[:]
+    graph.node.extend(nodes)
+    used = {name for node in graph.node for name in node.input}
+    kept = [init for init in graph.initializer if init.name in used]
+    del graph.initializer[:]
+    graph.initializer.extend(kept)
     onnx.checker.check_model(model)
     return model
 
