@@ -22,10 +22,11 @@ Each round, on each server:
 - ``photo_640x480``, ``photo_1280x720``: ``POST /predict`` of the frame with its objects, one at a
   time: p50 latency;
 
-and once, between the rounds, MediaPipe alone (``--mediapipe-python``, pinned to core 0, its
-photo graph in static mode as the old path makes it) on the decoded frames: p50 of its
-``detect``. The medians over rounds and the ratios ONNX / MediaPipe are printed as a table and
-written (``--out``) with every round's figures.
+and once, after the first round, each photo detector alone on the decoded frames, pinned to core
+0: MediaPipe's static graph as the old path makes it (by ``--mediapipe-python``) and the ONNX
+tracker's (``app.vision.hands.HandDetector``): p50 of its ``detect``. The medians over rounds
+and the ratios ONNX / MediaPipe are printed as a table and written (``--out``) with every
+round's figures.
 """
 
 from __future__ import annotations
@@ -56,13 +57,13 @@ import json, os, statistics, sys, time
 os.sched_setaffinity(0, {%(core)d})
 from app.settings import Settings
 from app.vision.decode import decode
-from app.vision.mediapipe_hands import MediaPipeHandDetector
+from app.vision.hands import detector_for
 s = Settings()
 out = {}
 for name, path in json.loads(sys.argv[1]).items():
     rgb = decode(open(path, "rb").read(), max_pixels=10**8, max_side=10**5).rgb
-    with MediaPipeHandDetector(max_hands=s.max_hands, model_complexity=s.hand_model_complexity,
-                               min_detection_confidence=s.hand_min_confidence) as d:
+    with detector_for(max_hands=s.max_hands, model_complexity=s.hand_model_complexity,
+                      min_detection_confidence=s.hand_min_confidence) as d:
         for _ in range(5):
             d.detect(rgb)
         times = []
@@ -152,7 +153,9 @@ def one_round(
     return out
 
 
-def mediapipe_alone(python: Path, frames: dict[str, Any], repeats: int = 20) -> dict[str, float]:
+def alone(python: Path, hands: str, frames: dict[str, Any], repeats: int = 20) -> dict[str, float]:
+    """The photo detector of ``hands`` (MMITF_HANDS) alone on each decoded frame, by ``python``,
+    on the server's core: p50 ms of its ``detect``."""
     folder = load.ROOT / "bench" / "results" / ".hands-frames"
     folder.mkdir(exist_ok=True)
     paths = {}
@@ -164,6 +167,7 @@ def mediapipe_alone(python: Path, frames: dict[str, Any], repeats: int = 20) -> 
             [str(python), "-c", ALONE % {"core": load.SERVER_CORE, "repeats": repeats},
              json.dumps(paths)],
             cwd=load.ROOT, capture_output=True, text=True, check=True,
+            env={**os.environ, "MMITF_HANDS": hands},
         )  # fmt: skip
     finally:
         for path in paths.values():
@@ -206,7 +210,7 @@ def main() -> None:
     }
     rounds: dict[str, list[dict[str, Any]]] = {side: [] for side in SIDES}
     stalls = []
-    alone: dict[str, float] = {}
+    by_itself: dict[str, dict[str, float]] = {}
     try:
         for i in range(args.rounds):
             stalls.append(load.stalls(load.SERVER_CORE))
@@ -224,8 +228,12 @@ def main() -> None:
                     flush=True,
                 )
             if i == 0:
-                alone = mediapipe_alone(args.mediapipe_python, frames)
-                print(f"  MediaPipe alone (static graph) p50 ms: {alone}", flush=True)
+                for side, python in (
+                    ("mediapipe", args.mediapipe_python),
+                    ("onnx", sys.executable),
+                ):
+                    by_itself[side] = alone(Path(python), side, frames)
+                print(f"  each photo detector alone, p50 ms: {by_itself}", flush=True)
     finally:
         for server in servers.values():
             server.stop()
@@ -253,7 +261,10 @@ def main() -> None:
         print(f"{label:58} {a:9.2f} {b:9.2f} {ratio:5.2f}")
     for size in frames:
         photo = median(rounds["onnx"], f"photo_{size}_p50_ms")
-        print(f"photo {size}: the service on ONNX p50 {photo} ms, MediaPipe alone {alone[size]} ms")
+        print(
+            f"photo {size}: the service on ONNX p50 {photo} ms; alone, the ONNX detector "
+            f"{by_itself['onnx'][size]} ms, MediaPipe's {by_itself['mediapipe'][size]} ms"
+        )
     batches = [r["streams_640x480_15fps"]["landmark_batches"] for r in rounds["onnx"]]
     print(
         "landmark batches with "
@@ -267,7 +278,7 @@ def main() -> None:
             "seconds": args.seconds,
             "server_core_stalls": stalls,
             "summary": summary,
-            "mediapipe_alone_p50_ms": alone,
+            "detector_alone_p50_ms": by_itself,
             "runs": rounds,
         },
     )

@@ -10,7 +10,10 @@ that find hands in real images (``model_export/evaluate.py``: ``photo_check`` on
 in this environment with ``MMITF_HANDS=onnx`` (the hand models on ONNX Runtime), and by
 ``--mediapipe-python`` (an environment with the ``mediapipe`` extra) with
 ``MMITF_HANDS=mediapipe`` (MediaPipe 0.10.21's own runtime). Printed: each model's correct cases
-by group on each side and the difference, and the tabletop frames' answers.
+by group on each side and the difference, and the tabletop frames' answers. First, the hands
+themselves: on every photo and tabletop frame (static mode, two hands at most, as the tests
+compare them), the hands each side finds and their landmarks' distance from MediaPipe's, over
+the hand's size (the diagonal of MediaPipe's landmarks' box): median, 95th percentile, largest.
 """
 
 from __future__ import annotations
@@ -42,6 +45,14 @@ def checks() -> dict[str, Any]:
         entry["kind"]: onnx_scorer(entry["kind"], DEFAULT_WEIGHTS / name)
         for name, entry in manifest["files"].items()
     }
+    from app.vision.hands import detector_for, read_rgb
+
+    images = sorted((SHARED / "hands").glob("*.jpg")) + sorted((SHARED / "tabletop").glob("*.jpg"))
+    landmarks = {}
+    with detector_for(max_hands=2) as detector:
+        for path in images:
+            found = detector.detect(read_rgb(str(path)))
+            landmarks[path.name] = [[h.handedness, h.landmarks.tolist()] for h in found]
     photos = photo_check(scorers, SHARED / "hands")
     frames = real_frame_check(scorers, SHARED / "tabletop")
     return {
@@ -49,6 +60,34 @@ def checks() -> dict[str, Any]:
         "photo_cases": photos["cases"],
         "photo_rates": photos["rates"],
         "frames": frames["frames"],
+        "landmarks": landmarks,
+    }
+
+
+def agreement(onnx: dict[str, Any], mp: dict[str, Any]) -> dict[str, Any]:
+    """The hands of both sides, image by image (in MediaPipe's order, which both keep)."""
+    import numpy as np
+
+    distances, same_count, same_label = [], 0, 0
+    for name, ref in mp.items():
+        mine = onnx[name]
+        same_count += len(mine) == len(ref)
+        for (label, a), (ref_label, b) in zip(mine, ref, strict=False):
+            b = np.asarray(b)
+            size = float(np.linalg.norm(b.max(axis=0) - b.min(axis=0)))
+            distances.append(np.linalg.norm(np.asarray(a) - b, axis=1) / size)
+            same_label += label == ref_label
+    d = np.concatenate(distances) * 100
+    return {
+        "images": len(mp),
+        "same_hand_count": same_count,
+        "hands": sum(len(v) for v in mp.values()),
+        "same_label": same_label,
+        "distance_pct_of_hand_size": {
+            "median": round(float(np.median(d)), 4),
+            "p95": round(float(np.percentile(d, 95)), 4),
+            "max": round(float(d.max()), 4),
+        },
     }
 
 
@@ -71,6 +110,13 @@ def main() -> None:
             raise SystemExit(f"the {side} side failed:\n{done.stderr[-3000:]}")
         sides[side] = json.loads(done.stdout.strip().splitlines()[-1])
     onnx, mp = sides["onnx"], sides["mediapipe"]
+    hands = agreement(onnx.pop("landmarks"), mp.pop("landmarks"))
+    d = hands["distance_pct_of_hand_size"]
+    print(
+        f"hands: the same number on {hands['same_hand_count']} of {hands['images']} images, "
+        f"{hands['hands']} hands, the same label on {hands['same_label']}; landmarks from "
+        f"MediaPipe's, % of the hand's size: median {d['median']}, p95 {d['p95']}, max {d['max']}"
+    )
     print(f"photo cases: {onnx['photo_cases']} (ONNX hands), {mp['photo_cases']} (MediaPipe)")
     print(f"{'model':16} {'group':18} {'onnx':>9} {'mediapipe':>9} {'differ':>6}")
     worst = 0
@@ -87,7 +133,8 @@ def main() -> None:
     print(f"tabletop frames: {len(onnx['frames'])} hands, answers the same on both: {same_frames}")
     print(f"the largest difference in correct cases of any model and group: {worst}")
     write_results(
-        args.out, {"sides": sides, "largest_difference": worst, "frames_same": same_frames}
+        args.out,
+        {"hands": hands, "sides": sides, "largest_difference": worst, "frames_same": same_frames},
     )
 
 

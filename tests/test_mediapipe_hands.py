@@ -14,6 +14,7 @@ from .conftest import TABLETOP, need
 pytest.importorskip("mediapipe")
 
 from app.vision.mediapipe_hands import MediaPipeHandDetector as HandDetector
+from app.vision.mediapipe_hands import MediaPipeTrack
 
 
 def _pixels(result, width: int, height: int) -> list[np.ndarray]:
@@ -97,10 +98,8 @@ def test_the_service_serves_photos_and_streams_on_the_old_path() -> None:
         real_new = hands.engine.new_track
 
         def new_track(max_hands: int, stream: bool):  # type: ignore[no-untyped-def]
-            track = real_new(max_hands, stream)
-            if stream:
-                made.append(track)
-            return track
+            made.append((stream, real_new(max_hands, stream)))
+            return made[-1][1]
 
         hands.engine.new_track = new_track
         r = c.post(
@@ -109,12 +108,20 @@ def test_the_service_serves_photos_and_streams_on_the_old_path() -> None:
             data={"objects": json.dumps(objects)},
         )
         assert r.status_code == 200 and r.json()["hands"][0]["target"]["label"] == "red"
+        # photos share the one static graph: none of a request's own (that cost 100 ms a photo
+        # and was never closed)
+        photo_graph = hands.engine._photo
+        c.post("/predict", files={"image": ("f.jpg", frame, "image/jpeg")},
+               data={"objects": json.dumps(objects)})  # fmt: skip
+        assert photo_graph is not None and hands.engine._photo is photo_graph
+        assert [stream for stream, _ in made] == [False, False]
+        assert not any(isinstance(t, MediaPipeTrack) for _, t in made)
         with c.websocket_connect("/stream") as ws:
             ws.send_text(json.dumps({"type": "objects", "objects": objects}))
             for _ in range(3):
                 ws.send_bytes(frame)
                 assert ws.receive_json()["hands"][0]["target"]["label"] == "red"
-            (track,) = made
+            (track,) = [t for stream, t in made if stream]
             assert track.detector is not None  # a graph of its own
         deadline = time.monotonic() + 10
         while track.detector is not None and time.monotonic() < deadline:

@@ -262,7 +262,11 @@ class MediaPipeHands:
         pass
 
     def new_track(self, max_hands: int, stream: bool) -> Track:
-        return MediaPipeTrack(max_hands, follows=stream and self.settings.stream_tracking)
+        """A stream's own graph (made on its first frame); a photo's plain track, for the
+        shared photo graph."""
+        if not stream:
+            return Track(max_hands, follows=False)
+        return MediaPipeTrack(max_hands, follows=self.settings.stream_tracking)
 
     def end_track(self, track: Track) -> None:
         """A stream's graph is closed on the pool, after any frame of it still running there."""
