@@ -19,7 +19,7 @@ servers turned each round):
   ten objects) closed-loop at 32 connections (batched, the CPU-cheapest) and at a light constant
   100 requests/s (batches of one); a 640 x 480 JPEG with its objects, multipart, one connection;
   a websocket stream of that JPEG with its objects sent in the stream's ``objects`` message
-  (hands only: MediaPipe tracking, no detector) at 30 and at 15 frames/s; streams of keypoints
+  (hands only: the hand tracker, no detector) at 30 and at 15 frames/s; streams of keypoints
   requests (text messages) at 30 and 15 a second (a robot that finds the hands itself), 8 at
   once, as a pod would hold several (a message costs less when others keep the core busy:
   batching, no halt between messages); and the memory per stream: image streams at 5 frames/s
@@ -212,7 +212,7 @@ def measure_a(args: argparse.Namespace) -> dict[str, Any]:
                 "cpu_ms_per_stream_s_all_answered": round(per(w, answered) * fps, 1),
                 **w.summary(),
             }
-        time.sleep(1.0)  # the last stream's detector goes back, the spare is made again
+        time.sleep(1.0)  # the last stream's track ends
         out["memory"] = asyncio.run(memory_ramp(server.port, pid, jpeg, objects))
         time.sleep(2.0)
         out["memory"]["after_close"] = memory_mb(pid)
@@ -241,8 +241,9 @@ async def memory_ramp(
 
     return {
         "samples": samples,
-        # the first stream takes the spare MediaPipe instance made at start-up; each one after
-        # makes its own: the marginal cost is the slope from one stream open on
+        # the marginal cost is the slope from one stream open on (before issue 29 the first
+        # stream took a spare MediaPipe instance made at start-up and each one after made its
+        # own; a stream's track is now a few rectangles)
         "rss_mb_per_stream": slope("rss_mb"),
         "pss_mb_per_stream": slope("pss_mb"),
         "rss_mb_first_stream": round(samples[1]["rss_mb"] - samples[0]["rss_mb"], 1),
@@ -290,7 +291,7 @@ def measure_b(folder: Path, args: argparse.Namespace) -> dict[str, Any]:
 
 def pod_plan(own_ms: float, detect_ms: float, robots: int, target: float) -> dict[str, Any]:
     """The pods for ``robots`` streams that each cost ``own_ms`` CPU-ms a second (decode,
-    MediaPipe, the model: one frame at a time, on the stream's own thread) and ``detect_ms``
+    the hand models, the transformer) and ``detect_ms``
     (their re-detections, on the worker's one detector thread). A pod is one worker process on
     one core, or two with re-detection (its detector thread runs beside the streams'); it holds
     as many streams as keep its cores at most ``target`` busy, and at least one (``pod_busy``
@@ -410,9 +411,7 @@ def main() -> None:
         "server PSS idle, MB": each(a, lambda m: m["memory"]["samples"][0]["pss_mb"]),
         "RSS per image stream, MB": each(a, lambda m: m["memory"]["rss_mb_per_stream"]),
         "PSS per image stream, MB": each(a, lambda m: m["memory"]["pss_mb_per_stream"]),
-        "RSS of the first stream (the spare), MB": each(
-            a, lambda m: m["memory"]["rss_mb_first_stream"]
-        ),
+        "RSS of the first stream, MB": each(a, lambda m: m["memory"]["rss_mb_first_stream"]),
     }
     if "b" in rounds[0]:
         memory["detector's RSS on top, MB"] = [

@@ -19,15 +19,15 @@
 - the parts of a 640 x 480 JPEG request with its objects (``bench/load.py``'s frame, multipart)
   that MediaPipe alone does not pay: Starlette's parse of the multipart body as the route calls
   it (a bare call, no network) and the decode to RGB (``app.vision.decode.decode``);
-- MediaPipe on a real 640 x 480 photo (``../shared/data/images/tabletop/frame1.jpg``): a fresh
-  video-mode instance's first frame against later ones, and the first frame of a spare (what a
-  stream gets: ``HandFinder.stream_detector``, already run on a blank frame);
-  ONNX Runtime's first run right after a MediaPipe frame against the next, and after a frame
-  and a 5 ms pause;
-- a stream's MediaPipe on one pointing hand, tracking up to 4 hands against 1, and on two hands,
+- the hand tracker (MediaPipe's models on ONNX Runtime, ``app.vision.hands.HandDetector``; before
+  issue 29, MediaPipe's own runtime) on a real 640 x 480 photo
+  (``../shared/data/images/tabletop/frame1.jpg``): a fresh tracking instance's first frame
+  against later ones; the transformer's first run right after a hand frame against the next,
+  and after a frame and a 5 ms pause;
+- a stream's hand tracker on one pointing hand, tracking up to 4 hands against 1, and on two hands,
   tracking up to 4 against 2; with 4, its palm detector looking for more hands on every frame,
   every second or every third (``MMITF_STREAM_PALM_EVERY``);
-- the lite hand model (complexity 0) against the full one: time per frame, and how far its index
+- the lite hand models (complexity 0) against the full one: time per frame, and how far its index
   finger direction (the model's pointing feature) turns from the full model's on every real photo
   in ``../shared/data/images``.
 
@@ -186,8 +186,8 @@ def keypoints_request_parts() -> dict[str, float]:
     import uvloop  # the server's event loop (uvicorn[standard]); asyncio's own wakes slower
 
     from app.inference import batcher
+    from app.inference.batches import Job, batch_features, batch_function
     from app.inference.engine import load_models
-    from app.inference.predictor import Job, batch_features, batch_function
     from app.inference.worker import Worker
     from app.scene import build_scene, new_timings, objects_from_request, response
     from app.schemas import PredictRequest
@@ -355,17 +355,6 @@ def mediapipe_start_and_cold_onnx() -> dict[str, float]:
                 t = time.perf_counter()
                 d.detect(rgb)
                 later.append(time.perf_counter() - t)
-    from app.settings import Settings
-    from app.vision.finders import HandFinder
-
-    hands = HandFinder(Settings(stream_spare_detectors=0))
-    spare_first = []
-    for _ in range(5):  # what a stream gets: an instance already run on a blank frame
-        with hands.stream_detector() as d:
-            t = time.perf_counter()
-            d.detect(rgb)
-            spare_first.append(time.perf_counter() - t)
-    hands.close()
     engine = MMITFEngine(ROOT / "weights" / "mmitf3.onnx")
     batch = random_batch(1, 11, np.random.default_rng(0))
     after_mp, next_run, after_pause = [], [], []
@@ -387,7 +376,6 @@ def mediapipe_start_and_cold_onnx() -> dict[str, float]:
             after_pause.append(time.perf_counter() - t)
     ms = lambda v: round(statistics.median(v) * 1e3, 2)  # noqa: E731
     return {"fresh_first_frame_ms": ms(first), "later_frames_ms": ms(later),
-            "spare_first_frame_ms": ms(spare_first),
             "onnx_after_mediapipe_ms": ms(after_mp), "onnx_next_run_ms": ms(next_run),
             "onnx_after_mediapipe_and_5ms_pause_ms": ms(after_pause)}  # fmt: skip
 

@@ -228,6 +228,7 @@ class MediaPipeHands:
     stream (a stream's frames come one at a time), run on a small pool of threads."""
 
     name = "mediapipe"
+
     def __init__(self, settings: Settings) -> None:
         self.providers: list[str] = []  # MediaPipe's own runtime, not ONNX Runtime
         self.settings = settings
