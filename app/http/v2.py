@@ -11,28 +11,18 @@ from __future__ import annotations
 
 from typing import Any
 
-import numpy as np
 from fastapi import APIRouter, Request, Response
 from fastapi.responses import JSONResponse
-from pydantic import BaseModel, Field, ValidationError
+from pydantic import BaseModel, Field
 
-from app.errors import InvalidInput, ServiceError, _describe
+from app import openinference as v2
 from app.http.admission import admit
 from app.http.deps import state_of
 from app.http.errors import ServiceRoute, documented
 from app.http.requests import DEADLINE_TEXT, body, deadline_parameter, disconnected, header
 from app.inference import tensors as oip
-from app.inference.engine import LoadedModel
-from app.pipeline import Pipeline
-from app.schemas import PredictRequest
-from app.state import ServiceState
 
 router = APIRouter(prefix="/v2", tags=["open inference protocol"], route_class=ServiceRoute)
-
-
-class NotFound(ServiceError):
-    status = 404
-    code = "not_found"
 
 
 class V2Error(BaseModel):
@@ -94,35 +84,9 @@ ERRORS = documented(
 )
 
 
-def _resolve(state: ServiceState, name: str, version: str | None) -> tuple[LoadedModel, bool]:
-    """The loaded model a V2 name means, and whether it is its keypoints model."""
-    predictor = state.serving().predictor
-    base, keypoints = name, False
-    if name not in predictor.models and name.endswith(oip.KEYPOINTS_SUFFIX):
-        base, keypoints = name[: -len(oip.KEYPOINTS_SUFFIX)], True
-    model = predictor.models.get(base)
-    if model is None:
-        raise NotFound(f"no model {name!r}; served: {', '.join(v2_names(state))}")
-    if version is not None and version != model.version:
-        raise NotFound(f"model {name!r} has version {model.version}, not {version!r}")
-    return model, keypoints
-
-
-def v2_names(state: ServiceState) -> list[str]:
-    models = state.predictor.models if state.predictor is not None else {}
-    return [n for m in sorted(models) for n in (m, m + oip.KEYPOINTS_SUFFIX)]
-
-
-def _signature(state: ServiceState, model: LoadedModel, keypoints: bool) -> oip.Signature:
-    if keypoints:
-        return oip.KEYPOINTS_SIGNATURE
-    assert state.predictor is not None
-    return state.predictor.signatures[model.name]
-
-
 @router.get("", summary="Server metadata")
 async def server_metadata(request: Request) -> dict[str, Any]:
-    return {"name": "mmitf", "version": request.app.version, "extensions": ["binary_tensor_data"]}
+    return {"name": v2.SERVER_NAME, "version": request.app.version, "extensions": v2.EXTENSIONS}
 
 
 @router.get("/health/live", summary="Server live")
@@ -151,11 +115,7 @@ async def model_version_metadata(request: Request, name: str, version: str) -> R
 
 
 def _metadata(request: Request, name: str, version: str | None) -> Response:
-    state = state_of(request)
-    model, keypoints = _resolve(state, name, version)
-    platform = "mmitf_keypoints" if keypoints else "onnxruntime_onnx"
-    sig = _signature(state, model, keypoints)
-    return JSONResponse(oip.model_metadata(name, model.version, platform, sig))
+    return JSONResponse(v2.resolve(state_of(request), name, version).metadata())
 
 
 @router.get("/models/{name}/ready", summary="Model ready", responses=ERRORS)
@@ -170,7 +130,7 @@ async def model_version_ready(request: Request, name: str, version: str) -> Resp
 
 
 def _ready(request: Request, name: str, version: str | None) -> Response:
-    _resolve(state_of(request), name, version)  # 503 unless ready, 404 unless served
+    v2.resolve(state_of(request), name, version)  # 503 unless ready, 404 unless served
     return JSONResponse({"name": name, "ready": True})
 
 
@@ -217,20 +177,16 @@ async def _infer(request: Request, name: str, version: str | None) -> Response:
     the model's queue: ``{name}-keypoints`` as ``/predict`` serves keypoints, ``{name}`` by
     its graph's own queue."""
     state, scope = state_of(request), request.scope
-    model, keypoints = _resolve(state, name, version)
-    admitted = admit(state, scope, model.name, tensors=not keypoints)
-    sig = _signature(state, model, keypoints)
+    target = v2.resolve(state, name, version)
+    admitted = admit(state, scope, target.model.name, tensors=not target.keypoints)
     data = await body(request, state.settings.max_body_bytes)
-    req = oip.parse(data, header(scope, oip.HEADER_LENGTH.encode()), sig)
+    req = oip.parse(data, header(scope, oip.HEADER_LENGTH.encode()), target.signature)
     deadline = admitted.deadline
     if admitted.header_ms is None and req.timeout_ms is not None:  # the header wins
         deadline = admitted.pipeline.deadline(req.timeout_ms)
-    pipeline, gone = admitted.pipeline, disconnected(request.receive)
-    if keypoints:
-        results = await _keypoints(pipeline, model, req.tensors, deadline, gone)
-    else:
-        results, _ = await pipeline.predictor.infer_tensors(model.name, req.tensors, deadline, gone)
-    payload, head = oip.encode(name, model.version, req, results, sig)
+    gone = disconnected(request.receive)
+    results = await v2.infer(admitted.pipeline, target, req.tensors, deadline, gone)
+    payload, head = oip.encode(name, target.version, req, results, target.signature)
     headers = (
         [_JSON]
         if head is None
@@ -242,30 +198,3 @@ async def _infer(request: Request, name: str, version: str | None) -> Response:
     response = Response(payload)
     response.raw_headers = [*headers, (b"content-length", str(len(payload)).encode())]
     return response
-
-
-async def _keypoints(
-    pipeline: Pipeline,
-    model: LoadedModel,
-    tensors: dict[str, np.ndarray[Any, Any]],
-    deadline: float,
-    gone: Any,
-) -> dict[str, np.ndarray[Any, Any]]:
-    """``/predict``'s checks and answer for a controller's tensors: each hand's scores and
-    probabilities over the objects in their order, then "not pointing"."""
-    width, height = (int(v) for v in tensors["image_size"])
-    doc = {
-        "image": {"width": width, "height": height},
-        "hands": [{"landmarks": lm} for lm in tensors["landmarks"].tolist()],
-        "objects": [{"centroid": c} for c in tensors["centroids"].tolist()],
-    }
-    try:
-        req = PredictRequest.model_validate(doc)
-    except ValidationError as exc:
-        raise InvalidInput(_describe(exc.errors())) from exc
-    scene = pipeline.keypoints_scene(req)
-    scored, _ = await pipeline.predictor.score(model.name, scene, deadline, gone)
-    tokens = len(scene.objects) + 1
-    scores = np.array([h.scores for h in scored], dtype=np.float32).reshape(-1, tokens)
-    probs = np.array([h.probabilities for h in scored], dtype=np.float32).reshape(-1, tokens)
-    return {"scores": scores, "probabilities": probs}

@@ -158,10 +158,7 @@ def parse(body: bytes, header_length: str | None, signature: Signature) -> Infer
         tensors[name] = array.reshape(shape)
     if offset != len(raw):
         raise BadRequest(f"{len(raw) - offset} bytes after the inputs' binary data")
-    missing = [n for n in expected if n not in tensors]
-    if missing:
-        raise BadRequest(f"missing input(s) {', '.join(missing)}")
-    _check_shapes(tensors, signature)
+    check_inputs(tensors, signature)
     outputs, binary = _outputs(doc.get("outputs"), signature, params)
     timeout = params.get("timeout")
     if timeout is not None and (not isinstance(timeout, int | float) or timeout <= 0):
@@ -225,7 +222,12 @@ def _flatten(data: Any) -> list[Any]:
     return out
 
 
-def _check_shapes(tensors: dict[str, npt.NDArray[Any]], signature: Signature) -> None:
+def check_inputs(tensors: dict[str, npt.NDArray[Any]], signature: Signature) -> None:
+    """Every input there, each of its rank, fixed axes as the signature has them, one size for
+    each named axis across the inputs, finite numbers: what any transport's parse ends with."""
+    missing = [s.name for s in signature.inputs if s.name not in tensors]
+    if missing:
+        raise BadRequest(f"missing input(s) {', '.join(missing)}")
     sizes: dict[str, tuple[int, str]] = {}
     for spec in signature.inputs:
         a = tensors[spec.name]
@@ -244,6 +246,19 @@ def _check_shapes(tensors: dict[str, npt.NDArray[Any]], signature: Signature) ->
                 sizes[dim] = (n, spec.name)
         if a.dtype.kind == "f" and not np.isfinite(a).all():
             raise InvalidInput(f"input {spec.name!r} holds NaN or infinity")
+
+
+def output_names(asked: Sequence[str], signature: Signature) -> list[str]:
+    """The outputs asked for by name (all of them when none is), each once, in order."""
+    names = signature.output_names()
+    chosen: list[str] = []
+    for k, name in enumerate(asked):
+        if name not in names:
+            raise BadRequest(f"outputs[{k}]: {name!r} is not an output; the model gives "
+                             f"{', '.join(names)}")  # fmt: skip
+        if name not in chosen:
+            chosen.append(name)
+    return chosen or names
 
 
 def _outputs(
