@@ -1,7 +1,7 @@
 # mmitf: CPU image serving the shipped weights on 0.0.0.0:8000.
 # The install is the README's: pip install of the project with its pinned dependencies
-# (no extras: the service imports no torch, no mediapipe; the hand models run on ONNX Runtime,
-# and opencv-python-headless needs no libGL).
+# and the grpc extra (grpcio, protobuf) for MMITF_GRPC_PORT; no torch, no mediapipe: the hand
+# models run on ONNX Runtime, and opencv-python-headless needs no libGL.
 FROM python:3.13-slim
 
 RUN apt-get update \
@@ -17,7 +17,7 @@ COPY pyproject.toml README.md ./
 COPY app ./app
 COPY model_export ./model_export
 COPY weights ./weights
-RUN pip install --no-cache-dir . && rm -rf weights
+RUN pip install --no-cache-dir '.[grpc]' && rm -rf weights
 
 ENV MMITF_HOST=0.0.0.0 \
     MMITF_PORT=8000
@@ -25,6 +25,8 @@ ENV MMITF_HOST=0.0.0.0 \
 # numeric, so that Kubernetes' runAsNonRoot can check it (deploy/, docs/deployment.md)
 USER 10001
 EXPOSE 8000
+# gRPC (MMITF_GRPC_PORT): the Open Inference Protocol, health, reflection
+EXPOSE 8001
 HEALTHCHECK --interval=10s --timeout=3s --start-period=60s --retries=3 \
   CMD curl -fsS http://127.0.0.1:8000/healthz || exit 1
 # SIGTERM drains: /readyz turns 503, queued work finishes within MMITF_DRAIN_S

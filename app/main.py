@@ -118,17 +118,23 @@ async def stop_service(state: ServiceState) -> None:
         state.objects.close()
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
+def create_app(settings: Settings | None = None, *, grpc: bool = False) -> FastAPI:
+    """The app; with ``grpc`` its lifespan also serves ``MMITF_GRPC_PORT`` (``mmitf serve``
+    asks for it; tests of the HTTP side need no second port)."""
     settings = settings or get_settings()
     state = ServiceState(settings)
 
     @asynccontextmanager
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
+        from app.grpc import server as grpc_server
+
         await start_service(state)
+        port = await grpc_server.start(state, VERSION) if grpc else None
         try:
             yield
         finally:
             await stop_service(state)
+            await grpc_server.stop(port, 1.0)
 
     app = FastAPI(
         title="mmitf",

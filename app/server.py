@@ -116,7 +116,7 @@ def log_config(settings: Settings) -> dict[str, Any]:
 def serve(settings: Settings) -> None:
     from app.main import create_app
 
-    app = create_app(settings)
+    app = create_app(settings, grpc=True)
     config = uvicorn.Config(
         app,
         host=settings.host,

@@ -208,6 +208,13 @@ class Settings(BaseSettings):
     # serving
     host: str = Field("0.0.0.0", description="address to listen on")
     port: int = Field(8000, ge=0, le=65535, description="port to listen on")
+    grpc_port: int = Field(
+        8001,
+        ge=0,
+        le=65535,
+        description="the gRPC port (the Open Inference Protocol, health, reflection; the grpc "
+        "extra), on MMITF_HOST; 0: off",
+    )
     backlog: int = Field(
         2048,
         ge=1,

@@ -29,7 +29,8 @@ class ServiceState:
     ready: bool = False  # models loaded, warmed up, queues running
     draining: bool = False  # shutting down: new work is refused
     streams: set[Any] = field(default_factory=set)  # open websockets
-    requests_in_flight: int = 0  # HTTP requests not yet answered (app/http/request_metrics.py)
+    # HTTP requests and gRPC calls not yet answered (app/http/request_metrics.py, app/grpc/)
+    requests_in_flight: int = 0
     guard: Guard | None = None  # the keys and limits (app/http/auth.py), once built
 
     async def close_streams(self) -> None:

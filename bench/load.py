@@ -218,6 +218,7 @@ class Server:
             "MMITF_BENCH_ROUTES": "1",
             "MMITF_LOG_LEVEL": "warning",
             "MMITF_INTRA_OP_THREADS": "1",
+            "MMITF_GRPC_PORT": "0",  # servers side by side: a benchmark of gRPC gives its own
             **env,
         }
         self.proc = subprocess.Popen(

@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
@@ -12,6 +13,9 @@ SHARED_DATA = ROOT.parent / "shared" / "data"
 HAND_SHAPES = SHARED_DATA / "hand_shapes"
 TABLETOP = SHARED_DATA / "images" / "tabletop"
 HAND_PHOTOS = SHARED_DATA / "images" / "hands"
+# the services the tests start (subprocesses inherit this) serve no gRPC port unless a test gives
+# one (tests/test_grpc.py): several run at once, and all would want 8001
+os.environ["MMITF_GRPC_PORT"] = "0"
 
 
 def need(path: Path) -> None:

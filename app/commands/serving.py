@@ -21,6 +21,7 @@ def register(sub: Any) -> None:
     p = sub.add_parser("serve", help="run the service on the shipped weights")
     p.add_argument("--host", help="default 0.0.0.0 ($MMITF_HOST)")
     p.add_argument("--port", type=int, help="default 8000 ($MMITF_PORT)")
+    p.add_argument("--grpc-port", type=int, help="default 8001, 0 off ($MMITF_GRPC_PORT)")
     p.add_argument("--weights", type=Path, help="weights folder ($MMITF_WEIGHTS_DIR)")
     p.set_defaults(func=cmd_serve)
 
@@ -90,6 +91,7 @@ def _settings(args: argparse.Namespace) -> Settings:
         for k, v in {
             "host": getattr(args, "host", None),
             "port": getattr(args, "port", None),
+            "grpc_port": getattr(args, "grpc_port", None),
             "weights_dir": getattr(args, "weights", None),
         }.items()
         if v is not None
@@ -98,6 +100,7 @@ def _settings(args: argparse.Namespace) -> Settings:
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
+    from app.grpc.server import GrpcUnavailable, enabled
     from app.http.auth import KeyRing, KeysError
     from app.inference.engine import WeightsError, load_models, resolve_default
     from app.server import serve
@@ -113,7 +116,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
             verify(settings.detector_dir)
         KeyRing.load(settings.api_keys, settings.api_keys_file)
         hands_engine(settings).close()  # the hand models load and match their manifest
-    except (WeightsError, DetectorError, KeysError, HandModelsError) as exc:
+        enabled(settings)  # a gRPC port set on purpose needs the grpc extra
+    except (WeightsError, DetectorError, KeysError, HandModelsError, GrpcUnavailable) as exc:
         print(f"mmitf serve: refusing to start: {exc}", file=sys.stderr)
         return 2
     serve(settings)

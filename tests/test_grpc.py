@@ -1,0 +1,339 @@
+"""The Open Inference Protocol over gRPC (app/grpc/), as Triton's own client speaks it:
+``tritonclient.grpc`` against a real ``mmitf serve`` with ``MMITF_GRPC_PORT``: metadata equal to
+HTTP ``/v2``'s, inference equal to HTTP's for the graphs and the keypoints models, the protocol's
+errors as status codes, keys, the health service and server reflection. The gRPC side's tensor
+parsing is also checked in process, on the messages themselves."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import grpc
+import httpx
+import numpy as np
+import pytest
+import tritonclient.grpc as tgrpc
+import tritonclient.http as thttp
+from tritonclient.utils import InferenceServerException
+
+from app.errors import BadRequest, InvalidInput
+from app.grpc import health_pb2, reflection_pb2
+from app.grpc import inference_pb2 as pb
+from app.grpc import tensors as grpc_tensors
+from app.inference.tensors import KEYPOINTS_SIGNATURE
+
+from .test_serve import free_port, running_service
+from .test_v2 import SCENE, graph_inputs, keypoint_inputs
+
+KEY = "grpc-test-key"
+
+
+@pytest.fixture(scope="module")
+def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
+    grpc_port = free_port()
+    with running_service(
+        tmp_path_factory.mktemp("grpc"), MMITF_GRPC_PORT=str(grpc_port), MMITF_LOG_LEVEL="warning"
+    ) as (_, port):
+        yield {
+            "http": f"127.0.0.1:{port}",
+            "grpc": f"127.0.0.1:{grpc_port}",
+            "client": tgrpc.InferenceServerClient(url=f"127.0.0.1:{grpc_port}"),
+            "http_client": thttp.InferenceServerClient(url=f"127.0.0.1:{port}"),
+        }
+
+
+def _names(url: str) -> list[str]:
+    info = httpx.get(f"http://{url}/info", timeout=10).json()
+    return [n for m in sorted(info["models"]) for n in (m, f"{m}-keypoints")]
+
+
+@pytest.mark.system
+def test_metadata_and_readiness_equal_http(service) -> None:  # type: ignore[no-untyped-def]
+    client, http = service["client"], service["http_client"]
+    assert client.is_server_live() and client.is_server_ready()
+    assert client.get_server_metadata(as_json=True) == http.get_server_metadata()
+    for name in _names(service["http"]):
+        got = client.get_model_metadata(name, as_json=True)
+        for t in [*got["inputs"], *got["outputs"]]:  # protobuf's JSON writes int64 as strings
+            t["shape"] = [int(d) for d in t["shape"]]
+        assert got == http.get_model_metadata(name), name
+        assert client.is_model_ready(name)
+        assert client.is_model_ready(name, got["versions"][0])
+    assert not client.is_model_ready("mmitf3", "0000")
+    assert not client.is_model_ready("no-such-model")
+
+
+def _keypoint_arrays() -> list[tuple[str, np.ndarray[Any, Any], str]]:
+    landmarks = np.array([h["landmarks"] for h in SCENE["hands"]], dtype=np.float32)
+    centroids = np.array([o["centroid"] for o in SCENE["objects"]], dtype=np.float32)
+    size = np.array([SCENE["image"]["width"], SCENE["image"]["height"]], dtype=np.int32)
+    return [
+        ("landmarks", landmarks, "FP32"),
+        ("centroids", centroids, "FP32"),
+        ("image_size", size, "INT32"),
+    ]
+
+
+def _grpc_keypoints() -> list[Any]:
+    inputs = []
+    for name, a, dtype in _keypoint_arrays():
+        t = tgrpc.InferInput(name, list(a.shape), dtype)
+        t.set_data_from_numpy(a)
+        inputs.append(t)
+    return inputs
+
+
+@pytest.mark.parametrize("model", ["mmitf3-hand-loc", "mmitf3-gated", "baseline"])
+@pytest.mark.system
+def test_keypoints_infer_equals_http(service, model: str) -> None:  # type: ignore[no-untyped-def]
+    client, http = service["client"], service["http_client"]
+    name = f"{model}-keypoints"
+    got = client.infer(name, _grpc_keypoints(), request_id="robot-7")
+    want = http.infer(name, keypoint_inputs(binary=True))
+    for out in ("scores", "probabilities"):
+        np.testing.assert_allclose(got.as_numpy(out), want.as_numpy(out), rtol=1e-6, atol=1e-7)
+        assert got.as_numpy(out).shape == (len(SCENE["hands"]), len(SCENE["objects"]) + 1)
+    response = got.get_response()
+    assert response.id == "robot-7" and response.model_name == name
+
+
+@pytest.mark.parametrize("model", ["mmitf3-hand-loc", "mmitf2"])
+@pytest.mark.system
+def test_graph_infer_equals_http(service, model: str) -> None:  # type: ignore[no-untyped-def]
+    client, http = service["client"], service["http_client"]
+    meta = http.get_model_metadata(model)
+    feeds = graph_inputs([t["name"] for t in meta["inputs"]])
+    g_inputs, h_inputs = [], []
+    for t in meta["inputs"]:
+        a = feeds[t["name"]].astype(bool if t["datatype"] == "BOOL" else np.float32)
+        for cls, bucket in ((tgrpc.InferInput, g_inputs), (thttp.InferInput, h_inputs)):
+            i = cls(t["name"], list(a.shape), t["datatype"])
+            i.set_data_from_numpy(a)
+            bucket.append(i)
+    got, want = client.infer(model, g_inputs), http.infer(model, h_inputs)
+    assert {o.name for o in got.get_response().outputs} == {"scores", "logits"}
+    for out in ("scores", "logits"):
+        np.testing.assert_allclose(got.as_numpy(out), want.as_numpy(out), rtol=1e-6, atol=1e-7)
+
+
+def _infer_call(url: str) -> Any:
+    channel = grpc.insecure_channel(url)
+    return channel.unary_unary(
+        "/inference.GRPCInferenceService/ModelInfer",
+        request_serializer=lambda m: m.SerializeToString(),
+        response_deserializer=pb.ModelInferResponse.FromString,
+    )
+
+
+def _keypoints_request(change: Callable[[Any], Any] | None = None) -> Any:
+    """A keypoints request in typed contents, ``change`` applied to it."""
+    req = pb.ModelInferRequest(model_name="mmitf3-keypoints")
+    for name, a, dtype in _keypoint_arrays():
+        t = req.inputs.add(name=name, datatype=dtype, shape=list(a.shape))
+        field = grpc_tensors.CONTENTS[dtype]
+        getattr(t.contents, field).extend(a.ravel().tolist())
+    if change is not None:
+        change(req)
+    return req
+
+
+@pytest.mark.system
+def test_typed_contents_answer_as_raw_ones(service) -> None:  # type: ignore[no-untyped-def]
+    answer = _infer_call(service["grpc"])(_keypoints_request())
+    raw = service["client"].infer("mmitf3-keypoints", _grpc_keypoints())
+    scores = np.frombuffer(answer.raw_output_contents[0], dtype=np.float32).reshape(2, 4)
+    np.testing.assert_array_equal(scores, raw.as_numpy("scores"))
+
+
+def _reshape(tensor: Any, shape: list[int]) -> None:
+    del tensor.shape[:]
+    tensor.shape.extend(shape)
+
+
+def _status(call: Any, request: Any, **kwargs: Any) -> tuple[grpc.StatusCode, str]:
+    with pytest.raises(grpc.RpcError) as info:
+        call(request, **kwargs)
+    return info.value.code(), info.value.details()
+
+
+@pytest.mark.system
+def test_protocol_errors_have_their_status_codes(service) -> None:  # type: ignore[no-untyped-def]
+    call = _infer_call(service["grpc"])
+    INVALID, NOT_FOUND = grpc.StatusCode.INVALID_ARGUMENT, grpc.StatusCode.NOT_FOUND
+
+    def named(name: str) -> Any:
+        return lambda r: setattr(r, "model_name", name)
+
+    cases: list[tuple[Any, grpc.StatusCode, str]] = [
+        (_keypoints_request(named("nope")), NOT_FOUND, "no model 'nope'"),
+        (
+            _keypoints_request(lambda r: setattr(r, "model_version", "0000")),
+            NOT_FOUND,
+            "not '0000'",
+        ),
+        (_keypoints_request(lambda r: r.inputs.pop()), INVALID, "missing input(s) image_size"),
+        (
+            _keypoints_request(lambda r: setattr(r.inputs[2], "datatype", "FP32")),
+            INVALID,
+            "is INT32",
+        ),
+        (
+            _keypoints_request(lambda r: r.inputs[0].contents.fp32_contents.pop()),
+            INVALID,
+            "values in contents.fp32_contents",
+        ),
+        (
+            _keypoints_request(
+                lambda r: r.inputs[0].contents.fp32_contents.__setitem__(0, float("nan"))
+            ),
+            INVALID,
+            "NaN",
+        ),
+        (
+            _keypoints_request(lambda r: _reshape(r.inputs[1], [2, 3])),
+            INVALID,
+            "axis 1 is 3, must be 2",
+        ),
+        (
+            _keypoints_request(lambda r: r.raw_input_contents.append(b"\0" * 4)),
+            INVALID,
+            "raw_input_contents for 3 inputs",
+        ),
+        (
+            _keypoints_request(lambda r: r.outputs.add(name="logits")),
+            INVALID,
+            "'logits' is not an output",
+        ),
+        (pb.ModelInferRequest(model_name="mmitf3-keypoints"), INVALID, "no inputs"),
+    ]
+    for request, code, says in cases:
+        got, details = _status(call, request)
+        assert (got, True) == (code, says in details), (details, says)
+    # a deadline that cannot be met: the call's own, as the request's
+    got, _ = _status(call, _keypoints_request(), timeout=0.0001)
+    assert got == grpc.StatusCode.DEADLINE_EXCEEDED
+    # over MMITF_MAX_BODY_BYTES (10 MiB): gRPC's own limit
+    big = _keypoints_request()
+    big.raw_input_contents.extend([b"\0" * (11 << 20)])
+    got, _ = _status(call, big)
+    assert got == grpc.StatusCode.RESOURCE_EXHAUSTED
+
+
+def test_the_tensor_parse_checks_what_the_http_side_checks() -> None:
+    """In process: the gRPC parse's refusals are the service's errors (400 and 422)."""
+    ok = grpc_tensors.parse(_keypoints_request(), KEYPOINTS_SIGNATURE)
+    assert ok.tensors["landmarks"].shape == (2, 21, 2) and ok.outputs == ["scores", "probabilities"]
+    with pytest.raises(InvalidInput, match="NaN"):
+        grpc_tensors.parse(
+            _keypoints_request(
+                lambda r: r.inputs[1].contents.fp32_contents.__setitem__(0, float("inf"))
+            ),
+            KEYPOINTS_SIGNATURE,
+        )
+    req = _keypoints_request()
+    req.parameters["timeout"].int64_param = 2500
+    assert grpc_tensors.parse(req, KEYPOINTS_SIGNATURE).timeout_ms == 2.5
+    req.parameters["timeout"].string_param = "soon"
+    with pytest.raises(BadRequest, match="timeout"):
+        grpc_tensors.parse(req, KEYPOINTS_SIGNATURE)
+
+
+@pytest.mark.system
+def test_health_and_reflection(service) -> None:  # type: ignore[no-untyped-def]
+    channel = grpc.insecure_channel(service["grpc"])
+    check = channel.unary_unary(
+        "/grpc.health.v1.Health/Check",
+        request_serializer=lambda m: m.SerializeToString(),
+        response_deserializer=health_pb2.HealthCheckResponse.FromString,
+    )
+    serving = health_pb2.HealthCheckResponse.SERVING
+    assert check(health_pb2.HealthCheckRequest()).status == serving
+    assert (
+        check(health_pb2.HealthCheckRequest(service="inference.GRPCInferenceService")).status
+        == serving
+    )
+    assert (
+        _status(check, health_pb2.HealthCheckRequest(service="other"))[0]
+        == grpc.StatusCode.NOT_FOUND
+    )
+    for version in ("v1alpha", "v1"):
+        info = channel.stream_stream(
+            f"/grpc.reflection.{version}.ServerReflection/ServerReflectionInfo",
+            request_serializer=lambda m: m.SerializeToString(),
+            response_deserializer=reflection_pb2.ServerReflectionResponse.FromString,
+        )
+        R = reflection_pb2.ServerReflectionRequest
+        listed, found, missing = info(
+            iter(
+                [
+                    R(list_services=""),
+                    R(file_containing_symbol="inference.GRPCInferenceService"),
+                    R(file_containing_symbol="no.Such"),
+                ]
+            )
+        )
+        names = {s.name for s in listed.list_services_response.service}
+        assert {
+            "inference.GRPCInferenceService",
+            "grpc.health.v1.Health",
+            f"grpc.reflection.{version}.ServerReflection",
+        } <= names
+        from google.protobuf import descriptor_pb2
+
+        (raw,) = found.file_descriptor_response.file_descriptor_proto
+        fd = descriptor_pb2.FileDescriptorProto.FromString(raw)
+        assert fd.package == "inference"
+        assert "ModelStreamInfer" in [m.name for m in fd.service[0].method]
+        assert missing.error_response.error_code == grpc.StatusCode.NOT_FOUND.value[0]
+
+
+@pytest.mark.system
+def test_keys_are_the_http_sides(tmp_path: Path) -> None:
+    grpc_port = free_port()
+    with running_service(
+        tmp_path, MMITF_GRPC_PORT=str(grpc_port), MMITF_API_KEYS=KEY, MMITF_LOG_LEVEL="warning"
+    ):
+        url = f"127.0.0.1:{grpc_port}"
+        client = tgrpc.InferenceServerClient(url=url)
+        with pytest.raises(InferenceServerException) as info:
+            client.get_server_metadata()
+        assert info.value.status() == "StatusCode.UNAUTHENTICATED"
+        with pytest.raises(InferenceServerException):
+            client.get_server_metadata(headers={"authorization": "Bearer wrong"})
+        assert (
+            client.get_server_metadata(headers={"authorization": f"Bearer {KEY}"}).name == "mmitf"
+        )
+        assert client.infer(
+            "mmitf3-keypoints", _grpc_keypoints(), headers={"x-api-key": KEY}
+        ).as_numpy("scores").shape == (2, 4)
+        channel = grpc.insecure_channel(url)  # the health service stays open (MMITF_OPEN_PROBES)
+        check = channel.unary_unary(
+            "/grpc.health.v1.Health/Check",
+            request_serializer=lambda m: m.SerializeToString(),
+            response_deserializer=health_pb2.HealthCheckResponse.FromString,
+        )
+        assert (
+            check(health_pb2.HealthCheckRequest()).status == health_pb2.HealthCheckResponse.SERVING
+        )
+
+
+def test_without_the_grpc_extra_the_default_port_is_off_and_a_chosen_one_stops_the_start(
+    monkeypatch, caplog
+) -> None:  # type: ignore[no-untyped-def]
+    import sys
+
+    from app.grpc.server import GrpcUnavailable, enabled
+    from app.settings import Settings
+
+    monkeypatch.setitem(sys.modules, "grpc", None)  # import grpc raises ModuleNotFoundError
+    monkeypatch.delenv("MMITF_GRPC_PORT")
+    assert Settings().grpc_port == 8001 and not enabled(Settings())
+    assert "pip install 'mmitf[grpc]'" in caplog.text
+    with pytest.raises(GrpcUnavailable, match=r"MMITF_GRPC_PORT=8002 needs the grpc extra"):
+        enabled(Settings(grpc_port=8002))
+    monkeypatch.setenv("MMITF_GRPC_PORT", "8003")
+    with pytest.raises(GrpcUnavailable, match="MMITF_GRPC_PORT=0 to serve HTTP only"):
+        enabled(Settings())
+    assert not enabled(Settings(grpc_port=0))
