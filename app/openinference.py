@@ -3,25 +3,27 @@
 into tensors; what a name means, what its model takes and gives, whether it is ready, and how
 its tensors are answered is decided here once.
 
-For every model the service loads there are two (``app/inference/tensors.py`` says what each
-takes and gives): ``{name}``, the ONNX graph itself, served by the graph's own queue, and
+For every model the service loads there are three (``app/inference/tensors.py`` says what each
+takes and gives): ``{name}``, the ONNX graph itself, served by the graph's own queue;
 ``{name}-keypoints``, a controller's landmarks and centroids answered as ``POST /predict``
-answers them.
+answers them; and ``{name}-image``, one encoded frame and its objects, answered as
+``POST /predict`` answers a frame.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
-from pydantic import ValidationError
+import orjson
+from pydantic import TypeAdapter, ValidationError
 
-from app.errors import InvalidInput, ServiceError, _describe
+from app.errors import BadRequest, InvalidInput, ServiceError, _describe
 from app.inference import tensors as oip
 from app.inference.engine import LoadedModel
 from app.pipeline import Pipeline
-from app.schemas import PredictRequest
+from app.schemas import ObjectIn, PredictRequest
 from app.state import ServiceState
 
 SERVER_NAME = "mmitf"
@@ -33,13 +35,50 @@ class NotFound(ServiceError):
     code = "not_found"
 
 
+# the tensors of the keypoints and image kinds (the graphs' are the graphs' own)
+KEYPOINTS_SIGNATURE = oip.Signature(
+    (
+        oip.TensorSpec("landmarks", "FP32", ("H", 21, 2)),
+        oip.TensorSpec("centroids", "FP32", ("N", 2)),
+        oip.TensorSpec("image_size", "INT32", (2,)),
+    ),
+    (
+        oip.TensorSpec("scores", "FP32", ("H", "T")),
+        oip.TensorSpec("probabilities", "FP32", ("H", "T")),
+    ),
+)
+
+
+IMAGE_SIGNATURE = oip.Signature(
+    (
+        oip.TensorSpec("image", oip.BYTES, (1,)),  # one JPEG or PNG
+        oip.TensorSpec("centroids", "FP32", ("N", 2), optional=True),  # these, or boxes, or
+        oip.TensorSpec("boxes", "FP32", ("N", 4), optional=True),  # neither: the detector's
+    ),
+    (
+        oip.TensorSpec("scores", "FP32", ("H", "T")),
+        oip.TensorSpec("probabilities", "FP32", ("H", "T")),
+        oip.TensorSpec("landmarks", "FP32", ("H", 21, 2)),  # each hand found, in pixels
+        oip.TensorSpec("handedness", oip.BYTES, ("H",)),  # the person's own: Left or Right
+        oip.TensorSpec("answer", oip.BYTES, (1,)),  # POST /predict's JSON answer, whole
+    ),
+)
+
+
+Kind = Literal["graph", "keypoints", "image"]
+SUFFIXES: dict[Kind, str] = {"keypoints": "-keypoints", "image": "-image"}
+PLATFORMS: dict[Kind, str] = {"graph": "onnxruntime_onnx", "keypoints": "mmitf_keypoints",
+                              "image": "mmitf_image"}  # fmt: skip
+SIGNATURES = {"keypoints": KEYPOINTS_SIGNATURE, "image": IMAGE_SIGNATURE}
+
+
 @dataclass(frozen=True)
 class V2Model:
     """A name the protocol serves: the loaded model behind it, and which of its kinds."""
 
     name: str
     model: LoadedModel
-    keypoints: bool
+    kind: Kind
     signature: oip.Signature
 
     @property
@@ -48,7 +87,12 @@ class V2Model:
 
     @property
     def platform(self) -> str:
-        return "mmitf_keypoints" if self.keypoints else "onnxruntime_onnx"
+        return PLATFORMS[self.kind]
+
+    @property
+    def tensors(self) -> bool:
+        """Whether it is served by its graph's own queue (else by the scenes' queue)."""
+        return self.kind == "graph"
 
     def metadata(self) -> dict[str, Any]:
         return oip.model_metadata(self.name, self.version, self.platform, self.signature)
@@ -57,23 +101,26 @@ class V2Model:
 def names(state: ServiceState) -> list[str]:
     """Every name served, sorted by model."""
     models = state.predictor.models if state.predictor is not None else {}
-    return [n for m in sorted(models) for n in (m, m + oip.KEYPOINTS_SUFFIX)]
+    return [n for m in sorted(models) for n in (m, *(m + s for s in SUFFIXES.values()))]
 
 
 def resolve(state: ServiceState, name: str, version: str | None) -> V2Model:
     """What ``name`` (and ``version``, when given) means: 503 unless the service serves, 404
     for a name or version it does not."""
     predictor = state.serving().predictor
-    base, keypoints = name, False
-    if name not in predictor.models and name.endswith(oip.KEYPOINTS_SUFFIX):
-        base, keypoints = name[: -len(oip.KEYPOINTS_SUFFIX)], True
+    kind: Kind = "graph"
+    base = name
+    if name not in predictor.models:
+        for k, suffix in SUFFIXES.items():
+            if name.endswith(suffix):
+                base, kind = name[: -len(suffix)], k
     model = predictor.models.get(base)
     if model is None:
         raise NotFound(f"no model {name!r}; served: {', '.join(names(state))}")
     if version and version != model.version:
         raise NotFound(f"model {name!r} has version {model.version}, not {version!r}")
-    sig = oip.KEYPOINTS_SIGNATURE if keypoints else predictor.signatures[model.name]
-    return V2Model(name, model, keypoints, sig)
+    sig = SIGNATURES[kind] if kind != "graph" else predictor.signatures[model.name]
+    return V2Model(name, model, kind, sig)
 
 
 async def infer(
@@ -84,10 +131,68 @@ async def infer(
     gone: Any = None,
 ) -> dict[str, np.ndarray[Any, Any]]:
     """The outputs for tensors already checked against ``target.signature``."""
-    if target.keypoints:
+    if target.kind == "keypoints":
         return await _keypoints(pipeline, target.model, tensors, deadline, gone)
+    if target.kind == "image":
+        answer = await image_answer(pipeline, target.model, tensors, deadline, gone)
+        return image_tensors(answer)
     results, _ = await pipeline.predictor.infer_tensors(target.model.name, tensors, deadline, gone)
     return results
+
+
+_OBJECTS = TypeAdapter(list[ObjectIn])
+
+
+def image_objects(tensors: dict[str, np.ndarray[Any, Any]]) -> list[ObjectIn] | None:
+    """The objects an image request sends (its centroids or its boxes), or ``None``: the
+    detector's, where one is installed."""
+    if "centroids" in tensors and "boxes" in tensors:
+        raise BadRequest("give the objects as centroids or as boxes, not both")
+    if "centroids" in tensors:
+        doc = [{"centroid": c} for c in tensors["centroids"].tolist()]
+    elif "boxes" in tensors:
+        doc = [{"box": b} for b in tensors["boxes"].tolist()]
+    else:
+        return None
+    try:
+        return _OBJECTS.validate_python(doc)
+    except ValidationError as exc:
+        raise InvalidInput(_describe(exc.errors())) from exc
+
+
+async def image_answer(
+    pipeline: Pipeline,
+    model: LoadedModel,
+    tensors: dict[str, np.ndarray[Any, Any]],
+    deadline: float,
+    gone: Any = None,
+) -> dict[str, Any]:
+    """``POST /predict``'s answer for the request's frame and objects."""
+    data = tensors["image"].reshape(-1)[0]
+    objects = image_objects(tensors)
+    return await pipeline.predict_image(data, objects, None, model.name, deadline, gone)
+
+
+def image_tensors(answer: dict[str, Any]) -> dict[str, np.ndarray[Any, Any]]:
+    """A frame's answer as the image model's outputs: each hand's scores and probabilities over
+    the objects in their order, then "not pointing"; its landmarks and handedness; the answer."""
+    n, hands = len(answer["objects"]), answer["hands"]
+    scores = np.zeros((len(hands), n + 1), dtype=np.float32)
+    probs = np.zeros((len(hands), n + 1), dtype=np.float32)
+    for h, hand in enumerate(hands):
+        for ranked in hand["ranking"]:
+            scores[h, ranked["index"]], probs[h, ranked["index"]] = (
+                ranked["score"], ranked["probability"])  # fmt: skip
+        scores[h, n], probs[h, n] = hand["no_object_score"], hand["no_object_probability"]
+    landmarks = np.array([h["landmarks"] for h in hands], dtype=np.float32).reshape(-1, 21, 2)
+    handedness = oip.as_bytes_array([(h["handedness"] or "").encode() for h in hands])
+    return {
+        "scores": scores,
+        "probabilities": probs,
+        "landmarks": landmarks,
+        "handedness": handedness,
+        "answer": oip.as_bytes_array([orjson.dumps(answer)]),
+    }
 
 
 async def _keypoints(

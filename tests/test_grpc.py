@@ -22,7 +22,7 @@ from app.errors import BadRequest, InvalidInput
 from app.grpc import health_pb2, reflection_pb2
 from app.grpc import inference_pb2 as pb
 from app.grpc import tensors as grpc_tensors
-from app.inference.tensors import KEYPOINTS_SIGNATURE
+from app.openinference import KEYPOINTS_SIGNATURE
 
 from .test_serve import free_port, running_service
 from .test_v2 import SCENE, graph_inputs, keypoint_inputs
@@ -337,3 +337,87 @@ def test_without_the_grpc_extra_the_default_port_is_off_and_a_chosen_one_stops_t
     with pytest.raises(GrpcUnavailable, match="MMITF_GRPC_PORT=0 to serve HTTP only"):
         enabled(Settings())
     assert not enabled(Settings(grpc_port=0))
+
+
+def _image_inputs(module: Any, jpeg: bytes, objects: np.ndarray[Any, Any], kind: str) -> list[Any]:
+    image = module.InferInput("image", [1], "BYTES")
+    frame = np.array([jpeg], dtype=object)
+    if module is thttp:
+        image.set_data_from_numpy(frame, binary_data=True)
+    else:
+        image.set_data_from_numpy(frame)
+    where = module.InferInput(kind, list(objects.shape), "FP32")
+    where.set_data_from_numpy(objects)
+    return [image, where]
+
+
+@pytest.mark.parametrize("kind", ["boxes", "centroids"])
+@pytest.mark.system
+def test_the_image_model_answers_a_frame_as_predict_does(service, kind: str) -> None:  # type: ignore[no-untyped-def]
+    """One JPEG and its objects, over gRPC and over HTTP /v2: the scores, probabilities,
+    landmarks and handedness of ``POST /predict`` with that frame, and its whole answer."""
+    import json
+
+    from .conftest import TABLETOP, need
+
+    need(TABLETOP)
+    jpeg = (TABLETOP / "frame1.jpg").read_bytes()
+    notes = json.loads((TABLETOP / "annotations.json").read_text())["frame1.jpg"]
+    boxes = np.array([o["box"] for o in notes["objects"]], dtype=np.float32)
+    objects = boxes if kind == "boxes" else (boxes[:, :2] + boxes[:, 2:]) / 2
+    as_objects = [{"box": b} if kind == "boxes" else {"centroid": b} for b in objects.tolist()]
+    r = httpx.post(f"http://{service['http']}/predict", files={"image": ("f.jpg", jpeg)},
+                   data={"objects": json.dumps(as_objects)}, timeout=30)  # fmt: skip
+    assert r.status_code == 200, r.text
+    want = r.json()
+    (hand,) = want["hands"]
+    got_grpc = service["client"].infer(
+        "mmitf3-gated-image", _image_inputs(tgrpc, jpeg, objects, kind)
+    )
+    got_http = service["http_client"].infer(
+        "mmitf3-gated-image", _image_inputs(thttp, jpeg, objects, kind),
+        outputs=[thttp.InferRequestedOutput(n, binary_data=True) for n in
+                 ("scores", "probabilities", "landmarks", "handedness", "answer")],
+    )  # fmt: skip
+    for got in (got_grpc, got_http):
+        scores = got.as_numpy("scores")
+        assert scores.shape == (1, len(objects) + 1)
+        by_index = {o["index"]: o["score"] for o in hand["ranking"]}
+        np.testing.assert_allclose(
+            scores[0], [*[by_index[i] for i in range(len(objects))], hand["no_object_score"]],
+            rtol=1e-6, atol=1e-7,
+        )  # fmt: skip
+        np.testing.assert_allclose(got.as_numpy("landmarks")[0], hand["landmarks"], atol=1e-3)
+        assert got.as_numpy("handedness").tolist() == [hand["handedness"].encode()]
+        answer = json.loads(got.as_numpy("answer")[0])
+        assert answer["hands"][0]["target"]["index"] == hand["target"]["index"]
+        assert notes["objects"][hand["target"]["index"]]["label"] == "red"
+    # no objects, and no detector installed: what POST /predict says
+    only_image = _image_inputs(tgrpc, jpeg, objects, kind)[:1]
+    with pytest.raises(InferenceServerException) as info:
+        service["client"].infer("mmitf3-gated-image", only_image)
+    assert info.value.status() == "StatusCode.INVALID_ARGUMENT"
+    assert "objects" in info.value.message()
+
+
+@pytest.mark.system
+def test_image_model_errors(service) -> None:  # type: ignore[no-untyped-def]
+    client = service["client"]
+    objects = np.array([[100.0, 100.0]], dtype=np.float32)
+
+    def status(inputs: list[Any]) -> tuple[str, str]:
+        with pytest.raises(InferenceServerException) as info:
+            client.infer("mmitf3-image", inputs)
+        return info.value.status(), info.value.message()
+
+    code, says = status(_image_inputs(tgrpc, b"not an image", objects, "centroids"))
+    assert code == "StatusCode.INVALID_ARGUMENT" and "image" in says
+    both = _image_inputs(tgrpc, b"x", objects, "centroids")
+    boxes = tgrpc.InferInput("boxes", [1, 4], "FP32")
+    boxes.set_data_from_numpy(np.array([[0, 0, 10, 10]], dtype=np.float32))
+    code, says = status([*both, boxes])
+    assert code == "StatusCode.INVALID_ARGUMENT" and "not both" in says
+    two = tgrpc.InferInput("image", [2], "BYTES")
+    two.set_data_from_numpy(np.array([b"a", b"b"], dtype=object))
+    code, says = status([two])
+    assert code == "StatusCode.INVALID_ARGUMENT" and "axis 0 is 2, must be 1" in says

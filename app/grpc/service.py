@@ -101,7 +101,7 @@ class InferenceService:
         pipeline = self.state.serving()
         own_ms = deadline_ms(context)
         deadline = pipeline.deadline(own_ms)
-        pipeline.predictor.admit(target.model.name, 1, deadline, tensors=not target.keypoints)
+        pipeline.predictor.admit(target.model.name, 1, deadline, tensors=target.tensors)
         req = tensors.parse(request, target.signature)
         if own_ms is None and req.timeout_ms is not None:
             deadline = pipeline.deadline(req.timeout_ms)

@@ -22,7 +22,7 @@ from app.inference import tensors as oip
 
 # each datatype served, and the field of InferTensorContents that carries it
 CONTENTS = {"FP32": "fp32_contents", "BOOL": "bool_contents", "INT32": "int_contents",
-            "INT64": "int64_contents"}  # fmt: skip
+            "INT64": "int64_contents", oip.BYTES: "bytes_contents"}  # fmt: skip
 
 
 def parameter(params: Any, name: str) -> Any:
@@ -69,10 +69,19 @@ def _array(item: Any, raw: bytes | None, spec: oip.TensorSpec) -> np.ndarray[Any
     name, shape = item.name, list(item.shape)
     if any(d < 0 for d in shape):
         raise BadRequest(f"input {name!r}: shape must be integers >= 0")
-    size, dtype = math.prod(shape), oip.DTYPES[spec.datatype]
+    size = math.prod(shape)
+    if raw is not None and item.HasField("contents"):
+        raise BadRequest(f"input {name!r} has contents beside raw_input_contents")
+    if spec.datatype == oip.BYTES:
+        if raw is not None:
+            return oip.unpack_bytes(raw, size, f"input {name!r}").reshape(shape)
+        values = item.contents.bytes_contents
+        if len(values) != size:
+            raise BadRequest(f"input {name!r}: {len(values)} values in contents.bytes_contents "
+                             f"for a shape of {size}")  # fmt: skip
+        return oip.as_bytes_array(list(values)).reshape(shape)
+    dtype = oip.DTYPES[spec.datatype]
     if raw is not None:
-        if item.HasField("contents"):
-            raise BadRequest(f"input {name!r} has contents beside raw_input_contents")
         if len(raw) != size * dtype.itemsize:
             raise BadRequest(f"input {name!r}: {len(raw)} raw bytes, not "
                              f"{size * dtype.itemsize} ({shape} {spec.datatype})")  # fmt: skip
@@ -99,6 +108,11 @@ def encode(
     types = {o.name: o.datatype for o in signature.outputs}
     response = pb.ModelInferResponse(model_name=name, model_version=version, id=request.id or "")
     for out in request.outputs:
+        if types[out] == oip.BYTES:
+            values = np.asarray(results[out], dtype=object)
+            response.outputs.add(name=out, datatype=oip.BYTES, shape=list(values.shape))
+            response.raw_output_contents.append(oip.pack_bytes(list(values.reshape(-1))))
+            continue
         a = np.ascontiguousarray(results[out], dtype=oip.DTYPES[types[out]])
         response.outputs.add(name=out, datatype=types[out], shape=list(a.shape))
         response.raw_output_contents.append(a.tobytes())

@@ -178,7 +178,7 @@ async def _infer(request: Request, name: str, version: str | None) -> Response:
     its graph's own queue."""
     state, scope = state_of(request), request.scope
     target = v2.resolve(state, name, version)
-    admitted = admit(state, scope, target.model.name, tensors=not target.keypoints)
+    admitted = admit(state, scope, target.model.name, tensors=target.tensors)
     data = await body(request, state.settings.max_body_bytes)
     req = oip.parse(data, header(scope, oip.HEADER_LENGTH.encode()), target.signature)
     deadline = admitted.deadline

@@ -1,10 +1,16 @@
 """The Open Inference Protocol (KServe V2) over HTTP/REST: tensors in, tensors out.
 
-Two kinds of model are served under ``/v2/models/{name}`` for every model the service loads:
+Three kinds of model are served under ``/v2/models/{name}`` for every model the service loads
+(their names and signatures: ``app/openinference.py``):
 
 - ``{name}``: the ONNX graph itself, its inputs and outputs named, typed and shaped as the graph
   has them (``pose``, ``objects``, ``mask``, ... -> ``scores``, ``logits``; the baseline's
   ``hand`` -> ``pointing``); a client sends the features :mod:`app.features` computes.
+- ``{name}-image``: one encoded frame, ``image`` [1] BYTES (a JPEG or PNG, sent raw), and the
+  objects as ``centroids`` [N, 2] or ``boxes`` [N, 4] FP32 (pixels; neither: the detector finds
+  them, where one is installed), to ``scores`` and ``probabilities`` [H, N + 1], the hands'
+  ``landmarks`` [H, 21, 2] FP32 and ``handedness`` [H] BYTES, and ``answer`` [1] BYTES, the
+  whole ``POST /predict`` answer as JSON: the frame answered as ``POST /predict`` answers it;
 - ``{name}-keypoints``: what a controller has, ``landmarks`` [H, 21, 2] FP32 (pixels),
   ``centroids`` [N, 2] FP32 (pixels) and ``image_size`` [2] INT32 (width, height), to
   ``scores`` and ``probabilities`` [H, N + 1] FP32 (the objects in order, then "not pointing"):
@@ -33,7 +39,6 @@ import orjson
 from app.errors import BadRequest, InvalidInput
 
 HEADER_LENGTH = "inference-header-content-length"
-KEYPOINTS_SUFFIX = "-keypoints"
 
 # the protocol's datatypes we serve, and ONNX Runtime's names of them
 DTYPES: dict[str, np.dtype[Any]] = {
@@ -42,6 +47,39 @@ DTYPES: dict[str, np.dtype[Any]] = {
     "INT32": np.dtype("<i4"),
     "INT64": np.dtype("<i8"),
 }
+BYTES = "BYTES"  # each element a byte string: on the wire a 4-byte little-endian length, then it
+
+
+def pack_bytes(values: Sequence[bytes]) -> bytes:
+    """A BYTES tensor's raw form (row-major)."""
+    return b"".join(len(v).to_bytes(4, "little") + v for v in values)
+
+
+def unpack_bytes(raw: bytes | memoryview, count: int, what: str) -> npt.NDArray[Any]:
+    """``count`` elements of a BYTES tensor's raw form, as an object array of bytes; the raw
+    data must hold exactly them."""
+    out, i, n = [], 0, len(raw)
+    for _ in range(count):
+        if i + 4 > n:
+            raise BadRequest(f"{what}: the BYTES data ends before its {count} elements")
+        size = int.from_bytes(raw[i : i + 4], "little")
+        if i + 4 + size > n:
+            raise BadRequest(f"{what}: a BYTES element of {size} bytes runs past the data")
+        out.append(bytes(raw[i + 4 : i + 4 + size]))
+        i += 4 + size
+    if i != n:
+        raise BadRequest(f"{what}: {n - i} bytes after its {count} BYTES elements")
+    array = np.empty(count, dtype=object)
+    array[:] = out
+    return array
+
+
+def as_bytes_array(values: Sequence[bytes]) -> npt.NDArray[Any]:
+    array = np.empty(len(values), dtype=object)
+    array[:] = list(values)
+    return array
+
+
 _ORT_TYPES = {"tensor(float)": "FP32", "tensor(bool)": "BOOL", "tensor(int32)": "INT32",
               "tensor(int64)": "INT64"}  # fmt: skip
 
@@ -54,6 +92,7 @@ class TensorSpec:
     name: str
     datatype: str
     dims: tuple[str | int, ...]
+    optional: bool = False  # an input a request may leave out
 
     @property
     def shape(self) -> list[int]:
@@ -85,19 +124,6 @@ def graph_signature(session: Any) -> Signature:
         tuple(spec(i) for i in session.get_inputs()),
         tuple(spec(o) for o in session.get_outputs()),
     )
-
-
-KEYPOINTS_SIGNATURE = Signature(
-    (
-        TensorSpec("landmarks", "FP32", ("H", 21, 2)),
-        TensorSpec("centroids", "FP32", ("N", 2)),
-        TensorSpec("image_size", "INT32", (2,)),
-    ),
-    (
-        TensorSpec("scores", "FP32", ("H", "T")),
-        TensorSpec("probabilities", "FP32", ("H", "T")),
-    ),
-)
 
 
 @dataclass
@@ -141,9 +167,16 @@ def parse(body: bytes, header_length: str | None, signature: Signature) -> Infer
         ):
             raise BadRequest(f"input {name!r}: shape must be a list of integers >= 0")
         size = math.prod(shape)
-        dtype = DTYPES[spec.datatype]
         binary_size = _object(item.get("parameters"), f"{name}.parameters").get("binary_data_size")
-        if binary_size is not None:
+        if binary_size is not None and spec.datatype == BYTES:
+            if not isinstance(binary_size, int) or not 0 <= binary_size <= len(raw) - offset:
+                raise BadRequest(f"input {name!r}: binary_data_size {binary_size!r} is not a "
+                                 "length within the body's binary data")  # fmt: skip
+            chunk = memoryview(raw)[offset : offset + binary_size]
+            array = unpack_bytes(chunk, size, f"input {name!r}")
+            offset += binary_size
+        elif binary_size is not None:
+            dtype = DTYPES[spec.datatype]
             if not isinstance(binary_size, int) or binary_size != size * dtype.itemsize:
                 raise BadRequest(f"input {name!r}: binary_data_size {binary_size!r} is not "
                                  f"{size * dtype.itemsize} ({shape} {spec.datatype})")  # fmt: skip
@@ -195,6 +228,10 @@ def _from_json(data: Any, size: int, spec: TensorSpec, name: str) -> npt.NDArray
     flat = _flatten(data)
     if len(flat) != size:
         raise BadRequest(f"input {name!r}: {len(flat)} values for a shape of {size}")
+    if spec.datatype == BYTES:  # JSON carries text: an image goes raw (binary_data_size)
+        if not all(isinstance(v, str) for v in flat):
+            raise BadRequest(f"input {name!r} is BYTES: its data must be strings")
+        return as_bytes_array([v.encode() for v in flat])
     if spec.datatype == "BOOL":
         if not all(isinstance(v, bool) for v in flat):
             raise BadRequest(f"input {name!r} is BOOL: its data must be true or false")
@@ -225,11 +262,13 @@ def _flatten(data: Any) -> list[Any]:
 def check_inputs(tensors: dict[str, npt.NDArray[Any]], signature: Signature) -> None:
     """Every input there, each of its rank, fixed axes as the signature has them, one size for
     each named axis across the inputs, finite numbers: what any transport's parse ends with."""
-    missing = [s.name for s in signature.inputs if s.name not in tensors]
+    missing = [s.name for s in signature.inputs if s.name not in tensors and not s.optional]
     if missing:
         raise BadRequest(f"missing input(s) {', '.join(missing)}")
     sizes: dict[str, tuple[int, str]] = {}
     for spec in signature.inputs:
+        if spec.name not in tensors:
+            continue
         a = tensors[spec.name]
         if a.ndim != len(spec.dims):
             raise BadRequest(f"input {spec.name!r} has shape {list(a.shape)}; it takes "
@@ -298,8 +337,19 @@ def encode(
     outputs: list[dict[str, Any]] = []
     raw: list[bytes] = []
     for name in request.outputs:
+        if types[name] == BYTES:
+            values = np.asarray(results[name], dtype=object)
+            out: dict[str, Any] = {"name": name, "datatype": BYTES, "shape": list(values.shape)}
+            if name in request.binary:
+                data = pack_bytes(list(values.reshape(-1)))
+                out["parameters"] = {"binary_data_size": len(data)}
+                raw.append(data)
+            else:
+                out["data"] = [v.decode("utf-8", "replace") for v in values.reshape(-1)]
+            outputs.append(out)
+            continue
         a = np.ascontiguousarray(results[name], dtype=DTYPES[types[name]])
-        out: dict[str, Any] = {"name": name, "datatype": types[name], "shape": list(a.shape)}
+        out = {"name": name, "datatype": types[name], "shape": list(a.shape)}
         if name in request.binary:
             data = a.tobytes()
             out["parameters"] = {"binary_data_size": len(data)}
