@@ -25,6 +25,7 @@ from app.inference.engine import LoadedModel
 from app.pipeline import Pipeline
 from app.schemas import ObjectIn, PredictRequest
 from app.state import ServiceState
+from app.vision.tracker import Track
 
 SERVER_NAME = "mmitf"
 EXTENSIONS = ["binary_tensor_data"]  # HTTP's; gRPC carries raw tensors in its messages
@@ -129,15 +130,38 @@ async def infer(
     tensors: dict[str, np.ndarray[Any, Any]],
     deadline: float,
     gone: Any = None,
-) -> dict[str, np.ndarray[Any, Any]]:
-    """The outputs for tensors already checked against ``target.signature``."""
+    track: Track | None = None,
+) -> tuple[dict[str, np.ndarray[Any, Any]], dict[str, Any] | None]:
+    """The outputs for tensors already checked against ``target.signature``, and for the
+    keypoints and image kinds ``POST /predict``'s answer they come from (a stream's events are
+    made from it). ``track``: an image stream's hands, followed from frame to frame."""
     if target.kind == "keypoints":
-        return await _keypoints(pipeline, target.model, tensors, deadline, gone)
+        req = keypoints_request(tensors)
+        answer = await pipeline.predict_keypoints(req, target.model.name, deadline, gone)
+        outputs = answer_tensors(answer)
+        return {k: outputs[k] for k in ("scores", "probabilities")}, answer
     if target.kind == "image":
-        answer = await image_answer(pipeline, target.model, tensors, deadline, gone)
-        return image_tensors(answer)
+        data = tensors["image"].reshape(-1)[0]
+        answer = await pipeline.predict_image(
+            data, image_objects(tensors), None, target.model.name, deadline, gone, track=track
+        )
+        return answer_tensors(answer), answer
     results, _ = await pipeline.predictor.infer_tensors(target.model.name, tensors, deadline, gone)
-    return results
+    return results, None
+
+
+def keypoints_request(tensors: dict[str, np.ndarray[Any, Any]]) -> PredictRequest:
+    """A controller's tensors as ``POST /predict``'s body, with its checks."""
+    width, height = (int(v) for v in tensors["image_size"])
+    doc = {
+        "image": {"width": width, "height": height},
+        "hands": [{"landmarks": lm} for lm in tensors["landmarks"].tolist()],
+        "objects": [{"centroid": c} for c in tensors["centroids"].tolist()],
+    }
+    try:
+        return PredictRequest.model_validate(doc)
+    except ValidationError as exc:
+        raise InvalidInput(_describe(exc.errors())) from exc
 
 
 _OBJECTS = TypeAdapter(list[ObjectIn])
@@ -160,22 +184,10 @@ def image_objects(tensors: dict[str, np.ndarray[Any, Any]]) -> list[ObjectIn] | 
         raise InvalidInput(_describe(exc.errors())) from exc
 
 
-async def image_answer(
-    pipeline: Pipeline,
-    model: LoadedModel,
-    tensors: dict[str, np.ndarray[Any, Any]],
-    deadline: float,
-    gone: Any = None,
-) -> dict[str, Any]:
-    """``POST /predict``'s answer for the request's frame and objects."""
-    data = tensors["image"].reshape(-1)[0]
-    objects = image_objects(tensors)
-    return await pipeline.predict_image(data, objects, None, model.name, deadline, gone)
-
-
-def image_tensors(answer: dict[str, Any]) -> dict[str, np.ndarray[Any, Any]]:
-    """A frame's answer as the image model's outputs: each hand's scores and probabilities over
-    the objects in their order, then "not pointing"; its landmarks and handedness; the answer."""
+def answer_tensors(answer: dict[str, Any]) -> dict[str, np.ndarray[Any, Any]]:
+    """``POST /predict``'s answer as the image model's outputs (the keypoints model's are the
+    first two): each hand's scores and probabilities over the objects in their order, then "not
+    pointing"; its landmarks and handedness; the answer itself, as JSON."""
     n, hands = len(answer["objects"]), answer["hands"]
     scores = np.zeros((len(hands), n + 1), dtype=np.float32)
     probs = np.zeros((len(hands), n + 1), dtype=np.float32)
@@ -193,30 +205,3 @@ def image_tensors(answer: dict[str, Any]) -> dict[str, np.ndarray[Any, Any]]:
         "handedness": handedness,
         "answer": oip.as_bytes_array([orjson.dumps(answer)]),
     }
-
-
-async def _keypoints(
-    pipeline: Pipeline,
-    model: LoadedModel,
-    tensors: dict[str, np.ndarray[Any, Any]],
-    deadline: float,
-    gone: Any,
-) -> dict[str, np.ndarray[Any, Any]]:
-    """``/predict``'s checks and answer for a controller's tensors: each hand's scores and
-    probabilities over the objects in their order, then "not pointing"."""
-    width, height = (int(v) for v in tensors["image_size"])
-    doc = {
-        "image": {"width": width, "height": height},
-        "hands": [{"landmarks": lm} for lm in tensors["landmarks"].tolist()],
-        "objects": [{"centroid": c} for c in tensors["centroids"].tolist()],
-    }
-    try:
-        req = PredictRequest.model_validate(doc)
-    except ValidationError as exc:
-        raise InvalidInput(_describe(exc.errors())) from exc
-    scene = pipeline.keypoints_scene(req)
-    scored, _ = await pipeline.predictor.score(model.name, scene, deadline, gone)
-    tokens = len(scene.objects) + 1
-    scores = np.array([h.scores for h in scored], dtype=np.float32).reshape(-1, tokens)
-    probs = np.array([h.probabilities for h in scored], dtype=np.float32).reshape(-1, tokens)
-    return {"scores": scores, "probabilities": probs}

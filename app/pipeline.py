@@ -22,6 +22,7 @@ from app.schemas import ObjectIn, PredictRequest
 from app.settings import Settings
 from app.vision.detection_cache import SceneCache
 from app.vision.finders import HandFinder, ObjectFinder
+from app.vision.tracker import Track
 
 _T = TypeVar("_T")
 
@@ -99,12 +100,14 @@ class Pipeline:
         gone: Gone | None = None,
         queries: Sequence[str] | None = None,
         scene: str | None = None,
+        track: Track | None = None,
     ) -> tuple[dict[str, Any], npt.NDArray[np.uint8]]:
         """``objects`` from the client, or ``None`` to let the detector find them (looking for
         ``queries``, or the configured list). With ``scene``, the detections of that scene id
         are reused (re-detected in the background when due, :mod:`app.vision.detection_cache`);
         only its first
-        frame waits for the detector."""
+        frame waits for the detector. With ``track``, a stream's frame: its hands followed from
+        the stream's last frame (:class:`app.vision.tracker.Track`)."""
         start = time.perf_counter()
         chosen = self.predictor.model(model)
         if objects is None and not self.objects.available:
@@ -115,13 +118,15 @@ class Pipeline:
             )
         client_objects = None if objects is None else objects_from_request(objects, self.settings)
         if client_objects is not None or scene is not None:  # hands first, objects from them
-            decoded, found, decode_s, took = await self.hands.decode_and_find(data, deadline, gone)
+            decoded, found, decode_s, took = await self.hands.decode_and_find(
+                data, deadline, gone, track
+            )
             timings = new_timings(decode=ms(decode_s))
         else:  # decode, then hands and objects at once
             decoded, decode_s = await self.hands.decode(data, deadline, gone)
             timings = new_timings(decode=ms(decode_s))
             (found, took), (detected, objects_took) = await asyncio.gather(
-                self.hands.find(decoded.rgb, deadline),
+                self.hands.find(decoded.rgb, deadline, track),
                 _timed(self.objects.detect(decoded.rgb, queries, deadline, gone)),
             )
             client_objects = detected[: self.settings.max_objects]

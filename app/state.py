@@ -29,6 +29,7 @@ class ServiceState:
     ready: bool = False  # models loaded, warmed up, queues running
     draining: bool = False  # shutting down: new work is refused
     streams: set[Any] = field(default_factory=set)  # open websockets
+    grpc_streams: set[Any] = field(default_factory=set)  # open ModelStreamInfer calls
     # HTTP requests and gRPC calls not yet answered (app/http/request_metrics.py, app/grpc/)
     requests_in_flight: int = 0
     guard: Guard | None = None  # the keys and limits (app/http/auth.py), once built
@@ -36,7 +37,7 @@ class ServiceState:
     async def close_streams(self) -> None:
         """Close every open stream with 1001 (going away), each handler then ending as on a
         client's close."""
-        for ws in list(self.streams):
+        for ws in [*self.streams, *self.grpc_streams]:  # a gRPC stream ends with UNAVAILABLE
             with contextlib.suppress(Exception):  # closed meanwhile
                 await ws.close(code=1001, reason="the service is shutting down")
 

@@ -421,3 +421,96 @@ def test_image_model_errors(service) -> None:  # type: ignore[no-untyped-def]
     two.set_data_from_numpy(np.array([b"a", b"b"], dtype=object))
     code, says = status([two])
     assert code == "StatusCode.INVALID_ARGUMENT" and "axis 0 is 2, must be 1" in says
+
+
+def _frame_inputs() -> list[Any]:
+    from bench.load import frame
+
+    jpeg, objects = frame(640, 480)
+    boxes = np.array([o["box"] for o in objects], dtype=np.float32)
+    image = tgrpc.InferInput("image", [1], "BYTES")
+    image.set_data_from_numpy(np.array([jpeg], dtype=object))
+    where = tgrpc.InferInput("boxes", list(boxes.shape), "FP32")
+    where.set_data_from_numpy(boxes)
+    return [image, where]
+
+
+def _collect(client: Any) -> list[tuple[Any, Any]]:
+    import queue
+
+    got: queue.Queue[tuple[Any, Any]] = queue.Queue()
+    client.start_stream(callback=lambda result, error: got.put((result, error)))
+    return got  # type: ignore[return-value]
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.system
+def test_a_stream_answers_300_frames_at_30_a_second_in_order(service) -> None:  # type: ignore[no-untyped-def]
+    """One ModelStreamInfer call, 300 frames sent at 30 a second: every one answered in order or
+    counted as superseded (``dropped``), each answer with its request's id and seq, and the
+    stream's events (a steadily pointing hand is selected)."""
+    import json
+    import time
+
+    client = tgrpc.InferenceServerClient(url=service["grpc"])
+    got = _collect(client)
+    inputs, start = _frame_inputs(), time.perf_counter()
+    for i in range(300):
+        client.async_stream_infer("mmitf3-gated-image", inputs, request_id=f"frame-{i}")
+        time.sleep(max(0.0, start + (i + 1) / 30 - time.perf_counter()))
+    deadline = time.monotonic() + 10
+    answers: list[Any] = []
+    while time.monotonic() < deadline:
+        answers.append(got.get(timeout=10))
+        ids = [r.get_response().parameters["seq"].int64_param for r, _ in answers]
+        dropped = sum(r.get_response().parameters["dropped"].int64_param for r, _ in answers)
+        if len(answers) + dropped >= 300:
+            break
+    client.stop_stream()
+    assert all(e is None for _, e in answers), [e for _, e in answers if e is not None][:3]
+    assert ids == sorted(set(ids)) and len(ids) + dropped == 300 and ids[-1] == 299
+    assert [r.get_response().id for r, _ in answers] == [f"frame-{i}" for i in ids]
+    assert all(r.as_numpy("scores").shape == (1, 4) for r, _ in answers)
+    events = [e for r, _ in answers
+              for e in json.loads(r.get_response().parameters["events"].string_param)]  # fmt: skip
+    assert [e["event"] for e in events] == ["selected"]
+
+
+@pytest.mark.system
+def test_a_failed_request_on_a_stream_gets_its_error_and_the_stream_goes_on(service) -> None:  # type: ignore[no-untyped-def]
+    client = tgrpc.InferenceServerClient(url=service["grpc"])
+    got = _collect(client)
+    client.async_stream_infer("no-such-model", _frame_inputs(), request_id="bad")
+    client.async_stream_infer("mmitf3-keypoints", _grpc_keypoints(), request_id="good")
+    first, second = got.get(timeout=30), got.get(timeout=30)
+    client.stop_stream()
+    assert first[0] is None and "no model 'no-such-model'" in first[1].message()
+    assert second[1] is None and second[0].get_response().id == "good"
+    assert second[0].as_numpy("scores").shape == (2, 4)
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.system
+def test_a_drain_ends_a_stream_with_unavailable(tmp_path: Path) -> None:
+    import signal
+    import time
+
+    grpc_port = free_port()
+    with running_service(tmp_path, MMITF_GRPC_PORT=str(grpc_port), MMITF_LOG_LEVEL="warning",
+                         MMITF_DRAIN_S="3") as (proc, _):  # fmt: skip
+        client = tgrpc.InferenceServerClient(url=f"127.0.0.1:{grpc_port}")
+        got = _collect(client)
+        client.async_stream_infer("mmitf3-keypoints", _grpc_keypoints(), request_id="before")
+        result, error = got.get(timeout=30)
+        assert error is None and result.get_response().id == "before"
+        proc.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + 20
+        ended = None
+        while ended is None and time.monotonic() < deadline:
+            result, error = got.get(timeout=20)
+            if error is not None:
+                ended = error
+        assert ended is not None and ended.status() == "StatusCode.UNAVAILABLE", ended
+        assert "shutting down" in ended.message()
+        assert proc.wait(30) == 0
+        client.stop_stream()

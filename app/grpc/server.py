@@ -10,6 +10,7 @@ gRPC itself with ``RESOURCE_EXHAUSTED``).
 
 from __future__ import annotations
 
+import functools
 import logging
 from typing import Any
 
@@ -55,11 +56,12 @@ async def start(state: ServiceState, version: str) -> Any:
         return None
     import grpc
 
-    from app.grpc import health_pb2, reflection_pb2
+    from app.grpc import health_pb2, inference_pb2, reflection_pb2
     from app.grpc.health import NAME as HEALTH
     from app.grpc.health import HealthService
     from app.grpc.reflection import V1, V1ALPHA, ReflectionService
     from app.grpc.service import SERVICE, InferenceService
+    from app.grpc.stream import model_stream_infer
 
     limit = settings.max_body_bytes
     server = grpc.aio.server(
@@ -75,6 +77,11 @@ async def start(state: ServiceState, version: str) -> Any:
         )
         for name, (fn, message) in InferenceService(state, version).handlers().items()
     }
+    inference["ModelStreamInfer"] = grpc.stream_stream_rpc_method_handler(
+        functools.partial(model_stream_infer, state),
+        request_deserializer=inference_pb2.ModelInferRequest.FromString,
+        response_serializer=_serialize,
+    )
     health = HealthService(state)
     reflection = ReflectionService([SERVICE, HEALTH])
     info = grpc.stream_stream_rpc_method_handler(

@@ -105,5 +105,5 @@ class InferenceService:
         req = tensors.parse(request, target.signature)
         if own_ms is None and req.timeout_ms is not None:
             deadline = pipeline.deadline(req.timeout_ms)
-        results = await v2.infer(pipeline, target, req.tensors, deadline, cancelled(context))
+        results, _ = await v2.infer(pipeline, target, req.tensors, deadline, cancelled(context))
         return tensors.encode(target.name, target.version, req, results, target.signature)

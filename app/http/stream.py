@@ -119,7 +119,7 @@ def _too_many_streams(guard: Guard, key_name: str | None) -> TooManyRequests:
 
 async def _serve(ws: WebSocket, state: ServiceState) -> None:
     limit = state.settings.max_streams
-    if len(state.streams) >= limit:
+    if len(state.streams) + len(state.grpc_streams) >= limit:
         state.metrics.rejected.labels("streams_full").inc()
         await ws.close(code=1013, reason=f"{limit} streams are open, the most served "
                                          "(MMITF_MAX_STREAMS); try again later")  # fmt: skip
@@ -155,8 +155,7 @@ async def _read(conn: Connection) -> None:
         if message["type"] == "websocket.disconnect":
             return
         if pace.take():  # over the rate: dropped unread, as cheaply as it can be
-            conn.dropped += 1
-            conn.state.metrics.stream_dropped.inc()
+            conn.drop_one()
             if flood.take():
                 conn.state.metrics.rejected.labels("stream_flood").inc()
                 await conn.ws.close(code=1008, reason=f"more than {rate:g} messages a second "
@@ -211,7 +210,7 @@ async def _work(conn: Connection, pipeline: Pipeline) -> None:
             await conn.wake.wait()
             conn.wake.clear()
             continue
-        dropped, conn.dropped = conn.dropped, 0
+        dropped = conn.taken_dropped()
         start = time.perf_counter()
         try:
             answer = await _process(conn, pipeline, frame)

@@ -185,7 +185,7 @@ async def _infer(request: Request, name: str, version: str | None) -> Response:
     if admitted.header_ms is None and req.timeout_ms is not None:  # the header wins
         deadline = admitted.pipeline.deadline(req.timeout_ms)
     gone = disconnected(request.receive)
-    results = await v2.infer(admitted.pipeline, target, req.tensors, deadline, gone)
+    results, _ = await v2.infer(admitted.pipeline, target, req.tensors, deadline, gone)
     payload, head = oip.encode(name, target.version, req, results, target.signature)
     headers = (
         [_JSON]
