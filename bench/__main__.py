@@ -27,6 +27,7 @@ ORDER = (
     "profile",
     "overheads",
     "v2",
+    "grpc_http",
     "memory",
     "soak",
     "events",
