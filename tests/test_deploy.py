@@ -35,7 +35,7 @@ from app.main import create_app
 from app.metrics import Metrics
 from app.settings import Settings
 
-from .test_serve import running_service
+from .test_serve import free_port, running_service
 
 ROOT = Path(__file__).resolve().parents[1]  # tests/conftest.py's
 DEPLOY = ROOT / "deploy"
@@ -434,17 +434,24 @@ def test_probes_and_ports_are_the_services() -> None:
     for overlay, probes in expected.items():
         objects = rendered(overlay)
         assert int(settings_of(objects)["MMITF_PORT"]) == exposed
+        grpc_port = int(settings_of(objects)["MMITF_GRPC_PORT"])
+        assert grpc_port == Settings.model_fields["grpc_port"].default
+        assert f"EXPOSE {grpc_port}" in dockerfile()
         for _, spec in pod_specs(objects):
             (container,) = spec["containers"]
-            (port,) = container["ports"]
+            port, grpc = container["ports"]
             assert port["containerPort"] == exposed and port["protocol"] == "TCP"
+            assert grpc["containerPort"] == grpc_port and grpc["protocol"] == "TCP"
+            assert grpc["name"] == ("h2c" if overlay == "kserve" else "grpc")
             for probe, path in probes.items():
                 get = container[probe]["httpGet"]
                 assert get["path"] == path and "GET" in routes[path]
                 assert get["port"] in (port["name"], exposed)
     service = one(rendered(), "Service")
-    (port,) = service["spec"]["ports"]
+    port, grpc = service["spec"]["ports"]
     assert (port["name"], port["port"], port["targetPort"]) == ("http", 80, "http")
+    assert (grpc["name"], grpc["targetPort"], grpc["appProtocol"]) == (
+        "grpc", "grpc", "kubernetes.io/h2c")  # fmt: skip
     # what KServe and the clients call besides: the protocol's inference, the stream, metrics
     assert "POST" in routes["/v2/models/{name}/infer"] and "GET" in routes["/metrics"]
     assert routes["/stream"] == {"WEBSOCKET"}
@@ -691,6 +698,8 @@ def deployment_environment() -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if not k.startswith(drop)}
     env.update(pod_environment(objects, spec))
     env["MMITF_WEIGHTS_DIR"] = str(ROOT / "weights")  # the image's /srv/mmitf/weights
+    # the pod's gRPC port, one of its own: here several "pods" share one machine's loopback
+    env["MMITF_GRPC_PORT"] = str(free_port())
     return env
 
 
@@ -963,7 +972,7 @@ def test_a_stream_moves_to_the_other_pod_when_its_pod_drains(tmp_path: Path) -> 
     the wire), the client reconnects through the proxy, lands on the other pod and its frames
     are answered again, target and all; the drained pod exits 0."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("MMITF_")}
-    env |= {"MMITF_LOG_LEVEL": "warning", "MMITF_DRAIN_S": "2"}
+    env |= {"MMITF_LOG_LEVEL": "warning", "MMITF_DRAIN_S": "2", "MMITF_GRPC_PORT": "0"}
     with contextlib.ExitStack() as stack:
         pods = {}
         for name in ("a", "b"):

@@ -49,6 +49,10 @@ spec:
             - name: http
               containerPort: 8000
               protocol: TCP
+            # the Open Inference Protocol over gRPC, health and reflection (MMITF_GRPC_PORT)
+            - name: grpc
+              containerPort: 8001
+              protocol: TCP
           envFrom:
             - configMapRef:
                 name: mmitf-settings

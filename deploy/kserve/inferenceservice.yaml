@@ -35,6 +35,11 @@ spec:
           - name: http1
             containerPort: 8000
             protocol: TCP
+          # KServe's name for a gRPC (HTTP/2 cleartext) port: the Open Inference Protocol's
+          # GRPCInferenceService, as tritonclient.grpc and KServe's own gRPC clients call it
+          - name: h2c
+            containerPort: 8001
+            protocol: TCP
         envFrom:
           - configMapRef:
               name: mmitf-settings

@@ -9,11 +9,13 @@ data:
   # the Dockerfile's EXPOSE and the containers' port
   MMITF_HOST: "0.0.0.0"
   MMITF_PORT: "8000"
+  # gRPC: the Dockerfile's second EXPOSE and the containers' port named grpc
+  MMITF_GRPC_PORT: "8001"
   # one process on one core (the pod's CPU request and limit); more load means more pods
   MMITF_INTRA_OP_THREADS: "1"
   # SIGTERM: queued work may take this long; terminationGracePeriodSeconds is sized from it
   MMITF_DRAIN_S: "10"
-  # open streams per pod, each with its own MediaPipe instance: the memory limit is sized for it
+  # open streams per pod (websockets and gRPC streams together)
   MMITF_MAX_STREAMS: "16"
   # one JSON object a line, for the cluster's log shipper
   MMITF_LOG_FORMAT: "json"
