@@ -148,7 +148,8 @@ class Settings(BaseSettings):
         16,
         ge=1,
         le=1024,
-        description="websocket streams open at once; more are closed with 1013 (try again later)",
+        description="streams open at once, websockets and gRPC streams together; more are "
+        "refused (1013, try again later; RESOURCE_EXHAUSTED)",
     )
     stream_backlog: int = Field(
         3,
