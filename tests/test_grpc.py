@@ -514,3 +514,40 @@ def test_a_drain_ends_a_stream_with_unavailable(tmp_path: Path) -> None:
         assert "shutting down" in ended.message()
         assert proc.wait(30) == 0
         client.stop_stream()
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.system
+def test_streams_beyond_max_streams_are_refused_with_resource_exhausted(tmp_path: Path) -> None:
+    """MMITF_MAX_STREAMS counts gRPC streams: the second of one allowed is refused with
+    RESOURCE_EXHAUSTED, and one is taken again once the first has ended."""
+    import contextlib
+    import time
+
+    grpc_port = free_port()
+    with running_service(tmp_path, MMITF_GRPC_PORT=str(grpc_port), MMITF_MAX_STREAMS="1",
+                         MMITF_LOG_LEVEL="warning"):  # fmt: skip
+        url = f"127.0.0.1:{grpc_port}"
+        first, second = (tgrpc.InferenceServerClient(url=url) for _ in range(2))
+        got_first, got_second = _collect(first), _collect(second)
+        first.async_stream_infer("mmitf3-keypoints", _grpc_keypoints(), request_id="one")
+        assert got_first.get(timeout=30)[1] is None  # the first stream is open and served
+        with contextlib.suppress(InferenceServerException):  # refused as it opened, maybe
+            second.async_stream_infer("mmitf3-keypoints", _grpc_keypoints(), request_id="two")
+        _, error = got_second.get(timeout=30)
+        assert error is not None and error.status() == "StatusCode.RESOURCE_EXHAUSTED"
+        assert "MMITF_MAX_STREAMS" in error.message()
+        second.stop_stream()
+        first.stop_stream()
+        deadline = time.monotonic() + 10  # the first stream's place is given back as it ends
+        while True:
+            third = tgrpc.InferenceServerClient(url=url)
+            got_third = _collect(third)
+            with contextlib.suppress(InferenceServerException):
+                third.async_stream_infer("mmitf3-keypoints", _grpc_keypoints(), request_id="three")
+            result, error = got_third.get(timeout=30)
+            third.stop_stream()
+            if error is None or time.monotonic() > deadline:
+                break
+            time.sleep(0.1)
+        assert error is None and result.get_response().id == "three"
