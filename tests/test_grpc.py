@@ -529,9 +529,10 @@ def test_streams_beyond_max_streams_are_refused_with_resource_exhausted(tmp_path
                          MMITF_LOG_LEVEL="warning"):  # fmt: skip
         url = f"127.0.0.1:{grpc_port}"
         first, second = (tgrpc.InferenceServerClient(url=url) for _ in range(2))
-        got_first, got_second = _collect(first), _collect(second)
+        got_first = _collect(first)
         first.async_stream_infer("mmitf3-keypoints", _grpc_keypoints(), request_id="one")
         assert got_first.get(timeout=30)[1] is None  # the first stream is open and served
+        got_second = _collect(second)  # opened once the first holds the one place
         with contextlib.suppress(InferenceServerException):  # refused as it opened, maybe
             second.async_stream_infer("mmitf3-keypoints", _grpc_keypoints(), request_id="two")
         _, error = got_second.get(timeout=30)
