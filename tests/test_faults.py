@@ -124,9 +124,11 @@ def test_four_times_capacity_closed_loop_every_request_is_answered(tmp_path) -> 
         assert set(statuses) <= {200, 503, 504}, sorted(set(statuses))
         assert shed and all(b"retry-after: " in a[2].lower() for a in shed), report
         # the service kept serving while it refused the rest: on one core, with every refusal
-        # through uvicorn and the framework's routing, 0.095 to 0.22 of its capacity here (the
-        # clients resend at once, ignoring Retry-After); 0 would be a service refusal starved
-        assert len(admitted) > figures["capacity"] * 10 * 0.03, report
+        # through uvicorn and the framework's routing, 0.013 to 0.36 of its capacity on
+        # 2026-12-22 (this revision and 103ebd3 alike, interleaved, 3 runs each: the share falls
+        # as the measured capacity, and with it the clients, rises; the clients resend at once,
+        # ignoring Retry-After); 0 would be a service refusal starved
+        assert len(admitted) > figures["capacity"] * 10 * 0.005, report
         # the admitted were served within their deadline (MMITF_DEADLINE_MS; a 504 past it). Not
         # within the admission bound: on one core the refusals, each through uvicorn and the
         # framework's routing, take most of the event loop, and an admitted request waits
