@@ -1,10 +1,9 @@
 """The old image path (``MMITF_HANDS=mediapipe``, app/vision/mediapipe_hands.py): MediaPipe
-0.10.21's own runtime, with the palm detector's extra gate. Skipped where mediapipe is not
+0.10.21's own runtime, through its public ``solutions.hands`` API. Skipped where mediapipe is not
 installed (Python 3.13, or without the ``mediapipe`` extra)."""
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 
 from app.vision.hands import read_rgb
@@ -17,47 +16,22 @@ from app.vision.mediapipe_hands import MediaPipeHandDetector as HandDetector
 from app.vision.mediapipe_hands import MediaPipeTrack
 
 
-def _pixels(result, width: int, height: int) -> list[np.ndarray]:
-    return [
-        np.array([[p.x * width, p.y * height] for p in lm.landmark])
-        for lm in result.multi_hand_landmarks or []
-    ]
-
-
-def test_the_gated_graph_finds_what_mediapipe_hands_finds() -> None:
-    """The graph with the palm detector's extra gate, let through on every frame, is MediaPipe's
-    own: the same landmarks on photos, and frame after frame in tracking mode."""
+def test_the_old_path_reports_pixels_and_the_persons_own_hand() -> None:
+    """What the wrapper adds to ``solutions.hands``: landmarks in pixels, and the label swapped
+    to the person's own hand (frame1: their right hand, on the image's left; frame15: their two
+    hands, right then left from the image's left), in photos and in tracking mode alike."""
     need(TABLETOP)
-    from mediapipe.python.solutions import hands as mp_hands
-
-    with (
-        HandDetector(max_hands=2) as ours,
-        mp_hands.Hands(
-            static_image_mode=True, max_num_hands=2, min_detection_confidence=0.3
-        ) as theirs,
-    ):
-        for name in ("frame1.jpg", "frame13.jpg", "frame15.jpg"):
-            rgb = read_rgb(str(TABLETOP / name))
-            h, w = rgb.shape[:2]
-            mine = [hand.landmarks for hand in ours.detect(rgb)]
-            ref = _pixels(theirs.process(rgb), w, h)
-            assert len(mine) == len(ref) > 0
-            for a, b in zip(mine, ref, strict=True):
-                np.testing.assert_allclose(a, b, atol=1e-3)
-    rgb = read_rgb(str(TABLETOP / "frame15.jpg"))
-    h, w = rgb.shape[:2]
-    with (
-        HandDetector(max_hands=4, tracking=True, palm_every=1) as ours,
-        mp_hands.Hands(
-            static_image_mode=False, max_num_hands=4, min_detection_confidence=0.3
-        ) as theirs,
-    ):
-        for _ in range(4):
-            mine = [hand.landmarks for hand in ours.detect(rgb)]
-            ref = _pixels(theirs.process(rgb), w, h)
-            assert len(mine) == len(ref) == 2
-            for a, b in zip(mine, ref, strict=True):
-                np.testing.assert_allclose(a, b, atol=1e-3)
+    for tracking in (False, True):
+        with HandDetector(max_hands=4, tracking=tracking) as d:
+            one = read_rgb(str(TABLETOP / "frame1.jpg"))
+            (hand,) = d.detect(one)
+            h, w = one.shape[:2]
+            assert hand.handedness == "Right" and hand.landmarks[8, 0] < w / 2
+            assert (hand.landmarks >= 0).all() and (hand.landmarks <= [w, h]).all()
+        with HandDetector(max_hands=4, tracking=tracking) as d:
+            two = sorted(d.detect(read_rgb(str(TABLETOP / "frame15.jpg"))),
+                         key=lambda x: x.landmarks[0, 0])  # fmt: skip
+            assert [x.handedness for x in two] == ["Right", "Left"]
 
 
 def test_closing_a_detector_gives_its_memory_back_to_the_os(monkeypatch) -> None:  # type: ignore[no-untyped-def]
