@@ -16,11 +16,11 @@ from fastapi.responses import JSONResponse
 from pydantic import BaseModel, Field
 
 from app import openinference as v2
+from app.http import v2_body
 from app.http.admission import admit
 from app.http.deps import state_of
 from app.http.errors import ServiceRoute, documented
 from app.http.requests import DEADLINE_TEXT, body, deadline_parameter, disconnected, header
-from app.inference import tensors as oip
 
 router = APIRouter(prefix="/v2", tags=["open inference protocol"], route_class=ServiceRoute)
 
@@ -180,13 +180,13 @@ async def _infer(request: Request, name: str, version: str | None) -> Response:
     target = v2.resolve(state, name, version)
     admitted = admit(state, scope, target.model.name, tensors=target.tensors)
     data = await body(request, state.settings.max_body_bytes)
-    req = oip.parse(data, header(scope, oip.HEADER_LENGTH.encode()), target.signature)
+    req = v2_body.parse(data, header(scope, v2_body.HEADER_LENGTH.encode()), target.signature)
     deadline = admitted.deadline
     if admitted.header_ms is None and req.timeout_ms is not None:  # the header wins
         deadline = admitted.pipeline.deadline(req.timeout_ms)
     gone = disconnected(request.receive)
     results, _ = await v2.infer(admitted.pipeline, target, req.tensors, deadline, gone)
-    payload, head = oip.encode(name, target.version, req, results, target.signature)
+    payload, head = v2_body.encode(name, target.version, req, results, target.signature)
     headers = (
         [_JSON]
         if head is None
