@@ -525,6 +525,9 @@ def test_bad_images_get_a_clear_4xx(client) -> None:  # type: ignore[no-untyped-
     whole = jpeg(TABLETOP / "frame1.jpg")
     r = send(whole[: len(whole) // 2])
     assert error_of(r) == (422, "invalid_image") and "truncated" in r.text
+    # a camera's maker trailer after the end marker (a Samsung's: 184 bytes) is not the image
+    r = send(whole + (b"\0" * 16 + b"SEFH" + bytes(range(256)))[:196] + b"SEFT")
+    assert r.status_code == 200, r.text
     r = send(png_of(2000, 1500), "image/png")  # 3 MP > the fixture's 2 MP limit
     assert error_of(r) == (413, "image_too_large") and "MMITF_MAX_IMAGE_PIXELS" in r.text
     r = send(png_header(100_000, 100_000), "image/png")  # over what Pillow opens: was a 500

@@ -90,3 +90,56 @@ def test_a_jpeg_is_turned_by_its_exif_orientation() -> None:
     plain = decode(_encoded("JPEG", 200, 100), **LIMITS)
     turned = np.rot90(plain.rgb, k=-1)  # 90° clockwise
     assert np.abs(decoded.rgb.astype(int) - turned.astype(int)).mean() < 1.0
+
+
+@pytest.mark.parametrize("orientation", range(1, 9))
+def test_every_exif_orientation_is_applied_as_pillow_applies_it(orientation: int) -> None:
+    """The frame libjpeg-turbo decodes is turned and mirrored as EXIF says, exactly as Pillow's
+    ``exif_transpose`` shows it."""
+    from PIL import ImageOps
+
+    exif = Image.Exif()
+    exif[0x0112] = orientation
+    data = _encoded("JPEG", 60, 40, exif=exif.tobytes(), quality=95)
+    with Image.open(io.BytesIO(data)) as img:
+        expected = np.asarray(ImageOps.exif_transpose(img).convert("RGB"))
+    decoded = decode(data, **LIMITS)
+    assert decoded.rgb.shape == expected.shape and decoded.rgb.flags.c_contiguous
+    assert np.abs(decoded.rgb.astype(int) - expected.astype(int)).max() <= 1
+
+
+def _trailed(jpeg: bytes) -> list[bytes]:
+    """``jpeg`` with what cameras write after its end-of-image marker: 200 bytes of a maker's
+    trailer (a Samsung's ends ``SEFT``), a Motion Photo's MP4, a second, smaller JPEG."""
+    seft = (b"\0" * 16 + b"SEFH" + bytes(range(256)) + b"\xff\xd9\xff\xd8")[:196] + b"SEFT"
+    mp4 = b"\0\0\0\x18ftypmp42" + bytes(2000)
+    return [jpeg + seft, jpeg + mp4, jpeg + _encoded("JPEG", 8, 8)]
+
+
+def test_data_after_a_jpegs_end_marker_is_not_the_image() -> None:
+    jpeg = _encoded("JPEG", 64, 48)
+    plain = decode(jpeg, **LIMITS).rgb
+    for data in _trailed(jpeg):
+        assert np.array_equal(decode(data, **LIMITS).rgb, plain)
+
+
+def test_a_jpeg_cut_short_is_refused_by_its_decoder() -> None:
+    """Cut anywhere in its scan, or only its end marker gone: the decoder's own "premature end"
+    is the 422, not a look at the last bytes."""
+    jpeg = _encoded("JPEG", 64, 48)
+    for cut in (len(jpeg) // 2, len(jpeg) - 2, len(jpeg) - 1):
+        with pytest.raises(InvalidInput, match="truncated"):
+            decode(jpeg[:cut], **LIMITS)
+    png = _encoded("PNG", 64, 48)
+    for cut in (len(png) // 2, len(png) - 12):  # into the pixels; IEND gone
+        with pytest.raises(InvalidInput, match="truncated"):
+            decode(png[:cut], **LIMITS)
+
+
+def test_the_decoder_decodes_the_real_photos_as_opencv_does() -> None:
+    """libjpeg-turbo through simplejpeg and through OpenCV: the same pixels, every photo."""
+    need(TABLETOP)
+    for path in sorted(TABLETOP.glob("*.jpg")) + sorted(HAND_PHOTOS.glob("*.jpg")):
+        data = path.read_bytes()
+        theirs = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR_RGB)
+        assert np.array_equal(decode(data, **LIMITS).rgb, theirs), path.name

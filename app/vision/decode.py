@@ -2,10 +2,16 @@
 
 The header gives the format and the size, read here without decoding the pixels (a JPEG's frame
 header, a PNG's IHDR chunk; Pillow, slower at it, only names the other formats it knows, for
-the 415), so an image that is too large, or
-has too many pixels, is refused before it costs memory; a file cut short is recognised by its
-missing end marker (JPEG EOI, PNG IEND), since OpenCV decodes a truncated JPEG into a half-grey
-frame without complaint.
+the 415), so an image that is too large, or has too many pixels, is refused before it costs
+memory.
+
+A file cut short is recognised by its decoder: libjpeg-turbo (through simplejpeg) reports a
+JPEG whose data ends before its image does ("Premature end of JPEG file"), and libpng a PNG
+whose chunks stop short; both are a 422. Bytes after a JPEG's end-of-image marker are not the
+image's and are ignored, as every decoder does: a phone's maker trailer (a Samsung's ``SEFT``
+block), a Motion Photo's video, a second, smaller JPEG. OpenCV, which decodes a cut JPEG into a
+half-grey frame without a word, decodes the JPEGs libjpeg-turbo only warns about (stray bytes
+between segments) and those it cannot convert to RGB itself (CMYK), and every PNG.
 """
 
 from __future__ import annotations
@@ -14,6 +20,7 @@ import io
 import struct
 import warnings
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -131,34 +138,84 @@ def probe(data: bytes, *, max_pixels: int, max_side: int) -> tuple[str, int, int
             "(MMITF_MAX_IMAGE_PIXELS)",
             code="image_too_large",
         )
-    if not _complete(data, fmt):
-        raise InvalidInput(
-            "the image is truncated (its end marker is missing)", code="invalid_image"
-        )
     return fmt, width, height
 
 
-def _complete(data: bytes, fmt: str) -> bool:
-    if fmt == "JPEG":
-        # EOI, possibly followed by padding some encoders append
-        return b"\xff\xd9" in data[-64:]
-    if fmt == "PNG":
-        return b"IEND" in data[-16:]
-    return True
+# libjpeg's warning when the data ends before the image does (JWRN_JPEG_EOF)
+_CUT_SHORT = "Premature end of JPEG file"
+
+
+def _jpeg(data: bytes) -> npt.NDArray[np.uint8] | None:
+    """libjpeg-turbo's RGB frame, turned by the JPEG's EXIF orientation; ``None`` for a JPEG it
+    only warns about or cannot convert (OpenCV's then); a 422 for one cut short."""
+    import simplejpeg
+
+    try:
+        rgb = simplejpeg.decode_jpeg(data, colorspace="RGB", strict=True)
+    except ValueError as exc:
+        if _CUT_SHORT in str(exc):
+            raise InvalidInput(
+                f"the image is truncated (the JPEG decoder: {_CUT_SHORT})", code="invalid_image"
+            ) from exc
+        return None
+    return _oriented(rgb, exif_orientation(data))
 
 
 def decode(data: bytes, *, max_pixels: int, max_side: int) -> Decoded:
-    """Check, then decode with OpenCV to RGB."""
+    """Check, then decode to RGB (see the module)."""
     fmt, width, height = probe(data, max_pixels=max_pixels, max_side=max_side)
-    import cv2
+    rgb: Any = _jpeg(data) if fmt == "JPEG" else None
+    if rgb is None:
+        import cv2
 
-    # straight to RGB (OpenCV >= 4.10): no BGR frame to convert and copy. OpenCV turns a JPEG
-    # by its EXIF orientation, as cv2.imread and image viewers do (a phone's portrait photo is
-    # stored landscape): the frame, and every coordinate in and out, is the turned one
-    rgb = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR_RGB)
+        # straight to RGB (OpenCV >= 4.10), turned by a JPEG's EXIF orientation as cv2.imread
+        # and image viewers do (a phone's portrait photo is stored landscape); None for a PNG
+        # cut short (libpng's error) or anything corrupt
+        rgb = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR_RGB)
     if rgb is None or rgb.shape[:2] not in ((height, width), (width, height)):
-        raise InvalidInput("the image is corrupt and cannot be decoded", code="invalid_image")
+        raise InvalidInput(
+            "the image is corrupt or truncated and cannot be decoded", code="invalid_image"
+        )
     return Decoded(rgb=np.ascontiguousarray(rgb, dtype=np.uint8), format=fmt)
+
+
+def exif_orientation(data: bytes) -> int:
+    """A JPEG's EXIF orientation (1 to 8, TIFF tag 0x0112 of its first APP1 ``Exif`` segment),
+    1 when it has none or it cannot be read."""
+    i, n = 2, len(data)
+    while i + 4 <= n and data[i] == 0xFF:
+        marker = data[i + 1]
+        if marker in (0xD9, 0xDA) or marker in _SOF:  # no EXIF before the image itself
+            return 1
+        (length,) = struct.unpack_from(">H", data, i + 2)
+        if marker == 0xE1 and data[i + 4 : i + 10] == b"Exif\0\0":
+            return _tiff_orientation(data[i + 10 : i + 2 + length])
+        i += 2 + length
+    return 1
+
+
+def _tiff_orientation(tiff: bytes) -> int:
+    try:
+        order = {b"II": "<", b"MM": ">"}[tiff[:2]]
+        (ifd,) = struct.unpack_from(order + "I", tiff, 4)
+        (count,) = struct.unpack_from(order + "H", tiff, ifd)
+        for k in range(count):
+            tag, kind, _n, value = struct.unpack_from(order + "HHIH", tiff, ifd + 2 + 12 * k)
+            if tag == 0x0112 and kind == 3:  # SHORT
+                return value if 1 <= value <= 8 else 1
+    except (KeyError, struct.error):
+        pass
+    return 1
+
+
+def _oriented(rgb: npt.NDArray[np.uint8], orientation: int) -> npt.NDArray[np.uint8]:
+    """The frame as EXIF ``orientation`` says to show it (views; the caller makes it
+    contiguous)."""
+    if orientation in (2, 4, 5, 7):  # mirrored: flip first, then turn as its unmirrored twin
+        rgb = rgb[:, ::-1]
+        orientation = {2: 1, 4: 3, 5: 8, 7: 6}[orientation]
+    turns = {3: 2, 6: -1, 8: 1}.get(orientation, 0)  # 6: 90° clockwise; 8: counter-clockwise
+    return np.rot90(rgb, k=turns) if turns else rgb
 
 
 def warm_up() -> None:
