@@ -61,7 +61,10 @@ class EventSettings:
 
 
 @dataclass
-class Track:
+class HandState:
+    """A hand followed across a stream's frames (its id is the events' ``track``): its smoothed
+    probabilities, its candidate and what it has selected."""
+
     id: int
     handedness: str | None
     wrist: tuple[float, float]
@@ -74,9 +77,11 @@ class Track:
 
 
 class EventTracker:
+    """A stream's hands over time, and the events they give (the module's doc)."""
+
     def __init__(self, settings: EventSettings | None = None) -> None:
         self.settings = settings or EventSettings()
-        self.tracks: list[Track] = []
+        self.tracks: list[HandState] = []
         self._next_id = 0
 
     def reset_objects(self) -> list[dict[str, Any]]:
@@ -101,7 +106,7 @@ class EventTracker:
         matched = self._match(hands, diagonal)
         for hand, track in zip(hands, matched, strict=True):
             if track is None:
-                track = Track(self._next_id, hand.get("handedness"), _wrist(hand), now_s)
+                track = HandState(self._next_id, hand.get("handedness"), _wrist(hand), now_s)
                 self._next_id += 1
                 if len(self.tracks) >= MAX_TRACKS:
                     oldest = min(self.tracks, key=lambda t: t.seen)
@@ -123,7 +128,7 @@ class EventTracker:
                 self.tracks.remove(track)
         return events
 
-    def _match(self, hands: list[dict[str, Any]], diagonal: float) -> list[Track | None]:
+    def _match(self, hands: list[dict[str, Any]], diagonal: float) -> list[HandState | None]:
         limit = self.settings.match_distance * diagonal
         pairs = sorted(
             (math.dist(_wrist(h), t.wrist), i, j)
@@ -131,7 +136,7 @@ class EventTracker:
             for j, t in enumerate(self.tracks)
             if t.handedness == h.get("handedness")
         )
-        out: list[Track | None] = [None] * len(hands)
+        out: list[HandState | None] = [None] * len(hands)
         used: set[int] = set()
         for d, i, j in pairs:
             if d <= limit and out[i] is None and j not in used:
@@ -139,7 +144,7 @@ class EventTracker:
                 used.add(j)
         return out
 
-    def _smooth(self, track: Track, hand: dict[str, Any], dt: float) -> None:
+    def _smooth(self, track: HandState, hand: dict[str, Any], dt: float) -> None:
         tau = self.settings.smoothing_ms / 1000.0
         a = 1.0 if tau <= 0 or math.isinf(dt) else 1.0 - math.exp(-dt / tau)
         now = {int(o["index"]): float(o["probability"]) for o in hand["ranking"]}
@@ -149,7 +154,7 @@ class EventTracker:
         for k in set(p) | set(now):
             p[k] = p.get(k, now.get(k, 0.0)) + a * (now.get(k, 0.0) - p.get(k, now.get(k, 0.0)))
 
-    def _select(self, track: Track, now_s: float) -> list[dict[str, Any]]:
+    def _select(self, track: HandState, now_s: float) -> list[dict[str, Any]]:
         s = self.settings
         p = track.probabilities
         events = []
@@ -187,7 +192,7 @@ def _wrist(hand: dict[str, Any]) -> tuple[float, float]:
     return float(x), float(y)
 
 
-def _released(track: Track, reason: str) -> dict[str, Any]:
+def _released(track: HandState, reason: str) -> dict[str, Any]:
     k = track.selected
     assert k is not None
     return {"type": "event", "event": "released", "track": track.id,

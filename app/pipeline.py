@@ -1,28 +1,40 @@
-"""What ``POST /predict`` and the stream run: a frame (or a client's keypoints) through the
-image side (:mod:`app.vision.finders`), the scene model (:mod:`app.scene`) and the model side
-(:mod:`app.inference.predictor`) to the answer. Each step hands its result down to the next; nothing
-returns to an earlier one."""
+"""What every transport runs, for a request or a stream's frame: a frame (or a client's keypoints)
+through the image side (its decoding, :mod:`app.hands`, :mod:`app.vision`), the observation
+(:mod:`app.observation`) and the model side (:mod:`app.inference.predictor`) to the answer. Each
+step hands its result down to the next; nothing returns to an earlier one."""
 
 from __future__ import annotations
 
 import asyncio
 import time
 from collections.abc import Awaitable, Callable, Sequence
+from dataclasses import dataclass
 from typing import Any, TypeVar
 
 import numpy as np
 import numpy.typing as npt
 
-from app.errors import InvalidInput, Unavailable
+from app.errors import DeadlineExceeded, InvalidInput, Unavailable
 from app.gone import Gone
+from app.hands.batched import Hands
+from app.hands.tracking import HandTrack
 from app.inference.engine import LoadedModel
 from app.inference.predictor import Predictor
-from app.scene import Scene, build_scene, ms, new_timings, objects_from_request, response
+from app.observation import (
+    Observation,
+    ObservedObject,
+    build_observation,
+    ms,
+    new_timings,
+    objects_from_request,
+    response,
+)
 from app.schemas import ObjectIn, PredictRequest
 from app.settings import Settings
-from app.vision.detection_cache import SceneCache
-from app.vision.finders import HandFinder, ObjectFinder
-from app.vision.tracker import Track
+from app.vision import decode as imaging
+from app.vision.detection_cache import SceneCache, SceneDetections
+from app.vision.lines import ImageLine
+from app.vision.object_finder import ObjectFinder
 
 _T = TypeVar("_T")
 
@@ -33,13 +45,32 @@ async def _timed(work: Awaitable[_T]) -> tuple[_T, float]:
     return out, time.perf_counter() - t
 
 
+@dataclass(frozen=True)
+class ImageRequest:
+    """An encoded frame and how to answer it. Its objects: ``objects`` from the client; else the
+    detections of ``scene`` (a ``POST /predict`` scene id: reused, re-detected in the background
+    when due, only its first frame waits) or of ``detections`` (a stream's own: never waited
+    for; the answer's ``detection`` says how old they are); else the detector's on this frame,
+    looking for ``queries`` (or the configured list). ``track``: a stream's hands, followed from
+    its last frame (:class:`app.hands.tracking.HandTrack`)."""
+
+    data: bytes
+    objects: Sequence[ObjectIn] | None = None
+    top_k: int | None = None
+    model: str | None = None
+    queries: Sequence[str] | None = None
+    scene: str | None = None
+    detections: SceneDetections | None = None
+    track: HandTrack | None = None
+
+
 class Pipeline:
-    """What ``POST /predict`` and the stream run."""
+    """What ``POST /predict``, the Open Inference Protocol's models and the streams run."""
 
     def __init__(
         self,
         predictor: Predictor,
-        hands: HandFinder,
+        hands: Hands,
         settings: Settings,
         on_detect: Callable[[float], None] | None = None,
         objects: ObjectFinder | None = None,
@@ -48,6 +79,10 @@ class Pipeline:
         self.hands = hands
         self.settings = settings
         self._on_detect = on_detect
+        # requests' and streams' frames are decoded here (at most MMITF_MAX_IMAGE_QUEUE wait)
+        self.decoding = ImageLine(
+            "image decoding", "decode", settings.max_image_queue, threads=settings.decode_threads
+        )
         self.objects = objects or ObjectFinder(
             None, "no object detector is loaded", max_waiting=settings.max_image_queue
         )
@@ -55,113 +90,136 @@ class Pipeline:
             self.objects, settings.detector_refresh_s, settings.detector_change_threshold
         )
 
-    def deadline(self, header_ms: float | None) -> float:
-        budget = header_ms if header_ms is not None else self.settings.deadline_ms
-        return time.monotonic() + budget / 1000.0
+    def warm_up(self) -> None:
+        """Each step's first run, which pays for lazy initialisation, done before any request."""
+        imaging.warm_up()
+        self.hands.warm_up()
+        self.objects.warm_up()
+
+    def close(self) -> None:
+        self.decoding.close()
+        self.scenes.close()
 
     async def predict_keypoints(
         self, req: PredictRequest, model: str | None, deadline: float, gone: Gone | None = None
     ) -> dict[str, Any]:
         start = time.perf_counter()
         chosen = self.predictor.model(model or req.model)
-        scene = self.keypoints_scene(req)
-        return await self.answer(scene, chosen, req.top_k, deadline, start, new_timings(), gone)
+        observation = self.keypoints_observation(req)
+        return await self.answer(
+            observation, chosen, req.top_k, deadline, start, new_timings(), gone
+        )
 
-    def keypoints_scene(self, req: PredictRequest) -> Scene:
+    def keypoints_observation(self, req: PredictRequest) -> Observation:
         """A client's hands and objects, checked (422 on anything unusable)."""
         objects = objects_from_request(req.objects, self.settings)
         hands = [(h.landmarks, h.handedness) for h in req.hands]
-        return build_scene(req.image.width, req.image.height, objects, hands, self.settings)
+        return build_observation(req.image.width, req.image.height, objects, hands, self.settings)
 
-    async def predict_image(self, *args: Any, **kwargs: Any) -> dict[str, Any]:
-        """The answer for an encoded frame (the arguments of :meth:`_image`)."""
-        result, _ = await self._image(*args, **kwargs)
+    async def predict_image(
+        self, req: ImageRequest, deadline: float, gone: Gone | None = None
+    ) -> dict[str, Any]:
+        """The answer for an encoded frame."""
+        result, _ = await self._image(req, deadline, gone)
         return result
 
     async def predict_image_annotated(
-        self, *args: Any, **kwargs: Any
+        self, req: ImageRequest, deadline: float, gone: Gone | None = None
     ) -> tuple[dict[str, Any], bytes]:
         """The answer, and the frame with it drawn on as a JPEG (:mod:`app.vision.drawing`)."""
         from app.vision.drawing import draw, encode_jpeg
 
-        result, rgb = await self._image(*args, **kwargs)
+        result, rgb = await self._image(req, deadline, gone)
         jpeg = await asyncio.get_running_loop().run_in_executor(
             None, lambda: encode_jpeg(draw(rgb, result))
         )
         return result, jpeg
 
+    async def decode(
+        self, data: bytes, deadline: float | None = None, gone: Gone | None = None
+    ) -> tuple[imaging.Decoded, float]:
+        """The frame, checked against the image limits and decoded on the decode line, and the
+        seconds that took; not decoded when the client has gone by its turn (``gone``)."""
+        s = self.settings
+
+        def job() -> tuple[imaging.Decoded, float]:
+            t = time.perf_counter()
+            decoded = imaging.decode(data, max_pixels=s.max_image_pixels, max_side=s.max_image_side)
+            return decoded, time.perf_counter() - t
+
+        return await self.decoding.run(job, deadline, gone)
+
     async def _image(
-        self,
-        data: bytes,
-        objects: Sequence[ObjectIn] | None,
-        top_k: int | None,
-        model: str | None,
-        deadline: float,
-        gone: Gone | None = None,
-        queries: Sequence[str] | None = None,
-        scene: str | None = None,
-        track: Track | None = None,
+        self, req: ImageRequest, deadline: float, gone: Gone | None
     ) -> tuple[dict[str, Any], npt.NDArray[np.uint8]]:
-        """``objects`` from the client, or ``None`` to let the detector find them (looking for
-        ``queries``, or the configured list). With ``scene``, the detections of that scene id
-        are reused (re-detected in the background when due, :mod:`app.vision.detection_cache`);
-        only its first
-        frame waits for the detector. With ``track``, a stream's frame: its hands followed from
-        the stream's last frame (:class:`app.vision.tracker.Track`)."""
         start = time.perf_counter()
-        chosen = self.predictor.model(model)
-        if objects is None and not self.objects.available:
+        chosen = self.predictor.model(req.model)
+        if req.objects is None and not self.objects.available:
             raise InvalidInput(
                 f"{self.objects.status}. Send the objects with the image: a multipart field "
-                "`objects`, the JSON list of {label, centroid | box}",
+                '`objects`, the JSON list of {label, centroid | box} (on a stream, {"type": '
+                '"objects", "objects": [...]} before the frames)',
                 code="objects_required",
             )
-        client_objects = None if objects is None else objects_from_request(objects, self.settings)
-        if client_objects is not None or scene is not None:  # hands first, objects from them
-            decoded, found, decode_s, took = await self.hands.decode_and_find(
-                data, deadline, gone, track
-            )
-            timings = new_timings(decode=ms(decode_s))
-        else:  # decode, then hands and objects at once
-            decoded, decode_s = await self.hands.decode(data, deadline, gone)
-            timings = new_timings(decode=ms(decode_s))
+        settings = self.settings
+        objects = None if req.objects is None else objects_from_request(req.objects, settings)
+        cached = req.scene is not None or req.detections is not None
+        decoded, decode_s = await self.decode(req.data, deadline, gone)
+        timings = new_timings(decode=ms(decode_s))
+        if objects is not None or cached:  # hands first, objects from them
+            found, took = await self.hands.find(decoded.rgb, deadline, req.track)
+        else:  # hands and objects at once
             (found, took), (detected, objects_took) = await asyncio.gather(
-                self.hands.find(decoded.rgb, deadline, track),
-                _timed(self.objects.detect(decoded.rgb, queries, deadline, gone)),
+                self.hands.find(decoded.rgb, deadline, req.track),
+                _timed(self.objects.detect(decoded.rgb, req.queries, deadline, gone)),
             )
-            client_objects = detected[: self.settings.max_objects]
+            objects = detected[: settings.max_objects]
             timings["objects"] = ms(objects_took)
-        if client_objects is None:  # a scene id: its cached detections
+        detection = None
+        if objects is None:  # a scene's or a stream's cached detections
             t = time.perf_counter()
-            assert scene is not None  # the only way here without client objects
-            entry = self.scenes.get(scene)
-            current = entry.observe(decoded.rgb, [h.landmarks for h in found], queries)
-            if current is None:  # the scene's first frame: its detection is awaited
-                current = await entry.wait()
-            if current is None:
-                raise Unavailable(
-                    f"the object detector failed on this scene: {entry.error}",
-                    code="detector_failed",
-                )
-            client_objects = current[: self.settings.max_objects]
+            objects = await self._cached(req, decoded.rgb, [h.landmarks for h in found])
             timings["objects"] = ms(time.perf_counter() - t)
+            if req.detections is not None:
+                detection = req.detections.status()
         timings["hands"] = ms(took)
         if self._on_detect is not None:
             self._on_detect(took)
-        frame = build_scene(
+        observation = build_observation(
             decoded.width,
             decoded.height,
-            client_objects,
-            [(h.landmarks, h.handedness) for h in found[: self.settings.max_hands]],
-            self.settings,
+            objects,
+            [(h.landmarks, h.handedness) for h in found[: settings.max_hands]],
+            settings,
             detected=True,
         )
-        result = await self.answer(frame, chosen, top_k, deadline, start, timings, gone)
+        result = await self.answer(observation, chosen, req.top_k, deadline, start, timings, gone)
+        if detection is not None:
+            result["detection"] = detection
         return result, decoded.rgb
+
+    async def _cached(
+        self, req: ImageRequest, rgb: npt.NDArray[np.uint8], hands: list[Any]
+    ) -> list[ObservedObject]:
+        """The objects of the request's scene id (its first frame waits for the detector) or of
+        its stream's detections (never waited for: none until the first detection ends)."""
+        limit = self.settings.max_objects
+        if req.detections is not None:
+            return (req.detections.observe(rgb, hands, req.queries) or [])[:limit]
+        assert req.scene is not None  # the only other way here
+        entry = self.scenes.get(req.scene)
+        current = entry.observe(rgb, hands, req.queries)
+        if current is None:  # the scene's first frame: its detection is awaited
+            current = await entry.wait()
+        if current is None:
+            raise Unavailable(
+                f"the object detector failed on this scene: {entry.error}", code="detector_failed"
+            )
+        return current[:limit]
 
     async def answer(
         self,
-        scene: Scene,
+        observation: Observation,
         chosen: LoadedModel,
         top_k: int | None,
         deadline: float,
@@ -170,7 +228,12 @@ class Pipeline:
         gone: Gone | None = None,
     ) -> dict[str, Any]:
         t = time.perf_counter()
-        scores, inference = await self.predictor.score(chosen.name, scene, deadline, gone)
+        scores, inference = await self.predictor.score(chosen.name, observation, deadline, gone)
         timings["inference"] = ms(inference)
         timings["queue"] = ms(max(0.0, time.perf_counter() - t - inference))
-        return response(scene, chosen, scores, top_k, start, timings)
+        answer = response(observation, chosen, scores, top_k, start, timings)
+        # the deadline's promise is "served within it, or a 504": an event loop that lags under
+        # overload may make the answer after its scores came in time
+        if time.monotonic() > deadline:
+            raise DeadlineExceeded("the request's deadline passed while its answer was made")
+        return answer

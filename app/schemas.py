@@ -1,4 +1,5 @@
-"""Request and response models: the API contract of ``shared/DESIGN.md`` (v1)."""
+"""Request and response models: the API contract (``docs/api.md``; the OpenAPI document,
+``openapi/openapi.json``, is generated from them)."""
 
 from __future__ import annotations
 
@@ -183,10 +184,10 @@ class ServedModel(BaseModel):
 
 
 class HandsInfo(BaseModel):
-    detector: str
-    # the hand models' ONNX Runtime execution providers (MMITF_EXECUTION_PROVIDERS, as the
-    # models'); empty for MMITF_HANDS=mediapipe, which runs on MediaPipe's own runtime
-    providers: list[str] = []
+    # MediaPipe's palm detector and hand landmark model, on ONNX Runtime (MMITF_HANDS_DIR)
+    models: list[str]
+    # their ONNX Runtime execution providers (MMITF_EXECUTION_PROVIDERS, as the models')
+    providers: list[str]
     max_hands: int
     handedness: str
 

@@ -42,8 +42,8 @@ def serve(stamps_path: str, cli_args: list[str]) -> int:
     from starlette.requests import Request
 
     import app.main
-    from app.cli import main
     from app.pipeline import Pipeline
+    from mmitf_cli.main import main
 
     current: contextvars.ContextVar[dict[str, float]] = contextvars.ContextVar("stamps")
     records: list[dict[str, float]] = []

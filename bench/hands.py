@@ -1,15 +1,17 @@
-"""The image path on ONNX Runtime against MediaPipe 0.10.21's own runtime, in one interleaved run.
+"""The image path against MediaPipe 0.10.21 alone, as a user would serve it instead, in one
+interleaved run.
 
     python -m bench hands [--rounds 3] [--seconds 10] [--streams 8]
-                          [--mediapipe-python .venv-mediapipe/bin/python]
+                          [--mediapipe-python .venv-mp/bin/python]
                           [--out bench/results/hands.json]
 
 Two servers as in ``bench/load.py`` (pinned to core 0, this client on core 1, ONNX Runtime on one
 thread), started at once and measured in turn, the side that goes first alternating by round:
-``MMITF_HANDS=onnx`` (the default, this environment) and ``MMITF_HANDS=mediapipe`` (the same
-checkout run by ``--mediapipe-python``, an environment with the ``mediapipe`` extra:
-``python3.11 -m venv .venv-mediapipe && .venv-mediapipe/bin/pip install -e '.[mediapipe]'``).
-Each round, on each server:
+``mmitf`` (``mmitf serve``, this environment) and ``mediapipe``, the peer
+``../shared/peers/srv_g_mediapipe.py`` (``solutions.hands`` in video mode behind a websocket that
+speaks ``/stream``'s frame protocol), run by ``--mediapipe-python``, an environment of its own
+(``python3.11 -m venv .venv-mp && .venv-mp/bin/pip install mediapipe==0.10.21 numpy==1.26.4
+starlette uvicorn websockets``, its docstring). Each round, on each server:
 
 - ``stream_1280x720``: one websocket stream of the real tabletop frame cut to 16:9 and scaled to
   1280 x 720 (JPEG, one pointing hand; ``bench/load.py``'s ``frame``: stretched to 16:9, the
@@ -19,14 +21,14 @@ Each round, on each server:
   frames answered, the server's CPU per answered frame, and from it the image streams at 15
   frames/s one core serves (1000 ms / (CPU-ms a frame x 15)); on the ONNX server the landmark
   model's batch sizes over the round (``mmitf_batch_size_hands{model="hand_landmarks"}``);
-- ``photo_640x480``, ``photo_1280x720``: ``POST /predict`` of the frame with its objects, one at a
-  time: p50 latency;
+- ``photo_640x480``, ``photo_1280x720`` (mmitf only: the peer serves no photos): ``POST
+  /predict`` of the frame with its objects, one at a time: p50 latency;
 
-and once, after the first round, each photo detector alone on the decoded frames, pinned to core
-0: MediaPipe's static graph as the old path makes it (by ``--mediapipe-python``) and the ONNX
-tracker's (``app.vision.hands.HandDetector``): p50 of its ``detect``. The medians over rounds
-and the ratios ONNX / MediaPipe are printed as a table and written (``--out``) with every
-round's figures.
+and once, after the first round, each photo's hands found alone on the decoded frames, pinned to
+core 0: MediaPipe's static graph (by ``--mediapipe-python``) and the service's models one at a
+time (``app.hands.landmarker.HandLandmarker``): p50 of one frame. The medians over rounds and
+the ratios mmitf / MediaPipe are printed as a table and written (``--out``) with every round's
+figures.
 """
 
 from __future__ import annotations
@@ -48,30 +50,46 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench import load, write_results
 from bench.procfs import window
 
-MEDIAPIPE_PYTHON = load.ROOT / ".venv-mediapipe" / "bin" / "python"
-SIDES = ("onnx", "mediapipe")
+MEDIAPIPE_PYTHON = load.ROOT / ".venv-mp" / "bin" / "python"
+PEERS = load.ROOT.parent / "shared" / "peers"
+SIDES = ("mmitf", "mediapipe")
 PHOTOS = 20  # requests a photo size a round
 
-ALONE = """
-import json, os, statistics, sys, time
-os.sched_setaffinity(0, {%(core)d})
-from app.settings import Settings
-from app.vision.decode import decode
-from app.vision.hands import detector_for
-s = Settings()
+# each side's hands of one photo alone, pinned to the server's core: p50 ms by frame size
+TIMED = """
 out = {}
 for name, path in json.loads(sys.argv[1]).items():
-    rgb = decode(open(path, "rb").read(), max_pixels=10**8, max_side=10**5).rgb
-    with detector_for(max_hands=s.max_hands, model_complexity=s.hand_model_complexity,
-                      min_detection_confidence=s.hand_min_confidence) as d:
-        for _ in range(5):
-            d.detect(rgb)
-        times = []
-        for _ in range(%(repeats)d):
-            t = time.perf_counter(); d.detect(rgb); times.append(time.perf_counter() - t)
+    rgb = cv2.cvtColor(cv2.imread(path), cv2.COLOR_BGR2RGB)
+    for _ in range(5):
+        find(rgb)
+    times = []
+    for _ in range(%(repeats)d):
+        t = time.perf_counter(); find(rgb); times.append(time.perf_counter() - t)
     out[name] = round(statistics.median(times) * 1e3, 2)
 print(json.dumps(out))
 """
+ALONE = {
+    "mmitf": """
+import json, os, statistics, sys, time
+import cv2
+os.sched_setaffinity(0, {%(core)d})
+from app.settings import Settings
+from app.hands.landmarker import HandLandmarker
+s = Settings()
+d = HandLandmarker(max_hands=s.max_hands, model_complexity=s.hand_model_complexity,
+                   min_detection_confidence=s.hand_min_confidence)
+find = d.detect
+""",
+    "mediapipe": """
+import json, os, statistics, sys, time
+import cv2
+os.sched_setaffinity(0, {%(core)d})
+import mediapipe as mp
+graph = mp.solutions.hands.Hands(static_image_mode=True, max_num_hands=4,
+                                 min_detection_confidence=0.3, model_complexity=1)
+find = graph.process
+""",
+}
 
 
 def landmark_batches(port: int) -> dict[str, float]:
@@ -126,7 +144,7 @@ def one_round(
         "server_cpu_ms_per_frame": round(w.cpu[server.proc.pid] * 1e3 / max(1, s["answered"]), 2),
     }
     jpeg, objects = frames["640x480"]
-    before = landmark_batches(server.port) if side == "onnx" else {}
+    before = landmark_batches(server.port) if side == "mmitf" else {}
     with window([server.proc.pid]) as w:
         many = asyncio.run(streams_at_once(server.port, jpeg, objects, args.streams, args.seconds))
     answered = sum(r["answered"] for r in many)
@@ -142,10 +160,11 @@ def one_round(
             r["lag_p50_ms"] for r in many if r["lag_p50_ms"] is not None
         ),
     }
-    if side == "onnx":
-        out["streams_640x480_15fps"]["landmark_batches"] = histogram_delta(
-            before, landmark_batches(server.port)
-        )
+    if side != "mmitf":
+        return out
+    out["streams_640x480_15fps"]["landmark_batches"] = histogram_delta(
+        before, landmark_batches(server.port)
+    )
     for size, (jpeg, objects) in frames.items():
         form, content_type = load.multipart(jpeg, objects)
         request = load.http_request("/predict", form, content_type)
@@ -153,9 +172,9 @@ def one_round(
     return out
 
 
-def alone(python: Path, hands: str, frames: dict[str, Any], repeats: int = 20) -> dict[str, float]:
-    """The photo detector of ``hands`` (MMITF_HANDS) alone on each decoded frame, by ``python``,
-    on the server's core: p50 ms of its ``detect``."""
+def alone(python: Path, side: str, frames: dict[str, Any], repeats: int = 20) -> dict[str, float]:
+    """``side``'s hands of each frame as a photo, alone, by ``python``, on the server's core:
+    p50 ms a frame."""
     folder = load.ROOT / "bench" / "results" / ".hands-frames"
     folder.mkdir(exist_ok=True)
     paths = {}
@@ -164,10 +183,10 @@ def alone(python: Path, hands: str, frames: dict[str, Any], repeats: int = 20) -
         Path(paths[size]).write_bytes(jpeg)
     try:
         done = subprocess.run(
-            [str(python), "-c", ALONE % {"core": load.SERVER_CORE, "repeats": repeats},
+            [str(python), "-c",
+             (ALONE[side] + TIMED) % {"core": load.SERVER_CORE, "repeats": repeats},
              json.dumps(paths)],
             cwd=load.ROOT, capture_output=True, text=True, check=True,
-            env={**os.environ, "MMITF_HANDS": hands},
         )  # fmt: skip
     finally:
         for path in paths.values():
@@ -196,17 +215,17 @@ def main() -> None:
     args = parser.parse_args()
     if not args.mediapipe_python.exists():
         raise SystemExit(
-            f"no {args.mediapipe_python}: make the old path's environment first, "
-            "python3.11 -m venv .venv-mediapipe && "
-            ".venv-mediapipe/bin/pip install -e '.[mediapipe]'"
+            f"no {args.mediapipe_python}: make the MediaPipe peer's environment first, "
+            "python3.11 -m venv .venv-mp && .venv-mp/bin/pip install mediapipe==0.10.21 "
+            "numpy==1.26.4 starlette uvicorn websockets"
         )
     os.sched_setaffinity(0, {load.CLIENT_CORE})
     frames = {"640x480": load.frame(640, 480), "1280x720": load.frame(1280, 720, crop=True)}
+    peer = ["-m", "uvicorn", "srv_g_mediapipe:app", "--app-dir", str(PEERS), "--host",
+            "127.0.0.1", "--port", "{port}", "--log-level", "warning"]  # fmt: skip
     servers = {
-        "onnx": load.Server({**load.BATCHING_ON, "MMITF_HANDS": "onnx"}),
-        "mediapipe": load.Server(
-            {**load.BATCHING_ON, "MMITF_HANDS": "mediapipe"}, python=str(args.mediapipe_python)
-        ),
+        "mmitf": load.Server(load.BATCHING_ON),
+        "mediapipe": load.Server({}, argv=peer, python=str(args.mediapipe_python)),
     }
     rounds: dict[str, list[dict[str, Any]]] = {side: [] for side in SIDES}
     stalls = []
@@ -219,21 +238,24 @@ def main() -> None:
                 r = one_round(side, servers[side], frames, args)
                 rounds[side].append(r)
                 st, many = r["stream_1280x720"], r["streams_640x480_15fps"]
+                photos = ""
+                if side == "mmitf":
+                    photos = (f"; photo p50 {r['photo_640x480_p50_ms']} / "
+                              f"{r['photo_1280x720_p50_ms']} ms")  # fmt: skip
                 print(
                     f"  {side:9} 1280x720 stream {st['answered_fps']:4.1f} fps, lag p50 "
                     f"{st['lag_p50_ms']} ms, {st['server_cpu_ms_per_frame']} CPU-ms a frame; "
                     f"{args.streams} x 15 fps: {many['server_cpu_ms_per_frame']} CPU-ms a frame, "
-                    f"{many['streams_per_core_15fps']} streams a core; photo p50 "
-                    f"{r['photo_640x480_p50_ms']} / {r['photo_1280x720_p50_ms']} ms",
+                    f"{many['streams_per_core_15fps']} streams a core{photos}",
                     flush=True,
                 )
             if i == 0:
                 for side, python in (
                     ("mediapipe", args.mediapipe_python),
-                    ("onnx", sys.executable),
+                    ("mmitf", sys.executable),
                 ):
                     by_itself[side] = alone(Path(python), side, frames)
-                print(f"  each photo detector alone, p50 ms: {by_itself}", flush=True)
+                print(f"  each side's photo hands alone, p50 ms: {by_itself}", flush=True)
     finally:
         for server in servers.values():
             server.stop()
@@ -249,23 +271,21 @@ def main() -> None:
         ("  image streams at 15 fps a core", ("streams_640x480_15fps", "streams_per_core_15fps")),
         ("  frames answered a second a stream",
          ("streams_640x480_15fps", "answered_fps_per_stream")),
-        ("photo 640x480 p50 ms", ("photo_640x480_p50_ms",)),
-        ("photo 1280x720 p50 ms", ("photo_1280x720_p50_ms",)),
     ]  # fmt: skip
     summary: dict[str, dict[str, float]] = {}
-    print(f"\n{'median of ' + str(args.rounds) + ' rounds':58} {'onnx':>9} {'mediapipe':>9} ratio")
+    print(f"\n{'median of ' + str(args.rounds) + ' rounds':58} {'mmitf':>9} {'mediapipe':>9} ratio")
     for label, keys in rows:
         a, b = (median(rounds[side], *keys) for side in SIDES)
         ratio = round(a / b, 3) if b else float("nan")
-        summary[label.strip()] = {"onnx": a, "mediapipe": b, "ratio": ratio}
+        summary[label.strip()] = {"mmitf": a, "mediapipe": b, "ratio": ratio}
         print(f"{label:58} {a:9.2f} {b:9.2f} {ratio:5.2f}")
     for size in frames:
-        photo = median(rounds["onnx"], f"photo_{size}_p50_ms")
+        photo = median(rounds["mmitf"], f"photo_{size}_p50_ms")
         print(
-            f"photo {size}: the service on ONNX p50 {photo} ms; alone, the ONNX detector "
-            f"{by_itself['onnx'][size]} ms, MediaPipe's {by_itself['mediapipe'][size]} ms"
+            f"photo {size}: the service p50 {photo} ms; alone, its hand models "
+            f"{by_itself['mmitf'][size]} ms, MediaPipe's {by_itself['mediapipe'][size]} ms"
         )
-    batches = [r["streams_640x480_15fps"]["landmark_batches"] for r in rounds["onnx"]]
+    batches = [r["streams_640x480_15fps"]["landmark_batches"] for r in rounds["mmitf"]]
     print(
         "landmark batches with "
         f"{args.streams} streams (per round, batches / of one): "
@@ -278,7 +298,7 @@ def main() -> None:
             "seconds": args.seconds,
             "server_core_stalls": stalls,
             "summary": summary,
-            "detector_alone_p50_ms": by_itself,
+            "hands_alone_p50_ms": by_itself,
             "runs": rounds,
         },
     )

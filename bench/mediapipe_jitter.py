@@ -22,7 +22,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from app.vision.hands import HandDetector  # noqa: E402
+from app.hands.landmarker import HandLandmarker  # noqa: E402
 from bench import write_results  # noqa: E402
 
 IMAGES = ROOT.parent / "shared" / "data" / "images"
@@ -53,7 +53,7 @@ def main() -> None:
         + sorted((IMAGES / "hands").glob("*.jpg"))[: args.photos]
     )
     rows = []
-    with HandDetector(max_hands=2, min_detection_confidence=0.3) as detector:
+    with HandLandmarker(max_hands=2, min_detection_confidence=0.3) as detector:
         for path in files:
             img = cv2.imread(str(path))
             ref = [h.landmarks for h in detector.detect(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))]

@@ -19,8 +19,8 @@
 - the parts of a 640 x 480 JPEG request with its objects (``bench/load.py``'s frame, multipart)
   that MediaPipe alone does not pay: Starlette's parse of the multipart body as the route calls
   it (a bare call, no network) and the decode to RGB (``app.vision.decode.decode``);
-- the hand tracker (MediaPipe's models on ONNX Runtime, ``app.vision.hands.HandDetector``; before
-  issue 29, MediaPipe's own runtime) on a real 640 x 480 photo
+- the hand tracker (MediaPipe's models on ONNX Runtime, ``app.hands.landmarker.HandLandmarker``;
+  before issue 29, MediaPipe's own runtime) on a real 640 x 480 photo
   (``../shared/data/images/tabletop/frame1.jpg``): a fresh tracking instance's first frame
   against later ones; the transformer's first run right after a hand frame against the next,
   and after a frame and a 5 ms pause;
@@ -165,15 +165,15 @@ def fastapi_overheads() -> dict[str, dict[str, float]]:
 def one_hand_job() -> tuple[Any, Any]:
     from app.inference.engine import load_models
     from app.inference.predictor import Job, batch_function
-    from app.scene import SceneObject, build_scene
+    from app.observation import ObservedObject, build_observation
     from app.settings import Settings
 
     settings = Settings()
     models = load_models(settings.weights_dir)
     landmarks = np.random.default_rng(0).uniform(100, 300, (21, 2))
-    objects = [SceneObject(i, None, (50.0 + 50 * i, 300.0), None, None, "client")
+    objects = [ObservedObject(i, None, (50.0 + 50 * i, 300.0), None, None, "client")
                for i in range(10)]  # fmt: skip
-    scene = build_scene(640, 480, objects, [(landmarks, None)], settings)
+    scene = build_observation(640, 480, objects, [(landmarks, None)], settings)
     return batch_function(models["mmitf3"]), [Job(scene)]
 
 
@@ -189,7 +189,7 @@ def keypoints_request_parts() -> dict[str, float]:
     from app.inference.batches import Job, batch_features, batch_function
     from app.inference.engine import load_models
     from app.inference.worker import Worker
-    from app.scene import build_scene, new_timings, objects_from_request, response
+    from app.observation import build_observation, new_timings, objects_from_request, response
     from app.schemas import PredictRequest
     from app.settings import Settings
     from bench.peers import body_1280x720
@@ -202,7 +202,7 @@ def keypoints_request_parts() -> dict[str, float]:
     def scene_of() -> Any:
         hands = [(h.landmarks, h.handedness) for h in req.hands]
         objects = objects_from_request(req.objects, settings)
-        return build_scene(req.image.width, req.image.height, objects, hands, settings)
+        return build_observation(req.image.width, req.image.height, objects, hands, settings)
 
     scene = scene_of()
     jobs = [Job(scene)]
@@ -339,15 +339,15 @@ def thread_hop() -> dict[str, float]:
 def mediapipe_start_and_cold_onnx() -> dict[str, float]:
     import cv2
 
+    from app.hands.landmarker import HandLandmarker, read_rgb
     from app.inference.engine import MMITFEngine
-    from app.vision.hands import HandDetector, read_rgb
     from model_export.export import random_batch
 
     rgb = cv2.resize(read_rgb(str(IMAGES / "tabletop" / "frame1.jpg")), (640, 480))
-    HandDetector().detect(rgb)  # the module's own one-off loading, out of the figures
+    HandLandmarker().detect(rgb)  # the module's own one-off loading, out of the figures
     first, later = [], []
     for _ in range(5):
-        with HandDetector(tracking=True) as d:
+        with HandLandmarker(tracking=True) as d:
             t = time.perf_counter()
             d.detect(rgb)
             first.append(time.perf_counter() - t)
@@ -358,7 +358,7 @@ def mediapipe_start_and_cold_onnx() -> dict[str, float]:
     engine = MMITFEngine(ROOT / "weights" / "mmitf3.onnx")
     batch = random_batch(1, 11, np.random.default_rng(0))
     after_mp, next_run, after_pause = [], [], []
-    with HandDetector() as d:
+    with HandLandmarker() as d:
         for _ in range(40):
             d.detect(rgb)
             t = time.perf_counter()
@@ -391,7 +391,7 @@ def tracking_max_hands() -> dict[str, float]:
     interleaved, eight rounds of 15 frames each."""
     import cv2
 
-    from app.vision.hands import HandDetector, read_rgb
+    from app.hands.landmarker import HandLandmarker, read_rgb
 
     one = cv2.resize(read_rgb(str(IMAGES / "tabletop" / "frame1.jpg")), (640, 480))
     two = read_rgb(str(IMAGES / "tabletop" / "frame15.jpg"))
@@ -400,7 +400,7 @@ def tracking_max_hands() -> dict[str, float]:
                                 ("two_hands_max_hands_4", two, 4),
                                 ("two_hands_max_hands_2", two, 2)):  # fmt: skip
         for every in (1, 2, 3) if max_hands > 2 else (1,):
-            d = HandDetector(max_hands=max_hands, tracking=True, palm_every=every)
+            d = HandLandmarker(max_hands=max_hands, tracking=True, palm_every=every)
             for _ in range(6):
                 d.detect(rgb)
             cases[f"{key}_palm_every_{every}_ms"] = (d, rgb, [])
@@ -422,10 +422,10 @@ def lite_against_full() -> dict[str, float]:
     import cv2
 
     from app.features import finger_vectors
-    from app.vision.hands import HandDetector, read_rgb
+    from app.hands.landmarker import HandLandmarker, read_rgb
 
     frame = cv2.resize(read_rgb(str(IMAGES / "tabletop" / "frame1.jpg")), (640, 480))
-    full, lite = HandDetector(model_complexity=1), HandDetector(model_complexity=0)
+    full, lite = HandLandmarker(model_complexity=1), HandLandmarker(model_complexity=0)
     times = {}
     for name, d in (("full", full), ("lite", lite)):
         times[f"{name}_ms"] = round(median_us(lambda d=d: d.detect(frame), 40) / 1e3, 1)

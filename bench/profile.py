@@ -43,20 +43,26 @@ from bench.peers import body_1280x720, wrk  # noqa: E402
 # breaks ties within one frame
 PARTS: list[tuple[str, tuple[str, ...]]] = [
     ("ONNX Runtime", ("onnxruntime/",)),
-    ("MediaPipe", ("mediapipe/", "app/vision/hands.py")),
-    ("decoding the image", ("decode_frame", "app/vision/decode.py", "cv2")),
+    ("the hand models", ("app/hands/",)),
+    ("decoding the image", ("app/vision/decode.py", "simplejpeg", "cv2")),
     ("metrics", ("prometheus_client/", "app/metrics.py")),
     ("answer: encoding", ("orjson", "dumps")),
     (
         "answer: construction",
-        ("response (app/scene.py)", "rank (app/scene.py)", "rank.<locals>", "as_json", "ms (app"),
+        (
+            "response (app/observation.py)",
+            "rank (app/observation.py)",
+            "rank.<locals>",
+            "as_json",
+            "ms (app",
+        ),
     ),
     ("body: parsing and validation", ("pydantic", "loads (app/http/", "read_body")),
     (
         "scene checks and features",
         (
             "app/features/",
-            "build_scene",
+            "build_observation",
             "objects_from_request",
             "batch_features",
             "calibration",

@@ -19,7 +19,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from app.vision.hands import HandDetector  # noqa: E402
+from app.hands.landmarker import HandLandmarker  # noqa: E402
 from bench import write_results  # noqa: E402
 from model_export.dataset import Sample  # noqa: E402
 from model_export.realframes import real_frame_paths, real_sample  # noqa: E402
@@ -84,7 +84,7 @@ def main() -> None:
     args = parser.parse_args()
     shapes = HandShapes.load(SHARED / "hand_shapes")
     _, samples, _ = generate(SimConfig(), shapes)
-    with HandDetector() as detector:
+    with HandLandmarker() as detector:
         real = [real_sample(p, detector) for p in real_frame_paths(SHARED / "images" / "tabletop")]
     sim_m, real_m = measures(samples), measures(real)
     result = {

@@ -8,14 +8,14 @@ What it measures, on core 0 (``--cpu``), ONNX Runtime on one thread, the Tasks l
 
 * photos: every ``shared/data/images/hands/*.jpg`` and ``tabletop/frame*.jpg``, the Tasks
   landmarker in IMAGE mode (``num_hands`` 2, detection 0.3, presence 0.5, tracking 0.5) against
-  ``HandDetector(tracking=False, max_hands=2, min_detection_confidence=0.3)``, image by image,
+  ``HandLandmarker(tracking=False, max_hands=2, min_detection_confidence=0.3)``, image by image,
   the side that goes first alternating: per image the median wall time and the process's CPU
   time (all threads) over the rounds, hands found by each, and per matched hand each landmark's
   distance divided by the hand's size (the diagonal of the ONNX hand's landmark box), with the
   handedness labels compared as each API gives them;
 * video: ``tabletop/frame1.jpg`` 60 times, and the same frame shifted 2 px right and 1 px down a
   step, the Tasks landmarker in VIDEO mode (``detect_for_video``) against
-  ``HandDetector(tracking=True, palm_every=1)``, frame by frame: per-frame wall and CPU time.
+  ``HandLandmarker(tracking=True, palm_every=1)``, frame by frame: per-frame wall and CPU time.
 
 The Tasks landmarker's timing includes wrapping the numpy frame in an ``mp.Image`` (a copy): it
 is what a caller holding numpy pays. The ONNX detector's includes its ``asyncio.run``.
@@ -109,10 +109,12 @@ def tasks_landmarker(model: Path, video: bool, threads: int) -> Any:
 
 def onnx_detector(tracking: bool) -> Any:
     try:
-        from app.vision.hands import HandDetector
-    except ImportError:  # before HandDetector moved out of the tracker
-        from app.vision.tracker import HandDetector  # type: ignore[attr-defined,no-redef]
-    return HandDetector(max_hands=2, min_detection_confidence=0.3, tracking=tracking, palm_every=1)
+        from app.hands.landmarker import HandLandmarker
+    except ImportError:  # before the hand path became app/hands/
+        from app.vision.hands import HandDetector as HandLandmarker  # type: ignore[no-redef]
+    return HandLandmarker(
+        max_hands=2, min_detection_confidence=0.3, tracking=tracking, palm_every=1
+    )
 
 
 Hands = list[tuple[np.ndarray, str | None]]  # (21, 2) pixels, the label as the API gives it

@@ -344,10 +344,10 @@ def cross_validate(
 
 def real_frame_check(scorers: dict[str, Scorer], folder: Any) -> dict[str, Any]:
     """Each model's answer for every hand MediaPipe finds on the real tabletop frames."""
-    from app.vision.hands import detector_for
+    from app.hands.landmarker import HandLandmarker
     from model_export.realframes import real_frame_paths, real_sample
 
-    with detector_for() as detector:
+    with HandLandmarker() as detector:
         samples = [real_sample(p, detector) for p in real_frame_paths(folder)]
     items = hand_items(samples)
     result: dict[str, Any] = {"frames": []}
@@ -505,10 +505,10 @@ def photo_check(scorers: dict[str, Scorer], folder: Any) -> dict[str, Any]:
     """MediaPipe on the real photos of hands, objects laid around each hand on its DIP -> TIP and
     on its MCP -> TIP line (``model_export/realchecks.py``). ``not_pointing`` hands should answer
     "not pointing", ``index_up`` hands the object on their finger's line."""
-    from app.vision.hands import detector_for
+    from app.hands.landmarker import HandLandmarker
     from model_export.realchecks import photo_cases
 
-    with detector_for() as detector:
+    with HandLandmarker() as detector:
         cases, photos = photo_cases(folder, detector)
     answered = answers_right(scorers, cases)
     items, tags, right = answered

@@ -7,7 +7,7 @@ pixels, the hand's presence, its handedness and world landmarks) are converted w
 (opset 17), given a dynamic batch, their PRelu activations rewritten as depthwise convolutions
 (:func:`prelu_as_convs`), checked against the TFLite originals on fixed inputs, and
 written to ``weights/hands/`` with the wheel's licence (Apache-2.0) and a manifest of their hashes,
-which the service checks when it loads them (:mod:`app.vision.tracker`).
+which the service checks when it loads them (:mod:`app.hands.models`).
 
 This is export-time only: it needs ``tensorflow-cpu`` and ``tf2onnx`` (the ``hands-export``
 extra), which pull protobuf 6+, so it runs in its own environment, never the service's. The

@@ -22,7 +22,7 @@ import numpy as np
 from matplotlib.patches import Polygon, Rectangle
 
 from app.features import INDEX_DIP, INDEX_TIP
-from app.hand_topology import BONES
+from app.hands.topology import BONES
 from model_export.dataset import Sample
 
 POINTING = "#e66b00"

@@ -352,7 +352,7 @@ def photo_cases(
 ) -> tuple[list[Sample], list[dict[str, Any]]]:
     """Every hand MediaPipe finds on the labelled photos, with ``layouts`` object layouts on each
     of ``PHOTO_LINES``; and one line per photo (file, shape, hands found)."""
-    from app.vision.hands import read_rgb
+    from app.hands.landmarker import read_rgb
 
     folder = Path(folder)
     labels = read_photo_labels(folder)

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from app.features import relation_angles
-from app.vision.hands import HandDetector, read_rgb
+from app.hands.landmarker import HandLandmarker, read_rgb
 from model_export.dataset import HandRecord, ObjectRecord, Sample
 from model_export.synth import tag_sample
 
@@ -35,7 +35,7 @@ def real_frame_paths(path: Path) -> list[Path]:
     return [path]
 
 
-def real_sample(image: Path, detector: HandDetector) -> Sample:
+def real_sample(image: Path, detector: HandLandmarker) -> Sample:
     """One real frame as a base sample (scene -1)."""
     image = Path(image)
     notes = load_annotations(image.parent).get(image.name)

@@ -248,7 +248,7 @@ class Person:
 
 
 @dataclass(frozen=True)
-class SceneObject:
+class SimulatedObject:
     label: str
     x: float
     y: float
@@ -275,12 +275,12 @@ class SceneObject:
 
 
 @dataclass(frozen=True)
-class Scene:
+class SimulatedScene:
     scene_id: int
     camera: Camera
     table: Table
     person: Person
-    objects: tuple[SceneObject, ...]
+    objects: tuple[SimulatedObject, ...]
 
     def to_json(self) -> dict[str, Any]:
         table_px, _ = self.camera.project(self.table.outline())
@@ -314,7 +314,9 @@ class _Hand:
 # --------------------------------------------------------------------------- scenes
 
 
-def sample_scene(scene_id: int, rng: np.random.Generator, cfg: SimConfig | None = None) -> Scene:
+def sample_scene(
+    scene_id: int, rng: np.random.Generator, cfg: SimConfig | None = None
+) -> SimulatedScene:
     """A table, a camera looking at it and a person across it, and a layout of objects.
 
     The object count is drawn first and kept while the rest is redrawn, so that views too narrow
@@ -339,7 +341,7 @@ def sample_scene(scene_id: int, rng: np.random.Generator, cfg: SimConfig | None 
             continue
         objects = _place_objects(rng, table, camera, count)
         if objects is not None:
-            return Scene(scene_id, camera, table, person, objects)
+            return SimulatedScene(scene_id, camera, table, person, objects)
     raise RuntimeError("could not sample a scene whose camera sees the table and the person")
 
 
@@ -405,15 +407,15 @@ def _sample_camera(rng: np.random.Generator, table: Table, beside: bool = False)
 
 def _place_objects(
     rng: np.random.Generator, table: Table, camera: Camera, n: int
-) -> tuple[SceneObject, ...] | None:
+) -> tuple[SimulatedObject, ...] | None:
     labels = rng.choice(len(CATALOGUE), size=n, replace=n > len(CATALOGUE))
-    placed: list[SceneObject] = []
+    placed: list[SimulatedObject] = []
     x_max = min(table.half_width - 0.08, 0.55)
     margin = 0.03 * min(camera.width, camera.height)
     for li in labels:
         label, w, d, h = CATALOGUE[int(li)]
         for _ in range(300):
-            obj = SceneObject(
+            obj = SimulatedObject(
                 label=label,
                 x=rng.uniform(-x_max, x_max),
                 y=rng.uniform(0.1, table.depth - 0.1),
@@ -438,7 +440,7 @@ def _place_objects(
 
 
 def _pointing_hand(
-    scene: Scene, side: str, target: int, rng: np.random.Generator, cfg: SimConfig
+    scene: SimulatedScene, side: str, target: int, rng: np.random.Generator, cfg: SimConfig
 ) -> _Hand | None:
     """A hand pointing at ``scene.objects[target]`` with the fingertip on the eye–target line.
 
@@ -556,7 +558,7 @@ RESTING = (("table", "flat", 0.22), ("table", "relaxed", 0.22), ("table", "fist"
 
 
 def _resting_hand(
-    scene: Scene, side: str, rng: np.random.Generator, placement: str | None = None
+    scene: SimulatedScene, side: str, rng: np.random.Generator, placement: str | None = None
 ) -> _Hand | None:
     """A hand that points at nothing: on the table, hanging by the body, or held near it."""
     person = scene.person
@@ -667,7 +669,7 @@ def _hard_negative_kind(
 
 
 def _hard_negative_hand(
-    scene: Scene, side: str, variant: tuple[str, str, bool], rng: np.random.Generator
+    scene: SimulatedScene, side: str, variant: tuple[str, str, bool], rng: np.random.Generator
 ) -> _Hand | None:
     """A non-pointing hand held where a pointing hand could be: ``variant`` is its placement,
     shape, and whether its DIP -> TIP line is aimed at an object (``HARD_NEGATIVES``).
@@ -754,7 +756,7 @@ def _hard_negative_hand(
 
 
 def _raised(
-    scene: Scene, side: str, shoulder: Array, local: Array, rng: np.random.Generator
+    scene: SimulatedScene, side: str, shoulder: Array, local: Array, rng: np.random.Generator
 ) -> Array:
     """A hand held up in front of the shoulder, the forearm within 30° of upright, shown to the
     camera: the palm towards it (half), the back (a quarter) or sideways (a quarter)."""
@@ -780,7 +782,7 @@ def _raised(
     return out
 
 
-def _visible(hand: _Hand, scene: Scene) -> bool:
+def _visible(hand: _Hand, scene: SimulatedScene) -> bool:
     """Would MediaPipe report this hand: in the image, not hidden by the table, big enough."""
     cam = scene.camera
     px, front = cam.project(hand.world)
@@ -833,7 +835,7 @@ def _mediapipe_noise(px: Array, rng: np.random.Generator, cfg: SimConfig) -> tup
 
 
 def simulate_frame(
-    scene: Scene,
+    scene: SimulatedScene,
     frame: int,
     rng: np.random.Generator,
     cfg: SimConfig,
@@ -850,7 +852,9 @@ def simulate_frame(
     return _observe(scene, frame, hands, rng, cfg, shapes, shape_pool)
 
 
-def _frame_hands(scene: Scene, rng: np.random.Generator, cfg: SimConfig) -> list[_Hand] | None:
+def _frame_hands(
+    scene: SimulatedScene, rng: np.random.Generator, cfg: SimConfig
+) -> list[_Hand] | None:
     person = scene.person
     n = len(scene.objects)
     types = [t for t, _ in FRAME_TYPES if n >= t.count("point")]
@@ -911,7 +915,7 @@ def _frame_hands(scene: Scene, rng: np.random.Generator, cfg: SimConfig) -> list
 
 
 def _observe(
-    scene: Scene,
+    scene: SimulatedScene,
     frame: int,
     hands: list[_Hand],
     rng: np.random.Generator,
@@ -1023,7 +1027,7 @@ HARD_PLACEMENTS = ("air", "reach", "pregrasp", "hold", "raised")
 MAX_AIM_TURN_DEG = 60.0
 
 
-def _box_centre(cam: Camera, obj: SceneObject) -> Array:
+def _box_centre(cam: Camera, obj: SimulatedObject) -> Array:
     corners, _ = cam.project(obj.corners())
     out: Array = (corners.min(0) + corners.max(0)) / 2
     return out
@@ -1072,7 +1076,7 @@ def _detection(
     return ObjectRecord(label=label, centroid=((x0 + x1) / 2, (y0 + y1) / 2), box=(x0, y0, x1, y1))
 
 
-def _spurious(scene: Scene, rng: np.random.Generator, cfg: SimConfig) -> ObjectRecord:
+def _spurious(scene: SimulatedScene, rng: np.random.Generator, cfg: SimConfig) -> ObjectRecord:
     """A false detection: a patch of the table or of the person's clothes taken for an object."""
     cam = scene.camera
     for _ in range(100):
@@ -1155,7 +1159,7 @@ def tag_sample(sample: Sample) -> Sample:
 
 def generate(
     cfg: SimConfig, shapes: HandShapes | None = None, *, only: Iterable[int] | None = None
-) -> tuple[list[Scene], list[Sample], Split]:
+) -> tuple[list[SimulatedScene], list[Sample], Split]:
     """The whole dataset: ``cfg.n_scenes`` scenes of ``cfg.frames_per_scene`` frames and the split,
     then ``cfg.extra_train_scenes`` more (ids after the protocol's) for training only.
 

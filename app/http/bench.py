@@ -3,7 +3,7 @@
 - ``POST /_bench/features``: parse and validate the keypoints body and compute the features, no
   model: the ceiling any /predict can approach;
 - ``POST /_bench/direct``: what ``POST /predict`` does for that body (the same model choice,
-  scene, ranking and response), with the model run per request in the handler itself, no queue
+  observation, ranking and response), with the model run per request in the handler itself, no queue
   and no thread: what the batching queue is measured against.
 """
 
@@ -17,26 +17,34 @@ from fastapi import APIRouter, Request, Response
 from app.http.deps import state_of
 from app.http.requests import loads
 from app.inference.batches import Job, batch_features, batch_function
-from app.scene import Scene, build_scene, new_timings, objects_from_request, response
+from app.observation import (
+    Observation,
+    build_observation,
+    new_timings,
+    objects_from_request,
+    response,
+)
 from app.schemas import PredictRequest
 from app.state import ServiceState
 
 router = APIRouter(include_in_schema=False)
 
 
-async def _scene(request: Request, state: ServiceState) -> tuple[PredictRequest, Scene]:
+async def _observation(request: Request, state: ServiceState) -> tuple[PredictRequest, Observation]:
     req = PredictRequest.model_validate(loads(await request.body(), "the body"))
     objects = objects_from_request(req.objects, state.settings)
     hands = [(h.landmarks, h.handedness) for h in req.hands]
-    return req, build_scene(req.image.width, req.image.height, objects, hands, state.settings)
+    return req, build_observation(req.image.width, req.image.height, objects, hands, state.settings)
 
 
 @router.post("/_bench/features")
 async def features(request: Request) -> Response:
     state = state_of(request)
     state.serving()  # as /predict does
-    _, scene = await _scene(request, state)
-    batch = batch_features([Job(scene)])  # the model's inputs, as the batch function makes them
+    _, observation = await _observation(request, state)
+    batch = batch_features(
+        [Job(observation)]
+    )  # the model's inputs, as the batch function makes them
     return Response(b'{"hands": %d}' % len(batch.pose), media_type="application/json")
 
 
@@ -46,8 +54,8 @@ async def direct(request: Request) -> Response:
     start = time.perf_counter()
     state = state_of(request)
     pipeline = state.serving()
-    req, scene = await _scene(request, state)
+    req, observation = await _observation(request, state)
     model = pipeline.predictor.model(req.model)
-    ((scores, took),) = batch_function(model)([Job(scene)])
-    out = response(scene, model, scores, req.top_k, start, new_timings(inference=took * 1e3))
+    ((scores, took),) = batch_function(model)([Job(observation)])
+    out = response(observation, model, scores, req.top_k, start, new_timings(inference=took * 1e3))
     return Response(orjson.dumps(out), media_type="application/json")

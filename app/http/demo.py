@@ -17,9 +17,9 @@ from pathlib import Path
 import orjson
 from fastapi import APIRouter, Response
 
+from app.access import DEMO_FILES
 from app.errors import ServiceError
-from app.hand_topology import BONES
-from app.http.auth import DEMO_FILES
+from app.hands.topology import BONES
 from app.http.deps import StateDep
 
 DEMO_DIR = Path(__file__).resolve().parent.parent / "demo"

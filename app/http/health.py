@@ -88,7 +88,7 @@ async def info(state: StateDep) -> InfoResponse:
         default_model=s.default_model,
         models=models,
         hands=HandsInfo(
-            detector=state.hands.name if state.hands is not None else s.hands,
+            models=state.hands.files if state.hands is not None else [],
             providers=state.hands.providers if state.hands is not None else [],
             max_hands=s.max_hands,
             handedness="the person's own hand, as they would name it",

@@ -17,7 +17,7 @@ from app.features import FeatureBatch, encode_batch
 from app.inference.calibration import baseline_logits, batch_probabilities, probabilities
 from app.inference.engine import BaselineEngine, LoadedModel, MMITFEngine
 from app.inference.tensors import Signature, token_axes
-from app.scene import HandScores, Scene
+from app.observation import HandScores, Observation
 
 log = logging.getLogger("mmitf")
 
@@ -26,7 +26,7 @@ log = logging.getLogger("mmitf")
 class Job:
     """One request's hands for one model: the batching queue's item (its size: the hands)."""
 
-    scene: Scene
+    observation: Observation
 
 
 _I = TypeVar("_I")
@@ -50,17 +50,17 @@ TensorResult = tuple[dict[str, npt.NDArray[Any]], float]  # the outputs, the inf
 
 def batch_features(jobs: Sequence[Job]) -> FeatureBatch:
     """Every hand of the jobs as one padded batch: ``encode_batch`` once for all of them."""
-    pairs = [(job.scene, h) for job in jobs for h in job.scene.hands]
-    n_max = max(len(scene.objects) for scene, _ in pairs)
+    pairs = [(job.observation, h) for job in jobs for h in job.observation.hands]
+    n_max = max(len(observation.objects) for observation, _ in pairs)
     landmarks = np.stack([h.landmarks for _, h in pairs])
     centroids = np.zeros((len(pairs), n_max, 2))
     counts = np.zeros(len(pairs), dtype=np.int64)
     sizes = np.empty((len(pairs), 2))
-    for k, (scene, _) in enumerate(pairs):
-        n = len(scene.objects)
-        centroids[k, :n] = scene.centroids
+    for k, (observation, _) in enumerate(pairs):
+        n = len(observation.objects)
+        centroids[k, :n] = observation.centroids
         counts[k] = n
-        sizes[k] = (scene.width, scene.height)
+        sizes[k] = (observation.width, observation.height)
     return encode_batch(landmarks, centroids, counts, sizes, margin=None)  # checked already
 
 
@@ -69,17 +69,17 @@ def _mmitf_batch(engine: MMITFEngine, temperature: float) -> Callable[[list[Job]
         t = time.perf_counter()
         scores, logits = engine.run(batch_features(jobs))
         took = time.perf_counter() - t
-        counts = [len(job.scene.objects) + 1 for job in jobs for _ in job.scene.hands]
+        counts = [len(job.observation.objects) + 1 for job in jobs for _ in job.observation.hands]
         # one pass over the batch, each hand's row then cut to its own tokens
         scores64 = scores.astype(np.float64)
         probs = batch_probabilities(logits, counts, temperature)
         out: list[Scored] = []
         k = 0
         for job in jobs:
-            tokens = len(job.scene.objects) + 1
+            tokens = len(job.observation.objects) + 1
             per = [HandScores(scores64[r, :tokens], probs[r, :tokens])
-                   for r in range(k, k + len(job.scene.hands))]  # fmt: skip
-            k += len(job.scene.hands)
+                   for r in range(k, k + len(job.observation.hands))]  # fmt: skip
+            k += len(job.observation.hands)
             out.append((per, took))
         return out
 
@@ -91,17 +91,17 @@ def _baseline_batch(
 ) -> Callable[[list[Job]], list[Scored]]:
     def run(jobs: list[Job]) -> list[Scored]:
         t = time.perf_counter()
-        landmarks = [h.landmarks for job in jobs for h in job.scene.hands]
-        centroids = [job.scene.centroids for job in jobs for _ in job.scene.hands]
+        landmarks = [h.landmarks for job in jobs for h in job.observation.hands]
+        centroids = [job.observation.centroids for job in jobs for _ in job.observation.hands]
         scores = engine.scores(np.stack(landmarks), centroids)
         took = time.perf_counter() - t
         out: list[Scored] = []
         k = 0
         for job in jobs:
             per = [HandScores(s, probabilities(baseline_logits(s), temperature))
-                   for s in scores[k : k + len(job.scene.hands)]]  # fmt: skip
+                   for s in scores[k : k + len(job.observation.hands)]]  # fmt: skip
             out.append((per, took))
-            k += len(job.scene.hands)
+            k += len(job.observation.hands)
         return out
 
     return run

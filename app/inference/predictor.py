@@ -34,7 +34,7 @@ from app.inference.engine import LoadedModel, manifest_default
 from app.inference.faults import with_faults
 from app.inference.tensors import Signature, graph_signature, token_axes
 from app.inference.worker import Worker
-from app.scene import Scene, SceneObject, build_scene
+from app.observation import Observation, ObservedObject, build_observation
 from app.settings import Settings
 
 log = logging.getLogger("mmitf")
@@ -67,7 +67,7 @@ class Predictor:
                 max_queue=settings.max_queue,
                 max_queue_wait_ms=settings.max_queue_wait_ms or None,
                 stall_s=settings.stall_s,
-                size_of=lambda job: max(1, len(job.scene.hands)),
+                size_of=lambda job: max(1, len(job.observation.hands)),
                 worker=self._worker,
                 observer=observer(name) if observer else None,
             )
@@ -95,21 +95,21 @@ class Predictor:
         await asyncio.gather(*(q.stop(drain_s) for q in self.all_queues()))
         self._worker.close()
 
-    def _probe_scene(self) -> Scene:
+    def _probe(self) -> Observation:
         lm = np.tile([[100.0, 100.0]], (21, 1)) + np.arange(21, dtype=np.float64)[:, None]
-        return build_scene(
+        return build_observation(
             640,
             480,
-            [SceneObject(0, None, (320.0, 240.0), None, None, "client")],
+            [ObservedObject(0, None, (320.0, 240.0), None, None, "client")],
             [(lm, None)],
             self.settings,
         )
 
     def warm_up(self) -> None:
         """One inference per model, so the first request does not pay for lazy initialisation."""
-        scene = self._probe_scene()
+        observation = self._probe()
         for m in self.models.values():
-            batch_function(m)([Job(scene)])
+            batch_function(m)([Job(observation)])
 
     async def recheck(self, timeout_s: float = 1.0) -> None:
         """Run one small batch through each model whose last batch raised, so that a service
@@ -119,11 +119,11 @@ class Predictor:
         if not failing or now - self._rechecked < 1.0:  # /readyz is open: no more than this
             return
         self._rechecked = now
-        scene = self._probe_scene()
+        observation = self._probe()
         deadline = time.monotonic() + timeout_s
         for q in failing:
             try:
-                await q.submit(Job(scene), deadline=deadline)
+                await q.submit(Job(observation), deadline=deadline)
             except Exception:  # still failing (or refused): the trouble stays
                 continue
 
@@ -164,15 +164,15 @@ class Predictor:
         return self.models[key]
 
     async def score(
-        self, name: str, scene: Scene, deadline: float, gone: Gone | None = None
+        self, name: str, observation: Observation, deadline: float, gone: Gone | None = None
     ) -> Scored:
         """Every hand's scores (objects, then the non-object token), and the inference time.
 
         ``gone`` resolves when the client disconnects: the request is then withdrawn from the
         queue (never run) and :class:`ClientGone` raised, for there is nobody to answer."""
-        if not scene.hands:
+        if not observation.hands:
             return [], 0.0
-        return cast(Scored, await queued(self.queues[name], Job(scene), deadline, gone))
+        return cast(Scored, await queued(self.queues[name], Job(observation), deadline, gone))
 
     async def infer_tensors(
         self, name: str, tensors: dict[str, npt.NDArray[Any]], deadline: float,
@@ -205,7 +205,7 @@ async def queued(
     q: batcher.Batcher[Any, Any], item: Any, deadline: float | None, gone: Gone | None
 ) -> Any:
     """``item`` through its queue; the queue's refusals and failures as the service's errors
-    (the transformer's queues and the hand models', :mod:`app.vision.hand_batches`)."""
+    (the transformer's queues and the hand models', :mod:`app.hands.batched`)."""
     try:
         waits = q.busy or q.queued_units > 0  # an idle queue runs it at once: nothing to watch
         future = q.submit(item, deadline=deadline)

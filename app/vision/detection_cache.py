@@ -32,8 +32,8 @@ import numpy as np
 import numpy.typing as npt
 
 if TYPE_CHECKING:  # the pipeline owns a SceneCache; only these types are needed here
-    from app.scene import FloatArray, SceneObject
-    from app.vision.finders import ObjectFinder
+    from app.observation import FloatArray, ObservedObject
+    from app.vision.object_finder import ObjectFinder
 
 THUMB = (64, 48)  # width, height of the change-detection thumbnail
 MATCH_IOU = 0.3
@@ -85,8 +85,8 @@ def iou(a: Sequence[float], b: Sequence[float]) -> float:
 
 
 def match(
-    previous: Sequence[SceneObject], found: Sequence[SceneObject], next_index: int
-) -> tuple[list[SceneObject], int]:
+    previous: Sequence[ObservedObject], found: Sequence[ObservedObject], next_index: int
+) -> tuple[list[ObservedObject], int]:
     """``found`` with stable indices: a match in ``previous`` (same label, IoU ≥ ``MATCH_IOU``,
     best pairs first) keeps its index, the rest get fresh ones. Sorted by index."""
     pairs = sorted(
@@ -117,14 +117,14 @@ def match(
 
 
 @dataclass
-class SceneObjects:
+class SceneDetections:
     """One scene's detections and the background re-detection."""
 
     finder: ObjectFinder
     refresh_s: float
     change_threshold: float
     queries: tuple[str, ...] | None = None
-    objects: list[SceneObject] | None = None  # None until the first detection completes
+    objects: list[ObservedObject] | None = None  # None until the first detection completes
     detected_at: float = 0.0
     detections: int = 0
     next_index: int = 0
@@ -143,7 +143,7 @@ class SceneObjects:
         rgb: npt.NDArray[np.uint8],
         hands: Sequence[FloatArray],
         queries: Sequence[str] | None = None,
-    ) -> list[SceneObject] | None:
+    ) -> list[ObservedObject] | None:
         """The scene's current objects for this frame (``None``: the first detection has not
         finished); starts a background re-detection when one is due. Never waits."""
         wanted = tuple(queries) if queries else None
@@ -151,7 +151,7 @@ class SceneObjects:
             self._start(rgb, hands, wanted)
         return self.objects
 
-    async def wait(self, timeout: float | None = None) -> list[SceneObject] | None:
+    async def wait(self, timeout: float | None = None) -> list[ObservedObject] | None:
         """The objects once the running (or first) detection has finished."""
         if self.running:
             with contextlib.suppress(TimeoutError):
@@ -229,12 +229,12 @@ class SceneCache:
         self.finder = finder
         self.refresh_s, self.change_threshold = refresh_s, change_threshold
         self.capacity = capacity
-        self._scenes: OrderedDict[str, SceneObjects] = OrderedDict()
+        self._scenes: OrderedDict[str, SceneDetections] = OrderedDict()
 
-    def new(self) -> SceneObjects:
-        return SceneObjects(self.finder, self.refresh_s, self.change_threshold)
+    def new(self) -> SceneDetections:
+        return SceneDetections(self.finder, self.refresh_s, self.change_threshold)
 
-    def get(self, key: str) -> SceneObjects:
+    def get(self, key: str) -> SceneDetections:
         scene = self._scenes.get(key)
         if scene is None:
             scene = self._scenes[key] = self.new()

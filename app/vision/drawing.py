@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from app.hand_topology import BONES
+from app.hands.topology import BONES
 
 POINTING = (40, 200, 60)  # RGB
 RESTING = (170, 170, 170)

@@ -1,4 +1,4 @@
-"""The scene model: a frame's objects and hands, checked, and the answer built from a model's
+"""The observation model: a frame's objects and hands, checked, and the answer built from a model's
 scores (the ranked objects, the target, ``POST /predict``'s response).
 
 Owns the request-side checks that need the limits (too many hands or objects, landmark shapes,
@@ -13,10 +13,11 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
+from pydantic import TypeAdapter, ValidationError
 
-from app.errors import InvalidInput
+from app.errors import InvalidInput, _describe
 from app.features import NUM_LANDMARKS, FeatureError, check_coordinates
-from app.schemas import ObjectIn
+from app.schemas import ObjectIn, PredictRequest
 from app.settings import Settings
 
 if TYPE_CHECKING:
@@ -26,7 +27,7 @@ FloatArray = npt.NDArray[np.float64]
 
 
 @dataclass(frozen=True)
-class SceneObject:
+class ObservedObject:
     """An object of the frame as the response reports it."""
 
     index: int
@@ -50,17 +51,37 @@ class Hand:
 
 
 @dataclass(frozen=True)
-class Scene:
+class Observation:
     """What a frame holds, checked and ready for the model."""
 
     width: int
     height: int
-    objects: list[SceneObject]
+    objects: list[ObservedObject]
     centroids: FloatArray  # (N, 2)
     hands: list[Hand]
 
 
-def objects_from_request(objects: Sequence[ObjectIn], settings: Settings) -> list[SceneObject]:
+_OBJECTS = TypeAdapter(list[ObjectIn])
+
+
+def keypoints_request(doc: Any) -> PredictRequest:
+    """A keypoints request (``POST /predict``'s JSON body, however it came: a request's, a
+    stream's message, the keypoints model's tensors), checked: a 422 naming what is wrong."""
+    try:
+        return PredictRequest.model_validate(doc)
+    except ValidationError as exc:
+        raise InvalidInput(_describe(exc.errors())) from exc
+
+
+def objects_in(doc: Any) -> list[ObjectIn]:
+    """A request's objects (the JSON list of ``{label, centroid | box}``), checked: a 422."""
+    try:
+        return _OBJECTS.validate_python(doc)
+    except ValidationError as exc:
+        raise InvalidInput(f"objects: {_describe(exc.errors())}") from exc
+
+
+def objects_from_request(objects: Sequence[ObjectIn], settings: Settings) -> list[ObservedObject]:
     if len(objects) > settings.max_objects:
         raise InvalidInput(
             f"{len(objects)} objects sent; at most {settings.max_objects} are served "
@@ -75,19 +96,19 @@ def objects_from_request(objects: Sequence[ObjectIn], settings: Settings) -> lis
         else:
             assert o.centroid is not None
             centroid = o.centroid
-        out.append(SceneObject(i, o.label, centroid, o.box, None, "client"))
+        out.append(ObservedObject(i, o.label, centroid, o.box, None, "client"))
     return out
 
 
-def build_scene(
+def build_observation(
     width: int,
     height: int,
-    objects: list[SceneObject],
+    objects: list[ObservedObject],
     hands: Sequence[tuple[Sequence[Sequence[float]] | FloatArray, str | None]],
     settings: Settings,
     *,
     detected: bool = False,
-) -> Scene:
+) -> Observation:
     """Check a frame's hands and objects (422 on anything unusable); the features themselves are
     computed for a whole batch at once, in the batch function. ``detected``: the hands are
     MediaPipe's, found in the frame, so only the objects are checked against the image: a hand
@@ -117,7 +138,7 @@ def build_scene(
         )
     except FeatureError as exc:
         raise InvalidInput(str(exc), code="invalid_coordinates") from exc
-    return Scene(width, height, objects, centroids, checked)
+    return Observation(width, height, objects, centroids, checked)
 
 
 @dataclass(frozen=True)
@@ -130,12 +151,14 @@ class HandScores:
     probabilities: FloatArray  # (N + 1,)
 
 
-def rank(scene: Scene, scored: Sequence[HandScores], top_k: int | None) -> list[dict[str, Any]]:
+def rank(
+    observation: Observation, scored: Sequence[HandScores], top_k: int | None
+) -> list[dict[str, Any]]:
     """The response's hands: objects ranked by score, the top token as the answer."""
-    n = len(scene.objects)
-    objects = scene.objects
+    n = len(observation.objects)
+    objects = observation.objects
     out = []
-    for i, (hand, s) in enumerate(zip(scene.hands, scored, strict=True)):
+    for i, (hand, s) in enumerate(zip(observation.hands, scored, strict=True)):
         values = s.scores.tolist()
         probs = s.probabilities.tolist()
         entries = [{"index": o.index, "label": o.label, "score": values[j],
@@ -168,19 +191,19 @@ def new_timings(**given: float) -> dict[str, float]:
 
 
 def response(
-    scene: Scene,
+    observation: Observation,
     chosen: LoadedModel,
     scores: Sequence[HandScores],
     top_k: int | None,
     start: float,
     timings: dict[str, float],
 ) -> dict[str, Any]:
-    """The ``POST /predict`` response for a scored scene."""
+    """The ``POST /predict`` response for a scored observation."""
     timings["total"] = ms(time.perf_counter() - start)
     return {
-        "image": {"width": scene.width, "height": scene.height},
-        "objects": [o.as_json() for o in scene.objects],
-        "hands": rank(scene, scores, top_k),
+        "image": {"width": observation.width, "height": observation.height},
+        "objects": [o.as_json() for o in observation.objects],
+        "hands": rank(observation, scores, top_k),
         "model": {"name": chosen.name, "version": chosen.version},
         "timings_ms": timings,
     }

@@ -2,7 +2,7 @@
 
 Written from the models' published behaviour (MediaPipe's hand tracking graphs, the model card's
 inputs and outputs) and checked against mediapipe 0.10.21 on real photos and frames
-(``tests/test_hand_tracker.py``, ``bench/hands.py``):
+(``tests/test_hand_tracking.py``):
 
 - the palm detector sees the whole frame letterboxed into 192 × 192 (RGB in [0, 1], black bars);
   its 2016 outputs are offsets from SSD anchors (:func:`palm_anchors`), decoded to a box and seven

@@ -1,6 +1,6 @@
-"""Hands in frames one at a time, in the calling thread: :class:`HandDetector`, for the command
-line, training and the benchmarks. The service runs the same tracker (:mod:`app.vision.tracker`)
-through its batching queues (:mod:`app.vision.hand_batches`) instead."""
+"""Hands in frames one at a time, in the calling thread: :class:`HandLandmarker`, for the command
+line, training and the benchmarks. The service runs the same tracking (:mod:`app.hands.tracking`)
+through its batching queues (:mod:`app.hands.batched`) instead."""
 
 from __future__ import annotations
 
@@ -11,13 +11,15 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
+from app.hands.geometry import Palm, Region
+from app.hands.models import DetectedHand, HandModels, Image, Reading
+from app.hands.tracking import HandTrack, find_hands
 from app.inference.engine import CPU
-from app.vision.tracker import DetectedHand, DirectRunner, HandModels, Track, find_hands
 
-__all__ = ["DetectedHand", "HandDetector", "detector_for", "read_rgb"]
+__all__ = ["DetectedHand", "HandLandmarker", "read_rgb"]
 
 
-class HandDetector:
+class HandLandmarker:
     """MediaPipe's hand models on ONNX Runtime (``weights/hands/``). ``tracking=False`` treats
     every frame as a new photo; ``tracking=True`` follows hands from frame to frame (one instance
     per video), and while it tracks a hand looks for more on every ``palm_every``-th frame."""
@@ -41,8 +43,7 @@ class HandDetector:
             min_score=min_detection_confidence,
             providers=providers,
         )
-        self._runner = DirectRunner(self.models)
-        self.track = Track(max_hands, palm_every if tracking else 1, follows=tracking)
+        self.track = HandTrack(max_hands, palm_every if tracking else 1, follows=tracking)
 
     @property
     def palm_every(self) -> int:
@@ -57,34 +58,25 @@ class HandDetector:
         """Frames on which the palm detector ran and found a palm."""
         return self.track.palm_frames
 
+    # how find_hands runs the models here (app.hands.tracking.ModelRunner): one input at a time
+    async def palms(self, rgb: Image, deadline: float | None) -> list[Palm]:
+        return self.models.palms([rgb])[0]
+
+    async def landmarks(self, rgb: Image, region: Region, deadline: float | None) -> Reading:
+        return self.models.landmarks([(rgb, region)])[0]
+
     def detect(self, rgb: npt.NDArray[np.uint8]) -> list[DetectedHand]:
         """Hands in an RGB image (H, W, 3), uint8."""
-        return asyncio.run(find_hands(self._runner, rgb, self.track))
+        return asyncio.run(find_hands(self, rgb, self.track))
 
     def close(self) -> None:
         """Nothing to give back (the sessions go with the object); here for ``with``."""
 
-    def __enter__(self) -> HandDetector:
+    def __enter__(self) -> HandLandmarker:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-def detector_for(hands: str | None = None, **options: object) -> HandDetector:
-    """A :class:`HandDetector` on what ``hands`` names (``MMITF_HANDS`` when ``None``): ``onnx``,
-    or ``mediapipe``, the old path's :class:`app.vision.mediapipe_hands.MediaPipeHandDetector`
-    (the same constructor and ``detect``), so that ``MMITF_HANDS=mediapipe mmitf evaluate``
-    scores the real photos on MediaPipe's own runtime for comparison."""
-    if hands is None:
-        from app.settings import Settings
-
-        hands = Settings().hands
-    if hands == "mediapipe":
-        from app.vision.mediapipe_hands import MediaPipeHandDetector
-
-        return MediaPipeHandDetector(**options)  # type: ignore[arg-type,return-value]
-    return HandDetector(**options)  # type: ignore[arg-type]
 
 
 def read_rgb(path: str) -> npt.NDArray[np.uint8]:
