@@ -2,25 +2,27 @@
 
     ServiceError                      (JSON body {"error": {"code", "message", "request_id"}})
     ├── BadRequest          400       the body is not JSON, or not the JSON it should be
-    ├── Unauthorized        401       no valid API key (app/http/auth.py)
+    ├── Unauthorized        401       no valid API key (app/access.py)
     ├── PayloadTooLarge     413       body, image or pixel count over a limit
     ├── UnsupportedMedia    415       a content type the route does not take
     ├── InvalidInput        422       well-formed but unusable: wrong landmark count, NaN, ...
-    ├── TooManyRequests     429       over a rate limit (app/http/auth.py; Retry-After)
+    ├── TooManyRequests     429       over a rate or stream limit (app/access.py; Retry-After)
     ├── Unavailable         503       not ready, draining, or the queue is full (Retry-After)
     └── DeadlineExceeded    504       the request's deadline passed before it was served
 
 Library errors are translated into these where they arise: ``FeatureError`` in
-``app/scene.py``, the batcher's in ``app/inference/predictor.py``. How an error is answered, on
-each protocol, is ``app/http/errors.py``'s one decision.
+``app/observation.py``, the batcher's in ``app/inference/predictor.py``. How an error is
+answered, on each protocol, is ``app/rendering.py``'s one decision.
 """
 
 from __future__ import annotations
 
 import contextvars
+import math
 from typing import Any
 
-# the running request's id (app/http/auth.py sets it): in every error body and log line
+# the running request's id (each transport sets it: app/access.py makes it): in every error body
+# and log line
 request_id: contextvars.ContextVar[str | None] = contextvars.ContextVar("request_id", default=None)
 
 
@@ -55,6 +57,21 @@ class BadRequest(ServiceError):
     code = "bad_request"
 
 
+class Unauthorized(ServiceError):
+    status = 401
+    code = "unauthorized"
+
+    def __init__(self) -> None:
+        # one message for a missing, malformed or wrong key: nothing says which it was
+        super().__init__(
+            "a valid API key is needed: send it as `Authorization: Bearer <key>` or "
+            "`X-API-Key: <key>`"
+        )
+
+    def headers(self) -> dict[str, str]:
+        return {"WWW-Authenticate": 'Bearer realm="mmitf"'}
+
+
 class PayloadTooLarge(ServiceError):
     status = 413
     code = "too_large"
@@ -68,6 +85,18 @@ class UnsupportedMedia(ServiceError):
 class InvalidInput(ServiceError):
     status = 422
     code = "invalid_input"
+
+
+class TooManyRequests(ServiceError):
+    status = 429
+    code = "rate_limited"
+
+    def __init__(self, message: str, retry_after_s: float, *, code: str | None = None) -> None:
+        super().__init__(message, code=code)
+        self.retry_after_s = max(1, math.ceil(retry_after_s))
+
+    def headers(self) -> dict[str, str]:
+        return {"Retry-After": str(self.retry_after_s)}
 
 
 class Unavailable(ServiceError):

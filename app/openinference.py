@@ -17,15 +17,15 @@ from typing import Any, Literal
 
 import numpy as np
 import orjson
-from pydantic import TypeAdapter, ValidationError
 
-from app.errors import BadRequest, InvalidInput, ServiceError, _describe
+from app.errors import BadRequest, ServiceError
 from app.inference import tensors as oip
 from app.inference.engine import LoadedModel
-from app.pipeline import Pipeline
+from app.observation import keypoints_request as checked_keypoints
+from app.observation import objects_in
+from app.pipeline import ImageRequest, Pipeline
 from app.schemas import ObjectIn, PredictRequest
 from app.state import ServiceState
-from app.vision.tracker import Track
 
 SERVER_NAME = "mmitf"
 EXTENSIONS = ["binary_tensor_data"]  # HTTP's; gRPC carries raw tensors in its messages
@@ -130,24 +130,34 @@ async def infer(
     tensors: dict[str, np.ndarray[Any, Any]],
     deadline: float,
     gone: Any = None,
-    track: Track | None = None,
 ) -> tuple[dict[str, np.ndarray[Any, Any]], dict[str, Any] | None]:
     """The outputs for tensors already checked against ``target.signature``, and for the
     keypoints and image kinds ``POST /predict``'s answer they come from (a stream's events are
-    made from it). ``track``: an image stream's hands, followed from frame to frame."""
+    made from it)."""
     if target.kind == "keypoints":
         req = keypoints_request(tensors)
         answer = await pipeline.predict_keypoints(req, target.model.name, deadline, gone)
-        outputs = answer_tensors(answer)
-        return {k: outputs[k] for k in ("scores", "probabilities")}, answer
+        return outputs(target, answer, None), answer
     if target.kind == "image":
         data = tensors["image"].reshape(-1)[0]
-        answer = await pipeline.predict_image(
-            data, image_objects(tensors), None, target.model.name, deadline, gone, track=track
-        )
-        return answer_tensors(answer), answer
+        image = ImageRequest(data, image_objects(tensors), model=target.model.name)
+        answer = await pipeline.predict_image(image, deadline, gone)
+        return outputs(target, answer, None), answer
     results, _ = await pipeline.predictor.infer_tensors(target.model.name, tensors, deadline, gone)
     return results, None
+
+
+def outputs(
+    target: V2Model, answer: dict[str, Any] | None, results: dict[str, np.ndarray[Any, Any]] | None
+) -> dict[str, np.ndarray[Any, Any]]:
+    """A model's outputs: a graph's ``results``; the keypoints and image kinds' from
+    ``POST /predict``'s ``answer`` (the keypoints kind's are its first two)."""
+    if target.kind == "graph":
+        assert results is not None
+        return results
+    assert answer is not None
+    made = answer_tensors(answer)
+    return made if target.kind == "image" else {k: made[k] for k in ("scores", "probabilities")}
 
 
 def keypoints_request(tensors: dict[str, np.ndarray[Any, Any]]) -> PredictRequest:
@@ -158,13 +168,7 @@ def keypoints_request(tensors: dict[str, np.ndarray[Any, Any]]) -> PredictReques
         "hands": [{"landmarks": lm} for lm in tensors["landmarks"].tolist()],
         "objects": [{"centroid": c} for c in tensors["centroids"].tolist()],
     }
-    try:
-        return PredictRequest.model_validate(doc)
-    except ValidationError as exc:
-        raise InvalidInput(_describe(exc.errors())) from exc
-
-
-_OBJECTS = TypeAdapter(list[ObjectIn])
+    return checked_keypoints(doc)
 
 
 def image_objects(tensors: dict[str, np.ndarray[Any, Any]]) -> list[ObjectIn] | None:
@@ -178,10 +182,7 @@ def image_objects(tensors: dict[str, np.ndarray[Any, Any]]) -> list[ObjectIn] | 
         doc = [{"box": b} for b in tensors["boxes"].tolist()]
     else:
         return None
-    try:
-        return _OBJECTS.validate_python(doc)
-    except ValidationError as exc:
-        raise InvalidInput(_describe(exc.errors())) from exc
+    return objects_in(doc)
 
 
 def answer_tensors(answer: dict[str, Any]) -> dict[str, np.ndarray[Any, Any]]:

@@ -61,6 +61,7 @@ async def start(state: ServiceState, version: str) -> Any:
     from app.grpc.health import HealthService
     from app.grpc.reflection import V1, V1ALPHA, ReflectionService
     from app.grpc.service import SERVICE, InferenceService
+    from app.grpc.status import streaming, unary
     from app.grpc.stream import model_stream_infer
 
     limit = settings.max_body_bytes
@@ -85,7 +86,7 @@ async def start(state: ServiceState, version: str) -> Any:
     health = HealthService(state)
     reflection = ReflectionService([SERVICE, HEALTH])
     info = grpc.stream_stream_rpc_method_handler(
-        reflection.info,
+        streaming(state, f"/{V1}/ServerReflectionInfo", reflection.info),
         request_deserializer=reflection_pb2.ServerReflectionRequest.FromString,
         response_serializer=_serialize,
     )
@@ -96,12 +97,12 @@ async def start(state: ServiceState, version: str) -> Any:
                 HEALTH,
                 {
                     "Check": grpc.unary_unary_rpc_method_handler(
-                        health.check,
+                        unary(state, f"/{HEALTH}/Check", health.check),
                         request_deserializer=health_pb2.HealthCheckRequest.FromString,
                         response_serializer=_serialize,
                     ),
                     "Watch": grpc.unary_stream_rpc_method_handler(
-                        health.watch,
+                        streaming(state, f"/{HEALTH}/Watch", health.watch),
                         request_deserializer=health_pb2.HealthCheckRequest.FromString,
                         response_serializer=_serialize,
                     ),

@@ -3,8 +3,9 @@ service's own event loop, through the same models, batching queues, admission, d
 limits as HTTP ``/v2`` (:mod:`app.openinference` decides what a name means and answers it).
 
 A call's deadline is its gRPC deadline when it has one, else the request's
-``parameters["timeout"]`` (µs), else ``MMITF_DEADLINE_MS``. A call the client cancels while it
-waits gives up its place in the queue, as an HTTP request whose client disconnects does.
+``parameters["timeout"]`` (µs), else ``MMITF_DEADLINE_MS`` (:mod:`app.admission`). A call the
+client cancels while it waits gives up its place in the queue, as an HTTP request whose client
+disconnects does.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import asyncio
 from typing import Any
 
 from app import openinference as v2
+from app.admission import admit
 from app.errors import ServiceError
 from app.gone import Gone
 from app.grpc import inference_pb2 as pb
@@ -95,15 +97,16 @@ class InferenceService:
         return response
 
     async def model_infer(self, request: Any, context: Any) -> Any:
-        """Admitted before its tensors are read (a refusal costs little under overload), then
-        served as HTTP's infer is."""
-        target = v2.resolve(self.state, request.model_name, request.model_version)
-        pipeline = self.state.serving()
-        own_ms = deadline_ms(context)
-        deadline = pipeline.deadline(own_ms)
-        pipeline.predictor.admit(target.model.name, 1, deadline, tensors=target.tensors)
+        """Admitted before its tensors are read (:mod:`app.admission`), then served as HTTP's
+        infer is."""
+        state = self.state
+        target = v2.resolve(state, request.model_name, request.model_version)
+        admitted = admit(
+            state, target.model.name, tensors=target.tensors, own_ms=deadline_ms(context)
+        )
         req = tensors.parse(request, target.signature)
-        if own_ms is None and req.timeout_ms is not None:
-            deadline = pipeline.deadline(req.timeout_ms)
-        results, _ = await v2.infer(pipeline, target, req.tensors, deadline, cancelled(context))
+        admitted = admitted.with_timeout(req.timeout_ms)  # the call's deadline, when set, wins
+        results, _ = await v2.infer(
+            admitted.pipeline, target, req.tensors, admitted.deadline, cancelled(context)
+        )
         return tensors.encode(target.name, target.version, req, results, target.signature)

@@ -1,60 +1,32 @@
-"""The service's errors as gRPC status codes, and its keys, rate limits and request ids for gRPC
-calls (the HTTP side's :class:`app.http.auth.Guard` does the checking: one check of a key).
-
-A :class:`~app.errors.ServiceError` ends the call with the code its HTTP status stands for, the
-same message, and trailing metadata: ``x-request-id``, and on a refusal worth retrying
-``retry-after`` (seconds, as HTTP's header) and ``grpc-retry-pushback-ms`` (gRPC's own retry
-hint, gRFC A6). Overload and rate limits are ``RESOURCE_EXHAUSTED``; not ready and draining
-``UNAVAILABLE``.
-"""
+"""A gRPC call's side of the service's rules: its metadata and peer handed to the access policy
+(:mod:`app.access`), its errors ended as :func:`app.rendering.grpc_status` renders them, its
+deadline read for the admission (:mod:`app.admission`), and its answer counted in the request
+metrics. :func:`unary` wraps every unary handler so."""
 
 from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Awaitable, Callable
-from typing import Any
+from collections.abc import AsyncIterator, Awaitable, Callable
+from typing import Any, NoReturn
 
 import grpc
 
+from app.access import Caller
 from app.errors import ServiceError, request_id
-from app.http.auth import TooManyRequests, Unauthorized, presented_key
+from app.rendering import GRPC_CODES, grpc_status
+from app.state import ServiceState
 
 log = logging.getLogger("mmitf")
 
-# by the HTTP status a ServiceError carries
-CODES = {
-    400: grpc.StatusCode.INVALID_ARGUMENT,
-    401: grpc.StatusCode.UNAUTHENTICATED,
-    404: grpc.StatusCode.NOT_FOUND,
-    413: grpc.StatusCode.RESOURCE_EXHAUSTED,
-    415: grpc.StatusCode.INVALID_ARGUMENT,
-    422: grpc.StatusCode.INVALID_ARGUMENT,
-    429: grpc.StatusCode.RESOURCE_EXHAUSTED,
-    499: grpc.StatusCode.CANCELLED,
-    503: grpc.StatusCode.UNAVAILABLE,
-    504: grpc.StatusCode.DEADLINE_EXCEEDED,
-}
-# 503s that say the service is busy, not that it is away
-OVERLOAD = frozenset({"queue_full", "overloaded"})
 # what an HTTP request's status would have been, for the request metrics
-HTTP_STATUS = {code: status for status, code in CODES.items() if status not in (413, 415, 429)}
+HTTP_STATUS = {
+    grpc.StatusCode[name]: status
+    for status, name in GRPC_CODES.items()
+    if status not in (413, 415, 429)
+}
 HTTP_STATUS[grpc.StatusCode.OK] = 200
 HTTP_STATUS[grpc.StatusCode.RESOURCE_EXHAUSTED] = 503
-
-
-def code_of(err: ServiceError) -> grpc.StatusCode:
-    if err.status == 503 and err.code in OVERLOAD:
-        return grpc.StatusCode.RESOURCE_EXHAUSTED
-    return CODES.get(err.status, grpc.StatusCode.INTERNAL)
-
-
-def trailers(err: ServiceError) -> tuple[tuple[str, str], ...]:
-    out: list[tuple[str, str]] = [("x-request-id", request_id.get() or "")]
-    retry = err.headers().get("Retry-After")
-    if retry is not None:
-        out += [("retry-after", retry), ("grpc-retry-pushback-ms", str(int(float(retry) * 1000)))]
-    return tuple(out)
 
 
 def metadata_pairs(context: Any) -> list[tuple[bytes, bytes]]:
@@ -66,77 +38,56 @@ def metadata_pairs(context: Any) -> list[tuple[bytes, bytes]]:
     return out
 
 
+def peer_address(peer: str) -> str | None:
+    """The address of a call's peer (``context.peer()``: ``ipv4:ADDRESS:PORT``,
+    ``ipv6:[ADDRESS]:PORT``, ``unix:PATH``) without its port."""
+    kind, _, rest = peer.partition(":")
+    if kind == "ipv4":
+        return rest.rpartition(":")[0] or None
+    if kind == "ipv6":
+        host = rest.rpartition(":")[0]
+        return host.strip("[]") or None
+    return f"{kind}:{rest}" if kind.startswith("unix") else None
+
+
 def deadline_ms(context: Any) -> float | None:
     """The call's own gRPC deadline, as the ms left of it (``None`` when it has none)."""
     left = context.time_remaining()
     return None if left is None else max(0.0, left * 1000)
 
 
-class CallGuard:
-    """Keys and rate limits for a call, by :class:`~app.http.auth.Guard`'s rules: a key as
-    ``authorization: Bearer <key>`` or ``x-api-key`` metadata; the health service stays open
-    with ``MMITF_OPEN_PROBES``, as ``/healthz`` does."""
+def caller(state: ServiceState, context: Any, method: str) -> Caller:
+    """The call's caller, checked by the access policy (raises the 401 or 429)."""
+    return state.access.check(method, metadata_pairs(context), peer_address(context.peer()))
 
-    def __init__(self, state: Any) -> None:
-        self.state = state
 
-    def check(self, context: Any, method: str) -> str | None:
-        """The key's name (or ``None`` without keys); raises the 401 or 429."""
-        guard = self.state.guard
-        if guard is None:
-            return None
-        settings = self.state.settings
-        if method.startswith("/grpc.health.v1.") and settings.open_probes:
-            return None
-        headers = metadata_pairs(context)
-        key_name = None
-        if guard.keys.enabled:
-            key_name = guard.authenticate(presented_key(headers))
-            if key_name is None:
-                raise Unauthorized()
-        if guard.bucket is not None:
-            who = key_name or f"addr-{context.peer()}"
-            wait = guard.bucket.take(who)
-            if wait > 0:
-                raise TooManyRequests(
-                    f"over {guard.bucket.rate:g} requests a second for this "
-                    f"{'key' if key_name else 'client'} (MMITF_RATE_LIMIT)",
-                    wait,
-                )
-        return key_name
-
-    def request_id(self, context: Any) -> str:
-        guard = self.state.guard
-        headers = metadata_pairs(context)
-        if guard is not None:
-            return str(guard.request_id(headers))
-        return next((v.decode() for k, v in headers if k == b"x-request-id"), "")
+def request_id_of(state: ServiceState, context: Any) -> str:
+    return state.access.request_id(metadata_pairs(context))
 
 
 Handler = Callable[[Any, Any], Awaitable[Any]]
 
 
-def unary(state: Any, method: str, handler: Handler) -> Handler:
-    """``handler`` with the call's request id set, its key and rate checked, its errors ended
-    as their status codes, and its answer counted in the request metrics."""
-    guard = CallGuard(state)
+def unary(state: ServiceState, method: str, handler: Handler) -> Handler:
+    """``handler`` with the call's request id set, its caller checked, its errors ended as their
+    status codes, and its answer counted in the request metrics."""
     route = f"grpc {method.rsplit('/', 1)[-1]}"
 
     async def call(request: Any, context: Any) -> Any:
         started = time.perf_counter()
-        token = request_id.set(guard.request_id(context))
+        token = request_id.set(request_id_of(state, context))
         code = grpc.StatusCode.OK
         state.requests_in_flight += 1  # the drain waits for it (app/server.py)
         try:
-            guard.check(context, method)
+            caller(state, context, method)
             return await handler(request, context)
         except ServiceError as err:
-            code = code_of(err)
+            code = status_code(err)
             await abort(context, err)
+        except grpc.aio.AbortError:
+            code = context.code() or grpc.StatusCode.UNKNOWN
+            raise
         except Exception as exc:
-            if isinstance(exc, grpc.aio.AbortError):
-                code = context.code() or grpc.StatusCode.UNKNOWN
-                raise
             code = grpc.StatusCode.INTERNAL
             log.exception("%s failed", method)
             await abort(context, ServiceError(f"the request failed: {type(exc).__name__}"))
@@ -148,7 +99,35 @@ def unary(state: Any, method: str, handler: Handler) -> Handler:
     return call
 
 
-async def abort(context: Any, err: ServiceError) -> None:
+StreamHandler = Callable[[Any, Any], AsyncIterator[Any]]
+
+
+def streaming(state: ServiceState, method: str, handler: StreamHandler) -> StreamHandler:
+    """A streaming ``handler`` (health's ``Watch``, reflection) with the call's request id set
+    and its caller checked, as :func:`unary` does."""
+
+    async def call(request: Any, context: Any) -> AsyncIterator[Any]:
+        token = request_id.set(request_id_of(state, context))
+        try:
+            try:
+                caller(state, context, method)
+            except ServiceError as err:
+                await abort(context, err)
+            async for item in handler(request, context):
+                yield item
+        finally:
+            request_id.reset(token)
+
+    return call
+
+
+def status_code(err: ServiceError) -> grpc.StatusCode:
+    return grpc.StatusCode[grpc_status(err)[0]]
+
+
+async def abort(context: Any, err: ServiceError) -> NoReturn:
     """End the call with ``err``'s code, message and trailers (raises, as ``abort`` does)."""
-    context.set_trailing_metadata(trailers(err))
-    await context.abort(code_of(err), err.message)
+    name, message, trailers = grpc_status(err)
+    context.set_trailing_metadata(trailers)
+    await context.abort(grpc.StatusCode[name], message)
+    raise AssertionError("context.abort returned")  # it raises

@@ -42,19 +42,10 @@ def parse(msg: Any, signature: oip.Signature) -> oip.InferRequest:
     if raw and len(raw) != len(msg.inputs):
         raise BadRequest(f"{len(raw)} raw_input_contents for {len(msg.inputs)} inputs: give "
                          "one for each input, in order, or none")  # fmt: skip
-    expected = {s.name: s for s in signature.inputs}
     tensors: dict[str, np.ndarray[Any, Any]] = {}
     for k, item in enumerate(msg.inputs):
-        name = item.name
-        if name not in expected:
-            raise BadRequest(f"inputs[{k}]: {name!r} is not an input; the model takes "
-                             f"{', '.join(expected)}")  # fmt: skip
-        if name in tensors:
-            raise BadRequest(f"input {name!r} is given twice")
-        spec = expected[name]
-        if item.datatype != spec.datatype:
-            raise BadRequest(f"input {name!r} is {spec.datatype}, not {item.datatype!r}")
-        tensors[name] = _array(item, raw[k] if raw else None, spec)
+        spec = oip.input_spec(k, item.name, item.datatype, signature, tensors)
+        tensors[spec.name] = _array(item, raw[k] if raw else None, spec)
     oip.check_inputs(tensors, signature)
     outputs = oip.output_names([o.name for o in msg.outputs], signature)
     timeout = parameter(msg.parameters, "timeout")

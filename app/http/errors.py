@@ -1,11 +1,6 @@
-"""How an error is answered: one :func:`render` for every protocol the service speaks, and the
-app's exception handlers, which every route's errors pass through.
-
-- ``http``: ``{"error": {"code", "message", "request_id"}}`` with the error's status and headers
-  (``Retry-After``, ``WWW-Authenticate``, a 405's ``Allow``);
-- ``v2``: the Open Inference Protocol's ``{"error": "<message>"}``, same status and headers
-  (every path under ``/v2/``);
-- ``ws``: a stream's ``{"type": "error", "error": {...}, "seq"?}`` message.
+"""Errors on the HTTP side: every exception a route or the framework raises, as the service's
+error (:func:`as_service_error`), answered as :func:`app.rendering.render` renders it (``v2``
+under ``/v2/``, else ``http``), through the app's exception handlers and :class:`ServiceRoute`.
 
 A client that went away (:class:`~app.errors.ClientGone`) gets nothing: the answer is logged and
 counted as 499, "client closed request".
@@ -14,7 +9,7 @@ counted as 499, "client closed request".
 from __future__ import annotations
 
 import logging
-from typing import Any, Literal
+from typing import Any
 
 import orjson
 from fastapi import FastAPI, Request
@@ -31,10 +26,10 @@ from app.errors import (
     _describe,
     internal,
 )
+from app.rendering import Protocol, render
 
 log = logging.getLogger("mmitf")
 
-Protocol = Literal["http", "v2", "ws"]
 V2_PREFIX = "/v2/"
 CLIENT_GONE = 499
 _CODES = {404: "not_found", 405: "method_not_allowed", 413: "too_large"}
@@ -60,15 +55,6 @@ def documented(model: type, texts: dict[int, str]) -> dict[int | str, dict[str, 
     """A route's error answers for its OpenAPI ``responses``: each status with its body's model
     and what it means."""
     return {code: {"model": model, "description": text} for code, text in texts.items()}
-
-
-def render(err: ServiceError, protocol: Protocol = "http") -> dict[str, Any]:
-    """The error's body as ``protocol`` has it (its status is ``err.status``, its headers
-    ``err.headers()``)."""
-    if protocol == "v2":
-        return {"error": err.message}
-    body = err.body()
-    return {"type": "error", **body} if protocol == "ws" else body
 
 
 def error_response(err: ServiceError, protocol: Protocol = "http") -> Response:

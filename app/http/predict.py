@@ -1,8 +1,8 @@
 """POST /predict: which object each hand points at, from keypoints or from an image.
 
 One route for three bodies: keypoints as JSON, a frame as multipart with its objects, or a raw
-JPEG / PNG frame. It is admitted from its head first (``app/http/admission.py``), then read by
-its content type. The query parameters and the deadline header are read by hand
+JPEG / PNG frame. It is admitted from its head first (:mod:`app.admission`), then read by its
+content type. The query parameters and the deadline header are read by hand
 (``app/http/requests.py``) from the same model the OpenAPI document shows them from: FastAPI
 would validate each declared parameter on its own even when a request sends none, as robots
 mostly do (``bench/overheads.py`` times both).
@@ -15,16 +15,16 @@ from typing import Any, get_args
 
 import orjson
 from fastapi import APIRouter, Request, Response
-from pydantic import TypeAdapter, ValidationError
 from starlette.datastructures import FormData, UploadFile
 
-from app.errors import InvalidInput, UnsupportedMedia, _describe
-from app.http.admission import Admitted, admit
+from app.admission import Admitted, admit
+from app.errors import InvalidInput, UnsupportedMedia
 from app.http.deps import state_of
 from app.http.errors import ServiceRoute, documented
 from app.http.requests import (
     body,
     content_type,
+    deadline_ms,
     deadline_parameter,
     disconnected,
     form,
@@ -33,20 +33,20 @@ from app.http.requests import (
     query,
 )
 from app.inference.engine import ModelName
+from app.observation import keypoints_request, objects_in
+from app.pipeline import ImageRequest
 from app.schemas import (
     MAX_QUERIES,
     MAX_QUERY_CHARS,
     ErrorResponse,
     ObjectIn,
     PredictParams,
-    PredictRequest,
     PredictResponse,
 )
 
 router = APIRouter(tags=["predict"], route_class=ServiceRoute)
 _NO_PARAMS = PredictParams()
 
-_OBJECTS = TypeAdapter(list[ObjectIn])
 _IMAGE_TYPES = ("image/jpeg", "image/png")
 FRAME_TYPES = frozenset(("multipart/form-data", *_IMAGE_TYPES))
 
@@ -169,10 +169,7 @@ async def _read_form(
     if raw_objects is not None:
         # a file part's bytes go to orjson as they are: it refuses any that are not UTF-8
         text = raw_objects if isinstance(raw_objects, str) else await raw_objects.read()
-        try:
-            objects = _OBJECTS.validate_python(loads(text, "the objects field"))
-        except ValidationError as exc:
-            raise InvalidInput(f"objects: {_describe(exc.errors())}") from exc
+        objects = objects_in(loads(text, "the objects field"))
     model = fields.get("model")
     chosen = model if isinstance(model, str) and model else None
     return data, objects, chosen, _int_field(fields.get("top_k"), "top_k")
@@ -212,7 +209,7 @@ async def predict(request: Request) -> Response:
     token meaning "not pointing".
     """
     params = query(request.scope, PredictParams, _NO_PARAMS)
-    admitted = admit(state_of(request), request.scope, params.model)
+    admitted = admit(state_of(request), params.model, own_ms=deadline_ms(request.scope))
     kind = content_type(request.scope)
     if kind == "application/json":
         return await _keypoints(request, params, admitted)
@@ -231,10 +228,7 @@ async def _keypoints(request: Request, params: PredictParams, admitted: Admitted
             code="annotate_needs_image",
         )
     data = await body(request, state_of(request).settings.max_body_bytes)
-    try:
-        req = PredictRequest.model_validate(loads(data, "the body"))
-    except ValidationError as exc:
-        raise InvalidInput(_describe(exc.errors())) from exc
+    req = keypoints_request(loads(data, "the body"))
     gone = disconnected(request.receive)
     result = await admitted.pipeline.predict_keypoints(req, params.model, admitted.deadline, gone)
     return Response(orjson.dumps(result), media_type="application/json")
@@ -254,13 +248,12 @@ async def _frame(
         chosen, k = params.model or chosen, params.top_k or k
     else:
         data, objects, chosen, k = await body(request, limit), None, params.model, params.top_k
-    args = (data, objects, k, chosen, admitted.deadline, disconnected(request.receive),
-            _queries(params.queries), params.scene)  # fmt: skip
-    pipeline = admitted.pipeline
+    req = ImageRequest(data, objects, k, chosen, _queries(params.queries), params.scene)
+    pipeline, gone = admitted.pipeline, disconnected(request.receive)
     if not wants_drawing(request, params):
-        result = await pipeline.predict_image(*args)
+        result = await pipeline.predict_image(req, admitted.deadline, gone)
         return Response(orjson.dumps(result), media_type="application/json")
-    result, jpeg = await pipeline.predict_image_annotated(*args)
+    result, jpeg = await pipeline.predict_image_annotated(req, admitted.deadline, gone)
     summary = [
         {"index": h["index"], "pointing": h["pointing"],
          "target": h["target"] and {k: h["target"][k] for k in ("index", "label", "score")}}

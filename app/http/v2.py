@@ -16,11 +16,18 @@ from fastapi.responses import JSONResponse
 from pydantic import BaseModel, Field
 
 from app import openinference as v2
+from app.admission import admit
 from app.http import v2_body
-from app.http.admission import admit
 from app.http.deps import state_of
 from app.http.errors import ServiceRoute, documented
-from app.http.requests import DEADLINE_TEXT, body, deadline_parameter, disconnected, header
+from app.http.requests import (
+    DEADLINE_TEXT,
+    body,
+    deadline_ms,
+    deadline_parameter,
+    disconnected,
+    header,
+)
 
 router = APIRouter(prefix="/v2", tags=["open inference protocol"], route_class=ServiceRoute)
 
@@ -172,20 +179,18 @@ _JSON = (b"content-type", b"application/json")
 
 
 async def _infer(request: Request, name: str, version: str | None) -> Response:
-    """An infer request: admitted from its head (``app/http/admission.py``), its tensors parsed
-    and checked against the model's signature (``app/inference/tensors.py``), then served by
-    the model's queue: ``{name}-keypoints`` as ``/predict`` serves keypoints, ``{name}`` by
-    its graph's own queue."""
+    """An infer request: admitted from its head (:mod:`app.admission`), its tensors parsed and
+    checked against the model's signature (``app/inference/tensors.py``), then served by the
+    model's queue: ``{name}-keypoints`` as ``/predict`` serves keypoints, ``{name}`` by its
+    graph's own queue."""
     state, scope = state_of(request), request.scope
     target = v2.resolve(state, name, version)
-    admitted = admit(state, scope, target.model.name, tensors=target.tensors)
+    admitted = admit(state, target.model.name, tensors=target.tensors, own_ms=deadline_ms(scope))
     data = await body(request, state.settings.max_body_bytes)
     req = v2_body.parse(data, header(scope, v2_body.HEADER_LENGTH.encode()), target.signature)
-    deadline = admitted.deadline
-    if admitted.header_ms is None and req.timeout_ms is not None:  # the header wins
-        deadline = admitted.pipeline.deadline(req.timeout_ms)
+    admitted = admitted.with_timeout(req.timeout_ms)  # the header, when sent, wins
     gone = disconnected(request.receive)
-    results, _ = await v2.infer(admitted.pipeline, target, req.tensors, deadline, gone)
+    results, _ = await v2.infer(admitted.pipeline, target, req.tensors, admitted.deadline, gone)
     payload, head = v2_body.encode(name, target.version, req, results, target.signature)
     headers = (
         [_JSON]

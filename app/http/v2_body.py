@@ -28,6 +28,7 @@ from app.inference.tensors import (
     TensorSpec,
     as_bytes_array,
     check_inputs,
+    input_spec,
     pack_bytes,
     unpack_bytes,
 )
@@ -47,20 +48,12 @@ def parse(body: bytes, header_length: str | None, signature: Signature) -> Infer
     if not isinstance(doc, dict) or not isinstance(doc.get("inputs"), list) or not doc["inputs"]:
         raise BadRequest('the request must be a JSON object with a non-empty list "inputs"')
     params = _object(doc.get("parameters"), "parameters")
-    expected = {s.name: s for s in signature.inputs}
     tensors: dict[str, npt.NDArray[Any]] = {}
     offset = 0
     for k, item in enumerate(doc["inputs"]):
         item = _object(item, f"inputs[{k}]")
-        name = item.get("name")
-        if not isinstance(name, str) or name not in expected:
-            raise BadRequest(f"inputs[{k}]: {name!r} is not an input; the model takes "
-                             f"{', '.join(expected)}")  # fmt: skip
-        if name in tensors:
-            raise BadRequest(f"input {name!r} is given twice")
-        spec = expected[name]
-        if item.get("datatype") != spec.datatype:
-            raise BadRequest(f"input {name!r} is {spec.datatype}, not {item.get('datatype')!r}")
+        spec = input_spec(k, item.get("name"), item.get("datatype"), signature, tensors)
+        name = spec.name
         shape = item.get("shape")
         if not isinstance(shape, list) or not all(
             isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape

@@ -21,7 +21,7 @@ Three kinds of model are served for every model the service loads (their names a
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -123,6 +123,24 @@ class InferRequest:
     outputs: list[str]  # the outputs asked for, in order
     binary: set[str]  # those to send raw
     timeout_ms: float | None  # the request's ``parameters.timeout`` (µs, as Triton's)
+
+
+def input_spec(
+    k: int, name: object, datatype: object, signature: Signature, given: Mapping[str, Any]
+) -> TensorSpec:
+    """The spec of a request's ``k``-th input, as its transport names and types it: a 400 for one
+    the model does not take, one given twice, or one of another datatype. What every transport's
+    parse checks first, input by input."""
+    expected = {s.name: s for s in signature.inputs}
+    if not isinstance(name, str) or name not in expected:
+        raise BadRequest(f"inputs[{k}]: {name!r} is not an input; the model takes "
+                         f"{', '.join(expected)}")  # fmt: skip
+    if name in given:
+        raise BadRequest(f"input {name!r} is given twice")
+    spec = expected[name]
+    if datatype != spec.datatype:
+        raise BadRequest(f"input {name!r} is {spec.datatype}, not {datatype!r}")
+    return spec
 
 
 def check_inputs(tensors: dict[str, npt.NDArray[Any]], signature: Signature) -> None:
