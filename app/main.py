@@ -1,10 +1,10 @@
 """The FastAPI application: ``create_app(settings)`` and its lifespan.
 
 Start-up (the lifespan): load every model of ``weights/manifest.json`` and check its sha256
-(refusing to start, with the reason, on a missing or different file), warm the engines and
-MediaPipe, start the batching queues; only then ``/readyz`` answers 200. Shutdown: ``/readyz``
-turns 503 and new work is refused with 503, open streams are closed (1001), queued and running
-work finishes within ``drain_s``.
+(refusing to start, with the reason, on a missing or different file), warm the engines and the
+hand models, start the batching queues; only then ``/readyz`` answers 200. Shutdown: ``/readyz``
+turns 503 and new work is refused with 503, open streams end (a websocket with 1001), queued and
+running work finishes within ``drain_s``.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.routing import APIRoute, iter_route_contexts
 
+from app.hands.batched import Hands
 from app.http.auth import Guard
 from app.http.errors import install_handlers
 from app.http.request_metrics import RequestMetrics
@@ -30,7 +31,7 @@ from app.inference.predictor import Predictor
 from app.pipeline import Pipeline
 from app.settings import Settings, get_settings
 from app.state import ServiceState
-from app.vision.finders import HandFinder, ObjectFinder
+from app.vision.object_finder import ObjectFinder
 from app.vision.objects import OnnxObjectDetector, load_detector
 
 log = logging.getLogger("mmitf")
@@ -80,20 +81,20 @@ async def start_service(state: ServiceState) -> None:
         max_waiting=settings.max_image_queue,
     )
     predictor = Predictor(models, settings, state.metrics.observer)
-    hands = await loop.run_in_executor(None, lambda: HandFinder(settings, state.metrics.observer))
-    await loop.run_in_executor(None, predictor.warm_up)
-    await loop.run_in_executor(None, hands.warm_up)
-    await loop.run_in_executor(None, objects.warm_up)
-    await predictor.start()
-    await hands.start()
-    state.predictor, state.hands, state.objects = predictor, hands, objects
-    state.pipeline = Pipeline(
+    hands = await loop.run_in_executor(None, lambda: Hands(settings, state.metrics.observer))
+    pipeline = Pipeline(
         predictor,
         hands,
         settings,
         on_detect=state.metrics.detector.labels("hands").observe,
         objects=objects,
     )
+    await loop.run_in_executor(None, predictor.warm_up)
+    await loop.run_in_executor(None, pipeline.warm_up)
+    await predictor.start()
+    await hands.start()
+    state.predictor, state.hands, state.objects, state.pipeline = (
+        predictor, hands, objects, pipeline)  # fmt: skip
     # start-up objects (models, sessions, FastAPI's routes) never become garbage: moving them
     # out of the collector's reach makes each full collection scan only what requests allocate
     # (in one A/B at 32 concurrent, full collections went from 55 to 5 ms each)
@@ -111,9 +112,8 @@ async def stop_service(state: ServiceState) -> None:
         await state.predictor.stop(state.settings.drain_s)
     if state.hands is not None:
         await state.hands.stop(state.settings.drain_s)
-        state.hands.close()
     if state.pipeline is not None:
-        state.pipeline.scenes.close()
+        state.pipeline.close()
     if state.objects is not None:
         state.objects.close()
 
@@ -155,7 +155,7 @@ def create_app(settings: Settings | None = None, *, grpc: bool = False) -> FastA
         app.include_router(bench.router)
     # outermost last: the request metrics see everything, CORS answers a browser's preflight
     # (which carries no key) before the keys are asked for
-    app.add_middleware(Guard, state=state)
+    app.add_middleware(Guard, policy=state.access)
     if settings.cors_origins:
         app.add_middleware(
             CORSMiddleware,
@@ -194,7 +194,7 @@ def _document_request_bodies(app: FastAPI) -> None:
             schema = model.model_json_schema(ref_template="#/components/schemas/{model}")
             components.update(schema.pop("$defs", {}))
             components[model.__name__] = schema
-        # optional API keys (app/http/auth.py): none needed unless the service sets some
+        # optional API keys (app/access.py): none needed unless the service sets some
         spec["components"]["securitySchemes"] = {
             "bearer": {"type": "http", "scheme": "bearer",
                        "description": "an API key, when MMITF_API_KEYS is set"},

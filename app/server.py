@@ -2,8 +2,10 @@
 
 On the first SIGTERM (or SIGINT) the service turns not-ready and refuses new work with 503 while
 the listener stays open, so clients get an answer instead of a refused connection; every response
-then carries ``Connection: close``. Once the queues are empty and no HTTP request is in flight
-(or ``drain_s`` has passed) the streams are closed with 1001 and uvicorn stops as usual: it
+then carries ``Connection: close``. The streams end at once, each after the frame it serves (a
+websocket with 1001, going away; a gRPC stream with ``UNAVAILABLE``), so their clients reconnect
+to a pod that is not going away instead of having their frames refused. Once the queues are
+empty and no HTTP request is in flight (or ``drain_s`` has passed) uvicorn stops as usual: it
 stops listening, closes the idle connections, finishes the requests in flight within its
 graceful timeout, and the lifespan's shutdown stops the queues. A second signal exits at once.
 
@@ -50,7 +52,7 @@ class DrainingServer(uvicorn.Server):
     def _drained(self) -> bool:
         """The queues are empty, no HTTP request is in flight (the request metrics count them:
         ``app/http/request_metrics.py``) and no HTTP connection is open: uvicorn's connections
-        (``Server.server_state``) are the streams' (closed later, with 1001) or none. While
+        (``Server.server_state``) are the streams' (ended as the drain began) or none. While
         draining every response says ``Connection: close``, so a connection closes after its
         next answer; an idle one closes at the keep-alive timeout."""
         predictor = self.state.predictor
@@ -58,10 +60,14 @@ class DrainingServer(uvicorn.Server):
             return False
         if self.state.requests_in_flight:
             return False
-        return len(self.server_state.connections) <= len(self.state.streams)
+        websockets = sum(s.transport == "websocket" for s in self.state.streams)
+        return len(self.server_state.connections) <= websockets
 
     async def _drain(self) -> None:
         until = time.monotonic() + self.state.settings.drain_s
+        # streams end first (a websocket with 1001, going away: uvicorn's own shutdown would
+        # close it with 1012, service restart), each after the frame it serves
+        await self.state.close_streams()
         while time.monotonic() < until and not self._drained():
             await asyncio.sleep(0.02)
         # stop accepting first (the listening sockets uvicorn made, closed as asyncio's servers
@@ -75,9 +81,6 @@ class DrainingServer(uvicorn.Server):
             if not self._drained():
                 quiet_since = time.monotonic()
             await asyncio.sleep(0.02)
-        # streams get 1001 (going away) here: uvicorn's own shutdown, before the lifespan's,
-        # would close them with 1012 (service restart)
-        await self.state.close_streams()
         # stop as asked, without uvicorn re-raising the signal afterwards: a drained service
         # exits 0
         self.should_exit = True
@@ -85,14 +88,14 @@ class DrainingServer(uvicorn.Server):
 
 def ws_max_size(settings: Settings) -> int:
     """The largest websocket message uvicorn takes: one over ``max_body_bytes`` is answered with
-    an error and the stream goes on (``app.http.stream``); one over twice that, or over
+    an error and the stream goes on (:mod:`app.http.stream`); one over twice that, or over
     uvicorn's own 16 MiB, whichever is more, closes the connection with 1009 (too big)."""
     return max(16 * 1024 * 1024, 2 * settings.max_body_bytes)
 
 
 def log_config(settings: Settings) -> dict[str, Any]:
-    """uvicorn's logging, with the service's own logger (``mmitf``: start-up, idle spinning,
-    the detector, failed batches) on its handler at ``MMITF_LOG_LEVEL`` (without one, Python
+    """uvicorn's logging, with the service's own logger (``mmitf``: start-up, the detector,
+    failed batches) on its handler at ``MMITF_LOG_LEVEL`` (without one, Python
     drops its info lines); every line carries the running request's id, and
     ``MMITF_LOG_FORMAT=json`` makes each line one JSON object (``app/logs.py``)."""
     from app.logs import ACCESS_FORMAT, TEXT_FORMAT
@@ -131,5 +134,8 @@ def serve(settings: Settings) -> None:
         ws_max_size=ws_max_size(settings),
         ws_ping_interval=settings.stream_ping_s,
         ws_ping_timeout=settings.stream_ping_s,
+        # who a client is behind a proxy is the access policy's (MMITF_TRUSTED_PROXIES), the
+        # same for gRPC: uvicorn does not rewrite the client's address from X-Forwarded-For
+        proxy_headers=False,
     )
     DrainingServer(config, app.state.service).run()

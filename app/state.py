@@ -1,21 +1,37 @@
-"""What the running service holds: its settings, models, queues and connections (one per app),
-and the one answer to "does it serve now?" (:meth:`ServiceState.serving`, :attr:`status`)."""
+"""What the running service holds: its settings, models, queues, access policy and streams (one
+per app), and the one answer to "does it serve now?" (:meth:`ServiceState.serving`,
+:attr:`status`)."""
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Protocol
 
+from app.access import AccessPolicy
 from app.errors import Unavailable
 from app.metrics import Metrics
 from app.settings import Settings
 
 if TYPE_CHECKING:
-    from app.http.auth import Guard
+    from app.hands.batched import Hands
     from app.inference.predictor import Predictor
     from app.pipeline import Pipeline
-    from app.vision.finders import HandFinder, ObjectFinder
+    from app.vision.object_finder import ObjectFinder
+
+
+class OpenStream(Protocol):
+    """An open stream, as the service sees it (:class:`app.streams.session.StreamSession`)."""
+
+    @property
+    def transport(self) -> str:
+        """``websocket`` or ``grpc``."""
+
+    ended: asyncio.Event  # set once it has ended and given its place back
+
+    def shut(self) -> None:
+        """End it after the frame it serves: the service drains."""
 
 
 @dataclass
@@ -23,23 +39,31 @@ class ServiceState:
     settings: Settings
     metrics: Metrics = field(default_factory=Metrics)
     predictor: Predictor | None = None
-    hands: HandFinder | None = None
+    hands: Hands | None = None
     objects: ObjectFinder | None = None
     pipeline: Pipeline | None = None
     ready: bool = False  # models loaded, warmed up, queues running
     draining: bool = False  # shutting down: new work is refused
-    streams: set[Any] = field(default_factory=set)  # open websockets
-    grpc_streams: set[Any] = field(default_factory=set)  # open ModelStreamInfer calls
+    streams: set[OpenStream] = field(default_factory=set)  # open, on every transport
     # HTTP requests and gRPC calls not yet answered (app/http/request_metrics.py, app/grpc/)
     requests_in_flight: int = 0
-    guard: Guard | None = None  # the keys and limits (app/http/auth.py), once built
+    access: AccessPolicy = field(init=False)  # keys, limits, request ids (app/access.py)
 
-    async def close_streams(self) -> None:
-        """Close every open stream with 1001 (going away), each handler then ending as on a
-        client's close."""
-        for ws in [*self.streams, *self.grpc_streams]:  # a gRPC stream ends with UNAVAILABLE
-            with contextlib.suppress(Exception):  # closed meanwhile
-                await ws.close(code=1001, reason="the service is shutting down")
+    def __post_init__(self) -> None:
+        self.access = AccessPolicy(self.settings)
+
+    async def close_streams(self, wait_s: float = 2.0) -> None:
+        """End every open stream (a websocket closes with 1001, going away; a gRPC stream with
+        UNAVAILABLE), each after the frame it serves, and wait up to ``wait_s`` for them."""
+        streams = list(self.streams)
+        for stream in streams:
+            stream.shut()
+        waits = [asyncio.ensure_future(s.ended.wait()) for s in streams]
+        if waits:
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(asyncio.gather(*waits), wait_s)
+            for w in waits:
+                w.cancel()
 
     @property
     def trouble(self) -> str | None:

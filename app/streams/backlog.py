@@ -1,8 +1,7 @@
-"""The frames a stream keeps waiting for its worker, for both kinds of stream (the websocket,
-``app/http/stream.py``, and gRPC's ``ModelStreamInfer``, ``app/grpc/stream.py``): when a client
-sends faster than the server answers, the newest frame wins; a stream that keeps up on average
-(its last second's frames took less than 0.9 of the time between them) keeps up to
-``MMITF_STREAM_BACKLOG`` waiting instead, oldest first, so that a burst or a stall of the
+"""The frames a stream keeps waiting for its worker (:class:`app.streams.session.StreamSession`):
+when a client sends faster than the server answers, the newest frame wins; a stream that keeps
+up on average (its last second's frames took less than 0.9 of the time between them) keeps up
+to ``MMITF_STREAM_BACKLOG`` waiting instead, oldest first, so that a burst or a stall of the
 machine costs no frame."""
 
 from __future__ import annotations
