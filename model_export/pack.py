@@ -8,7 +8,7 @@ from collections.abc import Sequence
 from dataclasses import replace
 from functools import partial
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
@@ -25,6 +25,9 @@ from model_export.evaluate import (
 )
 from model_export.recorders import FAMILIES
 from model_export.variants import FILE_NAMES, ORDER, TITLES
+
+if TYPE_CHECKING:
+    from app.inference.engine import ModelName
 
 MANIFEST_FORMAT = 1
 # Table 1 of Müller et al. (their recordings); None where the paper gives no figure
@@ -157,7 +160,8 @@ RULE_TITLES = {"geometry": "DIP → TIP rule", "geometry_pip": "PIP → TIP rule
 def _title(kind: str) -> str:
     if kind.endswith(" (folds)"):
         return _title(kind.removesuffix(" (folds)")) + ", leave-recorder-out folds"
-    return TITLES.get(kind, RULE_TITLES.get(kind, kind))
+    title = TITLES.get(cast("ModelName", kind))  # a model's, else a rule's or the name itself
+    return title or RULE_TITLES.get(kind, kind)
 
 
 def _ordered(kinds: Sequence[str]) -> list[str]:

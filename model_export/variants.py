@@ -1,6 +1,6 @@
-"""The models mmitf trains and ships: each one's name (the service's ``model``), what sets it
-apart from the paper's MM-ITF (``MMITFConfig`` fields), its file and its title. No torch here,
-so the command line lists them without importing the training side.
+"""The models mmitf trains and ships: what sets each apart from the paper's MM-ITF
+(``MMITFConfig`` fields), its file and its title. Their names are the service's
+(``app.inference.engine.ModelName``, defined there once); mypy holds every key below to them.
 
 - ``mmitf3``, ``mmitf2``: the paper's models, three and two modalities;
 - ``mmitf3-hand``: MM-ITF with three modalities that also reads the hand: its shape (the ``hand``
@@ -21,8 +21,10 @@ from __future__ import annotations
 
 from typing import Any
 
+from app.inference.engine import MODEL_NAMES, ModelName
+
 _HAND = {"hand_shape": "token"}
-MODELS: dict[str, dict[str, Any]] = {
+MODELS: dict[ModelName, dict[str, Any]] = {
     "mmitf3": {"modalities": 3},
     "mmitf2": {"modalities": 2},
     "mmitf3-hand": {"modalities": 3, **_HAND, "finger_angles": True},
@@ -36,9 +38,9 @@ MODELS: dict[str, dict[str, Any]] = {
         "pointing_head": True,
     },
 }
-KINDS = (*MODELS, "baseline")
-FILE_NAMES = {**{k: f"{k}.onnx" for k in MODELS}, "baseline": "baseline_mlp.onnx"}
-TITLES = {
+KINDS = MODEL_NAMES  # the transformers above, and the baseline
+FILE_NAMES = {k: "baseline_mlp.onnx" if k == "baseline" else f"{k}.onnx" for k in KINDS}
+TITLES: dict[ModelName, str] = {
     "baseline": "Baseline (Ali et al.)",
     "mmitf2": "MM-ITF, 2 modalities",
     "mmitf3": "MM-ITF, 3 modalities",
@@ -47,12 +49,4 @@ TITLES = {
     "mmitf3-hand-loc": "MM-ITF 3 + hand + location",
     "mmitf3-gated": "MM-ITF 3 + hand + location, gated",
 }
-ORDER = (
-    "baseline",
-    "mmitf2",
-    "mmitf3",
-    "mmitf2-hand",
-    "mmitf3-hand",
-    "mmitf3-hand-loc",
-    "mmitf3-gated",
-)
+ORDER = KINDS  # as reports list them

@@ -22,10 +22,12 @@ from app.baseline import baseline_scores, hand_vector
 from app.features import FeatureBatch
 from app.inference.calibration import score_logits
 
-# the models a manifest may ship (model_export/variants.py names and describes them)
+# The models a manifest may ship: their names, defined here once, in the order they are shown
+# (model_export/variants.py says what each one is and trains it; docs/model.md compares them)
 ModelName = Literal[
-    "mmitf3", "mmitf2", "mmitf3-hand", "mmitf2-hand", "mmitf3-hand-loc", "mmitf3-gated", "baseline"
+    "baseline", "mmitf2", "mmitf3", "mmitf2-hand", "mmitf3-hand", "mmitf3-hand-loc", "mmitf3-gated"
 ]
+MODEL_NAMES: tuple[str, ...] = get_args(ModelName)
 
 
 CPU = "CPUExecutionProvider"
@@ -218,7 +220,7 @@ def resolve_default(
 
 
 def _read_manifest(manifest_path: Path) -> dict[str, Any]:
-    kinds = get_args(ModelName)
+    kinds = MODEL_NAMES
     try:
         manifest = json.loads(manifest_path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:

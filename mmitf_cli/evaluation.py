@@ -10,8 +10,8 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from app.commands.training import SHARED_DATA
-from model_export.variants import KINDS  # the model names (no torch)
+from app.inference.engine import MODEL_NAMES
+from mmitf_cli.training import SHARED_DATA
 
 
 def register(sub: Any) -> None:
@@ -28,7 +28,7 @@ def register(sub: Any) -> None:
     p.add_argument("--quick", action="store_true", help="tiny cross-validation runs, for tests")
     p.add_argument("--cv-epochs", type=int, help="epochs per fold (default: the shipped models')")
     p.add_argument("--cv-samples-per-epoch", type=int, help="samples per fold epoch")
-    p.add_argument("--cv-models", nargs="+", choices=KINDS,
+    p.add_argument("--cv-models", nargs="+", choices=MODEL_NAMES,
                    help="cross-validate these only (default: every shipped model)")  # fmt: skip
     p.add_argument("--cv-jobs", type=int, default=1,
                    help="trainings at once, a process of one thread each (default 1)")  # fmt: skip
@@ -42,7 +42,7 @@ def register(sub: Any) -> None:
                    help="leave-recorder-out: K folds of the real shapes' recorders, the model "
                         "(--fold-models, default the served one) learnt again without each fold "
                         "and scored on it")  # fmt: skip
-    p.add_argument("--fold-models", nargs="+", choices=KINDS,
+    p.add_argument("--fold-models", nargs="+", choices=MODEL_NAMES,
                    help="the models of --recorder-folds (default: the served one)")  # fmt: skip
     p.add_argument("--fold-temperature", action="store_true",
                    help="fit each --fold-models model's temperature on its folds' answers "

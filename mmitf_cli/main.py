@@ -3,15 +3,17 @@
     mmitf serve                    run the service (uvicorn) on the shipped weights
     mmitf predict IMAGE            the service's image pipeline in-process, printing its JSON
     mmitf detector ACTION          the object detector: export, fetch, or a tiny stand-in
+    mmitf hands export             MediaPipe's hand models to ONNX (weights/hands/)
     mmitf data OUT                 write a dataset of simulated base samples and the paper's split
     mmitf synth --preview FILE     draw simulated samples (or, with --real, real frames) to a PNG
     mmitf train --data DIR         train MM-ITF (two or three modalities) or the baseline's MLP
     mmitf export CKPT... --out DIR export checkpoints to ONNX, check parity, write the manifest
     mmitf evaluate --data DIR      the paper's protocol on the shipped weights (and --cv)
 
-The serving commands live in ``app/commands/serving.py``, the data and training ones in
-``app/commands/training.py`` and ``evaluate`` in ``app/commands/evaluation.py``; the last two
-import ``model_export`` only when a command runs.
+This package sits above both sides: the serving commands (``mmitf_cli/serving.py``) import the
+service (``app``), the others (``training.py``, ``evaluation.py``, and the exports of
+``serving.py``) the training side (``model_export``), each only when its command runs, so a
+serving install starts without torch.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from app.commands import evaluation, serving, training
+from mmitf_cli import evaluation, serving, training
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -37,7 +39,6 @@ TRAIN = ("torch", "onnx", "onnxscript", "tqdm", "matplotlib", "transformers", "s
 EXTRAS = {
     **dict.fromkeys((*TRAIN, "huggingface_hub"), "train"),
     **dict.fromkeys(("tensorflow", "tf2onnx"), "hands-export"),
-    "mediapipe": "mediapipe",
 }
 
 
@@ -61,7 +62,3 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
         return 2
     return code
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

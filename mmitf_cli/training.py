@@ -1,5 +1,5 @@
 """The training side of the ``mmitf`` command line: ``data``, ``synth``, ``train`` and ``export``
-(``evaluate`` is ``app/commands/evaluation.py``).
+(``evaluate`` is ``mmitf_cli/evaluation.py``).
 
 Each command imports ``model_export`` (torch and the rest of the training dependencies) only
 when it runs, so ``mmitf serve`` starts without them."""
@@ -12,14 +12,14 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from model_export.variants import KINDS  # the model names (no torch)
+from app.inference.engine import MODEL_NAMES
 
 if TYPE_CHECKING:
     from model_export.dataset import Sample, Split
-    from model_export.synth import Scene, SimConfig
+    from model_export.synth import SimConfig, SimulatedScene
 
 # ../shared/data beside a source checkout; elsewhere pass the paths explicitly
-SHARED_DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
+SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 
 def register(sub: Any) -> None:
@@ -44,7 +44,7 @@ def register(sub: Any) -> None:
 
     p = sub.add_parser("train", help="train MM-ITF or the baseline's pointing MLP")
     p.add_argument("--data", type=Path, required=True, help="a dataset written by `mmitf data`")
-    p.add_argument("--model", choices=KINDS, default="mmitf3",
+    p.add_argument("--model", choices=MODEL_NAMES, default="mmitf3",
                    help="which model (model_export/variants.py)")  # fmt: skip
     p.add_argument("--fold", type=int, default=0, help="train / validation scenes of this fold")
     p.add_argument("--no-extra", action="store_true", help="leave out the extra training scenes")
@@ -84,7 +84,7 @@ def register(sub: Any) -> None:
     p = sub.add_parser("export", help="export checkpoints to ONNX with parity checks and manifest")
     p.add_argument("checkpoints", type=Path, nargs="+", help="checkpoints from `mmitf train`")
     p.add_argument("--out", type=Path, default=Path("weights"))
-    p.add_argument("--default", choices=KINDS, help="the model of requests that name none")
+    p.add_argument("--default", choices=MODEL_NAMES, help="the model of requests that name none")
     p.add_argument("--only", action="store_true",
                    help="keep only these models in the folder (delete the others)")  # fmt: skip
     p.set_defaults(func=cmd_export)
@@ -135,7 +135,9 @@ def _add_sim_args(p: argparse.ArgumentParser) -> None:
                    help="draw no real shape of these recorders (a fold's data)")  # fmt: skip
 
 
-def _simulate(args: argparse.Namespace) -> tuple[SimConfig, list[Scene], list[Sample], Split]:
+def _simulate(
+    args: argparse.Namespace,
+) -> tuple[SimConfig, list[SimulatedScene], list[Sample], Split]:
     from dataclasses import replace
 
     from model_export.shapes import HandShapes
@@ -195,11 +197,11 @@ def cmd_synth(args: argparse.Namespace) -> int:
     from model_export.preview import draw_grid, pick_for_preview
 
     if args.real:
-        from app.vision.hands import detector_for
+        from app.hands.landmarker import HandLandmarker
         from model_export.realframes import real_frame_paths, real_sample
 
         paths = [p for path in args.real for p in real_frame_paths(path)]
-        with detector_for() as detector:
+        with HandLandmarker() as detector:
             real = [real_sample(p, detector) for p in paths]
         out = draw_grid(real, args.preview, cols=min(4, len(real)), title="real frames: MediaPipe")
         print(f"drew {len(real)} real frames to {out}")

@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from model_export.variants import KINDS  # the model names (no torch)
+from app.inference.engine import MODEL_NAMES
 
 if TYPE_CHECKING:
     from app.settings import Settings
@@ -28,7 +28,7 @@ def register(sub: Any) -> None:
     p = sub.add_parser("predict", help="run the image pipeline on one frame, print the JSON")
     p.add_argument("image", type=Path, help="a JPEG or PNG frame")
     p.add_argument("--objects", type=Path, help="JSON list of {label, centroid | box}")
-    p.add_argument("--model", choices=KINDS)
+    p.add_argument("--model", choices=MODEL_NAMES)
     p.add_argument("--top-k", type=int, dest="top_k")
     p.add_argument("--weights", type=Path, help="weights folder ($MMITF_WEIGHTS_DIR)")
     p.add_argument("--queries", nargs="+", help="without --objects: what the detector looks for")
@@ -100,13 +100,12 @@ def _settings(args: argparse.Namespace) -> Settings:
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
+    from app.access import KeyRing, KeysError
     from app.grpc.server import GrpcUnavailable, enabled
-    from app.http.auth import KeyRing, KeysError
+    from app.hands.models import HandModels, HandModelsError
     from app.inference.engine import WeightsError, load_models, resolve_default
     from app.server import serve
-    from app.vision.finders import hands_engine
     from app.vision.objects import DetectorError, verify
-    from app.vision.tracker import HandModelsError
 
     settings = _settings(args)
     try:  # the checks the lifespan makes, so a bad weights or detector folder fails with its reason
@@ -115,7 +114,11 @@ def cmd_serve(args: argparse.Namespace) -> int:
         if settings.detector_dir.exists():
             verify(settings.detector_dir)
         KeyRing.load(settings.api_keys, settings.api_keys_file)
-        hands_engine(settings).close()  # the hand models load and match their manifest
+        HandModels(
+            settings.hands_dir,
+            complexity=settings.hand_model_complexity,
+            providers=settings.execution_providers,
+        )  # they load and match their manifest
         enabled(settings)  # a gRPC port set on purpose needs the grpc extra
     except (WeightsError, DetectorError, KeysError, HandModelsError, GrpcUnavailable) as exc:
         print(f"mmitf serve: refusing to start: {exc}", file=sys.stderr)
@@ -138,18 +141,20 @@ def _read_objects(path: Path) -> list[Any]:
 
 def cmd_predict(args: argparse.Namespace) -> int:
     import asyncio
+    import time
 
     from pydantic import TypeAdapter, ValidationError
 
     from app.errors import ServiceError, _describe
+    from app.hands.batched import Hands
+    from app.hands.models import HandModelsError
     from app.inference.engine import load_models
     from app.inference.predictor import Predictor
     from app.main import load_object_finder
-    from app.pipeline import Pipeline
+    from app.pipeline import ImageRequest, Pipeline
     from app.schemas import ObjectIn
-    from app.vision.finders import HandFinder, ObjectFinder
+    from app.vision.object_finder import ObjectFinder
     from app.vision.objects import DetectorError
-    from app.vision.tracker import HandModelsError
 
     settings = _settings(args)
     objects = None
@@ -170,25 +175,24 @@ def cmd_predict(args: argparse.Namespace) -> int:
 
     async def run() -> str:
         predictor = Predictor(load_models(settings.weights_dir), settings)
-        hands = HandFinder(settings)
+        hands = Hands(settings)
         await predictor.start()
         await hands.start()
+        pipeline = Pipeline(predictor, hands, settings, objects=finder)
         try:
-            pipeline = Pipeline(predictor, hands, settings, objects=finder)
-            image_args = (Path(args.image).read_bytes(), objects, args.top_k, args.model,
-                          pipeline.deadline(600_000))  # fmt: skip
+            req = ImageRequest(Path(args.image).read_bytes(), objects, args.top_k, args.model,
+                               args.queries)  # fmt: skip
+            deadline = time.monotonic() + 600  # a command, not a client: it waits
             if args.out is None:
-                result = await pipeline.predict_image(*image_args, queries=args.queries)
+                result = await pipeline.predict_image(req, deadline)
             else:
-                result, jpeg = await pipeline.predict_image_annotated(
-                    *image_args, queries=args.queries
-                )
+                result, jpeg = await pipeline.predict_image_annotated(req, deadline)
                 Path(args.out).write_bytes(jpeg)
             return json.dumps(result, indent=2)
         finally:
             await predictor.stop(1.0)
             await hands.stop(1.0)
-            hands.close()
+            pipeline.close()
             if finder is not None:
                 finder.close()
 

@@ -1,1 +1,0 @@
-"""The ``mmitf`` subcommands, by side (``app/cli.py`` is the entry point)."""

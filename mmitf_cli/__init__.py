@@ -1,0 +1,1 @@
+"""The ``mmitf`` command line (:mod:`mmitf_cli.main`)."""
