@@ -152,7 +152,7 @@ async def stream(
                 if m.get("type") == "prediction":
                     first = first or time.perf_counter()
                     answered += 1
-                    dropped += m["dropped"]
+                    dropped += m.get("dropped", 0)  # a peer may not count them
                     lags.append(time.perf_counter() - sent_at[m["seq"]])
                     seqs.append(m["seq"])
 
@@ -207,7 +207,10 @@ class Server:
         start_s: float = 90.0,
     ) -> None:
         self.port = free_port()
-        argv = argv or ["-m", "app.cli", "serve", "--host", "127.0.0.1", "--port", "{port}"]
+        # the command line's module, in this checkout or in another revision's worktree (before
+        # issue 35 it was app.cli)
+        cli = "mmitf_cli" if (cwd / "mmitf_cli").is_dir() else "app.cli"
+        argv = argv or ["-m", cli, "serve", "--host", "127.0.0.1", "--port", "{port}"]
         cmd = [
             *(["taskset", "-c", str(SERVER_CORE)] if pin else []),
             python or sys.executable,
@@ -277,12 +280,12 @@ def mediapipe_ms(jpeg: bytes, repeats: int = 30) -> float:
 
 def photo_detector() -> Any:
     """MediaPipe with the server's settings, as its photo detector is made
-    (``app.vision.finders.HandFinder``)."""
+    (``app.hands.batched.Hands``)."""
+    from app.hands.landmarker import HandLandmarker
     from app.settings import Settings
-    from app.vision.hands import HandDetector
 
     settings = Settings()
-    return HandDetector(
+    return HandLandmarker(
         max_hands=settings.max_hands,
         min_detection_confidence=settings.hand_min_confidence,
         model_complexity=settings.hand_model_complexity,

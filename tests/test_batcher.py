@@ -267,7 +267,7 @@ def test_a_client_that_disconnects_is_withdrawn_before_inference() -> None:
     """Predictor.score with a `gone` signal: the request leaves the queue unrun."""
     from app.errors import ClientGone
     from app.inference.predictor import Predictor
-    from app.scene import Scene
+    from app.observation import Observation
 
     async def main() -> None:
         rec = Recorder(fn=lambda _job: ([], 0.0))  # type: ignore[arg-type,return-value]
@@ -275,7 +275,7 @@ def test_a_client_that_disconnects_is_withdrawn_before_inference() -> None:
         predictor.queues = {"m": Batcher(rec, max_batch_size=8)}  # type: ignore[dict-item]
         await predictor.queues["m"].start()
         rec.hold()
-        scene = Scene(10, 10, [], np.zeros((0, 2)), [object()])  # type: ignore[list-item]
+        scene = Observation(10, 10, [], np.zeros((0, 2)), [object()])  # type: ignore[list-item]
         first = asyncio.ensure_future(predictor.score("m", scene, time.monotonic() + 10))
         await until(lambda: len(rec.batches) == 1)
         gone = asyncio.Event()

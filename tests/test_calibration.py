@@ -16,7 +16,7 @@ from app.inference.calibration import (
 )
 from model_export.calibrate import fit_temperature, nll, reliability, top_confidence
 
-from .conftest import HAND_SHAPES, ROOT, need
+from .helpers import HAND_SHAPES, ROOT, need
 
 
 def test_probabilities_sum_to_one_and_keep_the_ranking() -> None:

@@ -4,10 +4,10 @@ import json
 
 import pytest
 
-from app.cli import main
+from mmitf_cli.main import main
 from model_export.dataset import load_dataset
 
-from .conftest import HAND_SHAPES, ROOT, TABLETOP, need
+from .helpers import HAND_SHAPES, ROOT, TABLETOP, need
 
 
 def test_data_writes_the_dataset_and_the_split(tmp_path, capsys) -> None:
@@ -60,10 +60,10 @@ def test_synth_real_draws_mediapipe_on_the_tabletop_frames(tmp_path, capsys) -> 
 
 def test_real_samples_carry_the_annotated_target() -> None:
     need(TABLETOP)
-    from app.vision.hands import HandDetector
+    from app.hands.landmarker import HandLandmarker
     from model_export.realframes import real_frame_paths, real_sample
 
-    with HandDetector() as detector:
+    with HandLandmarker() as detector:
         samples = {p.name: real_sample(p, detector) for p in real_frame_paths(TABLETOP)}
     f1 = samples["frame1.jpg"]
     assert [f1.objects[h.target].label for h in f1.hands if h.target is not None] == ["red"]

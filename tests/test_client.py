@@ -29,9 +29,7 @@ from mmitf_client.errors import MmitfError
 from mmitf_client.http import Retry as RetryPolicy
 from mmitf_client.stream import StreamClosed
 
-from .conftest import ROOT, TABLETOP, need
-from .test_api import body
-from .test_serve import running_service
+from .helpers import ROOT, TABLETOP, body, need, running_service
 
 HANDS = [h["landmarks"] for h in body()["hands"]]
 OBJECTS = body()["objects"]

@@ -27,7 +27,7 @@ import pytest
 from PIL import Image
 from playwright.sync_api import Browser, Page, sync_playwright
 
-from tests.test_serve import free_port, running_service
+from .helpers import free_port, running_service
 
 FRAME = Path(__file__).resolve().parent / "data" / "hand_photos" / "demo_pointing.png"
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")

@@ -35,7 +35,7 @@ from app.main import create_app
 from app.metrics import Metrics
 from app.settings import Settings
 
-from .test_serve import free_port, running_service
+from .helpers import free_port, running_service
 
 ROOT = Path(__file__).resolve().parents[1]  # tests/conftest.py's
 DEPLOY = ROOT / "deploy"
@@ -46,7 +46,7 @@ ADAPTER_CONFIG = DEPLOY / "prometheus-adapter" / "adapter-config.yaml"
 # app/server.py: at the drain's end the connections already accepted get up to 0.2 + 1.0 s for
 # their last answers (docs/operations.md, "Draining")
 LAST_ANSWERS_S = 1.2
-# a hand pointing straight down at the object "below" (tests/test_api.py's pointing_hand)
+# a hand pointing straight down at the object "below" (tests/helpers.py's pointing_hand)
 HAND = [[300, 200], [320, 220], [330, 240], [332, 260], [330, 275],  # wrist, thumb
         [300, 270], [300, 290], [300, 310], [300, 330],  # index, straight down
         [290, 265], [290, 285], [292, 280], [293, 270],  # the other three folded
@@ -769,7 +769,7 @@ exec "$@"
 """
 
 
-# sh -c SCRIPT sh python -m app.cli serve ...: "$1" is the python that checks, "$@" serves
+# sh -c SCRIPT sh python -m mmitf_cli serve ...: "$1" is the python that checks, "$@" serves
 READ_ONLY_PREFIX = ["unshare", "--user", "--map-root-user", "--mount", "sh", "-c", READ_ONLY_ROOT,
                     "sh"]  # fmt: skip
 

@@ -30,8 +30,7 @@ from app.vision.objects import (
 )
 from model_export.detector import TransformersObjectDetector
 
-from .conftest import ROOT
-from .test_api import busy, error_of, pointing_hand, until_waiting
+from .helpers import ROOT, busy, error_of, pointing_hand, until_waiting
 
 pytest.importorskip("transformers")
 
@@ -234,7 +233,7 @@ def test_mmitf_detector_tiny_export_and_predict(tmp_path, monkeypatch, capsys) -
     """The commands a user runs: a tiny stand-in checkpoint, its export, a frame through it."""
     from PIL import Image
 
-    from app.cli import main
+    from mmitf_cli.main import main
 
     assert main(["detector", "tiny", "--out", str(tmp_path / "ckpt")]) == 0
     out = tmp_path / "detector"

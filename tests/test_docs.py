@@ -1,20 +1,24 @@
-"""The docs stay in step with the code: every setting is documented, the README stays short and
-its links lead somewhere."""
+"""The docs stay in step with the code: the settings table is made from the settings, the README
+stays short and its links lead somewhere."""
 
 from __future__ import annotations
 
 import json
 import re
 
-from app.settings import Settings
+from app.settings import Settings, settings_table
 
-from .conftest import ROOT
+from .helpers import ROOT
 
 
-def test_operations_lists_every_setting() -> None:
+def test_the_settings_table_is_made_from_the_settings() -> None:
+    """docs/operations.md's table of settings is the one ``app/settings.py`` gives: every setting,
+    its default and its description, none dropped and none stale."""
     text = (ROOT / "docs" / "operations.md").read_text()
-    missing = [n for n in Settings.model_fields if f"`MMITF_{n.upper()}`" not in text]
-    assert missing == []
+    begin, end = "<!-- the settings: made by", "<!-- end of the settings -->"
+    table = text.split(begin, 1)[1].split("\n", 1)[1].split(end, 1)[0]
+    assert table == settings_table(), "the table is stale: run `python scripts/dump_settings.py`"
+    assert all(f"`MMITF_{n.upper()}`" in table for n in Settings.model_fields)
 
 
 def test_the_readme_is_short_and_its_docs_exist() -> None:

@@ -11,10 +11,10 @@ import pytest
 
 from app.errors import InvalidInput
 from app.events import EventSettings, EventTracker
-from app.http.stream_messages import Config, parse
 from app.settings import Settings
+from app.streams.messages import Config, parse_text
 
-from .test_api import body
+from .helpers import body
 
 LABELS = ("mug", "cube", "ball")
 
@@ -131,14 +131,14 @@ def test_new_objects_reset_the_averages() -> None:
 def test_the_config_message_sets_the_event_settings() -> None:
     settings, served = Settings(), {"mmitf3": None}
     given = {"hold_ms": 100, "select_threshold": 0.7, "release_threshold": 0.5, "smoothing_ms": 50}
-    message = parse(json.dumps({"type": "config", **given}), settings, served)
+    message = parse_text(json.dumps({"type": "config", **given}), settings, served)
     assert isinstance(message, Config)
     assert message.events == EventSettings(smoothing_ms=50, select_threshold=0.7,
                                            release_threshold=0.5, hold_ms=100)  # fmt: skip
     for bad in ({"release_threshold": 0.7}, {"hold_ms": -1}, {"hold_ms": "1"}, {"lost_ms": 1e12},
                 {"smoothing_ms": True}, {"match_distance": 0}, {"hold_ms": 1e999}):  # fmt: skip
         with pytest.raises(InvalidInput) as err:
-            parse(json.dumps({"type": "config", **bad}).replace("Infinity", "1e999"), settings,
+            parse_text(json.dumps({"type": "config", **bad}).replace("Infinity", "1e999"), settings,
                   served)  # fmt: skip
         assert err.value.code == "bad_message"
 
@@ -162,18 +162,6 @@ def test_a_stream_sends_selected_in_its_predictions(client) -> None:  # type: ig
             time.sleep(1 / 30)
         assert selected is not None and selected["event"] == "selected"
         assert selected["object"]["label"] == m["hands"][0]["target"]["label"]
-
-
-@pytest.fixture(scope="module")
-def client():  # type: ignore[no-untyped-def]
-    from fastapi.testclient import TestClient
-
-    from app.main import create_app
-
-    from .test_api import settings
-
-    with TestClient(create_app(settings())) as c:
-        yield c
 
 
 def test_a_stream_keeps_at_most_max_tracks() -> None:

@@ -23,10 +23,8 @@ import pytest
 
 from app.settings import Settings
 
-from .conftest import ROOT
+from .helpers import ROOT, body, running_service
 from .load import closed_loop, http_request
-from .test_api import body
-from .test_serve import running_service
 
 pytestmark = pytest.mark.system
 KEYPOINTS = http_request("/predict", json.dumps(body()).encode(), "application/json")
@@ -248,7 +246,7 @@ def test_a_model_session_that_hangs_answers_504_then_readiness_says_stalled(tmp_
 
 
 def _descendants(pid: int) -> list[int]:
-    from .test_serve import children
+    from .helpers import children
 
     found, todo = [], [pid]
     while todo:

@@ -17,8 +17,7 @@ import sys
 import httpx
 import pytest
 
-from .conftest import ROOT
-from .test_serve import running_service
+from .helpers import ROOT, running_service
 
 pytestmark = pytest.mark.system
 RUN = ("from schemathesis.cli import schemathesis; import sys; "

@@ -24,8 +24,14 @@ from app.grpc import inference_pb2 as pb
 from app.grpc import tensors as grpc_tensors
 from app.openinference import KEYPOINTS_SIGNATURE
 
-from .test_serve import free_port, running_service
-from .test_v2 import SCENE, graph_inputs, keypoint_inputs
+from .helpers import (
+    SCENE,
+    free_port,
+    graph_inputs,
+    keypoint_arrays,
+    running_service,
+    triton_inputs,
+)
 
 KEY = "grpc-test-key"
 
@@ -65,24 +71,9 @@ def test_metadata_and_readiness_equal_http(service) -> None:  # type: ignore[no-
     assert not client.is_model_ready("no-such-model")
 
 
-def _keypoint_arrays() -> list[tuple[str, np.ndarray[Any, Any], str]]:
-    landmarks = np.array([h["landmarks"] for h in SCENE["hands"]], dtype=np.float32)
-    centroids = np.array([o["centroid"] for o in SCENE["objects"]], dtype=np.float32)
-    size = np.array([SCENE["image"]["width"], SCENE["image"]["height"]], dtype=np.int32)
-    return [
-        ("landmarks", landmarks, "FP32"),
-        ("centroids", centroids, "FP32"),
-        ("image_size", size, "INT32"),
-    ]
-
-
-def _grpc_keypoints() -> list[Any]:
-    inputs = []
-    for name, a, dtype in _keypoint_arrays():
-        t = tgrpc.InferInput(name, list(a.shape), dtype)
-        t.set_data_from_numpy(a)
-        inputs.append(t)
-    return inputs
+def _keypoints() -> list[Any]:
+    """:data:`SCENE` as the keypoints model's inputs, for ``tritonclient.grpc``."""
+    return triton_inputs(tgrpc.InferInput, keypoint_arrays())
 
 
 @pytest.mark.parametrize("model", ["mmitf3-hand-loc", "mmitf3-gated", "baseline"])
@@ -90,8 +81,8 @@ def _grpc_keypoints() -> list[Any]:
 def test_keypoints_infer_equals_http(service, model: str) -> None:  # type: ignore[no-untyped-def]
     client, http = service["client"], service["http_client"]
     name = f"{model}-keypoints"
-    got = client.infer(name, _grpc_keypoints(), request_id="robot-7")
-    want = http.infer(name, keypoint_inputs(binary=True))
+    got = client.infer(name, _keypoints(), request_id="robot-7")
+    want = http.infer(name, triton_inputs(thttp.InferInput, keypoint_arrays(), binary_data=True))
     for out in ("scores", "probabilities"):
         np.testing.assert_allclose(got.as_numpy(out), want.as_numpy(out), rtol=1e-6, atol=1e-7)
         assert got.as_numpy(out).shape == (len(SCENE["hands"]), len(SCENE["objects"]) + 1)
@@ -130,7 +121,8 @@ def _infer_call(url: str) -> Any:
 def _keypoints_request(change: Callable[[Any], Any] | None = None) -> Any:
     """A keypoints request in typed contents, ``change`` applied to it."""
     req = pb.ModelInferRequest(model_name="mmitf3-keypoints")
-    for name, a, dtype in _keypoint_arrays():
+    for name, a in keypoint_arrays().items():
+        dtype = "INT32" if a.dtype == np.int32 else "FP32"
         t = req.inputs.add(name=name, datatype=dtype, shape=list(a.shape))
         field = grpc_tensors.CONTENTS[dtype]
         getattr(t.contents, field).extend(a.ravel().tolist())
@@ -142,7 +134,7 @@ def _keypoints_request(change: Callable[[Any], Any] | None = None) -> Any:
 @pytest.mark.system
 def test_typed_contents_answer_as_raw_ones(service) -> None:  # type: ignore[no-untyped-def]
     answer = _infer_call(service["grpc"])(_keypoints_request())
-    raw = service["client"].infer("mmitf3-keypoints", _grpc_keypoints())
+    raw = service["client"].infer("mmitf3-keypoints", _keypoints())
     scores = np.frombuffer(answer.raw_output_contents[0], dtype=np.float32).reshape(2, 4)
     np.testing.assert_array_equal(scores, raw.as_numpy("scores"))
 
@@ -211,8 +203,12 @@ def test_protocol_errors_have_their_status_codes(service) -> None:  # type: igno
     for request, code, says in cases:
         got, details = _status(call, request)
         assert (got, True) == (code, says in details), (details, says)
-    # a deadline that cannot be met: the call's own, as the request's
-    got, _ = _status(call, _keypoints_request(), timeout=0.0001)
+    # a deadline that cannot be met: the request's own (1 µs: the service refuses it at once),
+    # and the call's (which a fast service could meet at 100 µs, as gRPC rounds it up)
+    timed = _keypoints_request(lambda r: setattr(r.parameters["timeout"], "int64_param", 1))
+    got, details = _status(call, timed)
+    assert got == grpc.StatusCode.DEADLINE_EXCEEDED and "deadline" in details, details
+    got, _ = _status(call, _keypoints_request(), timeout=1e-6)
     assert got == grpc.StatusCode.DEADLINE_EXCEEDED
     # over MMITF_MAX_BODY_BYTES (10 MiB): gRPC's own limit
     big = _keypoints_request()
@@ -306,7 +302,9 @@ def test_keys_are_the_http_sides(tmp_path: Path) -> None:
             client.get_server_metadata(headers={"authorization": f"Bearer {KEY}"}).name == "mmitf"
         )
         assert client.infer(
-            "mmitf3-keypoints", _grpc_keypoints(), headers={"x-api-key": KEY}
+            "mmitf3-keypoints",
+            _keypoints(),
+            headers={"x-api-key": KEY},
         ).as_numpy("scores").shape == (2, 4)
         channel = grpc.insecure_channel(url)  # the health service stays open (MMITF_OPEN_PROBES)
         check = channel.unary_unary(
@@ -358,7 +356,7 @@ def test_the_image_model_answers_a_frame_as_predict_does(service, kind: str) -> 
     landmarks and handedness of ``POST /predict`` with that frame, and its whole answer."""
     import json
 
-    from .conftest import TABLETOP, need
+    from .helpers import TABLETOP, need
 
     need(TABLETOP)
     jpeg = (TABLETOP / "frame1.jpg").read_bytes()
@@ -481,7 +479,7 @@ def test_a_failed_request_on_a_stream_gets_its_error_and_the_stream_goes_on(serv
     client = tgrpc.InferenceServerClient(url=service["grpc"])
     got = _collect(client)
     client.async_stream_infer("no-such-model", _frame_inputs(), request_id="bad")
-    client.async_stream_infer("mmitf3-keypoints", _grpc_keypoints(), request_id="good")
+    client.async_stream_infer("mmitf3-keypoints", _keypoints(), request_id="good")
     first, second = got.get(timeout=30), got.get(timeout=30)
     client.stop_stream()
     assert first[0] is None and "no model 'no-such-model'" in first[1].message()
@@ -500,7 +498,11 @@ def test_a_drain_ends_a_stream_with_unavailable(tmp_path: Path) -> None:
                          MMITF_DRAIN_S="3") as (proc, _):  # fmt: skip
         client = tgrpc.InferenceServerClient(url=f"127.0.0.1:{grpc_port}")
         got = _collect(client)
-        client.async_stream_infer("mmitf3-keypoints", _grpc_keypoints(), request_id="before")
+        client.async_stream_infer(
+            "mmitf3-keypoints",
+            _keypoints(),
+            request_id="before",
+        )
         result, error = got.get(timeout=30)
         assert error is None and result.get_response().id == "before"
         proc.send_signal(signal.SIGTERM)
@@ -530,11 +532,15 @@ def test_streams_beyond_max_streams_are_refused_with_resource_exhausted(tmp_path
         url = f"127.0.0.1:{grpc_port}"
         first, second = (tgrpc.InferenceServerClient(url=url) for _ in range(2))
         got_first = _collect(first)
-        first.async_stream_infer("mmitf3-keypoints", _grpc_keypoints(), request_id="one")
+        first.async_stream_infer("mmitf3-keypoints", _keypoints(), request_id="one")
         assert got_first.get(timeout=30)[1] is None  # the first stream is open and served
         got_second = _collect(second)  # opened once the first holds the one place
         with contextlib.suppress(InferenceServerException):  # refused as it opened, maybe
-            second.async_stream_infer("mmitf3-keypoints", _grpc_keypoints(), request_id="two")
+            second.async_stream_infer(
+                "mmitf3-keypoints",
+                _keypoints(),
+                request_id="two",
+            )
         _, error = got_second.get(timeout=30)
         assert error is not None and error.status() == "StatusCode.RESOURCE_EXHAUSTED"
         assert "MMITF_MAX_STREAMS" in error.message()
@@ -545,7 +551,11 @@ def test_streams_beyond_max_streams_are_refused_with_resource_exhausted(tmp_path
             third = tgrpc.InferenceServerClient(url=url)
             got_third = _collect(third)
             with contextlib.suppress(InferenceServerException):
-                third.async_stream_infer("mmitf3-keypoints", _grpc_keypoints(), request_id="three")
+                third.async_stream_infer(
+                    "mmitf3-keypoints",
+                    _keypoints(),
+                    request_id="three",
+                )
             result, error = got_third.get(timeout=30)
             third.stop_stream()
             if error is None or time.monotonic() > deadline:

@@ -10,7 +10,7 @@ import json
 import numpy as np
 import pytest
 
-from .conftest import ROOT
+from .helpers import ROOT
 
 onnx = pytest.importorskip("onnx", reason="needs the train or hands-export extra")
 ort = pytest.importorskip("onnxruntime")

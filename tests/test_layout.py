@@ -1,13 +1,14 @@
-"""The house rules of ``app/``: no two modules import each other, directly or round a circle
-(lazy and type-checking imports count: they are how circles hide), and no module grows past
-400 lines."""
+"""The house rules: no two modules of ``app/`` import each other, directly or round a circle
+(lazy and type-checking imports count: they are how circles hide), none grows past 400 lines,
+and none imports the training side (``model_export``), which imports the service, not the other
+way; the command line (``mmitf_cli``) sits above both. No test module imports another."""
 
 from __future__ import annotations
 
 import ast
 from pathlib import Path
 
-from .conftest import ROOT
+from .helpers import ROOT
 
 APP = ROOT / "app"
 MAX_LINES = 400
@@ -18,18 +19,23 @@ def module_name(path: Path) -> str:
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
 
 
+def imported(path: Path) -> set[str]:
+    """Every module name ``path`` imports anywhere in it, lazily and for type checking too
+    (``from app.x import y`` names app.x and app.x.y; a relative import its dotted form)."""
+    found: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            found |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom):
+            base = "." * node.level + (node.module or "")
+            found |= {base} | {f"{base}.{a.name}" for a in node.names}
+    return found
+
+
 def imports_of(path: Path, modules: set[str]) -> set[str]:
     """The app modules ``path`` imports anywhere in it (``from app.x import y`` names app.x,
     or app.x.y where that is a module)."""
-    found: set[str] = set()
-    for node in ast.walk(ast.parse(path.read_text())):
-        names: list[str] = []
-        if isinstance(node, ast.Import):
-            names = [a.name for a in node.names]
-        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            names = [node.module] + [f"{node.module}.{a.name}" for a in node.names]
-        found |= {n for n in names if n in modules}
-    return found - {module_name(path)}
+    return {n for n in imported(path) if n in modules} - {module_name(path)}
 
 
 def app_graph() -> dict[str, set[str]]:
@@ -89,15 +95,37 @@ def test_no_app_module_is_over_400_lines() -> None:
     assert long == {}
 
 
+def test_the_service_imports_nothing_of_the_training_side() -> None:
+    """``app/`` imports no module of ``model_export``, anywhere in it (the model names, which
+    both sides need, are the service's: ``app.inference.engine.ModelName``)."""
+    found = {
+        module_name(p): sorted(n for n in imported(p) if n.split(".")[0] == "model_export")
+        for p in APP.rglob("*.py")
+    }
+    assert {m: names for m, names in found.items() if names} == {}
+
+
+def test_no_test_module_imports_another() -> None:
+    """Tests share what they share through ``tests/helpers.py`` and ``conftest.py``."""
+    tests = {p.stem for p in (ROOT / "tests").glob("test_*.py")}
+    found = {}
+    for p in (ROOT / "tests").glob("*.py"):
+        names = {n.rsplit(".", 1)[-1] for n in imported(p) if n.lstrip(".").startswith(
+            ("tests.", "test_")) or n.startswith(".")}  # fmt: skip
+        if hits := sorted(names & tests):
+            found[p.name] = hits
+    assert found == {}
+
+
 def test_serving_imports_no_training_code() -> None:
     """The service and the serving commands start without torch or model_export's training
     modules (the training commands import them when they run)."""
     import subprocess
     import sys
 
-    code = ("import sys, app.cli, app.main; app.cli.build_parser(); "
-            "print(sorted(m for m in sys.modules if m == 'torch' or m.startswith('model_export.')"
-            " and m != 'model_export.variants'))")  # fmt: skip
+    code = ("import sys, mmitf_cli.main, app.main; mmitf_cli.main.build_parser(); "
+            "print(sorted(m for m in sys.modules "
+            "if m == 'torch' or m.startswith('model_export')))")  # fmt: skip
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
                          check=True).stdout.strip()  # fmt: skip
     assert out == "[]"

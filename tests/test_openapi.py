@@ -4,7 +4,7 @@ import json
 
 from app.main import openapi_spec
 
-from .conftest import ROOT
+from .helpers import ROOT
 
 
 def test_the_committed_spec_is_the_apps() -> None:

@@ -14,8 +14,7 @@ import pytest
 
 from app.inference.engine import WeightsError, resolve_providers
 
-from .conftest import ROOT
-from .test_serve import free_port, running_service
+from .helpers import ROOT, free_port, running_service
 
 GPU_BUILD = ["TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider"]
 CPU_BUILD = ["CPUExecutionProvider"]
@@ -56,7 +55,7 @@ def test_the_service_falls_back_to_the_cpu_and_says_so(tmp_path: Path) -> None:
 
 @pytest.mark.system
 def test_asking_for_cuda_on_a_cpu_build_refuses_to_start() -> None:
-    serve = [sys.executable, "-m", "app.cli", "serve", "--host", "127.0.0.1",
+    serve = [sys.executable, "-m", "mmitf_cli", "serve", "--host", "127.0.0.1",
              "--port", str(free_port())]  # fmt: skip
     env = {"MMITF_EXECUTION_PROVIDERS": "cuda", "PATH": "/usr/bin:/bin"}
     done = subprocess.run(serve, cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)

@@ -4,7 +4,6 @@ committed synthetic stand-in of ``tests/data/hand_photos``, through the real Med
 from __future__ import annotations
 
 from collections import Counter
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -23,7 +22,7 @@ from model_export.realchecks import (
     shape_cases,
 )
 
-STAND_IN = Path(__file__).resolve().parent / "data" / "hand_photos"
+from .helpers import STAND_IN_PHOTOS
 
 
 def row_of(kind: str, seed: int) -> np.ndarray:
@@ -100,10 +99,10 @@ def test_shape_cases_are_every_clean_row_of_the_asked_recorders(hand_shapes) -> 
 
 
 def test_photo_cases_on_the_synthetic_stand_in() -> None:
-    from app.vision.hands import HandDetector
+    from app.hands.landmarker import HandLandmarker
 
-    with HandDetector() as detector:
-        cases, photos = photo_cases(STAND_IN, detector, layouts=4)
+    with HandLandmarker() as detector:
+        cases, photos = photo_cases(STAND_IN_PHOTOS, detector, layouts=4)
     assert [(p["file"], p["hands"]) for p in photos] == [
         ("fist.png", 1), ("index_up.png", 1), ("open_palm.png", 1)
     ]  # fmt: skip
@@ -125,11 +124,11 @@ def test_photo_cases_on_the_synthetic_stand_in() -> None:
 def test_the_evaluation_scores_the_photos_and_the_geometry_rule_never_says_none() -> None:
     from model_export.evaluate import geometry_scorer, onnx_scorer, photo_check
 
-    from .conftest import ROOT
+    from .helpers import ROOT
 
     baseline = onnx_scorer("baseline", ROOT / "weights" / "baseline_mlp.onnx")
     scorers = {"geometry": geometry_scorer(), "baseline": baseline}
-    report = photo_check(scorers, STAND_IN)
+    report = photo_check(scorers, STAND_IN_PHOTOS)
     assert report["cases"] == 30
     rates = report["rates"]
     assert rates["geometry"]["not_pointing"] == {"correct": 0, "n": 20, "rate": 0.0}

@@ -46,7 +46,7 @@ def test_pools_are_whole_blocks_and_the_test_pool_is_a_fifth(hand_shapes) -> Non
 def test_kinivi_alone_is_the_first_rows_as_generator_3_numbered_them(hand_shapes) -> None:
     from model_export.shapes import HandShapes
 
-    from .conftest import HAND_SHAPES
+    from .helpers import HAND_SHAPES
 
     kinivi = HandShapes.load(HAND_SHAPES, "kinivi")
     n = len(kinivi.rows)

@@ -22,9 +22,8 @@ import httpx
 import pytest
 import websockets
 
+from .helpers import body, running_service
 from .load import resources
-from .test_api import body
-from .test_serve import running_service
 
 pytestmark = pytest.mark.system
 # the error codes a stream message may get (docs/api.md): every one but "internal" (a bug)
@@ -114,7 +113,10 @@ def _check(message: dict[str, Any]) -> None:
 
 
 def test_random_and_malformed_messages_get_documented_errors(tmp_path) -> None:  # type: ignore[no-untyped-def]
-    env = {"MMITF_LOG_LEVEL": "warning", "MMITF_MAX_BODY_BYTES": str(LIMIT)}
+    # each message and its probe are sent as fast as the client can: on a fast machine that
+    # passes MMITF_STREAM_MAX_RATE, whose drops (the probe's too) are the flood test's below
+    env = {"MMITF_LOG_LEVEL": "warning", "MMITF_MAX_BODY_BYTES": str(LIMIT),
+           "MMITF_STREAM_MAX_RATE": "100000"}  # fmt: skip
     with running_service(tmp_path, **env) as (proc, port):
         url = f"ws://127.0.0.1:{port}/stream"
         rng = random.Random(7)

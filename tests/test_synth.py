@@ -16,9 +16,9 @@ from model_export.synth import (
     HARD_NEGATIVES,
     HARD_PLACEMENTS,
     MAX_OBJECTS,
-    Scene,
-    SceneObject,
     SimConfig,
+    SimulatedObject,
+    SimulatedScene,
     Table,
     _aim_at,
     _box_centre,
@@ -140,7 +140,7 @@ def test_raised_hands_and_the_first_generator() -> None:
     assert all(h.placement != "raised" for s in samples for h in s.hands)
 
 
-def constructed_scene(objects: list[SceneObject]) -> Scene:
+def constructed_scene(objects: list[SimulatedObject]) -> SimulatedScene:
     rng = np.random.default_rng(0)
     table = Table(half_width=0.6, depth=0.8, height=0.75)
     camera = Camera.looking_at(
@@ -148,12 +148,14 @@ def constructed_scene(objects: list[SceneObject]) -> Scene:
         position=[0, -0.1, 0.4], target=[0, 0.55, 0.05],
     )  # fmt: skip
     person = _sample_person(rng, table)
-    return Scene(scene_id=0, camera=camera, table=table, person=person, objects=tuple(objects))
+    return SimulatedScene(
+        scene_id=0, camera=camera, table=table, person=person, objects=tuple(objects)
+    )
 
 
 def test_the_fingertip_lies_on_the_eye_target_line_and_the_finger_is_off_it() -> None:
-    cube = SceneObject("red cube", 0.1, 0.4, (0.07, 0.07, 0.07), 0.0)
-    scene = constructed_scene([cube, SceneObject("mug", -0.2, 0.3, (0.1, 0.08, 0.08), 0.3)])
+    cube = SimulatedObject("red cube", 0.1, 0.4, (0.07, 0.07, 0.07), 0.0)
+    scene = constructed_scene([cube, SimulatedObject("mug", -0.2, 0.3, (0.1, 0.08, 0.08), 0.3)])
     rng = np.random.default_rng(1)
     offsets = []
     for _ in range(50):
@@ -258,7 +260,7 @@ def test_generator_3_s_data_regenerates_from_its_stored_config(hand_shapes) -> N
     from model_export.recorders import KINIVI
     from model_export.shapes import HandShapes
 
-    from .conftest import HAND_SHAPES
+    from .helpers import HAND_SHAPES
 
     cfg = SimConfig(n_scenes=10, frames_per_scene=10, n_test=2, n_folds=4, real_shapes=0.5)
     new_keys = ("shape_sources", "shape_recorders", "side_cameras", "bent_fingers", "index_out")
@@ -310,7 +312,7 @@ EXACT = SimConfig(
 def test_hard_case_tags_on_a_constructed_scene() -> None:
     """Objects placed by hand around a simulated pointing gesture: one on the pointing line beyond
     the target, one well off it; the simulator's frame must tag exactly the first."""
-    target = SceneObject("red cube", 0.0, 0.35, (0.07, 0.07, 0.07), 0.0)
+    target = SimulatedObject("red cube", 0.0, 0.35, (0.07, 0.07, 0.07), 0.0)
     scene = constructed_scene([target])
     rng = np.random.default_rng(4)
     hand = _pointing_hand(scene, "Right", 0, rng, EXACT)
@@ -318,7 +320,7 @@ def test_hard_case_tags_on_a_constructed_scene() -> None:
     cam = scene.camera
     tip = cam.project(hand.world[INDEX_TIP][None])[0][0]
 
-    def centre(obj: SceneObject) -> np.ndarray:
+    def centre(obj: SimulatedObject) -> np.ndarray:
         corners = cam.project(obj.corners())[0]
         return (corners.min(0) + corners.max(0)) / 2
 
@@ -326,7 +328,7 @@ def test_hard_case_tags_on_a_constructed_scene() -> None:
     best_on, best_off = None, None
     for x in np.linspace(-0.5, 0.5, 41):
         for y in np.linspace(0.05, 0.75, 29):
-            cand = SceneObject("soup can", float(x), float(y), (0.066, 0.066, 0.1), 0.0)
+            cand = SimulatedObject("soup can", float(x), float(y), (0.066, 0.066, 0.1), 0.0)
             if np.hypot(x - target.x, y - target.y) < 0.12:
                 continue
             v = centre(cand) - tip
@@ -350,14 +352,14 @@ def test_hard_case_tags_on_a_constructed_scene() -> None:
 def test_one_object_and_bimanual_scenes_are_tagged() -> None:
     from model_export.synth import simulate_frame
 
-    one = constructed_scene([SceneObject("mug", 0.0, 0.4, (0.117, 0.081, 0.081), 0.5)])
+    one = constructed_scene([SimulatedObject("mug", 0.0, 0.4, (0.117, 0.081, 0.081), 0.5)])
     rng = np.random.default_rng(0)
     frames = [simulate_frame(one, f, rng, EXACT) for f in range(10)]
     assert all(f.tags[0] == "one_object" for f in frames)
     assert all("bimanual" not in f.tags for f in frames)  # two hands cannot point at one object
     two = constructed_scene([
-        SceneObject("mug", -0.25, 0.4, (0.117, 0.081, 0.081), 0.5),
-        SceneObject("bowl", 0.25, 0.4, (0.16, 0.16, 0.055), 0.0),
+        SimulatedObject("mug", -0.25, 0.4, (0.117, 0.081, 0.081), 0.5),
+        SimulatedObject("bowl", 0.25, 0.4, (0.16, 0.16, 0.055), 0.0),
     ])  # fmt: skip
     frames = [simulate_frame(two, f, rng, EXACT) for f in range(60)]
     both = [f for f in frames if sum(h.target is not None for h in f.hands) == 2]
@@ -370,9 +372,9 @@ def test_one_object_and_bimanual_scenes_are_tagged() -> None:
 @pytest.mark.parametrize("variant", sorted({(w, k) for w, k, _ in HARD_NEGATIVES}))
 def test_a_hard_negative_is_a_hand_an_arm_can_hold_over_the_table(variant) -> None:
     # objects on the person's side of the table, in reach
-    objects = [SceneObject("red cube", -0.05, 0.68, (0.07, 0.07, 0.07), 0.0),
-               SceneObject("mug", -0.2, 0.72, (0.1, 0.08, 0.08), 0.3),
-               SceneObject("bowl", 0.15, 0.7, (0.16, 0.16, 0.055), 0.0)]  # fmt: skip
+    objects = [SimulatedObject("red cube", -0.05, 0.68, (0.07, 0.07, 0.07), 0.0),
+               SimulatedObject("mug", -0.2, 0.72, (0.1, 0.08, 0.08), 0.3),
+               SimulatedObject("bowl", 0.15, 0.7, (0.16, 0.16, 0.055), 0.0)]  # fmt: skip
     scene = constructed_scene(objects)
     rng = np.random.default_rng(2)
     made = []

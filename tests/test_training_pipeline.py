@@ -11,13 +11,12 @@ import json
 
 import numpy as np
 
-from app.cli import main
 from app.inference.engine import MMITFEngine, sha256
+from mmitf_cli.main import main
 from model_export.export import random_batch
 from model_export.train import load_checkpoint
 
-from .conftest import HAND_SHAPES, TABLETOP
-from .test_realchecks import STAND_IN
+from .helpers import HAND_SHAPES, STAND_IN_PHOTOS, TABLETOP
 
 pytestmark = pytest.mark.slow  # trains, exports and evaluates
 
@@ -112,7 +111,7 @@ def test_evaluate_writes_the_report_and_fills_the_manifest(trained) -> None:
     out = trained / "eval"
     args = ["evaluate", "--data", str(trained / "data"), "--weights", str(weights), "--out",
             str(out), "--cv", "--quick", "--update-manifest", "--real", str(TABLETOP),
-            "--photos", str(STAND_IN), "--hand-shapes", str(HAND_SHAPES), "--cv-jobs", "2",
+            "--photos", str(STAND_IN_PHOTOS), "--hand-shapes", str(HAND_SHAPES), "--cv-jobs", "2",
             "--folds-only", "0", "1"]  # fmt: skip
     if HAND_SHAPES.exists():  # the gated model's leave-recorder-out folds, on a sample of rows
         args += ["--recorder-folds", "2", "--shape-every", "40", "--fold-models", "mmitf3-gated"]

@@ -22,9 +22,8 @@ from model_export.export import (
 )
 from model_export.train import load_checkpoint
 
-from .conftest import HAND_PHOTOS, HAND_SHAPES, ROOT, need
+from .helpers import HAND_PHOTOS, HAND_SHAPES, WEIGHTS, need
 
-WEIGHTS = ROOT / "weights"
 MANIFEST = json.loads((WEIGHTS / "manifest.json").read_text())
 FILES = sorted(MANIFEST["files"])
 

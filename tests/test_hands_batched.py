@@ -1,6 +1,6 @@
-"""The hand models behind the batching queues (app/vision/hand_batches.py): the same hands as
-one call at a time, landmark runs of many streams in one batch, the errors of a broken
-weights/hands/, and the old path's setting without mediapipe installed."""
+"""The service's hands (``app/hands/batched.py``): the hand models behind their batching queues
+give the same hands as one call at a time, many streams' landmark runs go in one batch; and the
+errors of a broken ``weights/hands/``."""
 
 from __future__ import annotations
 
@@ -16,16 +16,15 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
+from app.hands.batched import Hands
+from app.hands.landmarker import HandLandmarker, read_rgb
+from app.hands.models import HandModels, HandModelsError
+from app.hands.tracking import HandTrack, find_hands
 from app.main import create_app
 from app.settings import Settings
-from app.vision.finders import hands_engine
-from app.vision.hand_batches import BatchedRunner
-from app.vision.hands import read_rgb
-from app.vision.tracker import DirectRunner, HandModels, HandModelsError, Track, find_hands
 
-from .conftest import ROOT, TABLETOP, need
+from .helpers import TABLETOP, WEIGHTS, need
 
-WEIGHTS = ROOT / "weights"
 HANDS = WEIGHTS / "hands"
 
 
@@ -54,17 +53,15 @@ def test_eight_streams_at_once_give_the_hands_of_one_at_a_time_in_batches() -> N
     """Eight tracks of four frames, their frames in step: the landmark model runs the crops that
     wait together in one batch, and every hand is the one the frame gives alone."""
     frames = _frames()
-    models = HandModels(HANDS)
     observers = {"palm_detection": Sizes(), "hand_landmarks": Sizes()}
-    settings = Settings(weights_dir=WEIGHTS)
-    runner = BatchedRunner(models, settings, observers.__getitem__)
-    direct = DirectRunner(models)
+    runner = Hands(Settings(weights_dir=WEIGHTS), observers.__getitem__)
+    direct = HandLandmarker(HANDS)
 
     async def main() -> tuple[list[list], list[list]]:
         await runner.start()
         try:
-            batched_tracks = [Track(4, palm_every=3) for _ in range(8)]
-            direct_tracks = [Track(4, palm_every=3) for _ in range(8)]
+            batched_tracks = [HandTrack(4, palm_every=3) for _ in range(8)]
+            direct_tracks = [HandTrack(4, palm_every=3) for _ in range(8)]
             batched, alone = [], []
             for step in range(3):  # the same stream frame after frame: tracked after the first
                 rgbs = [frames[(i + step) % len(frames)] for i in range(8)]
@@ -108,12 +105,11 @@ def _histogram(metrics: str, model: str) -> tuple[float, float]:
 
 
 @pytest.mark.timeout(300)
-def test_with_eight_streams_the_landmark_model_runs_in_batches() -> None:
+def test_with_eight_streams_the_landmark_model_runs_in_batches(cubes) -> None:  # type: ignore[no-untyped-def]
     """Eight websocket streams send frames at once; the batch-size histogram shows landmark
     batches of more than one hand, and every frame of every stream is answered."""
     frames = [(TABLETOP / f"frame{i}.jpg").read_bytes() for i in (1, 13, 15)]
-    notes = json.loads((TABLETOP / "annotations.json").read_text())["frame1.jpg"]
-    objects = [{"label": o["label"], "box": o["box"]} for o in notes["objects"]]
+    objects = cubes
     answered: list[int] = []
     failed: list[str] = []
     with TestClient(create_app(Settings(weights_dir=WEIGHTS))) as c:
@@ -168,7 +164,7 @@ def test_a_broken_hands_folder_says_what_to_do(tmp_path: Path) -> None:
 def test_serve_refuses_to_start_on_a_broken_hands_folder(
     tmp_path: Path, monkeypatch, capsys
 ) -> None:  # type: ignore[no-untyped-def]
-    from app.cli import main
+    from mmitf_cli.main import main
 
     folder = tmp_path / "hands"
     shutil.copytree(HANDS, folder)
@@ -177,19 +173,6 @@ def test_serve_refuses_to_start_on_a_broken_hands_folder(
     assert main(["serve", "--port", "0"]) == 2
     err = capsys.readouterr().err
     assert "refusing to start" in err and "mmitf hands export" in err
-
-
-def test_mmitf_hands_mediapipe_without_mediapipe_says_what_to_install() -> None:
-    pytest.importorskip("onnxruntime")
-    try:
-        import mediapipe  # noqa: F401
-    except ImportError:
-        with pytest.raises(HandModelsError, match=r"`mediapipe` extra.*unset MMITF_HANDS"):
-            hands_engine(Settings(weights_dir=WEIGHTS, hands="mediapipe"))
-    else:
-        engine = hands_engine(Settings(weights_dir=WEIGHTS, hands="mediapipe"))
-        assert engine.name == "mediapipe"
-        engine.close()
 
 
 def test_the_hand_models_take_the_execution_providers_the_models_do() -> None:
@@ -203,5 +186,5 @@ def test_the_hand_models_take_the_execution_providers_the_models_do() -> None:
         HandModels(HANDS, providers=["cuda"])
     with TestClient(create_app(Settings(weights_dir=WEIGHTS, execution_providers=["cpu"]))) as c:
         info = c.get("/info").json()
-    assert info["hands"]["detector"] == "mediapipe-models-onnxruntime"
+    assert info["hands"]["models"] == ["palm_detection_full.onnx", "hand_landmark_full.onnx"]
     assert info["hands"]["providers"] == ["CPUExecutionProvider"]

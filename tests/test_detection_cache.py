@@ -11,13 +11,12 @@ import pytest
 from fastapi.testclient import TestClient
 
 from app.main import create_app
-from app.scene import SceneObject
+from app.observation import ObservedObject
 from app.settings import Settings
-from app.vision.detection_cache import SceneObjects, change, hand_mask, match, thumbnail
-from app.vision.finders import ObjectFinder
+from app.vision.detection_cache import SceneDetections, change, hand_mask, match, thumbnail
+from app.vision.object_finder import ObjectFinder
 
-from .conftest import ROOT
-from .test_detector import frame, jpeg
+from .helpers import ROOT, blocks, jpeg_of
 
 pytest.importorskip("transformers")
 
@@ -31,9 +30,9 @@ def detector_dir(tmp_path_factory):  # type: ignore[no-untyped-def]
     return root / "onnx"
 
 
-def obj(label: str, box: tuple[float, float, float, float], index: int = -1) -> SceneObject:
+def obj(label: str, box: tuple[float, float, float, float], index: int = -1) -> ObservedObject:
     x0, y0, x1, y1 = box
-    return SceneObject(index, label, ((x0 + x1) / 2, (y0 + y1) / 2), box, 0.9, "detector")
+    return ObservedObject(index, label, ((x0 + x1) / 2, (y0 + y1) / 2), box, 0.9, "detector")
 
 
 def test_match_keeps_indices_of_objects_that_stayed() -> None:
@@ -81,8 +80,8 @@ def test_a_scene_detects_once_then_again_when_it_changes(detector_dir) -> None: 
         finder = ObjectFinder(
             OnnxObjectDetector(detector_dir, threshold=0.0), "test", max_waiting=64
         )
-        scene = SceneObjects(finder, refresh_s=0, change_threshold=0.01)
-        img = frame(320, 200)
+        scene = SceneDetections(finder, refresh_s=0, change_threshold=0.01)
+        img = blocks(320, 200)
         assert scene.observe(img, []) is None  # the first frame does not wait
         assert scene.running
         first = await scene.wait(30)
@@ -115,8 +114,8 @@ def test_a_timed_re_detection_of_an_unchanged_scene_keeps_every_index(detector_d
         finder = ObjectFinder(
             OnnxObjectDetector(detector_dir, threshold=0.0), "test", max_waiting=64
         )
-        scene = SceneObjects(finder, refresh_s=0.05, change_threshold=0.01)
-        img = frame(320, 200, seed=3)
+        scene = SceneDetections(finder, refresh_s=0.05, change_threshold=0.01)
+        img = blocks(320, 200, seed=3)
         scene.observe(img, [])
         first = await scene.wait(30)
         await asyncio.sleep(0.06)
@@ -132,15 +131,15 @@ def test_a_timed_re_detection_of_an_unchanged_scene_keeps_every_index(detector_d
     asyncio.run(main())
 
 
-def settings(detector_dir) -> Settings:  # type: ignore[no-untyped-def]
+def detector_settings(detector_dir) -> Settings:  # type: ignore[no-untyped-def]
     return Settings(weights_dir=ROOT / "weights", detector_dir=detector_dir,
                     detector_threshold=0.0, detector_refresh_s=0)  # fmt: skip
 
 
 def test_predict_with_a_scene_id_reuses_its_detections(detector_dir) -> None:  # type: ignore[no-untyped-def]
-    with TestClient(create_app(settings(detector_dir))) as client:
+    with TestClient(create_app(detector_settings(detector_dir))) as client:
         pipeline = client.app.state.service.pipeline  # type: ignore[attr-defined]
-        img = jpeg(frame(320, 200))
+        img = jpeg_of(blocks(320, 200))
         headers = {"content-type": "image/jpeg"}
         answers = [
             client.post("/predict?scene=table-1", content=img, headers=headers).json()
@@ -154,10 +153,10 @@ def test_predict_with_a_scene_id_reuses_its_detections(detector_dir) -> None:  #
 
 def test_a_stream_without_objects_uses_background_detections(detector_dir) -> None:  # type: ignore[no-untyped-def]
     with (
-        TestClient(create_app(settings(detector_dir))) as client,
+        TestClient(create_app(detector_settings(detector_dir))) as client,
         client.websocket_connect("/stream") as ws,
     ):
-        img = jpeg(frame(320, 200))
+        img = jpeg_of(blocks(320, 200))
         ws.send_bytes(img)
         first = json.loads(ws.receive_text())
         assert first["type"] == "prediction", first

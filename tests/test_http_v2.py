@@ -23,23 +23,7 @@ from app.inference.batches import TensorJob, tensor_batch
 from app.inference.tensors import graph_signature
 from app.main import openapi_spec
 
-from .conftest import ROOT
-from .test_api import pointing_hand
-from .test_serve import running_service
-
-WEIGHTS = ROOT / "weights"
-SCENE: dict[str, Any] = {
-    "image": {"width": 640, "height": 480},
-    "hands": [
-        {"landmarks": pointing_hand(), "handedness": "Right"},
-        {"landmarks": (np.array(pointing_hand()) + [150.0, -40.0]).tolist(), "handedness": "Left"},
-    ],
-    "objects": [
-        {"label": "below", "centroid": [300.0, 420.0]},
-        {"label": "aside", "centroid": [530.0, 130.0]},
-        {"label": "far", "centroid": [80.0, 60.0]},
-    ],
-}
+from .helpers import SCENE, WEIGHTS, graph_inputs, keypoint_arrays, running_service, triton_inputs
 
 
 @pytest.fixture(scope="module")
@@ -75,17 +59,9 @@ def token_order(answer: dict[str, Any], field: str) -> np.ndarray[Any, Any]:
     return np.array(rows)
 
 
-def keypoint_inputs(binary: bool) -> list[Any]:
-    landmarks = np.array([h["landmarks"] for h in SCENE["hands"]], dtype=np.float32)
-    centroids = np.array([o["centroid"] for o in SCENE["objects"]], dtype=np.float32)
-    size = np.array([SCENE["image"]["width"], SCENE["image"]["height"]], dtype=np.int32)
-    inputs = []
-    for name, a, dtype in (("landmarks", landmarks, "FP32"), ("centroids", centroids, "FP32"),
-                           ("image_size", size, "INT32")):  # fmt: skip
-        i = triton.InferInput(name, list(a.shape), dtype)
-        i.set_data_from_numpy(a, binary_data=binary)
-        inputs.append(i)
-    return inputs
+def _keypoints(binary: bool) -> list[Any]:
+    """:data:`SCENE` as the keypoints model's inputs, for ``tritonclient.http``."""
+    return triton_inputs(triton.InferInput, keypoint_arrays(), binary_data=binary)
 
 
 @pytest.mark.system
@@ -128,7 +104,11 @@ def test_keypoints_model_answers_as_predict_does(service, model: str, binary: bo
     url, client = service
     outputs = [triton.InferRequestedOutput(n, binary_data=binary)
                for n in ("scores", "probabilities")]  # fmt: skip
-    result = client.infer(f"{model}-keypoints", keypoint_inputs(binary), outputs=outputs)
+    result = client.infer(
+        f"{model}-keypoints",
+        triton_inputs(triton.InferInput, keypoint_arrays(), binary_data=binary),
+        outputs=outputs,
+    )
     answer = predict(url, model)
     scores, probs = result.as_numpy("scores"), result.as_numpy("probabilities")
     assert scores.dtype == np.float32 and scores.shape == (2, 4)
@@ -136,16 +116,6 @@ def test_keypoints_model_answers_as_predict_does(service, model: str, binary: bo
     np.testing.assert_allclose(probs, token_order(answer, "probability"), rtol=1e-6, atol=1e-7)
     np.testing.assert_allclose(probs.sum(axis=1), 1.0, atol=1e-5)
     assert result.get_response()["model_name"] == f"{model}-keypoints"
-
-
-def graph_inputs(names: list[str]) -> dict[str, np.ndarray[Any, Any]]:
-    """The scene's features, as ``app/features/`` computes them for the service."""
-    hands = np.array([h["landmarks"] for h in SCENE["hands"]], dtype=np.float64)
-    n = len(SCENE["objects"])
-    centroids = np.tile(np.array([o["centroid"] for o in SCENE["objects"]]), (len(hands), 1, 1))
-    size = (SCENE["image"]["width"], SCENE["image"]["height"])
-    batch = encode_batch(hands, centroids, np.full(len(hands), n), np.tile(size, (len(hands), 1)))
-    return {k: v for k, v in batch.as_inputs().items() if k in names}
 
 
 @pytest.mark.parametrize("model", ["mmitf3-hand-loc", "mmitf2"])
@@ -183,7 +153,7 @@ def test_protocol_errors(service, faults) -> None:  # type: ignore[no-untyped-de
         return err.value.status(), err.value.message()
 
     def keypoints(**change: Any) -> list[Any]:
-        inputs = keypoint_inputs(True)
+        inputs = _keypoints(True)
         for k, i in enumerate(inputs):
             if i.name() in change:
                 a, dtype = change[i.name()]
@@ -201,16 +171,26 @@ def test_protocol_errors(service, faults) -> None:  # type: ignore[no-untyped-de
     with_nan = keypoints(landmarks=(nan, "FP32"))
     status, message = status_of(lambda: client.infer("mmitf3-keypoints", with_nan))
     assert status == "422" and "NaN" in message
-    status, message = status_of(lambda: client.infer("mmitf3-keypoints", keypoint_inputs(True)[:2]))
+    status, message = status_of(
+        lambda: client.infer(
+            "mmitf3-keypoints",
+            _keypoints(True)[:2],
+        )
+    )
     assert status == "400" and "image_size" in message
-    status, message = status_of(lambda: client.infer("nope", keypoint_inputs(True)))
+    status, message = status_of(lambda: client.infer("nope", _keypoints(True)))
     assert status == "404" and "mmitf3-hand-loc-keypoints" in message
-    status, _ = status_of(lambda: client.infer("mmitf3-keypoints", keypoint_inputs(True),
-                                               model_version="0000"))  # fmt: skip
+    status, _ = status_of(
+        lambda: client.infer("mmitf3-keypoints", _keypoints(True), model_version="0000")
+    )
     assert status == "404"
     too_short = {"X-Request-Deadline-Ms": "0.001"}  # under 1 ms: no deadline to meet
     status, message = status_of(
-        lambda: client.infer("mmitf3-keypoints", keypoint_inputs(True), headers=too_short)
+        lambda: client.infer(
+            "mmitf3-keypoints",
+            _keypoints(True),
+            headers=too_short,
+        )
     )
     assert status == "422" and "x-request-deadline-ms" in message
     # a deadline that passes while its batch hangs (app/inference/faults.py) is a 504
@@ -218,7 +198,11 @@ def test_protocol_errors(service, faults) -> None:  # type: ignore[no-untyped-de
     try:
         passed = {"X-Request-Deadline-Ms": "150"}
         status, message = status_of(
-            lambda: client.infer("mmitf3-keypoints", keypoint_inputs(True), headers=passed)
+            lambda: client.infer(
+                "mmitf3-keypoints",
+                _keypoints(True),
+                headers=passed,
+            )
         )
         assert status == "504"
     finally:
@@ -323,5 +307,9 @@ def test_probes_are_open_and_models_need_a_key(tmp_path: Path) -> None:
         key = {"Authorization": "Bearer s3cret-key-0123456789"}
         assert httpx.get(f"{base}/v2/models/mmitf3", headers=key, timeout=5).status_code == 200
         client = triton.InferenceServerClient(url=f"127.0.0.1:{port}")
-        result = client.infer("mmitf3-keypoints", keypoint_inputs(True), headers=key)
+        result = client.infer(
+            "mmitf3-keypoints",
+            _keypoints(True),
+            headers=key,
+        )
         assert result.as_numpy("scores").shape == (2, 4)

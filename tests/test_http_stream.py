@@ -1,4 +1,5 @@
-"""WS /stream: frames, the objects message, bad messages, and a flood answered newest-first."""
+"""WS /stream (``app/http/stream.py``): frames, keypoints, the objects and config messages, bad
+messages, a flood answered newest-first, and the stream's place among ``MMITF_MAX_STREAMS``."""
 
 from __future__ import annotations
 
@@ -11,23 +12,7 @@ from app.main import create_app
 from app.schemas import PredictResponse
 from app.settings import Settings
 
-from .conftest import ROOT, TABLETOP, need
-from .test_api import body
-
-WEIGHTS = ROOT / "weights"
-
-
-@pytest.fixture(scope="module")
-def client():  # type: ignore[no-untyped-def]
-    with TestClient(create_app(Settings(weights_dir=WEIGHTS))) as c:
-        yield c
-
-
-@pytest.fixture(scope="module")
-def cubes():  # type: ignore[no-untyped-def]
-    need(TABLETOP)
-    notes = json.loads((TABLETOP / "annotations.json").read_text())["frame1.jpg"]
-    return [{"label": o["label"], "box": o["box"]} for o in notes["objects"]]
+from .helpers import TABLETOP, WEIGHTS, body, need
 
 
 def test_frames_after_an_objects_message(client, cubes) -> None:  # type: ignore[no-untyped-def]
@@ -131,53 +116,37 @@ def test_the_stream_is_refused_before_the_service_is_ready() -> None:
     assert info.value.code == 1013
 
 
-def test_a_stream_keeps_one_track_and_ends_it_when_it_closes(client, cubes, monkeypatch) -> None:  # type: ignore[no-untyped-def]
-    """A connection makes its track on its first frame, keeps it for the frames after, and
-    gives it back to the engine when it closes."""
-    import time
-
+def test_a_stream_keeps_one_track(client, cubes, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """A connection makes its track on its first frame and keeps it for the frames after."""
     hands = client.app.state.service.hands
-    made, ended = [], []
-    real_new, real_end = hands.engine.new_track, hands.engine.end_track
+    made = []
+    real_new = hands.new_track
 
-    def new_track(max_hands, stream):  # type: ignore[no-untyped-def]
-        made.append(real_new(max_hands, stream))
+    def new_track(max_hands=None):  # type: ignore[no-untyped-def]
+        made.append(real_new(max_hands))
         return made[-1]
 
-    def end_track(track):  # type: ignore[no-untyped-def]
-        ended.append(track)
-        real_end(track)
-
-    monkeypatch.setattr(hands.engine, "new_track", new_track)
-    monkeypatch.setattr(hands.engine, "end_track", end_track)
+    monkeypatch.setattr(hands, "new_track", new_track)
     frame = (TABLETOP / "frame1.jpg").read_bytes()
     with client.websocket_connect("/stream") as ws:
         ws.send_text(json.dumps({"type": "objects", "objects": cubes}))
         for _ in range(3):
             ws.send_bytes(frame)
             assert ws.receive_json()["hands"][0]["target"]["label"] == "red"
-        assert len(made) == 1 and not ended
+        assert len(made) == 1
         assert made[0].frames == 3 and made[0].palm_frames == 1  # tracked after the first
-    deadline = time.monotonic() + 10
-    while not ended and time.monotonic() < deadline:
-        time.sleep(0.02)
-    assert ended == made
 
 
 def test_streams_tracks_look_for_more_hands_as_often_as_set() -> None:
     """``MMITF_STREAM_PALM_EVERY`` reaches every stream's track, those made for another
-    ``max_hands`` too; a photo runs the palm detector on every image."""
-    from app.vision.finders import HandFinder
+    ``max_hands`` too."""
+    from app.hands.batched import Hands
 
-    hands = HandFinder(Settings(weights_dir=WEIGHTS, stream_palm_every=3))
-    try:
-        for track in (hands.new_track(), hands.new_track(max_hands=1)):
-            assert track.palm_every == 3 and track.follows
-        assert hands.new_track(max_hands=1).max_hands == 1
-        photo = hands.engine.new_track(4, stream=False)
-        assert photo.palm_every == 1 and not photo.follows
-    finally:
-        hands.close()
+    hands = Hands(Settings(weights_dir=WEIGHTS, stream_palm_every=3))
+    for track in (hands.new_track(), hands.new_track(max_hands=1)):
+        assert track.palm_every == 3 and track.follows
+    assert hands.new_track(max_hands=1).max_hands == 1
+    assert Hands(Settings(weights_dir=WEIGHTS, stream_tracking=False)).new_track().palm_every == 1
 
 
 def test_config_max_hands_tracks_fewer_hands(client) -> None:  # type: ignore[no-untyped-def]
@@ -202,81 +171,6 @@ def test_config_max_hands_tracks_fewer_hands(client) -> None:  # type: ignore[no
         ws.send_bytes(frame)
         msg = ws.receive_json()
         assert len(msg["hands"]) == 2 and not any(h["pointing"] for h in msg["hands"])
-
-
-def _connection(backlog: int):  # type: ignore[no-untyped-def]
-    from app.http.stream_connection import Connection
-    from app.state import ServiceState
-
-    state = ServiceState(Settings(weights_dir=WEIGHTS, stream_backlog=backlog))
-    return Connection(ws=None, state=state)  # type: ignore[arg-type]  # nothing is sent here
-
-
-def _paced(conn, frames: int, took: float, interval: float = 1 / 30) -> float:  # type: ignore[no-untyped-def]
-    """``frames`` frames from the client every ``interval`` s, each processed in ``took`` s
-    before the next came; the clock after them."""
-    from app.http.stream_connection import Frame
-
-    now = 0.0
-    for _ in range(frames):
-        conn.offer(Frame(seq=conn.seq), now=now)
-        conn.seq += 1
-        assert conn.take() is not None
-        conn.took.append(took)
-        now += interval
-    return now
-
-
-def _burst(conn, n: int, now: float) -> None:  # type: ignore[no-untyped-def]
-    from app.http.stream_connection import Frame
-
-    for _ in range(n):
-        conn.offer(Frame(seq=conn.seq), now=now)
-        conn.seq += 1
-
-
-def test_a_stream_that_keeps_up_answers_a_burst_oldest_first_up_to_the_backlog() -> None:
-    conn = _connection(backlog=3)
-    now = _paced(conn, 12, took=0.020)  # 20 of every 33 ms
-    assert conn.keeps_up()
-    _burst(conn, 2, now)  # a stall or a burst: two frames wait, neither is dropped
-    assert [f.seq for f in conn.pending] == [12, 13] and conn.dropped == 0
-    _burst(conn, 3, now)  # more than the backlog: the oldest go
-    assert [f.seq for f in conn.pending] == [14, 15, 16] and conn.dropped == 2
-    assert conn.state.metrics.stream_dropped._value.get() == 2
-    assert [conn.take().seq for _ in range(3)] == [14, 15, 16]  # type: ignore[union-attr]
-    assert conn.take() is None
-
-
-def test_a_stream_that_falls_behind_keeps_only_the_newest_frame() -> None:
-    conn = _connection(backlog=3)
-    now = _paced(conn, 12, took=0.040)  # 40 of every 33 ms: the server cannot keep up
-    assert not conn.keeps_up()
-    _burst(conn, 3, now)
-    assert [f.seq for f in conn.pending] == [14] and conn.dropped == 2
-
-
-def test_the_backlog_is_left_when_the_stream_stops_keeping_up() -> None:
-    conn = _connection(backlog=3)
-    now = _paced(conn, 12, took=0.020)
-    _burst(conn, 3, now)
-    for _ in range(30):  # its frames now take 50 ms (four streams on the core, say)
-        conn.took.append(0.050)
-    frame = conn.take()  # the two older ones are stale now
-    assert frame is not None and frame.seq == 14 and conn.dropped == 2 and not conn.pending
-
-
-def test_without_history_or_backlog_the_newest_frame_wins() -> None:
-    from app.http.stream_connection import Frame
-
-    conn = _connection(backlog=3)
-    for seq in range(3):  # a new connection: not yet known to keep up
-        conn.offer(Frame(seq=seq), now=0.0)
-    assert [f.seq for f in conn.pending] == [2] and conn.dropped == 2
-    one = _connection(backlog=1)
-    now = _paced(one, 12, took=0.001)
-    _burst(one, 2, now)
-    assert [f.seq for f in one.pending] == [13] and one.dropped == 1
 
 
 def test_a_burst_on_a_stream_that_keeps_up_is_answered_whole(client, cubes) -> None:  # type: ignore[no-untyped-def]

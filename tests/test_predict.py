@@ -1,4 +1,4 @@
-"""POST /predict, health, info and metrics, through the app with the shipped weights."""
+"""POST /predict, keypoints and frames, through the app with the shipped weights."""
 
 from __future__ import annotations
 
@@ -17,62 +17,21 @@ from app.main import create_app
 from app.schemas import PredictResponse
 from app.settings import Settings
 
-from .conftest import HAND_PHOTOS, ROOT, TABLETOP, need
-
-WEIGHTS = ROOT / "weights"
-DEFAULT = json.loads((WEIGHTS / "manifest.json").read_text())["default"]  # the served default
-
-
-def settings(**kw) -> Settings:  # type: ignore[no-untyped-def]
-    return Settings(weights_dir=WEIGHTS, **kw)
-
-
-@pytest.fixture(scope="module")
-def client():  # type: ignore[no-untyped-def]
-    with TestClient(create_app(settings(max_image_pixels=2_000_000))) as c:
-        yield c
-
-
-@pytest.fixture(scope="module")
-def annotations():  # type: ignore[no-untyped-def]
-    need(TABLETOP)
-    return json.loads((TABLETOP / "annotations.json").read_text())
-
-
-def pointing_hand() -> list[list[float]]:
-    """A hand pointing straight down the image from (300, 200): index tip at (300, 330)."""
-    lm = np.zeros((21, 2))
-    lm[0] = [300, 200]
-    for j, (dx, dy) in enumerate([(20, 20), (30, 40), (32, 60), (30, 75)], start=1):
-        lm[j] = [300 + dx, 200 + dy]
-    for k, j in enumerate([5, 6, 7, 8]):
-        lm[j] = [300, 270 + 20 * k]
-    for f, x in enumerate([290, 280, 270]):
-        base = 9 + 4 * f
-        lm[base] = [x, 265]
-        lm[base + 1 : base + 4] = [[x, 285], [x + 2, 280], [x + 3, 270]]
-    return lm.tolist()
-
-
-def body(**kw):  # type: ignore[no-untyped-def]
-    b = {
-        "image": {"width": 640, "height": 480},
-        "hands": [{"landmarks": pointing_hand(), "handedness": "Right"}],
-        "objects": [
-            {"label": "below", "centroid": [300, 420]},
-            {"label": "aside", "box": [500, 100, 560, 160]},
-        ],
-    }
-    b.update(kw)
-    return b
-
-
-def error_of(r) -> tuple[int, str]:  # type: ignore[no-untyped-def]
-    payload = r.json()
-    assert set(payload) == {"error"}
-    assert set(payload["error"]) == {"code", "message", "request_id"}
-    return r.status_code, payload["error"]["code"]
-
+from .helpers import (
+    DEFAULT_MODEL,
+    HAND_PHOTOS,
+    ROOT,
+    TABLETOP,
+    WEIGHTS,
+    body,
+    busy,
+    error_of,
+    need,
+    png_of,
+    pointing_hand,
+    settings,
+    until_waiting,
+)
 
 # ----------------------------------------------------------------------------- keypoints
 
@@ -92,7 +51,7 @@ def test_keypoints_json_answers_the_contract(client) -> None:  # type: ignore[no
     scores = [o["score"] for o in hand["ranking"]]
     assert scores == sorted(scores, reverse=True) and len(scores) == 2
     assert 0 <= hand["no_object_score"] <= 1
-    assert out["model"]["name"] == DEFAULT and len(out["model"]["version"]) == 12
+    assert out["model"]["name"] == DEFAULT_MODEL and len(out["model"]["version"]) == 12
     assert set(out["timings_ms"]) == {"decode", "hands", "objects", "queue", "inference", "total"}
 
 
@@ -201,7 +160,7 @@ def test_a_passed_deadline_is_504(tmp_path, monkeypatch) -> None:  # type: ignor
     monkeypatch.setenv("MMITF_TEST_FAULTS", str(faults))
     deadline = "X-Request-Deadline-Ms"
     with TestClient(create_app(settings())) as c:
-        faults.write_text(json.dumps({"mode": "hang", "seconds": 0.6, "model": DEFAULT}))
+        faults.write_text(json.dumps({"mode": "hang", "seconds": 0.6, "model": DEFAULT_MODEL}))
         t = time.monotonic()
         r = c.post("/predict", json=body(), headers={deadline: "150"})
         assert error_of(r) == (504, "deadline_exceeded")
@@ -259,15 +218,11 @@ def test_unknown_routes_answer_in_the_error_shape(client) -> None:  # type: igno
 # ----------------------------------------------------------------------------- images
 
 
-def jpeg(path) -> bytes:  # type: ignore[no-untyped-def]
-    return path.read_bytes()
-
-
 def multipart(client, frame: str, annotations, **fields):  # type: ignore[no-untyped-def]
     objects = [{"label": o["label"], "box": o["box"]} for o in annotations[frame]["objects"]]
     data = {"objects": json.dumps(objects), **fields}
-    return client.post("/predict", files={"image": (frame, jpeg(TABLETOP / frame), "image/jpeg")},
-                       data=data)  # fmt: skip
+    image = (frame, (TABLETOP / frame).read_bytes(), "image/jpeg")
+    return client.post("/predict", files={"image": image}, data=data)
 
 
 @pytest.mark.parametrize("frame", ["frame1.jpg", "frame13.jpg"])
@@ -296,7 +251,7 @@ def test_frame15_has_two_hands_pointing_at_nothing(client, annotations) -> None:
 def test_a_photo_without_a_hand_gives_no_hands(client) -> None:  # type: ignore[no-untyped-def]
     need(HAND_PHOTOS)
     photo = HAND_PHOTOS / "15_pic00020.jpg"
-    r = client.post("/predict", files={"image": ("p.jpg", jpeg(photo), "image/jpeg")},
+    r = client.post("/predict", files={"image": ("p.jpg", photo.read_bytes(), "image/jpeg")},
                     data={"objects": "[]"})  # fmt: skip
     assert r.status_code == 200 and r.json()["hands"] == []
 
@@ -327,45 +282,31 @@ def test_a_hand_reaching_past_a_close_crop_is_still_answered(client) -> None:  #
     assert error_of(client.post("/predict", json=body)) == (422, "invalid_coordinates")
 
 
-def busy(line: Any) -> threading.Event:
-    """Hold an ``app.vision.finders.ImageLine``'s thread until the returned event is set."""
-    free = threading.Event()
-    line.executor.submit(free.wait)
-    return free
-
-
-def until_waiting(line: Any) -> None:
-    """Until one request's image waits on ``line``."""
-    deadline = time.monotonic() + 30
-    while line.waiting < 1 and time.monotonic() < deadline:
-        time.sleep(0.01)
-    assert line.waiting == 1
-
-
 @pytest.mark.timeout(120)
 def test_images_waiting_to_be_decoded_are_bounded_and_a_late_one_is_not_run(annotations) -> None:  # type: ignore[no-untyped-def]
     """While the decode thread is busy (a job holding it here), one image waits
     (MMITF_MAX_IMAGE_QUEUE=1) and the next is a 503 with Retry-After; an image whose deadline
     passed while it waited is a 504, neither decoded nor shown to the hand models."""
     with TestClient(create_app(settings(max_image_queue=1, decode_threads=1))) as c:
-        hands = c.app.state.service.hands  # type: ignore[attr-defined]
+        state = c.app.state.service  # type: ignore[attr-defined]
+        hands, line = state.hands, state.pipeline.decoding
         runs: list[int] = []
-        real = hands.engine.find
+        real = hands.find
 
         async def counted(*args, **kwargs):  # type: ignore[no-untyped-def]
             runs.append(1)
             return await real(*args, **kwargs)
 
-        hands.engine.find = counted
+        hands.find = counted
         answers: dict[str, Any] = {}
 
         def send(name: str, **kw: Any) -> None:
             answers[name] = multipart(c, "frame1.jpg", annotations, **kw)
 
-        free = busy(hands.line)
+        free = busy(line)
         first = threading.Thread(target=send, args=("first",))
         first.start()
-        until_waiting(hands.line)
+        until_waiting(line)
         r = multipart(c, "frame1.jpg", annotations)  # one too many
         assert error_of(r) == (503, "queue_full") and r.headers["retry-after"]
         assert "MMITF_MAX_IMAGE_QUEUE" in r.text
@@ -373,13 +314,13 @@ def test_images_waiting_to_be_decoded_are_bounded_and_a_late_one_is_not_run(anno
         first.join()
         assert answers["first"].status_code == 200 and runs == [1]
 
-        free = busy(hands.line)
+        free = busy(line)
         late = threading.Thread(target=lambda: answers.update(late=c.post(
             "/predict", headers={"x-request-deadline-ms": "50"},
-            files={"image": ("f.jpg", jpeg(TABLETOP / "frame1.jpg"), "image/jpeg")},
+            files={"image": ("f.jpg", (TABLETOP / "frame1.jpg").read_bytes(), "image/jpeg")},
             data={"objects": "[]"})))  # fmt: skip
         late.start()
-        until_waiting(hands.line)
+        until_waiting(line)
         time.sleep(0.2)  # its deadline passes while it waits
         free.set()
         late.join()
@@ -398,7 +339,7 @@ def test_multipart_objects_may_come_as_a_file_part(client, annotations) -> None:
     """`curl -F objects=@objects.json` sends the objects as a file: it is read like the field."""
     objects = [{"label": o["label"], "box": o["box"]} for o in annotations["frame1.jpg"]["objects"]]
     files = {
-        "image": ("frame1.jpg", jpeg(TABLETOP / "frame1.jpg"), "image/jpeg"),
+        "image": ("frame1.jpg", (TABLETOP / "frame1.jpg").read_bytes(), "image/jpeg"),
         "objects": ("objects.json", json.dumps(objects).encode(), "application/json"),
     }
     r = client.post("/predict", files=files)
@@ -418,7 +359,7 @@ def test_multipart_refuses_unknown_and_repeated_fields(client, annotations) -> N
     ask for objects that were sent), and a second image would go unanswered."""
     objects = json.dumps([{"label": o["label"], "box": o["box"]}
                           for o in annotations["frame1.jpg"]["objects"]])  # fmt: skip
-    image = ("frame1.jpg", jpeg(TABLETOP / "frame1.jpg"), "image/jpeg")
+    image = ("frame1.jpg", (TABLETOP / "frame1.jpg").read_bytes(), "image/jpeg")
     r = client.post("/predict", files={"image": image}, data={"objcts": objects})
     assert error_of(r) == (422, "invalid_input") and "'objcts'" in r.text, r.text
     r = client.post(
@@ -437,7 +378,7 @@ def test_multipart_refuses_unknown_and_repeated_fields(client, annotations) -> N
 
 
 def test_a_raw_image_without_objects_says_to_send_them(client, annotations) -> None:  # type: ignore[no-untyped-def]
-    r = client.post("/predict", content=jpeg(TABLETOP / "frame1.jpg"),
+    r = client.post("/predict", content=(TABLETOP / "frame1.jpg").read_bytes(),
                     headers={"content-type": "image/jpeg"})  # fmt: skip
     assert error_of(r) == (422, "objects_required")
     assert "objects" in r.json()["error"]["message"]
@@ -448,7 +389,7 @@ def test_a_frame_whose_answer_fails_midway_is_not_answered_twice(annotations) ->
     server as it is: no error answer is started after it."""
     objects = json.dumps([{"label": o["label"], "box": o["box"]}
                           for o in annotations["frame1.jpg"]["objects"]])  # fmt: skip
-    image = ("frame1.jpg", jpeg(TABLETOP / "frame1.jpg"), "image/jpeg")
+    image = ("frame1.jpg", (TABLETOP / "frame1.jpg").read_bytes(), "image/jpeg")
     app = create_app(settings())
 
     async def breaking(scope, receive, send):  # type: ignore[no-untyped-def]
@@ -476,20 +417,12 @@ def test_an_http_exception_from_a_frame_is_answered_in_the_error_shape(  # type:
         raise HTTPException(418, "a teapot", headers={"X-Teapot": "yes"})
 
     monkeypatch.setattr(predict, "_frame", teapot)
-    image = ("frame1.jpg", jpeg(TABLETOP / "frame1.jpg"), "image/jpeg")
+    image = ("frame1.jpg", (TABLETOP / "frame1.jpg").read_bytes(), "image/jpeg")
     with TestClient(create_app(settings())) as c:
         r = c.post("/predict", files={"image": image}, data={"objects": "[]"})
         assert error_of(r) == (418, "http_error") and r.headers["x-teapot"] == "yes"
         assert r.json()["error"]["message"] == "a teapot"
         assert r.headers["x-request-id"] == r.json()["error"]["request_id"]
-
-
-def png_of(width: int, height: int) -> bytes:
-    from PIL import Image
-
-    buf = io.BytesIO()
-    Image.new("RGB", (width, height)).save(buf, format="PNG")
-    return buf.getvalue()
 
 
 def png_header(width: int, height: int) -> bytes:
@@ -522,7 +455,7 @@ def test_bad_images_get_a_clear_4xx(client) -> None:  # type: ignore[no-untyped-
     assert error_of(send(b"not an image at all")) == (422, "invalid_image")
     assert error_of(send(b"")) == (422, "invalid_image")
     need(TABLETOP)
-    whole = jpeg(TABLETOP / "frame1.jpg")
+    whole = (TABLETOP / "frame1.jpg").read_bytes()
     r = send(whole[: len(whole) // 2])
     assert error_of(r) == (422, "invalid_image") and "truncated" in r.text
     # a camera's maker trailer after the end marker (a Samsung's: 184 bytes) is not the image
@@ -547,215 +480,6 @@ def test_bad_images_get_a_clear_4xx(client) -> None:  # type: ignore[no-untyped-
     assert error_of(r) == (422, "image_required")
 
 
-# ----------------------------------------------------------------------------- health
-
-
-def test_health_ready_info_and_metrics(client) -> None:  # type: ignore[no-untyped-def]
-    assert client.get("/healthz").json() == {"status": "ok"}
-    assert client.get("/readyz").json() == {"status": "ready"}
-    info = client.get("/info").json()
-    manifest = json.loads((WEIGHTS / "manifest.json").read_text())
-    assert set(info["models"]) == {e["kind"] for e in manifest["files"].values()}
-    assert info["default_model"] == DEFAULT == manifest["default"]
-    served = info["models"][DEFAULT]
-    assert served["evaluation"]["test"]["accuracy"] > 0.5 and served["temperature"] > 0
-    assert "hand" in served["inputs"] and info["models"]["mmitf3"]["calibration"]["hands"] > 0
-    assert info["limits"]["max_objects"] == 63 and info["objects"]["detector"] is None
-    assert info["stream"] == {"max_streams": 16, "tracking": True, "backlog": 3, "palm_every": 3}
-    assert info["batching"]["max_image_queue"] == 64
-    client.post("/predict", json=body())
-    text = client.get("/metrics").text
-    for name in ("mmitf_requests_total", "mmitf_request_seconds_bucket", "mmitf_queue_depth_hands",
-                 "mmitf_queue_wait_seconds", "mmitf_batch_size_hands_bucket",
-                 "mmitf_inference_seconds", "mmitf_detector_seconds",
-                 "mmitf_stream_frames_dropped_total", "mmitf_rejected_total"):  # fmt: skip
-        assert name in text
-    assert 'route="/predict",status="200"' in text
-
-
-def test_metrics_count_each_request_by_route_status_and_rejection_reason() -> None:
-    from prometheus_client.parser import text_string_to_metric_families
-
-    def samples(c: TestClient) -> dict[tuple[str, tuple[tuple[str, str], ...]], float]:
-        families = text_string_to_metric_families(c.get("/metrics").text)
-        return {(s.name, tuple(sorted(s.labels.items()))): s.value
-                for f in families for s in f.samples}  # fmt: skip
-
-    with TestClient(create_app(settings())) as c:
-        for _ in range(3):
-            assert c.post("/predict", json=body()).status_code == 200
-        for _ in range(2):
-            assert c.post("/predict", content=b"{", headers={"content-type": "application/json"}
-                          ).status_code == 400  # fmt: skip
-        assert c.post("/predict", content=b"x", headers={"content-type": "text/plain"}
-                      ).status_code == 415  # fmt: skip
-        assert c.get("/nowhere").status_code == 404
-        got = samples(c)
-    ok = (("route", "/predict"), ("status", "200"))
-    assert got[("mmitf_requests_total", ok)] == 3
-    assert got[("mmitf_request_seconds_count", ok)] == 3
-    assert got[("mmitf_requests_total", (("route", "/predict"), ("status", "400")))] == 2
-    assert got[("mmitf_rejected_total", (("reason", "client_400"),))] == 2
-    assert got[("mmitf_rejected_total", (("reason", "client_415"),))] == 1
-    assert got[("mmitf_requests_total", (("route", "unmatched"), ("status", "404")))] == 1
-    assert (("mmitf_rejected_total", (("reason", "client_404"),))) not in got  # not a rejection
-    assert (("mmitf_rejected_total", (("reason", "client_200"),))) not in got
-
-
-def test_a_request_dropped_in_the_queue_is_counted_once_as_rejected_and_once_as_dropped(  # type: ignore[no-untyped-def]
-    tmp_path, monkeypatch
-) -> None:
-    """One request served, one whose deadline passes while it waits behind a batch that hangs
-    (``app/inference/faults.py``), one refused while draining: each outcome has exactly its
-    counts, the queue's drop in ``mmitf_queue_dropped_total`` and the answer in
-    ``mmitf_rejected_total``, each once; the inference time is the batch's own."""
-    from concurrent.futures import ThreadPoolExecutor
-
-    from prometheus_client.parser import text_string_to_metric_families
-
-    faults = tmp_path / "faults.json"
-    monkeypatch.setenv("MMITF_TEST_FAULTS", str(faults))
-    deadline = "X-Request-Deadline-Ms"
-    with TestClient(create_app(settings())) as c:
-        faults.write_text(json.dumps({"mode": "hang", "seconds": 0.6, "model": DEFAULT}))
-        with ThreadPoolExecutor(2) as pool:
-            slow = pool.submit(c.post, "/predict", json=body(), headers={deadline: "10000"})
-            time.sleep(0.2)  # its batch hangs on the inference thread now
-            late = pool.submit(c.post, "/predict", json=body(), headers={deadline: "150"})
-            assert error_of(late.result()) == (504, "deadline_exceeded")
-            assert slow.result().status_code == 200
-        faults.write_text("")
-        state = c.app.state.service  # type: ignore[attr-defined]
-        state.draining = True
-        assert error_of(c.post("/predict", json=body())) == (503, "draining")
-        state.draining = False
-        families = {f.name: f for f in text_string_to_metric_families(c.get("/metrics").text)}
-
-    def values(name: str) -> dict[tuple[tuple[str, str], ...], float]:
-        return {tuple(sorted(s.labels.items())): s.value for s in families[name].samples
-                if s.name == name + "_total" or s.name == name}  # fmt: skip
-
-    assert values("mmitf_rejected") == {
-        (("reason", "deadline"),): 1.0, (("reason", "unavailable"),): 1.0
-    }  # fmt: skip
-    assert values("mmitf_queue_dropped") == {(("model", DEFAULT), ("reason", "deadline")): 1.0}
-    requests = values("mmitf_requests")
-    assert requests[(("route", "/predict"), ("status", "200"))] == 1
-    assert requests[(("route", "/predict"), ("status", "504"))] == 1
-    assert requests[(("route", "/predict"), ("status", "503"))] == 1
-    inference = {s.labels["model"]: s.value for s in families["mmitf_inference_seconds"].samples
-                 if s.name == "mmitf_inference_seconds_sum"}  # fmt: skip
-    assert 0.6 <= inference[DEFAULT] < 1.5  # the hang, on the inference thread
-
-
-def test_every_served_request_passes_the_router_and_its_span_names_the_route() -> None:
-    """With MMITF_OTEL, FastAPI's own spans name each request by its route: the keypoints and
-    frame POST /predict and the V2 infer route, errors included, as every other route."""
-    from opentelemetry import trace
-    from opentelemetry.sdk.trace import TracerProvider
-    from opentelemetry.sdk.trace.export import SimpleSpanProcessor
-    from opentelemetry.sdk.trace.export.in_memory_span_exporter import InMemorySpanExporter
-
-    spans = InMemorySpanExporter()
-    provider = trace.get_tracer_provider()
-    if not isinstance(provider, TracerProvider):  # the process's first: set once, kept
-        provider = TracerProvider()
-        trace.set_tracer_provider(provider)
-    provider.add_span_processor(SimpleSpanProcessor(spans))
-    image = ("f.png", png_of(64, 48), "image/png")
-    with TestClient(create_app(settings(otel=True))) as c:
-        assert c.post("/predict", json=body()).status_code == 200
-        assert c.post("/predict", files={"image": image}, data={"objects": "[]"}).status_code
-        assert c.post(f"/v2/models/{DEFAULT}-keypoints/infer", json={"inputs": []}
-                      ).status_code == 400  # fmt: skip
-        assert c.get("/nowhere").status_code == 404
-    routes = [dict(s.attributes or {}).get("http.route") for s in spans.get_finished_spans()
-              if s.name.startswith(("POST", "GET"))]  # fmt: skip
-    spans.shutdown()
-    # (the unknown path: a span with no route, as the framework names one)
-    assert routes == ["/predict", "/predict", "/v2/models/{name}/infer", None], routes
-
-
-def test_not_ready_before_startup() -> None:
-    app = create_app(settings())
-    c = TestClient(app)  # no `with`: the lifespan has not run
-    r = c.get("/readyz")
-    assert r.status_code == 503 and r.json() == {"status": "starting"}
-    r = c.post("/predict", json=body())
-    assert error_of(r) == (503, "not_ready") and r.headers["retry-after"] == "1"
-
-
-def test_queue_full_is_503_with_retry_after() -> None:
-    with TestClient(create_app(settings(max_queue=1))) as c:
-        queue = c.app.state.service.predictor.queues[DEFAULT]
-        gate = threading.Event()
-        run = queue._fn
-
-        def held(jobs):  # type: ignore[no-untyped-def]
-            gate.wait(10)
-            return run(jobs)
-
-        queue._fn = held
-        results: list[int] = []
-
-        def send() -> None:
-            results.append(c.post("/predict", json=body()).status_code)
-
-        threads = [threading.Thread(target=send) for _ in range(2)]
-        for t in threads:
-            t.start()
-            time.sleep(0.3)  # the first is running, the second fills the queue
-        r = c.post("/predict", json=body())
-        assert error_of(r) == (503, "queue_full") and r.headers["retry-after"] == "1"
-        gate.set()
-        for t in threads:
-            t.join(10)
-        assert results == [200, 200]
-
-
-def test_weights_that_differ_from_the_manifest_refuse_to_start(tmp_path) -> None:  # type: ignore[no-untyped-def]
-    import shutil
-
-    from app.inference.engine import WeightsError
-
-    for f in WEIGHTS.iterdir():
-        if f.is_file():
-            shutil.copy(f, tmp_path / f.name)
-    (tmp_path / "mmitf2.onnx").write_bytes(b"not the exported file")
-    with (
-        pytest.raises(WeightsError, match="sha256"),
-        TestClient(create_app(Settings(weights_dir=tmp_path))),
-    ):
-        pass
-    (tmp_path / "mmitf2.onnx").unlink()
-    with (
-        pytest.raises(WeightsError, match="missing"),
-        TestClient(create_app(Settings(weights_dir=tmp_path))),
-    ):
-        pass
-    with (
-        pytest.raises(WeightsError, match="no manifest"),
-        TestClient(create_app(Settings(weights_dir=tmp_path / "nowhere"))),
-    ):
-        pass
-
-
-def test_benchmark_routes_only_when_asked_and_never_in_the_spec() -> None:
-    with TestClient(create_app(settings(bench_routes=True))) as c:
-        assert c.post("/_bench/features", content=json.dumps(body())).json() == {"hands": 1}
-        direct = c.post("/_bench/direct", content=json.dumps(body())).json()
-        queued = c.post("/predict", json=body()).json()
-        assert direct["hands"][0]["target"]["label"] == "below"
-        # the baseline of the load benchmark answers what /predict answers, minus the queue
-        assert direct.keys() == queued.keys()
-        for d, q in ((direct, queued), (direct["hands"][0], queued["hands"][0])):
-            assert {k: v for k, v in d.items() if k not in ("timings_ms", "ranking")} == {
-                k: v for k, v in q.items() if k not in ("timings_ms", "ranking")}  # fmt: skip
-        assert not any(p.startswith("/_bench") for p in c.app.openapi()["paths"])
-    with TestClient(create_app(settings())) as c:
-        assert c.post("/_bench/features", content=json.dumps(body())).status_code == 404
-
-
 def test_annotate_returns_the_frame_with_the_answer_drawn(client, annotations) -> None:  # type: ignore[no-untyped-def]
     import cv2
 
@@ -764,7 +488,7 @@ def test_annotate_returns_the_frame_with_the_answer_drawn(client, annotations) -
     r = multipart(client, frame, annotations)
     answer = r.json()
     r = client.post("/predict?annotate=true",
-                    files={"image": (frame, jpeg(TABLETOP / frame), "image/jpeg")},
+                    files={"image": (frame, (TABLETOP / frame).read_bytes(), "image/jpeg")},
                     data={"objects": json.dumps([{"label": o["label"], "box": o["box"]}
                                                  for o in notes["objects"]])})  # fmt: skip
     assert r.status_code == 200 and r.headers["content-type"] == "image/jpeg"
@@ -783,12 +507,12 @@ def test_annotate_returns_the_frame_with_the_answer_drawn(client, annotations) -
     # any label survives the header (ASCII-escaped JSON)
     labelled = [{"label": "tasse à café ☕", "box": o["box"]} for o in notes["objects"]]
     r = client.post("/predict?annotate=true",
-                    files={"image": (frame, jpeg(TABLETOP / frame), "image/jpeg")},
+                    files={"image": (frame, (TABLETOP / frame).read_bytes(), "image/jpeg")},
                     data={"objects": json.dumps(labelled)})  # fmt: skip
     assert r.status_code == 200
     assert json.loads(r.headers["x-mmitf-hands"])[0]["target"]["label"] == "tasse à café ☕"
     # Accept: image/jpeg asks for the same; a keypoints body cannot be drawn
-    r = client.post("/predict", content=jpeg(TABLETOP / frame),
+    r = client.post("/predict", content=(TABLETOP / frame).read_bytes(),
                     headers={"content-type": "image/jpeg", "accept": "image/jpeg"})  # fmt: skip
     assert error_of(r) == (422, "objects_required")
     r = client.post("/predict?annotate=true", json=body())
@@ -798,12 +522,12 @@ def test_annotate_returns_the_frame_with_the_answer_drawn(client, annotations) -
 def test_the_default_model_is_the_manifest_s_unless_set(tmp_path) -> None:  # type: ignore[no-untyped-def]
     import shutil
 
-    assert DEFAULT != "mmitf2"
+    assert DEFAULT_MODEL != "mmitf2"
     with TestClient(create_app(settings(default_model="mmitf2"))) as c:
         assert c.get("/info").json()["default_model"] == "mmitf2"
         assert c.post("/predict", json=body()).json()["model"]["name"] == "mmitf2"
-        named = c.post("/predict", json=body(model=DEFAULT)).json()
-        assert named["model"]["name"] == DEFAULT
+        named = c.post("/predict", json=body(model=DEFAULT_MODEL)).json()
+        assert named["model"]["name"] == DEFAULT_MODEL
     # a manifest whose default is not among its files: the start fails and says what to set
     for f in WEIGHTS.iterdir():
         if f.is_file():

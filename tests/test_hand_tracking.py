@@ -1,21 +1,28 @@
-"""MediaPipe's hand models on ONNX Runtime (app/vision/tracker.py) on real photos from
-../shared/data, beside mediapipe 0.10.21's own runtime where it is installed."""
+"""The hands in frames (``app/hands/tracking.py``, through ``app/hands/landmarker.py``): on real
+photos from ../shared/data, the same hands and landmarks as mediapipe 0.10.21's own runtime
+(``tests/data/mediapipe_landmarks.json``, recorded by ``scripts/mediapipe_reference.py``); and
+the palm detector's gate while hands are tracked."""
 
 from __future__ import annotations
 
 import csv
+import json
+from typing import Any
 
 import numpy as np
 import pytest
 
-from app.vision.hands import HandDetector, read_rgb
+from app.hands.landmarker import HandLandmarker, read_rgb
 
-from .conftest import HAND_PHOTOS, TABLETOP, need
+from .helpers import HAND_PHOTOS, IMAGES, MEDIAPIPE_REFERENCE, TABLETOP, need
+
+# MediaPipe labels hands as for a mirrored selfie; the service reports the person's own hand
+OWN = {"Left": "Right", "Right": "Left"}
 
 
 @pytest.fixture(scope="module")
 def detector():
-    with HandDetector(max_hands=2, min_detection_confidence=0.3) as d:
+    with HandLandmarker(max_hands=2, min_detection_confidence=0.3) as d:
         yield d
 
 
@@ -67,41 +74,30 @@ def test_read_rgb_refuses_a_file_that_is_not_an_image(tmp_path) -> None:
         read_rgb(str(bad))
 
 
-def _mediapipe_pixels(result, width: int, height: int) -> list[np.ndarray]:
-    return [
-        np.array([[p.x * width, p.y * height] for p in lm.landmark])
-        for lm in result.multi_hand_landmarks or []
-    ]
-
-
-def _photos() -> list:
-    need(HAND_PHOTOS)
-    need(TABLETOP)
-    return sorted(HAND_PHOTOS.glob("*.jpg")) + sorted(TABLETOP.glob("frame*.jpg"))
+def reference() -> dict[str, Any]:
+    doc: dict[str, Any] = json.loads(MEDIAPIPE_REFERENCE.read_text())
+    return doc
 
 
 def test_the_onnx_tracker_finds_what_mediapipe_finds_on_every_photo() -> None:
     """On every real photo and tabletop frame: the same hands as mediapipe 0.10.21's own
-    runtime finds, their landmarks within 1.5 % of the hand's size (median) and 4 % (95th
+    runtime found, their landmarks within 1.5 % of the hand's size (median) and 4 % (95th
     percentile), the same handedness (issue 29's bar; measured: 0.003 % and 0.013 %)."""
-    mp_hands = pytest.importorskip("mediapipe.python.solutions.hands")
+    need(IMAGES)
+    photos = reference()["static"]["photos"]
+    assert len(photos) == 29
     errors = []
-    with (
-        HandDetector(max_hands=2) as ours,
-        mp_hands.Hands(static_image_mode=True, max_num_hands=2, min_detection_confidence=0.3) as mp,
-    ):
-        for path in _photos():
-            rgb = read_rgb(str(path))
-            h, w = rgb.shape[:2]
+    with HandLandmarker(max_hands=2) as ours:
+        for name, ref in photos.items():
+            rgb = read_rgb(str(IMAGES / name))
+            assert list(rgb.shape[1::-1]) == ref["size"], name
             mine = ours.detect(rgb)
-            result = mp.process(rgb)
-            ref = _mediapipe_pixels(result, w, h)
-            assert len(mine) == len(ref), path.name
-            labels = [c.classification[0].label for c in result.multi_handedness or []]
-            for hand, points, label in zip(mine, ref, labels, strict=True):
+            assert len(mine) == len(ref["hands"]), name
+            for hand, theirs in zip(mine, ref["hands"], strict=True):
+                points = np.array(theirs["landmarks"])
                 size = np.linalg.norm(points.max(axis=0) - points.min(axis=0))
                 errors.append(np.linalg.norm(hand.landmarks - points, axis=1) / size)
-                assert hand.handedness == {"Left": "Right", "Right": "Left"}[label], path.name
+                assert hand.handedness == OWN[theirs["label"]], name
     errors = np.concatenate(errors)
     assert np.median(errors) <= 0.015 and np.percentile(errors, 95) <= 0.04
 
@@ -109,22 +105,15 @@ def test_the_onnx_tracker_finds_what_mediapipe_finds_on_every_photo() -> None:
 def test_tracking_finds_what_mediapipe_tracking_finds() -> None:
     """Frame after frame in video mode, the palm detector on every frame (MediaPipe's way): the
     same two hands and landmarks within half a pixel, on every frame."""
-    mp_hands = pytest.importorskip("mediapipe.python.solutions.hands")
-    need(TABLETOP)
-    rgb = read_rgb(str(TABLETOP / "frame15.jpg"))
-    h, w = rgb.shape[:2]
-    with (
-        HandDetector(max_hands=4, tracking=True, palm_every=1) as ours,
-        mp_hands.Hands(
-            static_image_mode=False, max_num_hands=4, min_detection_confidence=0.3
-        ) as theirs,
-    ):
-        for _ in range(4):
+    need(IMAGES)
+    video = reference()["video"]
+    rgb = read_rgb(str(IMAGES / video["photo"]))
+    with HandLandmarker(max_hands=4, tracking=True, palm_every=1) as ours:
+        for frame in video["frames"]:
             mine = [hand.landmarks for hand in ours.detect(rgb)]
-            ref = _mediapipe_pixels(theirs.process(rgb), w, h)
-            assert len(mine) == len(ref) == 2
-            for a, b in zip(mine, ref, strict=True):
-                np.testing.assert_allclose(a, b, atol=0.5)
+            assert len(mine) == len(frame) == 2
+            for a, b in zip(mine, frame, strict=True):
+                np.testing.assert_allclose(a, b["landmarks"], atol=0.5)
 
 
 def test_a_stream_looks_for_more_hands_on_every_palm_every_th_frame() -> None:
@@ -133,8 +122,8 @@ def test_a_stream_looks_for_more_hands_on_every_palm_every_th_frame() -> None:
     need(TABLETOP)
     rgb = read_rgb(str(TABLETOP / "frame15.jpg"))
     with (
-        HandDetector(max_hands=4, tracking=True, palm_every=1) as every,
-        HandDetector(max_hands=4, tracking=True, palm_every=2) as second,
+        HandLandmarker(max_hands=4, tracking=True, palm_every=1) as every,
+        HandLandmarker(max_hands=4, tracking=True, palm_every=2) as second,
     ):
         for _ in range(6):
             a, b = every.detect(rgb), second.detect(rgb)
@@ -152,7 +141,7 @@ def test_with_no_hand_tracked_the_palm_detector_runs_on_every_frame() -> None:
     need(TABLETOP)
     rgb = read_rgb(str(TABLETOP / "frame1.jpg"))
     blank = np.zeros_like(rgb)
-    with HandDetector(max_hands=4, tracking=True, palm_every=3) as d:
+    with HandLandmarker(max_hands=4, tracking=True, palm_every=3) as d:
         assert d.detect(blank) == [] and d.detect(blank) == []
         assert len(d.detect(rgb)) == 1  # the third frame: no skip while nothing is tracked
         assert d.palm_frames == 1
@@ -164,7 +153,7 @@ def test_with_no_hand_tracked_the_palm_detector_runs_on_every_frame() -> None:
 def test_with_as_many_hands_as_it_tracks_the_palm_detector_never_runs() -> None:
     need(TABLETOP)
     rgb = read_rgb(str(TABLETOP / "frame15.jpg"))
-    with HandDetector(max_hands=2, tracking=True, palm_every=1) as d:
+    with HandLandmarker(max_hands=2, tracking=True, palm_every=1) as d:
         for _ in range(4):
             assert len(d.detect(rgb)) == 2
         assert d.palm_frames == 1
@@ -173,7 +162,7 @@ def test_with_as_many_hands_as_it_tracks_the_palm_detector_never_runs() -> None:
 def test_photos_run_the_palm_detector_on_every_image() -> None:
     need(TABLETOP)
     rgb = read_rgb(str(TABLETOP / "frame1.jpg"))
-    with HandDetector(max_hands=4, palm_every=3) as d:
+    with HandLandmarker(max_hands=4, palm_every=3) as d:
         assert d.palm_every == 1
         for _ in range(3):
             assert len(d.detect(rgb)) == 1
@@ -182,7 +171,7 @@ def test_photos_run_the_palm_detector_on_every_image() -> None:
 
 def test_palm_every_must_be_positive() -> None:
     with pytest.raises(ValueError, match="palm_every"):
-        HandDetector(tracking=True, palm_every=0)
+        HandLandmarker(tracking=True, palm_every=0)
 
 
 def test_a_hand_lost_where_the_palm_detector_did_not_look_is_looked_for_again() -> None:
@@ -194,8 +183,8 @@ def test_a_hand_lost_where_the_palm_detector_did_not_look_is_looked_for_again() 
     one, two = read_rgb(str(TABLETOP / "frame1.jpg")), read_rgb(str(TABLETOP / "frame15.jpg"))
     assert one.shape == two.shape
     with (
-        HandDetector(max_hands=4, tracking=True, palm_every=3) as d,
-        HandDetector(max_hands=4, tracking=True, palm_every=1) as every,
+        HandLandmarker(max_hands=4, tracking=True, palm_every=3) as d,
+        HandLandmarker(max_hands=4, tracking=True, palm_every=1) as every,
     ):
         for _ in range(4):
             assert len(d.detect(one)) == len(every.detect(one)) == 1

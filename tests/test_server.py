@@ -2,82 +2,17 @@
 
 from __future__ import annotations
 
-import contextlib
 import json
-import os
 import signal
-import socket
-import subprocess
-import sys
 import threading
 import time
-from collections.abc import Iterator, Mapping, Sequence
-from pathlib import Path
 
 import httpx
 import pytest
 
-from .conftest import ROOT
-from .test_api import body
+from .helpers import body, running_service
 
 pytestmark = pytest.mark.system
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def children(pid: int) -> list[int]:
-    found = []
-    for task in Path(f"/proc/{pid}/task").iterdir():
-        with contextlib.suppress(FileNotFoundError):  # a thread that ended meanwhile
-            found += [int(c) for c in (task / "children").read_text().split()]
-    return found
-
-
-@contextlib.contextmanager
-def running_service(
-    tmp_path: Path,
-    *,
-    cpu: int | None = None,
-    port: int | None = None,
-    environ: Mapping[str, str] | None = None,
-    prefix: Sequence[str] = (),
-    log: Path | None = None,
-    **env: str,
-) -> Iterator[tuple[subprocess.Popen[bytes], int]]:
-    """``mmitf serve`` on a loopback port (``port``, or a free one) with these MMITF_ settings
-    over ``environ`` (this process's environment unless given), pinned to ``cpu`` when given and
-    run under ``prefix`` (a command that execs the rest), once ready: the process and its port.
-    Its log is ``log`` (``tmp_path / "serve.log"``); it is killed if still running at the end."""
-    port = port or free_port()
-    serve = [sys.executable, "-m", "app.cli", "serve", "--host", "127.0.0.1", "--port", str(port)]
-    if cpu is not None:
-        serve = ["taskset", "-c", str(cpu), *serve]
-    log = log or tmp_path / "serve.log"
-    out = log.open("wb")
-    environment = {**(os.environ if environ is None else environ), **env}
-    proc = subprocess.Popen([*prefix, *serve], cwd=ROOT, env=environment, stdout=out,
-                            stderr=subprocess.STDOUT)  # fmt: skip
-    try:
-        deadline = time.monotonic() + 90
-        while True:
-            try:
-                if httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=1).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            assert proc.poll() is None, log.read_text()
-            assert time.monotonic() < deadline, "the service did not become ready"
-            time.sleep(0.2)
-        yield proc, port
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(10)
-        out.close()
 
 
 def test_sigterm_drains_and_every_request_gets_one_answer(tmp_path) -> None:  # type: ignore[no-untyped-def]

@@ -12,7 +12,7 @@ from PIL import Image
 from app.errors import InvalidInput, PayloadTooLarge, UnsupportedMedia
 from app.vision.decode import decode, probe
 
-from .conftest import HAND_PHOTOS, TABLETOP, need
+from .helpers import HAND_PHOTOS, TABLETOP, need
 
 LIMITS = {"max_pixels": 10**8, "max_side": 10**5}
 

@@ -17,7 +17,7 @@ def test_an_image_line_bounds_requests_only_and_skips_a_late_one() -> None:
     import time
 
     from app.errors import DeadlineExceeded, Unavailable
-    from app.vision.finders import ImageLine
+    from app.vision.lines import ImageLine
 
     ran: list[str] = []
 
@@ -53,7 +53,8 @@ def test_an_image_line_never_runs_a_waiting_request_whose_client_has_gone() -> N
     import time
 
     from app.errors import ClientGone
-    from app.vision.finders import ImageLine, ObjectFinder
+    from app.vision.lines import ImageLine
+    from app.vision.object_finder import ObjectFinder
 
     ran: list[str] = []
 

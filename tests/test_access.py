@@ -1,12 +1,16 @@
-"""Who may call the service (``app/http/auth.py``): API keys on every route but the open ones,
-the same 401 whatever was wrong, keys compared in constant time, rate limits per key, CORS off
-until asked for, request ids in responses, error bodies and log lines."""
+"""Who may call the service (``app/access.py``, one policy for every transport): API keys on every
+route but the open ones, the same 401 whatever was wrong, keys compared in constant time, who a
+client is (its key, else its address without the port, behind a trusted proxy the one it
+forwards), rate limits and streams per client shared by HTTP and gRPC, CORS off until asked for,
+request ids in responses, error bodies and log lines."""
 
 from __future__ import annotations
 
 import hashlib
 import json
 import re
+import time
+from typing import Any
 
 import httpx
 import pytest
@@ -16,11 +20,10 @@ from starlette.routing import Route, WebSocketRoute
 from starlette.testclient import WebSocketDenialResponse
 from starlette.websockets import WebSocketDisconnect
 
-from app.http.auth import KeyRing, KeysError
+from app.access import AccessPolicy, KeyRing, KeysError
 from app.main import create_app
 
-from .test_api import body, settings
-from .test_serve import running_service
+from .helpers import body, free_port, running_service, settings
 
 KEY = "s3cret-key-of-the-lab"
 OPEN = {
@@ -117,7 +120,7 @@ def test_keys_are_compared_in_constant_time(monkeypatch) -> None:  # type: ignor
     """Every stored digest is compared, with hmac.compare_digest, whichever matches: the time
     does not say how many keys there are before the right one, or how much of a key was
     right (its sha256 is compared, never the key)."""
-    import app.http.auth as security
+    import app.access as security
 
     ring = KeyRing.load(["first", "second", "third"], None)
     seen: list[tuple[bytes, bytes]] = []
@@ -151,7 +154,7 @@ def test_a_file_of_hashed_keys_with_names(tmp_path) -> None:  # type: ignore[no-
 
 
 def test_serve_refuses_a_bad_keys_file_with_one_line(tmp_path, monkeypatch, capsys) -> None:  # type: ignore[no-untyped-def]
-    from app.cli import main
+    from mmitf_cli.main import main
 
     (tmp_path / "keys").write_text("garbage\n")
     monkeypatch.setenv("MMITF_API_KEYS_FILE", str(tmp_path / "keys"))
@@ -179,11 +182,12 @@ def test_rate_limits_per_key_answer_429_with_retry_after() -> None:
             ws.send_text(json.dumps(body()))
             assert ws.receive_json()["type"] == "prediction"
             with (
-                pytest.raises(WebSocketDenialResponse) as denied,
-                c.websocket_connect("/stream", headers=mine),
+                c.websocket_connect("/stream", headers=mine) as second,
+                pytest.raises(WebSocketDisconnect) as closed,
             ):
-                pass
-            assert denied.value.status_code == 429
+                second.receive_json()
+            # as a key sent in the first message is: closed with the reason, try again later
+            assert closed.value.code == 1013 and "MMITF_STREAMS_PER_KEY" in closed.value.reason
         with c.websocket_connect("/stream", headers=mine) as ws:  # the place came back
             ws.send_text(json.dumps(body()))
             assert ws.receive_json()["type"] == "prediction"
@@ -236,12 +240,6 @@ def test_request_ids_are_taken_or_made_and_echoed_in_errors(client) -> None:  # 
     assert len(made) == 3
 
 
-@pytest.fixture(scope="module")
-def client():  # type: ignore[no-untyped-def]
-    with TestClient(create_app(settings())) as c:
-        yield c
-
-
 @pytest.mark.system
 def test_json_logs_carry_the_request_id(tmp_path) -> None:  # type: ignore[no-untyped-def]
     faults = tmp_path / "faults.json"
@@ -277,3 +275,96 @@ def test_streams_authenticated_by_message_count_against_their_key() -> None:
             again.send_text(json.dumps({"type": "auth", "key": KEY}))
             again.send_text(json.dumps(body()))
             assert again.receive_json()["type"] == "prediction"
+
+
+def test_a_client_is_its_key_else_its_address_without_the_port() -> None:
+    """The one identity of every transport: a gRPC peer's ``ipv4:ADDRESS:PORT`` and an HTTP
+    client's ``(address, port)`` both come to the address; behind a trusted proxy, the last
+    forwarded address that is not a trusted proxy; an untrusted peer's X-Forwarded-For is
+    ignored (anyone can send one)."""
+    from app.grpc.status import peer_address
+
+    assert peer_address("ipv4:10.1.2.3:55012") == "10.1.2.3"
+    assert peer_address("ipv6:[::1]:40000") == "::1"
+    assert peer_address("unix:/run/mmitf.sock") == "unix:/run/mmitf.sock"
+    policy = AccessPolicy(settings(trusted_proxies=["10.0.0.0/8", "127.0.0.1"]))
+    forwarded = [(b"x-forwarded-for", b"203.0.113.9, 10.2.3.4")]
+    assert policy.address("10.9.9.9", forwarded) == "203.0.113.9"  # the ingress, then a hop
+    assert policy.address("192.0.2.1", forwarded) == "192.0.2.1"  # not a proxy: its own
+    assert policy.address("127.0.0.1", []) == "127.0.0.1"
+    a = policy.check("/predict", [], "192.0.2.1")
+    b = policy.check("/inference.GRPCInferenceService/ModelInfer", [], "192.0.2.1")
+    assert a.identity == b.identity == "addr-192.0.2.1"
+    with pytest.raises(ValueError, match="not an address or network"):
+        settings(trusted_proxies=["ingress"])
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.system
+def test_grpc_channels_of_one_client_share_its_rate_and_streams_as_http_connections_do(
+    tmp_path,
+) -> None:  # type: ignore[no-untyped-def]
+    """With ``MMITF_RATE_LIMIT`` and no keys: 20 HTTP requests each on a fresh connection, and 20
+    gRPC calls each on a fresh channel, from one address, are each served up to the bucket's
+    burst and refused after it (it was 20 of 20 served over gRPC: each channel's port made it a
+    client of its own); and one client's streams are counted together, over both transports."""
+    import grpc
+
+    from app.grpc import inference_pb2 as pb
+
+    grpc_port = free_port()
+    env = {"MMITF_GRPC_PORT": str(grpc_port), "MMITF_RATE_LIMIT": "0.1", "MMITF_RATE_BURST": "5",
+           "MMITF_STREAMS_PER_KEY": "1", "MMITF_LOG_LEVEL": "warning"}  # fmt: skip
+    with running_service(tmp_path, **env) as (_, port):
+        statuses = []
+        for _ in range(20):
+            with httpx.Client(base_url=f"http://127.0.0.1:{port}") as fresh:
+                statuses.append(fresh.get("/info").status_code)
+        codes = []
+        for _ in range(20):
+            with grpc.insecure_channel(f"127.0.0.1:{grpc_port}") as channel:
+                metadata = channel.unary_unary(
+                    "/inference.GRPCInferenceService/ServerMetadata",
+                    request_serializer=lambda m: m.SerializeToString(),
+                    response_deserializer=pb.ServerMetadataResponse.FromString,
+                )
+                try:
+                    metadata(pb.ServerMetadataRequest(), timeout=10)
+                    codes.append("OK")
+                except grpc.RpcError as err:
+                    codes.append(err.code().name)
+        # the bucket is the client's, whatever the transport: HTTP took its 5, gRPC gets none
+        assert statuses[:5] == [200] * 5 and statuses[5:] == [429] * 15, statuses
+        assert codes == ["RESOURCE_EXHAUSTED"] * 20, codes
+
+    env["MMITF_RATE_LIMIT"] = "0"  # the streams alone
+    with running_service(tmp_path, **env) as (_, port):
+        from websockets.sync.client import connect
+
+        def stream_call(channel: grpc.Channel) -> Any:
+            call = channel.stream_stream(
+                "/inference.GRPCInferenceService/ModelStreamInfer",
+                request_serializer=lambda m: m.SerializeToString(),
+                response_deserializer=pb.ModelStreamInferResponse.FromString,
+            )
+            return call(iter([pb.ModelInferRequest(model_name="mmitf3-keypoints")]), timeout=10)
+
+        with connect(f"ws://127.0.0.1:{port}/stream") as ws:
+            ws.send(json.dumps(body()))
+            assert json.loads(ws.recv(timeout=30))["type"] == "prediction"
+            for _ in range(2):  # a fresh channel each time: still the same client
+                with grpc.insecure_channel(f"127.0.0.1:{grpc_port}") as channel:
+                    with pytest.raises(grpc.RpcError) as refused:
+                        list(stream_call(channel))
+                    assert refused.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+                    assert "MMITF_STREAMS_PER_KEY" in (refused.value.details() or "")
+        deadline = time.monotonic() + 10  # its place comes back once the websocket's close is in
+        while True:
+            with grpc.insecure_channel(f"127.0.0.1:{grpc_port}") as channel:
+                try:
+                    (answer,) = list(stream_call(channel))
+                    break
+                except grpc.RpcError:
+                    assert time.monotonic() < deadline, "the stream's place did not come back"
+                    time.sleep(0.1)
+        assert "no inputs" in answer.error_message  # served: the stream's own answer
