@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ipaddress
 import json
 import sys
 from functools import lru_cache
@@ -49,7 +50,9 @@ class Settings(BaseSettings):
         ["auto"],
         description="ONNX Runtime's execution providers, in order, comma-separated: auto "
         "(TensorRT and CUDA where the installed onnxruntime has them), tensorrt, cuda, cpu, or "
-        "ONNX Runtime's own names; the CPU always runs what the others do not take",
+        "ONNX Runtime's own names; the CPU always runs what the others do not take, and one "
+        "that is not installed stops the start with what to install. /info reports those "
+        "requested, those available and each model's session's own",
     )
 
     # the batching queue
@@ -78,11 +81,14 @@ class Settings(BaseSettings):
     max_image_queue: int = Field(
         64,
         ge=1,
-        description="requests' images waiting to be decoded, and apart for the "
-        "object detector; beyond this: 503",
+        description="requests' images waiting to be decoded, and apart for the object "
+        "detector; beyond this: 503 (the hand models' queues are bounded by MMITF_MAX_QUEUE)",
     )
     deadline_ms: float = Field(
-        2000, gt=0, description="default deadline; X-Request-Deadline-Ms overrides it"
+        2000,
+        gt=0,
+        description="a request's deadline when it brings none (X-Request-Deadline-Ms, a gRPC "
+        "deadline, the Open Inference Protocol's parameters.timeout): docs/api.md",
     )
     drain_s: float = Field(10.0, ge=0, description="how long queued work may take on shutdown")
 
@@ -104,20 +110,16 @@ class Settings(BaseSettings):
         "further out: a hand partly out of the frame)",
     )
 
-    # hands in images (MediaPipe's hand models, exported to ONNX: app/vision/tracker.py)
-    hands: Literal["onnx", "mediapipe"] = Field(
-        "onnx",
-        description="what runs the hand models: onnx (the models in MMITF_HANDS_DIR on ONNX "
-        "Runtime, batched across streams and requests, on MMITF_EXECUTION_PROVIDERS) or "
-        "mediapipe (mediapipe 0.10.21's own runtime, the `mediapipe` extra, Python 3.11 and 3.12 "
-        "only: the old path, kept one release for comparison)",
-    )
+    # hands in images (MediaPipe's hand models, exported to ONNX: app/hands/)
     hands_dir: Path = Field(
         DEFAULT_WEIGHTS / "hands",
         description="folder of the hand models and their manifest (`mmitf hands export`)",
     )
     hand_max_batch_size: int = Field(
-        16, ge=1, le=256, description="frames per palm detector run, crops per landmark model run"
+        16,
+        ge=1,
+        le=256,
+        description="frames per palm detector run, hand crops per landmark model run",
     )
     decode_threads: int = Field(
         2, ge=1, le=64, description="threads that decode requests' and streams' frames"
@@ -133,7 +135,9 @@ class Settings(BaseSettings):
         "few degrees off the full model's; docs/benchmarks.md)",
     )
     stream_tracking: bool = Field(
-        True, description="each websocket follows its hands from frame to frame (video mode)"
+        True,
+        description="a stream follows its hands from frame to frame (the landmark model on the "
+        "region of the last frame's landmarks)",
     )
     stream_palm_every: int = Field(
         3,
@@ -148,8 +152,9 @@ class Settings(BaseSettings):
         16,
         ge=1,
         le=1024,
-        description="streams open at once, websockets and gRPC streams together; more are "
-        "refused (1013, try again later; RESOURCE_EXHAUSTED)",
+        description="streams open at once, websockets and gRPC ModelStreamInfer calls together; "
+        "a websocket beyond is closed with 1013 (try again later), a gRPC stream refused with "
+        "RESOURCE_EXHAUSTED",
     )
     stream_backlog: int = Field(
         3,
@@ -164,15 +169,16 @@ class Settings(BaseSettings):
         gt=0,
         description="messages a second a stream may send, in bursts of a quarter second's; "
         "those beyond are dropped unread (counted in the next answer's `dropped`), and a "
-        "stream that sends over twice this for a second is closed with 1008: one client cannot "
-        "take the event loop from the others",
+        "stream that sends over twice this for a second is ended (a websocket closed with "
+        "1008, a gRPC stream with RESOURCE_EXHAUSTED): one client cannot take the event loop "
+        "from the others",
     )
     stream_ping_s: float = Field(
         20.0,
         gt=0,
-        description="a stream is pinged this often, and closed (1011) when its pong takes longer "
-        "than this: a half-open connection (a client gone without a close) gives back its "
-        "place among MMITF_MAX_STREAMS",
+        description="a websocket is pinged this often, and closed (1011) when its pong takes "
+        "longer than this: a half-open connection (a client gone without a close) gives back "
+        "its place among MMITF_MAX_STREAMS",
     )
 
     # objects in images (OWLv2 exported to ONNX: `mmitf detector export` / `fetch`)
@@ -213,8 +219,9 @@ class Settings(BaseSettings):
         8001,
         ge=0,
         le=65535,
-        description="the gRPC port (the Open Inference Protocol, health, reflection; the grpc "
-        "extra), on MMITF_HOST; 0: off",
+        description="the gRPC port (the Open Inference Protocol with streaming, health, "
+        "reflection: docs/api.md; the grpc extra), on MMITF_HOST; 0: off. Without grpcio the "
+        "default is off with a warning, and a port set on purpose stops the start",
     )
     backlog: int = Field(
         2048,
@@ -243,10 +250,11 @@ class Settings(BaseSettings):
         False,
         description="FastAPI's native OpenTelemetry spans, metrics and logs, through the global "
         "providers (FASTAPI_OTEL_AUTO_CONFIGURE=true sets them up from OTEL_* variables); off, "
-        "a request does not look for them",
+        "a request does not look for them. Every request passes FastAPI's routing, so each "
+        "span is named by its route",
     )
 
-    # who may call it (app/http/auth.py)
+    # who may call it (app/access.py)
     api_keys: Annotated[list[str], NoDecode] = Field(
         default_factory=list,
         description="API keys, comma-separated or a JSON list (set, every path but the open "
@@ -258,7 +266,9 @@ class Settings(BaseSettings):
         "`hex` (`printf %s KEY | sha256sum`), beside or instead of MMITF_API_KEYS",
     )
     open_probes: bool = Field(
-        True, description="with keys set, /healthz, /readyz and /v2/health/* need none"
+        True,
+        description="with keys set, the probes need none: /healthz, /readyz, /v2/health/*, and "
+        "over gRPC the health service, ServerLive and ServerReady",
     )
     open_metrics: bool = Field(True, description="with keys set, /metrics needs none")
     demo: bool = Field(
@@ -267,17 +277,26 @@ class Settings(BaseSettings):
     rate_limit: float = Field(
         0.0,
         ge=0,
-        description="requests a second per key (per client address without keys), websocket "
-        "handshakes included; beyond it: 429 with Retry-After (0: no limit)",
+        description="requests a second per client (its key; without keys its address, the same "
+        "over HTTP and gRPC: docs/operations.md), every HTTP request, gRPC call and stream "
+        "opened counted; beyond it: 429 (gRPC: RESOURCE_EXHAUSTED) with Retry-After (0: none)",
     )
     rate_burst: float = Field(
         20.0, ge=1, description="requests a key may send at once above MMITF_RATE_LIMIT"
     )
+    trusted_proxies: Annotated[list[str], NoDecode] = Field(
+        default_factory=list,
+        description="addresses or networks (comma-separated or a JSON list) of proxies in front "
+        "of the service; a request from one is the client's whose address it forwards in "
+        "X-Forwarded-For, for the rate and stream limits (empty: none trusted, every client is "
+        "the address it connects from)",
+    )
     streams_per_key: int = Field(
         0,
         ge=0,
-        description="streams open at once per key (per client address without keys); one more "
-        "is refused with 429 (0: only MMITF_MAX_STREAMS)",
+        description="streams open at once per client (its key, else its address), websockets "
+        "and gRPC streams together; one more is refused with 429, a websocket closed with 1013 "
+        "(0: only MMITF_MAX_STREAMS)",
     )
     cors_origins: Annotated[list[str], NoDecode] = Field(
         default_factory=list,
@@ -285,7 +304,9 @@ class Settings(BaseSettings):
         "JSON list; `*` any); empty, the default: no CORS headers",
     )
 
-    @field_validator("api_keys", "cors_origins", "execution_providers", mode="before")
+    @field_validator(
+        "api_keys", "cors_origins", "execution_providers", "trusted_proxies", mode="before"
+    )
     @classmethod
     def _comma_separated(cls, value: object) -> object:
         if isinstance(value, str):
@@ -295,7 +316,41 @@ class Settings(BaseSettings):
             return [v.strip() for v in text.split(",") if v.strip()]
         return value
 
+    @field_validator("trusted_proxies")
+    @classmethod
+    def _networks(cls, value: list[str]) -> list[str]:
+        for entry in value:
+            try:
+                ipaddress.ip_network(entry, strict=False)
+            except ValueError as exc:
+                raise ValueError(f"{entry!r} is not an address or network: {exc}") from exc
+        return value
+
     bench_routes: bool = Field(False, description="the load benchmark's extra routes")
+
+
+def settings_table() -> str:
+    """Every setting as ``docs/operations.md``'s table shows it (``python scripts/dump_settings.py``
+    writes it there; a test fails when the two differ): its variable, default and description."""
+
+    def shown(value: object) -> str:
+        if value is None or value == []:
+            return "–"
+        if isinstance(value, Path):
+            value = value.relative_to(DEFAULT_WEIGHTS.parent) if value.is_relative_to(
+                DEFAULT_WEIGHTS.parent) else value  # fmt: skip
+        if isinstance(value, bool):
+            value = str(value).lower()
+        if isinstance(value, list):
+            value = ",".join(map(str, value))
+        return f"`{value}`"
+
+    rows = ["| variable | default | what |", "|---|---|---|"]
+    for name, field in Settings.model_fields.items():
+        default = field.get_default(call_default_factory=True)
+        what = (field.description or "").replace("|", "\\|")
+        rows.append(f"| `MMITF_{name.upper()}` | {shown(default)} | {what} |")
+    return "\n".join(rows) + "\n"
 
 
 @lru_cache(maxsize=1)

@@ -2,7 +2,8 @@
 out.
 
 Generic over the items and the batch function (``list[item] -> list[result]``, run in a worker
-thread so the event loop keeps serving). Its promises (``shared/DESIGN.md``):
+thread so the event loop keeps serving). Its promises (``docs/operations.md``, "The batching
+queue"):
 
 - bounded: the queue holds at most ``max_queue`` units (a unit is what ``size_of`` counts: hands
   for MM-ITF); ``submit`` raises :class:`QueueFull` at once when an item would not fit;
