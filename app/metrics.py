@@ -50,6 +50,14 @@ class Metrics:
             buckets=BATCH_BUCKETS,
             registry=r,
         )
+        self.batch_size_by_transport = Histogram(
+            "mmitf_request_batch_size_hands",
+            "hands in the inference batch each request ran in, by model and by the transport "
+            "the request came by (http, websocket, grpc)",
+            ["model", "transport"],
+            buckets=BATCH_BUCKETS,
+            registry=r,
+        )
         self.inference = Histogram(
             "mmitf_inference_seconds",
             "time a batch ran on the inference thread (its features, ONNX Runtime, the "
@@ -133,16 +141,26 @@ class QueueObserver:
         self._size = metrics.batch_size.labels(model)
         self._inference = metrics.inference.labels(model)
         self._wait = metrics.queue_wait.labels(model)
+        self._by_transport: dict[str, Any] = {}
         self._model = model
 
     def queue_depth(self, units: int) -> None:
         self._depth.set(units)
 
-    def batch(self, size: int, units: int, waits_s: Sequence[float], run_s: float) -> None:
+    def batch(
+        self, size: int, units: int, waits_s: Sequence[float], run_s: float,
+        origins: Sequence[str] = (),
+    ) -> None:  # fmt: skip
         self._size.observe(units)
         self._inference.observe(run_s)
         for w in waits_s:
             self._wait.observe(w)
+        for o in origins:
+            child = self._by_transport.get(o)
+            if child is None:
+                child = self._by_transport[o] = self.m.batch_size_by_transport.labels(
+                    self._model, o)  # fmt: skip
+            child.observe(units)
 
     def dropped(self, reason: str, count: int) -> None:
         self.m.queue_dropped.labels(self._model, reason).inc(count)

@@ -260,7 +260,7 @@ class Server:
             self.proc.kill()
 
 
-BATCHING_ON = {"MMITF_MAX_BATCH_SIZE": "64", "MMITF_MAX_WAIT_MS": "0"}  # the defaults
+BATCHING_ON = {"MMITF_MAX_BATCH_SIZE": "64", "MMITF_MAX_WAIT_MS": "2"}  # the defaults
 BATCHING_WAIT = {"MMITF_MAX_BATCH_SIZE": "64", "MMITF_MAX_WAIT_MS": "2"}
 BATCHING_OFF = {"MMITF_MAX_BATCH_SIZE": "1", "MMITF_MAX_WAIT_MS": "0"}
 

@@ -189,26 +189,66 @@ def test_a_wrong_number_of_results_fails_the_batch() -> None:
     run(main())
 
 
-def test_waits_for_more_only_under_load() -> None:
+async def one_a_turn(b: Batcher[int, int], values: list[int]) -> list[asyncio.Future[int]]:
+    """Submit ``values`` one an event loop turn, as grpc.aio hands the loop one call a turn."""
+    out = []
+    for v in values:
+        await asyncio.sleep(0)
+        out.append(b.submit(v))
+    return out
+
+
+def test_under_load_a_batch_takes_what_keeps_arriving_and_no_more() -> None:
+    """Idle, a lone request runs at once. Under load (requests arrived while a batch ran), the
+    next batch gives the loop turns while requests keep arriving, one a turn, and takes them;
+    one that comes after the arrivals stopped is not waited for (it was, up to max_wait_ms,
+    before: a wait for requests that were not coming)."""
+
     async def main() -> None:
         rec = Recorder()
         b: Batcher[int, int] = Batcher(rec, max_batch_size=8, max_wait_ms=300)
         await b.start()
-        # idle: a lone request does not wait for company
         alone = asyncio.ensure_future(b(1))
         await until(lambda: len(rec.batches) == 1)
         assert await alone == 2
-        # under load: while a batch runs, requests arrive; the next batch waits for more
         rec.hold()
         running = asyncio.ensure_future(b(2))
         await until(lambda: len(rec.batches) == 2)
-        waiting = [asyncio.ensure_future(b(3)), asyncio.ensure_future(b(4))]
-        await asyncio.sleep(0.01)
+        queued = b.submit(3)  # arrives while a batch runs: under load
         rec.release()
-        await asyncio.sleep(0.03)
-        late = asyncio.ensure_future(b(5))
-        assert [await f for f in [running, *waiting, late]] == [4, 6, 8, 10]
-        assert rec.batches[2] == [3, 4, 5]
+        trickled = await one_a_turn(b, [4, 5])
+        assert [await f for f in [running, queued, *trickled]] == [4, 6, 8, 10]
+        await asyncio.sleep(0.05)  # the arrivals have stopped
+        assert await b(6) == 12
+        assert rec.batches == [[1], [2], [3, 4, 5], [6]]
+        await b.stop()
+
+    run(main())
+
+
+def test_a_batch_waits_for_arrivals_at_most_max_batch_size_and_max_wait_ms() -> None:
+    async def main() -> None:
+        rec = Recorder()
+        b: Batcher[int, int] = Batcher(rec, max_batch_size=4, max_wait_ms=300)
+        await b.start()
+        rec.hold()
+        first = asyncio.ensure_future(b(0))
+        await until(lambda: len(rec.batches) == 1)
+        b.submit(1)
+        rec.release()
+        futures = await one_a_turn(b, list(range(2, 12)))  # arrivals that do not stop
+        await asyncio.gather(first, *futures)
+        assert max(len(batch) for batch in rec.batches) == 4
+        assert sorted(x for batch in rec.batches for x in batch) == list(range(12))
+        # no arrivals after the first: a batch under load waits a few loop turns, not 300 ms
+        rec.hold()
+        running = asyncio.ensure_future(b(20))
+        await until(lambda: len(rec.batches) >= 5 and rec.batches[-1] == [20])
+        lone = b.submit(21)
+        started = time.monotonic()
+        rec.release()
+        await asyncio.gather(running, lone)
+        assert time.monotonic() - started < 0.1 and rec.batches[-1] == [21]
         await b.stop()
 
     run(main())
@@ -380,7 +420,9 @@ def test_callers_get_their_results_before_the_batcher_goes_on() -> None:
         def queue_depth(self, units: int) -> None:
             pass
 
-        def batch(self, size: int, units: int, waits_s: object, run_s: float) -> None:
+        def batch(
+            self, size: int, units: int, waits_s: object, run_s: float, origins: object = ()
+        ) -> None:
             order.append("batch recorded")
 
         def dropped(self, reason: str, count: int) -> None:

@@ -76,6 +76,32 @@ def _keypoints() -> list[Any]:
     return triton_inputs(tgrpc.InferInput, keypoint_arrays())
 
 
+@pytest.mark.system
+def test_the_batch_sizes_are_counted_by_the_transport_a_request_came_by(service) -> None:  # type: ignore[no-untyped-def]
+    """``mmitf_request_batch_size_hands{transport}``: a request of each transport is counted
+    under its own (http, websocket, grpc), in the model's queue that served it."""
+    import json
+    import re
+
+    from websockets.sync.client import connect
+
+    def counts() -> dict[str, float]:
+        text = httpx.get(f"http://{service['http']}/metrics", timeout=10).text
+        found = re.findall(r'^mmitf_request_batch_size_hands_count\{model="mmitf3-gated",'
+                           r'transport="(\w+)"\} (\S+)$', text, re.M)  # fmt: skip
+        return {t: float(n) for t, n in found}
+
+    before = counts()
+    httpx.post(f"http://{service['http']}/predict", json=SCENE, timeout=10).raise_for_status()
+    service["client"].infer("mmitf3-gated-keypoints", _keypoints())
+    with connect(f"ws://{service['http']}/stream") as ws:
+        ws.send(json.dumps(SCENE))
+        assert json.loads(ws.recv(timeout=30))["type"] == "prediction"
+    after = counts()
+    assert {t: after[t] - before.get(t, 0.0) for t in after} == {
+        "http": 1.0, "grpc": 1.0, "websocket": 1.0}  # fmt: skip
+
+
 @pytest.mark.parametrize("model", ["mmitf3-hand-loc", "mmitf3-gated", "baseline"])
 @pytest.mark.system
 def test_keypoints_infer_equals_http(service, model: str) -> None:  # type: ignore[no-untyped-def]

@@ -37,7 +37,9 @@ class Sizes:
     def queue_depth(self, units: int) -> None:
         pass
 
-    def batch(self, size: int, units: int, waits_s: Sequence[float], run_s: float) -> None:
+    def batch(
+        self, size: int, units: int, waits_s: Sequence[float], run_s: float, origins: object = ()
+    ) -> None:
         self.sizes.append(units)
 
     def dropped(self, reason: str, count: int) -> None:

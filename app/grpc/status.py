@@ -14,6 +14,7 @@ import grpc
 
 from app.access import Caller
 from app.errors import ServiceError, request_id
+from app.inference.queue_contract import origin
 from app.rendering import GRPC_CODES, grpc_status
 from app.state import ServiceState
 
@@ -75,7 +76,7 @@ def unary(state: ServiceState, method: str, handler: Handler) -> Handler:
 
     async def call(request: Any, context: Any) -> Any:
         started = time.perf_counter()
-        token = request_id.set(request_id_of(state, context))
+        token, came_by = request_id.set(request_id_of(state, context)), origin.set("grpc")
         code = grpc.StatusCode.OK
         state.requests_in_flight += 1  # the drain waits for it (app/server.py)
         try:
@@ -95,6 +96,7 @@ def unary(state: ServiceState, method: str, handler: Handler) -> Handler:
             state.requests_in_flight -= 1
             state.metrics.request(route, HTTP_STATUS.get(code, 500), time.perf_counter() - started)
             request_id.reset(token)
+            origin.reset(came_by)
 
     return call
 

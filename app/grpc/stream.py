@@ -30,6 +30,7 @@ from app.grpc import inference_pb2 as pb
 from app.grpc import tensors
 from app.grpc.service import SERVICE
 from app.grpc.status import abort, caller, deadline_ms, request_id_of
+from app.inference.queue_contract import origin
 from app.state import ServiceState
 from app.streams import messages
 from app.streams.session import (
@@ -50,6 +51,7 @@ async def model_stream_infer(
     state: ServiceState, requests: AsyncIterator[Any], context: Any
 ) -> AsyncIterator[Any]:
     token = request_id.set(request_id_of(state, context))
+    origin.set("grpc")  # this call's own context: its requests' transport
     try:
         own = deadline_ms(context)
         until = None if own is None else time.monotonic() + own / 1000

@@ -17,6 +17,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from app.access import REQUEST_ID_HEADER, AccessPolicy, Caller
 from app.errors import ServiceError, request_id
 from app.http.errors import error_response
+from app.inference.queue_contract import origin
 
 CALLER_SCOPE_KEY = "mmitf.caller"  # the request's Caller, for the stream to claim its place
 
@@ -34,11 +35,12 @@ class Guard:
             await self.app(scope, receive, send)
             return
         rid = self.policy.request_id(scope["headers"])
-        token = request_id.set(rid)
+        token, came_by = request_id.set(rid), origin.set("http" if kind == "http" else "websocket")
         try:
             await self._guarded(scope, receive, send, rid.encode())
         finally:
             request_id.reset(token)
+            origin.reset(came_by)
 
     async def _guarded(self, scope: Scope, receive: Receive, send: Send, rid: bytes) -> None:
         async def send_with_id(message: Message) -> None:

@@ -7,9 +7,12 @@ queue"):
 
 - bounded: the queue holds at most ``max_queue`` units (a unit is what ``size_of`` counts: hands
   for MM-ITF); ``submit`` raises :class:`QueueFull` at once when an item would not fit;
-- a batch forms when the engine is free: it takes what is waiting, up to ``max_batch_size`` units,
-  and waits up to ``max_wait_ms`` for more only when that pays, i.e. when items were arriving while
-  the previous batch ran (under load); at low load a lone request goes straight in;
+- a batch forms when the engine is free: it takes what is waiting, up to ``max_batch_size`` units;
+  under load (items arrived while the previous batch ran) it gives the event loop turns for more
+  while they keep arriving (a transport that hands the loop one request a turn, as grpc.aio does,
+  hands it the next), until ``EMPTY_TURNS`` turns in a row bring none, the batch is full, or
+  ``max_wait_ms`` has passed since its first item came; at low load a lone request goes straight
+  in, and a batch never waits for requests that are not coming;
 - admission by the expected wait (the units ahead times the measured cost of one,
   :class:`~app.inference.worker.UnitCost`, and the event loop's lag), :meth:`Batcher.admit`:
   over the request's deadline or ``max_queue_wait_ms``, :class:`Overloaded` at once, so the
@@ -54,6 +57,7 @@ from app.inference.worker import UnitCost, Worker
 
 T = TypeVar("T")
 R = TypeVar("R")
+EMPTY_TURNS = 3  # loop turns in a row without a new request that end a batch's wait for more
 
 
 class Batcher(Generic[T, R]):
@@ -269,7 +273,7 @@ class Batcher(Generic[T, R]):
                     await done
             self._inflight, self._inflight_units = [], 0
             ended = time.monotonic()
-            self._observer.batch(len(batch), units, waits, ran[0])
+            self._observer.batch(len(batch), units, waits, ran[0], [e.origin for e in batch])
             self._cost.ended(started, ended, units, more=bool(self._queue))
 
     def _settled_early(self, entry: Entry[T, R], _future: asyncio.Future[R]) -> None:
@@ -311,17 +315,20 @@ class Batcher(Generic[T, R]):
         return batch
 
     async def _wait_for_more(self, batch: list[Entry[T, R]]) -> list[Entry[T, R]]:
+        """Under load, what else joins ``batch``: the queue is given loop turns while requests
+        keep arriving (a transport that hands the event loop one request a turn, grpc.aio,
+        hands it the next), until ``EMPTY_TURNS`` turns in a row bring none, the batch is full,
+        or ``max_wait_ms`` has passed since its first request came."""
         until = batch[0].enqueued + self.max_wait_s
         more: list[Entry[T, R]] = []
         units = sum(e.units for e in batch)
-        while units < self.max_batch_size and self._accepting:
-            left = until - time.monotonic()
-            if left <= 0:
-                break
+        empty = 0
+        while units < self.max_batch_size and self._accepting and time.monotonic() < until:
             if not self._queue:
-                self._wake.clear()
-                with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(self._wake.wait(), timeout=left)
+                if empty >= EMPTY_TURNS:
+                    break
+                await asyncio.sleep(0)
+                empty += 1
                 continue
             if units + self._queue[0].units > self.max_batch_size:
                 break
@@ -329,6 +336,7 @@ class Batcher(Generic[T, R]):
             self._dequeued(e)
             units += e.units
             more.append(e)
+            empty = 0
         self._observer.queue_depth(self._units)
         return more
 

@@ -11,7 +11,7 @@ from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Generic, TypeVar
 
-from app.inference.queue_contract import BatcherError, BatchObserver, Expired
+from app.inference.queue_contract import BatcherError, BatchObserver, Expired, origin
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -57,6 +57,7 @@ class Entry(Generic[T, R]):
     timer: asyncio.TimerHandle | None = None  # fails the future when the deadline passes
     expired: bool = False
     queued: bool = True  # counted in the queue's units
+    origin: str = field(default_factory=origin.get)  # its request's transport
 
 
 def expire(entry: Entry[Any, Any], observer: BatchObserver) -> None:

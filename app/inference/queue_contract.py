@@ -2,8 +2,13 @@
 
 from __future__ import annotations
 
+import contextvars
 from collections.abc import Sequence
 from typing import Protocol
+
+# the transport the running request came by (http, websocket, grpc; each sets it), kept with
+# each queued request so that the batch sizes can be told by transport
+origin: contextvars.ContextVar[str] = contextvars.ContextVar("origin", default="in-process")
 
 
 class BatcherError(Exception):
@@ -38,7 +43,10 @@ class BatchObserver(Protocol):
     """What the queue reports, for metrics; every method is optional to act on."""
 
     def queue_depth(self, units: int) -> None: ...
-    def batch(self, size: int, units: int, waits_s: Sequence[float], run_s: float) -> None: ...
+    def batch(
+        self, size: int, units: int, waits_s: Sequence[float], run_s: float,
+        origins: Sequence[str] = (),
+    ) -> None: ...  # fmt: skip
     def dropped(self, reason: str, count: int) -> None: ...
 
 
@@ -46,7 +54,10 @@ class _NoObserver:
     def queue_depth(self, units: int) -> None:
         pass
 
-    def batch(self, size: int, units: int, waits_s: Sequence[float], run_s: float) -> None:
+    def batch(
+        self, size: int, units: int, waits_s: Sequence[float], run_s: float,
+        origins: Sequence[str] = (),
+    ) -> None:  # fmt: skip
         pass
 
     def dropped(self, reason: str, count: int) -> None:
