@@ -63,7 +63,7 @@ class Settings(BaseSettings):
         description="under load (requests came while the last batch ran), a batch gives the "
         "event loop turns for more to join while they keep arriving, and stops after three "
         "turns that bring none, at MMITF_MAX_BATCH_SIZE, or this long after its first request "
-        "came (docs/operations.md, \"The batching queue\"; 0: a batch is whatever waits when "
+        'came (docs/operations.md, "The batching queue"; 0: a batch is whatever waits when '
         "the engine frees)",
     )
     max_queue: int = Field(1024, ge=1, description="hands waiting; beyond this: 503")
