@@ -8,11 +8,14 @@ request's latency (wrk's percentiles are skewed at low concurrency, shared/FACTS
 interleaved over ``--rounds`` rounds since this machine is noisy:
 
 - keypoints JSON (21 landmarks, 10 objects), closed loop at 1 … 64 connections, on
-  ``POST /predict`` with batching on (the defaults: 64 hands, no wait), on with a 2 ms wait (spent
-  only while requests queue) and off (batches of one), on ``/_bench/direct`` (the model run in
-  the handler, no queue) and on ``/_bench/features`` (parse and features only: the ceiling);
+  ``POST /predict`` with batching on (the defaults: 64 hands; under load a batch takes what
+  keeps arriving, up to 2 ms: ``docs/operations.md``, "The batching queue"), on without waiting
+  (a batch is whatever waits when the worker frees, the default before issue 36) and off
+  (batches of one), on ``/_bench/direct`` (the model run in the handler, no queue) and on
+  ``/_bench/features`` (parse and features only: the ceiling);
 - keypoints at constant request rates (open loop; latency counted from the scheduled send);
-- a 640 x 480 real JPEG with its objects as multipart, against MediaPipe's own time on it;
+- a 640 x 480 real JPEG with its objects as multipart, against its hand models' own time on it
+  (the palm detector and the landmark model, one frame at a time: ``HandLandmarker``);
 - websocket streams of that JPEG at 30 frames/s: one in each round (and one that tracks one hand,
   ``{"type": "config", "max_hands": 1}``), and four at once at the end;
 - before each round, how much CPU time the server's core loses to the machine itself: a busy loop
@@ -181,6 +184,43 @@ async def stream(
     }
 
 
+def grpc_message(message: bytes) -> bytes:
+    """A serialized protobuf as one gRPC message on the wire (what ``h2load -d`` sends): a 0
+    byte, its length in 4 big-endian bytes, the message."""
+    return b"\x00" + len(message).to_bytes(4, "big") + message
+
+
+def h2load(url: str, message: bytes, streams: int, seconds: float) -> dict[str, Any]:
+    """h2load (Debian's nghttp2-client, a C load generator) from the client's core: ``streams``
+    gRPC calls of ``message`` (serialized) in flight on one connection, closed loop, for
+    ``seconds`` (``url``: ``http://HOST:PORT/package.Service/Method``). Its requests a second,
+    and the p50 and p99 of its per-request log. It counts HTTP statuses only: a gRPC error rides
+    in the trailers with status 200, so callers check one call with a real client first."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        body, log = Path(tmp) / "message.bin", Path(tmp) / "log.tsv"
+        body.write_bytes(grpc_message(message))
+        out = subprocess.run(
+            ["taskset", "-c", str(CLIENT_CORE), "h2load", "-D", str(max(1, round(seconds))),
+             "-c", "1", "-m", str(streams), "-d", str(body), "--log-file", str(log),
+             "-H", "content-type: application/grpc", "-H", "te: trailers", url],
+            capture_output=True, text=True, check=True,
+        ).stdout  # fmt: skip
+        rows = [line.split("\t") for line in log.read_text().splitlines() if line.strip()]
+    durations = sorted(int(r[2]) / 1e3 for r in rows)  # ms
+    statuses = {r[1] for r in rows}
+    finished = next(x for x in out.splitlines() if x.startswith("finished in"))
+    rps = float(finished.split(",")[1].split()[0])
+    return {
+        "rps": rps,
+        "requests": len(rows),
+        "p50_ms": round(durations[len(durations) // 2], 3) if durations else None,
+        "p99_ms": round(durations[int(len(durations) * 0.99)], 3) if durations else None,
+        "http_statuses": sorted(statuses),
+    }
+
+
 # ----------------------------------------------------------------------------- server
 
 
@@ -192,9 +232,9 @@ def free_port() -> int:
 
 class Server:
     """``mmitf serve`` (or, with ``argv``, another server run by this Python or by ``python``:
-    its arguments, ``{port}`` filled in), pinned to the server's core, once ``GET /readyz``
-    answers 200 (within ``start_s``); run from ``cwd`` (this checkout, or another revision's
-    worktree: ``bench/revisions.py``)."""
+    its arguments, ``{port}`` filled in), pinned to the server's core, once ``GET /readyz`` (or
+    ``readiness``) answers 200 (within ``start_s``); run from ``cwd`` (this checkout, or another
+    revision's worktree: ``bench/revisions.py``)."""
 
     def __init__(
         self,
@@ -205,6 +245,7 @@ class Server:
         argv: list[str] | None = None,
         python: str | None = None,
         start_s: float = 90.0,
+        readiness: str = "/readyz",
     ) -> None:
         self.port = free_port()
         # the command line's module, in this checkout or in another revision's worktree (before
@@ -231,7 +272,7 @@ class Server:
         while True:
             try:
                 with socket.create_connection(("127.0.0.1", self.port), timeout=1) as s:
-                    s.sendall(b"GET /readyz HTTP/1.1\r\nHost: x\r\n\r\n")
+                    s.sendall(f"GET {readiness} HTTP/1.1\r\nHost: x\r\n\r\n".encode())
                     if b" 200 " in s.recv(256):
                         break
             except OSError:
@@ -261,25 +302,27 @@ class Server:
 
 
 BATCHING_ON = {"MMITF_MAX_BATCH_SIZE": "64", "MMITF_MAX_WAIT_MS": "2"}  # the defaults
-BATCHING_WAIT = {"MMITF_MAX_BATCH_SIZE": "64", "MMITF_MAX_WAIT_MS": "2"}
+# a batch is whatever waits when the worker frees: the default before issue 36
+BATCHING_AT_ONCE = {"MMITF_MAX_BATCH_SIZE": "64", "MMITF_MAX_WAIT_MS": "0"}
 BATCHING_OFF = {"MMITF_MAX_BATCH_SIZE": "1", "MMITF_MAX_WAIT_MS": "0"}
 
 
-def mediapipe_ms(jpeg: bytes, repeats: int = 30) -> float:
-    """MediaPipe's own time on the frame (static mode), in this process, on the server's core
-    (idle between runs): the same core as the image path it is compared with."""
+def hands_alone_ms(jpeg: bytes, repeats: int = 30) -> float:
+    """The hand models' own time on the frame (a photo: palm detector, landmark model), in this
+    process, on the server's core (idle between runs): the core of the image path it is compared
+    with."""
     from app.vision.decode import decode
 
     rgb = decode(jpeg, max_pixels=10**8, max_side=10**5).rgb
     os.sched_setaffinity(0, {SERVER_CORE})
     try:
-        return _mediapipe_ms(rgb, repeats)
+        return _hands_alone_ms(rgb, repeats)
     finally:
         os.sched_setaffinity(0, {CLIENT_CORE})
 
 
 def photo_detector() -> Any:
-    """MediaPipe with the server's settings, as its photo detector is made
+    """The hand models with the server's settings, as its photos' are made
     (``app.hands.batched.Hands``)."""
     from app.hands.landmarker import HandLandmarker
     from app.settings import Settings
@@ -292,7 +335,7 @@ def photo_detector() -> Any:
     )
 
 
-def _mediapipe_ms(rgb: Any, repeats: int) -> float:
+def _hands_alone_ms(rgb: Any, repeats: int) -> float:
     with photo_detector() as d:
         for _ in range(5):
             d.detect(rgb)
@@ -356,7 +399,7 @@ def main() -> None:
         print(f"server core, a busy loop for 3 s: {stall_runs[-1]}", flush=True)
         for label, env in (
             ("batching on", BATCHING_ON),
-            ("batching on, 2 ms wait", BATCHING_WAIT),
+            ("batching on, no waiting", BATCHING_AT_ONCE),
             ("batching off", BATCHING_OFF),
         ):
             server = Server(env)
@@ -395,7 +438,7 @@ def main() -> None:
                     image_steps.append(
                         {k: round(statistics.median(t[k] for t in steps), 2) for k in steps[0]}
                     )
-                    mp_runs.append(mediapipe_ms(jpeg))  # right after, on the same core
+                    mp_runs.append(hands_alone_ms(jpeg))  # right after, on the same core
                     stream_runs.append(asyncio.run(stream(server.port, jpeg, objects, 30, 8)))
                     track_one = {"max_hands": 1}
                     stream_runs_one_hand.append(
@@ -423,13 +466,13 @@ def main() -> None:
     image_rounds = [
         {
             "p50_ms": r["p50_ms"],
-            "mediapipe_ms": m,
-            "in_request_mediapipe_ms": steps["hands"],  # the server's own, in those requests
+            "hands_alone_ms": m,
+            "in_request_hands_ms": steps["hands"],  # the server's own, in those requests
             "timings_ms": steps,
         }
         for r, m, steps in zip(image_runs, mp_runs, image_steps, strict=True)
     ]
-    in_request_mp = statistics.median(r["in_request_mediapipe_ms"] for r in image_rounds)
+    in_request_mp = statistics.median(r["in_request_hands_ms"] for r in image_rounds)
 
     def best(runs: list[dict[str, Any]], key: str = "rps") -> dict[str, Any]:
         """Of repeated runs, the median by ``key`` (throughput, or a stream's answered rate)."""
@@ -458,8 +501,8 @@ def main() -> None:
         )
     img = best(image_runs)
     print(
-        f"\n640x480 JPEG, 1 connection: p50 {img['p50_ms']:.1f} ms; MediaPipe alone {mp:.1f} ms, "
-        f"in the requests (timings_ms.hands) {in_request_mp:.1f} ms"
+        f"\n640x480 JPEG, 1 connection: p50 {img['p50_ms']:.1f} ms; its hand models alone "
+        f"{mp:.1f} ms, in the requests (timings_ms.hands) {in_request_mp:.1f} ms"
     )
     print(f"server core stalls per round: {stall_runs}")
     print(f"stream, 1 at 30 fps (the median round): {one}")
@@ -477,10 +520,10 @@ def main() -> None:
         f"rate_{RATES[0]}_p99_ms": [r["p99_ms"] for r in rate_runs[RATES[0]]],
         "c1_median_vs_direct": [round(a["p50_ms"] / b["p50_ms"], 3)
                                 for a, b in zip(on[1], direct[1], strict=True)],
-        "image_median_minus_mediapipe_ms": [round(r["p50_ms"] - r["mediapipe_ms"], 2)
+        "image_median_minus_hands_alone_ms": [round(r["p50_ms"] - r["hands_alone_ms"], 2)
                                             for r in image_rounds],
-        "image_median_minus_in_request_mediapipe_ms": [
-            round(r["p50_ms"] - r["in_request_mediapipe_ms"], 2) for r in image_rounds],
+        "image_median_minus_in_request_hands_ms": [
+            round(r["p50_ms"] - r["in_request_hands_ms"], 2) for r in image_rounds],
         "one_stream_answered_fps": [r["answered_fps"] for r in stream_runs],
         "one_stream_max_hands_1_answered_fps": [r["answered_fps"] for r in stream_runs_one_hand],
         "one_stream_answered_fps_after_1s": [r["answered_fps_after_1s"] for r in stream_runs],
@@ -498,8 +541,8 @@ def main() -> None:
         "keypoints_constant_rate": {str(rate): best(runs) for rate, runs in rate_runs.items()},
         "image_640x480": {
             "closed_loop_1": img,
-            "mediapipe_ms": mp,
-            "in_request_mediapipe_ms": in_request_mp,
+            "hands_alone_ms": mp,
+            "in_request_hands_ms": in_request_mp,
             "rounds": image_rounds,
         },
         "server_core_stalls": {"rounds": stall_runs, "before_streams": stream_stalls},

@@ -141,13 +141,15 @@ def wrk(
     seconds: float,
     connections: int = 32,
     content_type: str = "application/json",
+    method: str = "POST",
 ) -> dict[str, Any]:
-    """wrk from the client's core, POSTing ``body``: its figures (``bench/wrk_post.lua``)."""
+    """wrk from the client's core, POSTing ``body`` (or, ``method="GET"``, sending none): its
+    figures (``bench/wrk_post.lua``)."""
     duration = f"-d{max(1, round(seconds))}s"  # wrk takes whole seconds
     out = subprocess.run(
         ["taskset", "-c", str(CLIENT_CORE), "wrk", "-t1", f"-c{connections}", duration,
          "-s", str(LUA), f"http://127.0.0.1:{port}{path}"],
-        env={**os.environ, "BODY": str(body), "CONTENT_TYPE": content_type},
+        env={**os.environ, "BODY": str(body), "CONTENT_TYPE": content_type, "METHOD": method},
         capture_output=True, text=True, check=True,
     )  # fmt: skip
     line = next(x for x in out.stdout.splitlines() if x.startswith("RESULT "))

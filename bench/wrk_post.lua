@@ -1,8 +1,8 @@
--- wrk: POST the file named by $BODY (as $CONTENT_TYPE, JSON by default); at the end one line
--- "RESULT {...}" for bench/peers.py and bench/profile.py
+-- wrk: POST the file named by $BODY (as $CONTENT_TYPE, JSON by default; $METHOD=GET: no body);
+-- at the end one line "RESULT {...}" for bench/peers.py and bench/profile.py
 local f = assert(io.open(os.getenv("BODY"), "rb"))
-wrk.method = "POST"
-wrk.body = f:read("*a")
+wrk.method = os.getenv("METHOD") or "POST"
+if wrk.method == "POST" then wrk.body = f:read("*a") end
 f:close()
 wrk.headers["Content-Type"] = os.getenv("CONTENT_TYPE") or "application/json"
 
