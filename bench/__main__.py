@@ -28,6 +28,7 @@ ORDER = (
     "overheads",
     "v2",
     "grpc_http",
+    "triton",
     "memory",
     "soak",
     "events",
