@@ -24,11 +24,14 @@ starlette uvicorn websockets``, its docstring). Each round, on each server:
 - ``photo_640x480``, ``photo_1280x720`` (mmitf only: the peer serves no photos): ``POST
   /predict`` of the frame with its objects, one at a time: p50 latency;
 
-and once, after the first round, each photo's hands found alone on the decoded frames, pinned to
-core 0: MediaPipe's static graph (by ``--mediapipe-python``) and the service's models one at a
-time (``app.hands.landmarker.HandLandmarker``): p50 of one frame. The medians over rounds and
-the ratios mmitf / MediaPipe are printed as a table and written (``--out``) with every round's
-figures.
+and once, after the first round, pinned to core 0: each step alone (the frame's decode, the
+palm detector, the landmark model on the hand's region: the floors a tracked frame, decode +
+landmark model, and a photo, decode + palm detector + landmark model, can be held to), and each
+photo's hands found alone on the decoded frames: MediaPipe's static graph (by
+``--mediapipe-python``) and the service's models one at a time
+(``app.hands.landmarker.HandLandmarker``): p50 of one frame. The medians over rounds, the ratios
+mmitf / MediaPipe, and the service's against its floors, are printed as a table and written
+(``--out``) with every round's figures.
 """
 
 from __future__ import annotations
@@ -195,6 +198,55 @@ def alone(python: Path, side: str, frames: dict[str, Any], repeats: int = 20) ->
     return {k: float(v) for k, v in json.loads(done.stdout.strip().splitlines()[-1]).items()}
 
 
+def floors(frames: dict[str, Any], repeats: int = 50) -> dict[str, dict[str, float]]:
+    """What a frame must cost, each step alone on the server's core (p50 ms), in this process:
+    its decode, the palm detector on it, and the landmark model on the hand's region (the crop
+    and the run: what a tracked frame runs), as the service runs them (one thread)."""
+    import statistics as st
+
+    from app.hands.landmarker import HandLandmarker
+    from app.settings import Settings
+    from app.vision.decode import decode
+
+    s = Settings()
+    os.sched_setaffinity(0, {load.SERVER_CORE})
+    try:
+        out = {}
+        for size, (jpeg, _) in frames.items():
+            lm = HandLandmarker(
+                max_hands=s.max_hands,
+                model_complexity=s.hand_model_complexity,
+                min_detection_confidence=s.hand_min_confidence,
+                tracking=True,
+            )
+            rgb = decode(jpeg, max_pixels=10**8, max_side=10**5).rgb
+            if not lm.detect(rgb):
+                raise RuntimeError(f"no hand in the {size} frame")
+            region = lm.track.regions[0]
+
+            def p50(fn: Any) -> float:
+                for _ in range(5):
+                    fn()
+                times = []
+                for _ in range(repeats):
+                    t = time.perf_counter()
+                    fn()
+                    times.append(time.perf_counter() - t)
+                return round(st.median(times) * 1e3, 3)
+
+            row = {
+                "decode": p50(lambda j=jpeg: decode(j, max_pixels=10**8, max_side=10**5)),
+                "palm_detector": p50(lambda r=rgb, m=lm.models: m.palms([r])),
+                "landmark_model": p50(lambda r=rgb, g=region, m=lm.models: m.landmarks([(r, g)])),
+            }
+            row["stream_floor"] = round(row["landmark_model"] + row["decode"], 3)
+            row["photo_floor"] = round(row["stream_floor"] + row["palm_detector"], 3)
+            out[size] = row
+        return out
+    finally:
+        os.sched_setaffinity(0, {load.CLIENT_CORE})
+
+
 def median(rounds: list[dict[str, Any]], *keys: str) -> float:
     values = []
     for r in rounds:
@@ -230,6 +282,7 @@ def main() -> None:
     rounds: dict[str, list[dict[str, Any]]] = {side: [] for side in SIDES}
     stalls = []
     by_itself: dict[str, dict[str, float]] = {}
+    floor: dict[str, dict[str, float]] = {}
     try:
         for i in range(args.rounds):
             stalls.append(load.stalls(load.SERVER_CORE))
@@ -250,6 +303,8 @@ def main() -> None:
                     flush=True,
                 )
             if i == 0:
+                floor = floors(frames)
+                print(f"  each step alone, p50 ms: {floor}", flush=True)
                 for side, python in (
                     ("mediapipe", args.mediapipe_python),
                     ("mmitf", sys.executable),
@@ -285,6 +340,19 @@ def main() -> None:
             f"photo {size}: the service p50 {photo} ms; alone, its hand models "
             f"{by_itself['mmitf'][size]} ms, MediaPipe's {by_itself['mediapipe'][size]} ms"
         )
+    against = {
+        "1280x720 stream: CPU a frame / (landmark model + decode)": (
+            median(rounds["mmitf"], "stream_1280x720", "server_cpu_ms_per_frame"),
+            floor["1280x720"]["stream_floor"]),
+        f"{args.streams} x 640x480 streams: CPU a frame / (landmark model + decode)": (
+            median(rounds["mmitf"], "streams_640x480_15fps", "server_cpu_ms_per_frame"),
+            floor["640x480"]["stream_floor"]),
+        "640x480 photo: p50 / (palm detector + landmark model + decode)": (
+            median(rounds["mmitf"], "photo_640x480_p50_ms"), floor["640x480"]["photo_floor"]),
+    }  # fmt: skip
+    for label, (got, least) in against.items():
+        summary[label] = {"mmitf": got, "floor": least, "ratio": round(got / least, 3)}
+        print(f"{label:70} {got:6.2f} / {least:6.2f} = {got / least:.2f}")
     batches = [r["streams_640x480_15fps"]["landmark_batches"] for r in rounds["mmitf"]]
     print(
         "landmark batches with "
@@ -299,6 +367,7 @@ def main() -> None:
             "server_core_stalls": stalls,
             "summary": summary,
             "hands_alone_p50_ms": by_itself,
+            "floors_p50_ms": floor,
             "runs": rounds,
         },
     )
