@@ -26,7 +26,8 @@ starlette uvicorn websockets``, its docstring). Each round, on each server:
 
 and once, after the first round, pinned to core 0: each step alone (the frame's decode, the
 palm detector, the landmark model on the hand's region: the floors a tracked frame, decode +
-landmark model, and a photo, decode + palm detector + landmark model, can be held to), and each
+landmark model, and a photo, decode + palm detector + landmark model, can be held to; and what a
+half-size or a fast-IDCT decode would cost instead, with the hand's size in the frame), and each
 photo's hands found alone on the decoded frames: MediaPipe's static graph (by
 ``--mediapipe-python``) and the service's models one at a time
 (``app.hands.landmarker.HandLandmarker``): p50 of one frame. The medians over rounds, the ratios
@@ -204,6 +205,8 @@ def floors(frames: dict[str, Any], repeats: int = 50) -> dict[str, dict[str, flo
     and the run: what a tracked frame runs), as the service runs them (one thread)."""
     import statistics as st
 
+    import simplejpeg
+
     from app.hands.landmarker import HandLandmarker
     from app.settings import Settings
     from app.vision.decode import decode
@@ -239,6 +242,20 @@ def floors(frames: dict[str, Any], repeats: int = 50) -> dict[str, dict[str, flo
                 "palm_detector": p50(lambda r=rgb, m=lm.models: m.palms([r])),
                 "landmark_model": p50(lambda r=rgb, g=region, m=lm.models: m.landmarks([(r, g)])),
             }
+            # what a smaller decode would save (libjpeg-turbo's DCT scaling, by simplejpeg; its
+            # pixels are not the full decode's, so the service does not use it) and the hand's
+            # size in the frame, which says whether a half-size decode would still fill the
+            # landmark model's 224 x 224 crop
+            h, w = rgb.shape[:2]
+            row["decode_half_size"] = p50(
+                lambda j=jpeg, h=h, w=w: simplejpeg.decode_jpeg(
+                    j, "RGB", min_height=h // 2, min_width=w // 2
+                )
+            )
+            row["decode_fast_idct_upsampling"] = p50(
+                lambda j=jpeg: simplejpeg.decode_jpeg(j, "RGB", fastdct=True, fastupsample=True)
+            )
+            row["hand_region_px"] = round(region.width, 1)
             row["stream_floor"] = round(row["landmark_model"] + row["decode"], 3)
             row["photo_floor"] = round(row["stream_floor"] + row["palm_detector"], 3)
             out[size] = row
