@@ -58,10 +58,10 @@ class Settings(BaseSettings):
     # the batching queue
     max_batch_size: int = Field(64, ge=1, description="hands per batch")
     max_wait_ms: float = Field(
-        2.0,
+        4.0,
         ge=0,
         description="under load (requests came while the last batch ran), a batch gives the "
-        "event loop turns for more to join while they keep arriving, and stops after three "
+        "event loop turns for more to join while they keep arriving, and stops after twelve "
         "turns that bring none, at MMITF_MAX_BATCH_SIZE, or this long after its first request "
         'came (docs/operations.md, "The batching queue"; 0: a batch is whatever waits when '
         "the engine frees)",

@@ -11,6 +11,7 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
+from app.inference import batcher as batcher_module
 from app.inference.batcher import Batcher
 from app.inference.queue_contract import Draining, Expired, QueueFull
 from app.inference.worker import Worker
@@ -221,6 +222,60 @@ def test_under_load_a_batch_takes_what_keeps_arriving_and_no_more() -> None:
         await asyncio.sleep(0.05)  # the arrivals have stopped
         assert await b(6) == 12
         assert rec.batches == [[1], [2], [3, 4, 5], [6]]
+        await b.stop()
+
+    run(main())
+
+
+def test_under_load_each_turn_of_the_wait_lets_a_transports_thread_hand_in_the_next(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """grpc.aio's poller thread hands the event loop one call at a time, and on a core shared
+    with the loop it runs only when the loop's thread yields the core. Modelled exactly: a
+    thread that hands in its next request only when a turn of the batch's wait yields. Under
+    load the batch takes all three it hands in; a wait that spun its turns without yielding
+    would run the batch with the one request that had come."""
+    yielded, handed = threading.Semaphore(0), threading.Semaphore(0)
+
+    def yield_core() -> None:  # the core to the other thread, back once it has run
+        yielded.release()
+        assert handed.acquire(timeout=5)
+
+    monkeypatch.setattr(batcher_module, "_yield_core", yield_core)
+
+    async def main() -> None:
+        rec = Recorder()
+        b: Batcher[int, int] = Batcher(rec, max_batch_size=8, max_wait_ms=5000)
+        await b.start()
+        loop = asyncio.get_running_loop()
+        rec.hold()
+        running = asyncio.ensure_future(b(0))
+        await until(lambda: len(rec.batches) == 1)
+        queued = b.submit(1)  # arrives while a batch runs: under load
+        handed_in: list[asyncio.Future[int]] = []
+        stop = threading.Event()
+
+        def poller() -> None:
+            pending = [2, 3, 4]
+            while not stop.is_set():
+                if not yielded.acquire(timeout=0.05):
+                    continue
+                if pending:
+                    v = pending.pop(0)
+                    loop.call_soon_threadsafe(lambda v=v: handed_in.append(b.submit(v)))
+                handed.release()
+
+        thread = threading.Thread(target=poller)
+        thread.start()
+        try:
+            rec.release()
+            assert [await running, await queued] == [0, 2]
+            await until(lambda: len(handed_in) == 3)
+            assert [await f for f in handed_in] == [4, 6, 8]
+        finally:
+            stop.set()
+            thread.join()
+        assert rec.batches == [[0], [1, 2, 3, 4]]
         await b.stop()
 
     run(main())

@@ -9,10 +9,11 @@ queue"):
   for MM-ITF); ``submit`` raises :class:`QueueFull` at once when an item would not fit;
 - a batch forms when the engine is free: it takes what is waiting, up to ``max_batch_size`` units;
   under load (items arrived while the previous batch ran) it gives the event loop turns for more
-  while they keep arriving (a transport that hands the loop one request a turn, as grpc.aio does,
-  hands it the next), until ``EMPTY_TURNS`` turns in a row bring none, the batch is full, or
-  ``max_wait_ms`` has passed since its first item came; at low load a lone request goes straight
-  in, and a batch never waits for requests that are not coming;
+  while they keep arriving, each turn yielding the core to the process's other threads (a
+  transport that hands the loop one request at a time from a thread of its own, as grpc.aio's
+  poller does, hands it the next), until ``EMPTY_TURNS`` turns in a row bring none, the batch is
+  full, or ``max_wait_ms`` has passed since its first item came; at low load a lone request goes
+  straight in, and a batch never waits for requests that are not coming;
 - admission by the expected wait (the units ahead times the measured cost of one,
   :class:`~app.inference.worker.UnitCost`, and the event loop's lag), :meth:`Batcher.admit`:
   over the request's deadline or ``max_queue_wait_ms``, :class:`Overloaded` at once, so the
@@ -37,6 +38,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import functools
+import os
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
@@ -57,7 +59,10 @@ from app.inference.worker import UnitCost, Worker
 
 T = TypeVar("T")
 R = TypeVar("R")
-EMPTY_TURNS = 3  # loop turns in a row without a new request that end a batch's wait for more
+EMPTY_TURNS = 12  # loop turns in a row without a new request that end a batch's wait for more
+# each such turn is the process's too: the thread yields the core, so that a transport's own
+# threads (grpc.aio's poller, which brings its next call) run where they share one with the loop
+_yield_core = getattr(os, "sched_yield", lambda: None)
 
 
 class Batcher(Generic[T, R]):
@@ -316,9 +321,9 @@ class Batcher(Generic[T, R]):
 
     async def _wait_for_more(self, batch: list[Entry[T, R]]) -> list[Entry[T, R]]:
         """Under load, what else joins ``batch``: the queue is given loop turns while requests
-        keep arriving (a transport that hands the event loop one request a turn, grpc.aio,
-        hands it the next), until ``EMPTY_TURNS`` turns in a row bring none, the batch is full,
-        or ``max_wait_ms`` has passed since its first request came."""
+        keep arriving, each turn yielding the core (grpc.aio's poller thread, which hands the
+        loop one call at a time, brings the next), until ``EMPTY_TURNS`` turns in a row bring
+        none, the batch is full, or ``max_wait_ms`` has passed since its first request came."""
         until = batch[0].enqueued + self.max_wait_s
         more: list[Entry[T, R]] = []
         units = sum(e.units for e in batch)
@@ -327,6 +332,7 @@ class Batcher(Generic[T, R]):
             if not self._queue:
                 if empty >= EMPTY_TURNS:
                     break
+                _yield_core()
                 await asyncio.sleep(0)
                 empty += 1
                 continue
