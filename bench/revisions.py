@@ -1,7 +1,8 @@
 """Two revisions of the service side by side in one interleaved run: what a change cost or gained.
 
     python -m bench revisions --before REV [--rounds 2] [--seconds 4] [--overload-s 8]
-                              [--spin-ms 40] [--busy-loop] [--out bench/results/revisions.json]
+                              [--spin-ms 40] [--busy-loop] [--grpc]
+                              [--out bench/results/revisions.json]
 
 ``REV`` (a commit) is checked out in a git worktree of its own (``bench/.revisions/REV``, left for
 the next run) and served from there by this checkout's virtual environment, beside this checkout
@@ -16,9 +17,15 @@ Per configuration, on ``bench/load.py``'s keypoints body:
 - ``p50_ms_1``: the median at one connection, back to back;
 - ``p50_ms_paced``: the median at one connection, 10 ms between an answer and the next request
   (where a core halts in the gaps);
+- ``rps_2``: requests a second at 2 connections (where a batch that waits for requests that are
+  not coming costs most);
+- with ``--grpc``, the same keypoints over gRPC's ``ModelInfer`` (``bench/grpc_http.py``'s
+  message) by h2load on one connection: ``grpc_rps_32``, ``grpc_rps_2`` (calls in flight) and
+  ``grpc_p50_ms_1``;
 - overload: closed-loop clients, four times as many as the service holds within
   ``MMITF_MAX_QUEUE_WAIT_MS=100`` at its measured ``rps_32`` (as ``tests/test_faults.py``):
-  ``served_per_s`` (200s), ``refused_per_s`` (503s), ``p99_ms_served`` and the statuses seen.
+  ``served_per_s`` (200s), ``refused_per_s`` (503s), ``p99_ms_served`` and the statuses seen
+  (``--overload-s 0`` leaves it out).
 
 The table gives each figure's median over the rounds and the ratio after / before within each
 round (median, min..max): on this machine only such ratios count (``bench/README.md``).
@@ -34,6 +41,7 @@ import statistics
 import subprocess
 import sys
 import time
+import urllib.request
 from pathlib import Path
 from typing import Any
 
@@ -42,7 +50,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.load import SERVER_CORE, Server, keypoints_body  # noqa: E402
+from bench.load import SERVER_CORE, Server, free_port, h2load, keypoints_body  # noqa: E402
 from tests.load import closed_loop, http_request, response  # noqa: E402
 
 QUEUE_WAIT_MS = 100
@@ -81,26 +89,51 @@ async def paced(port: int, request: bytes, seconds: float, gap_s: float) -> floa
 async def measure(port: int, request: bytes, seconds: float, overload_s: float) -> dict[str, Any]:
     await closed_loop(port, request, 16, 1.0)  # warm
     rps = (await closed_loop(port, request, 32, seconds))["rps"]
+    rps_2 = (await closed_loop(port, request, 2, seconds))["rps"]
     p50 = (await closed_loop(port, request, 1, seconds))["p50_ms"]
     p50_paced = await paced(port, request, seconds, 0.010)
-    clients = max(128, math.ceil(4 * rps * QUEUE_WAIT_MS / 1000))
-    answers: list[Any] = []
-    await closed_loop(port, request, clients, overload_s, answers=answers)
-    served = [a[1] for a in answers if a[0] == 200]
-    statuses = sorted({a[0] for a in answers})
-    return {
+    out: dict[str, Any] = {
         "rps_32": rps,
+        "rps_2": rps_2,
         "p50_ms_1": p50,
         "p50_ms_paced": p50_paced,
-        "overload_clients": clients,
-        "served_per_s": round(len(served) / overload_s, 1),
-        "refused_per_s": round(sum(a[0] == 503 for a in answers) / overload_s, 1),
-        "p99_ms_served": round(float(np.quantile(served, 0.99)) * 1e3, 1) if served else None,
-        "statuses": statuses,
+        "served_per_s": None,
+        "refused_per_s": None,
+        "p99_ms_served": None,
+    }
+    if overload_s > 0:
+        clients = max(128, math.ceil(4 * rps * QUEUE_WAIT_MS / 1000))
+        answers: list[Any] = []
+        await closed_loop(port, request, clients, overload_s, answers=answers)
+        served = [a[1] for a in answers if a[0] == 200]
+        out.update(
+            overload_clients=clients,
+            served_per_s=round(len(served) / overload_s, 1),
+            refused_per_s=round(sum(a[0] == 503 for a in answers) / overload_s, 1),
+            p99_ms_served=round(float(np.quantile(served, 0.99)) * 1e3, 1) if served else None,
+            statuses=sorted({a[0] for a in answers}),
+        )
+    return out
+
+
+def measure_grpc(http_port: int, grpc_port: int, seconds: float) -> dict[str, Any]:
+    """Keypoints over ``ModelInfer`` by h2load: 32 and 2 calls in flight, and one."""
+    from bench.grpc_http import INFER, keypoints_message
+
+    with urllib.request.urlopen(f"http://127.0.0.1:{http_port}/info", timeout=10) as r:
+        model = json.loads(r.read())["default_model"]
+    message = keypoints_message(keypoints_body(), model)
+    url = f"http://127.0.0.1:{grpc_port}{INFER}"
+    h2load(url, message, 16, 1.0)  # warm
+    return {
+        "grpc_rps_32": h2load(url, message, 32, seconds)["rps"],
+        "grpc_rps_2": h2load(url, message, 2, seconds)["rps"],
+        "grpc_p50_ms_1": h2load(url, message, 1, seconds)["p50_ms"],
     }
 
 
-FIGURES = ("rps_32", "p50_ms_1", "p50_ms_paced", "served_per_s", "refused_per_s", "p99_ms_served")
+FIGURES = ("rps_32", "rps_2", "p50_ms_1", "p50_ms_paced", "served_per_s", "refused_per_s",
+           "p99_ms_served", "grpc_rps_32", "grpc_rps_2", "grpc_p50_ms_1")  # fmt: skip
 
 
 def main() -> None:
@@ -113,6 +146,8 @@ def main() -> None:
                     help="also the revision with MMITF_IDLE_SPIN_MS set to this")  # fmt: skip
     ap.add_argument("--busy-loop", action="store_true",
                     help="also this checkout beside a SCHED_IDLE busy loop")  # fmt: skip
+    ap.add_argument("--grpc", action="store_true",
+                    help="also keypoints over gRPC's ModelInfer (h2load)")  # fmt: skip
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "revisions.json")
     args = ap.parse_args()
     before = worktree(args.before)
@@ -140,10 +175,13 @@ def main() -> None:
             if name.endswith("busy loop beside"):
                 loop = subprocess.Popen(["taskset", "-c", str(SERVER_CORE), "chrt", "--idle", "0",
                                          sys.executable, "-c", "while True: pass"])  # fmt: skip
-            server = Server(extra, cwd=cwd)
+            grpc_port = free_port() if args.grpc else 0
+            server = Server({**extra, "MMITF_GRPC_PORT": str(grpc_port)}, cwd=cwd)
             try:
                 got[name] = asyncio.run(measure(server.port, request, args.seconds,
                                                 args.overload_s))  # fmt: skip
+                if args.grpc:
+                    got[name].update(measure_grpc(server.port, grpc_port, args.seconds))
             finally:
                 server.stop()
                 if loop is not None:
@@ -155,11 +193,11 @@ def main() -> None:
     for name in names:
         row: dict[str, Any] = {}
         for f in FIGURES:
-            values = [rd[name][f] for rd in rounds if rd[name][f] is not None]
+            values = [rd[name][f] for rd in rounds if rd[name].get(f) is not None]
             row[f] = round(statistics.median(values), 3) if values else None
             if name != "before" and values:
                 ratios = [rd[name][f] / rd["before"][f] for rd in rounds
-                          if rd[name][f] is not None and rd["before"][f]]  # fmt: skip
+                          if rd[name].get(f) is not None and rd["before"].get(f)]  # fmt: skip
                 if ratios:
                     spread = (statistics.median(ratios), min(ratios), max(ratios))
                     row[f"{f}_vs_before"] = [round(v, 3) for v in spread]
