@@ -843,13 +843,36 @@ def simulate_frame(
     shape_pool: str = "train",
 ) -> Sample:
     """One frame of ``scene``: hands, what the detector reports, and the hard-case tags."""
+    return simulate_frame_in_3d(scene, frame, rng, cfg, shapes, shape_pool)[0]
+
+
+@dataclass(frozen=True)
+class FrameTruth:
+    """What a frame is in 3D, beside what it reports: each hand's world landmarks (21, 3), in the
+    sample's order, and for each of the sample's objects the scene object it shows (None: a
+    false detection)."""
+
+    hands: tuple[Array, ...]
+    objects: tuple[int | None, ...]
+
+
+def simulate_frame_in_3d(
+    scene: SimulatedScene,
+    frame: int,
+    rng: np.random.Generator,
+    cfg: SimConfig,
+    shapes: HandShapes | None = None,
+    shape_pool: str = "train",
+) -> tuple[Sample, FrameTruth]:
+    """:func:`simulate_frame`, and the frame's truth in 3D (the same draws: the same sample)."""
     for _ in range(100):
         hands = _frame_hands(scene, rng, cfg)
         if hands is not None:
             break
     else:
         raise RuntimeError(f"scene {scene.scene_id}: no visible hands after 100 tries")
-    return _observe(scene, frame, hands, rng, cfg, shapes, shape_pool)
+    sample, objects = _observe(scene, frame, hands, rng, cfg, shapes, shape_pool)
+    return sample, FrameTruth(tuple(h.world.copy() for h in hands), objects)
 
 
 def _frame_hands(
@@ -922,7 +945,7 @@ def _observe(
     cfg: SimConfig,
     shapes: HandShapes | None,
     shape_pool: str,
-) -> Sample:
+) -> tuple[Sample, tuple[int | None, ...]]:
     cam = scene.camera
     targets = {h.target for h in hands if h.target is not None}
 
@@ -1000,6 +1023,7 @@ def _observe(
         if r.target is not None:
             r.target = scene_to_frame[r.target]
 
+    shown = tuple(detected[k][1] for k in order)
     sample = Sample(
         id=f"s{scene.scene_id:03d}-f{frame:03d}",
         scene=scene.scene_id,
@@ -1009,7 +1033,7 @@ def _observe(
         objects=objects,
         hands=records,
     )
-    return tag_sample(sample)
+    return tag_sample(sample), shown
 
 
 # The real shapes' families (model_export/recorders.py) a simulated hand kind may take, for each

@@ -342,7 +342,7 @@ def test_hard_case_tags_on_a_constructed_scene() -> None:
 
     scene = constructed_scene([target, best_on, best_off])
     hand.pixels = cam.project(hand.world)[0]
-    sample = _observe(scene, 0, [hand], np.random.default_rng(0), EXACT, None, "train")
+    sample, _ = _observe(scene, 0, [hand], np.random.default_rng(0), EXACT, None, "train")
     tags = sample.hands[0].tags
     assert "aligned" in tags and "aligned_behind" in tags and "aligned_front" not in tags
     assert sample.objects[sample.hands[0].target].label == "red cube"

@@ -1,0 +1,149 @@
+"""The table: a plane fitted to the depth (or given by the client), and where a ray meets it.
+
+The fit (:func:`fit_table`) takes the depth on a grid of about ``SAMPLES`` pixels around the
+objects (the table is what they stand on: the floor beyond it is often larger in the frame),
+leaves out the hands and the objects (their boxes, grown by a quarter), and runs RANSAC with a
+seeded generator (the same frame gives the same plane): three points make a candidate, the
+readings within 3 σ of the depth's noise at their distance (at least 1 cm) are its inliers, the
+candidate with the most wins and is refined by least squares on its inliers. Where the camera's
+transform to the robot is known, a candidate must face up in the robot's frame (within
+``UP_DEG``): a wall or the person's chest is not the table.
+
+The pointed place (:func:`hit`) is where the ray meets the plane, in front of the hand; its
+uncertainty is the spread that the ray's angular error gives at that distance: across the ray's
+track ``distance · tan(error)``, along it that over the cosine of the angle between the ray and
+the table's normal.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from app.depth.camera import Intrinsics, Transform
+from app.depth.depthmap import DepthMap, noise_m
+from app.depth.ray import Ray
+
+Array = npt.NDArray[np.float64]
+SAMPLES = 6000
+ITERATIONS = 150
+UP_DEG = 30.0
+MIN_INLIERS = 200
+GROW = 0.1  # the rectangle around the objects the fit looks in, grown by this share of its size
+
+
+@dataclass(frozen=True)
+class Plane:
+    """``normal · X + offset = 0``, the normal unit and facing the camera (``offset > 0``)."""
+
+    normal: Array
+    offset: float
+    source: str  # "fitted" or "client"
+    inliers: int = 0
+    rms_m: float = 0.0
+
+
+@dataclass(frozen=True)
+class Place:
+    point: Array
+    distance_m: float  # from the ray's origin
+    across_m: float  # 1 σ, across the ray's track on the table
+    along_m: float  # 1 σ, along it
+
+
+def plane_from(normal: Sequence[float], point: Sequence[float], source: str) -> Plane | None:
+    n = np.asarray(normal, dtype=np.float64)
+    length = float(np.linalg.norm(n))
+    if not np.isfinite(length) or length < 1e-9:
+        return None
+    n = n / length
+    d = -float(n @ np.asarray(point, dtype=np.float64))
+    if d < 0:
+        n, d = -n, -d
+    return Plane(n, d, source)
+
+
+Box = tuple[float, float, float, float]
+
+
+def fit_table(
+    depth: DepthMap,
+    intrinsics: Intrinsics,
+    masks: Sequence[Box],
+    to_robot: Transform | None = None,
+    around: Sequence[Box] = (),
+    seed: int = 0,
+) -> Plane | None:
+    """The table's plane (module docstring); None when no plane has ``MIN_INLIERS`` readings.
+    ``masks``: the boxes (x0, y0, x1, y1, pixels) of what stands on or over the table, left
+    out; ``around``: the objects' boxes, the table being what they stand on: the fit looks in
+    the rectangle that holds them, grown by ``GROW`` of its size (where there are none,
+    everywhere)."""
+    h, w = depth.metres.shape
+    x_lo, y_lo, x_hi, y_hi = 0.0, 0.0, float(w), float(h)
+    if around:
+        b = np.asarray(around, dtype=np.float64)
+        lo, hi = b[:, :2].min(axis=0), b[:, 2:].max(axis=0)
+        grow = GROW * np.maximum(hi - lo, 0.1 * np.array([w, h]))
+        x_lo, y_lo = np.maximum(lo - grow, 0)
+        x_hi, y_hi = np.minimum(hi + grow, [w, h])
+    area = max(1.0, (x_hi - x_lo) * (y_hi - y_lo))
+    step = max(1, int(math.sqrt(area / SAMPLES)))
+    ys, xs = np.mgrid[
+        int(y_lo) + step // 2 : int(y_hi) : step, int(x_lo) + step // 2 : int(x_hi) : step
+    ]
+    keep = depth.metres[ys, xs] > 0
+    for x0, y0, x1, y1 in masks:
+        gx, gy = 0.25 * (x1 - x0), 0.25 * (y1 - y0)
+        keep &= ~((xs >= x0 - gx) & (xs <= x1 + gx) & (ys >= y0 - gy) & (ys <= y1 + gy))
+    px = np.stack([xs[keep], ys[keep]], axis=1).astype(np.float64)
+    if len(px) < MIN_INLIERS:
+        return None
+    pts = intrinsics.unproject(px, depth.metres[ys[keep], xs[keep]])
+    tol = np.maximum(0.01, 3 * noise_m(pts[:, 2]))
+    up = None
+    if to_robot is not None:  # the robot's up, in the camera frame
+        up = to_robot.rotation.T @ np.array([0.0, 0.0, 1.0])
+    rng = np.random.default_rng(seed)
+    best, best_count = None, 0
+    cos_up = math.cos(math.radians(UP_DEG))
+    for _ in range(ITERATIONS):
+        a, b, c = pts[rng.choice(len(pts), 3, replace=False)]
+        n = np.cross(b - a, c - a)
+        length = float(np.linalg.norm(n))
+        if length < 1e-9:
+            continue
+        n /= length
+        if up is not None and abs(float(n @ up)) < cos_up:
+            continue
+        count = int((np.abs((pts - a) @ n) < tol).sum())
+        if count > best_count:
+            best, best_count = (n, a), count
+    if best is None or best_count < MIN_INLIERS:
+        return None
+    n, a = best
+    inliers = pts[np.abs((pts - a) @ n) < tol]
+    centre = inliers.mean(axis=0)
+    _, _, vt = np.linalg.svd(inliers - centre)
+    n = vt[2]
+    d = -float(n @ centre)
+    if d < 0:
+        n, d = -n, -d
+    rms = float(np.sqrt(np.mean((inliers @ n + d) ** 2)))
+    return Plane(n, d, "fitted", len(inliers), rms)
+
+
+def hit(ray: Ray, plane: Plane, error_deg: float) -> Place | str:
+    """Where the ray meets the plane, or why it does not."""
+    cos = float(plane.normal @ ray.direction)
+    if abs(cos) < 1e-3:
+        return "the ray runs parallel to the table"
+    t = -(float(plane.normal @ ray.origin) + plane.offset) / cos
+    if t <= 0:
+        return "the ray points away from the table"
+    across = t * math.tan(math.radians(error_deg))
+    return Place(ray.origin + t * ray.direction, t, across, across / abs(cos))
