@@ -230,12 +230,14 @@ def test_protocol_errors_have_their_status_codes(service) -> None:  # type: igno
         got, details = _status(call, request)
         assert (got, True) == (code, says in details), (details, says)
     # a deadline that cannot be met: the request's own (1 µs: the service refuses it at once),
-    # and the call's (which a fast service could meet at 100 µs, as gRPC rounds it up)
+    # and the call's: 1 ms for a frame whose hands alone take several ms of CPU (a keypoints
+    # call can be served inside the 1 ms that gRPC rounds a shorter deadline up to)
     timed = _keypoints_request(lambda r: setattr(r.parameters["timeout"], "int64_param", 1))
     got, details = _status(call, timed)
     assert got == grpc.StatusCode.DEADLINE_EXCEEDED and "deadline" in details, details
-    got, _ = _status(call, _keypoints_request(), timeout=1e-6)
-    assert got == grpc.StatusCode.DEADLINE_EXCEEDED
+    with pytest.raises(InferenceServerException) as info:
+        service["client"].infer("mmitf3-image", _frame_inputs(), client_timeout=0.001)
+    assert info.value.status() == "StatusCode.DEADLINE_EXCEEDED", info.value.message()
     # over MMITF_MAX_BODY_BYTES (10 MiB): gRPC's own limit
     big = _keypoints_request()
     big.raw_input_contents.extend([b"\0" * (11 << 20)])
