@@ -17,7 +17,13 @@ from mmitf_cli.training import SHARED_DATA
 def register(sub: Any) -> None:
     """Add ``evaluate`` to the ``mmitf`` parser's subcommands."""
     p = sub.add_parser("evaluate", help="the paper's evaluation on simulated and real frames")
-    p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--data", type=Path, help="the simulated dataset (mmitf generate); required "
+                   "but with --depth")  # fmt: skip
+    p.add_argument("--depth", action="store_true",
+                   help="evaluate the depth side alone on simulated RGB-D frames (rays, pointed "
+                        "places, 3D targets): OUT/depth.json")  # fmt: skip
+    p.add_argument("--depth-scenes", type=int, default=60,
+                   help="simulated RGB-D scenes (5 frames each) for --depth")  # fmt: skip
     p.add_argument("--weights", type=Path, default=Path("weights"))
     p.add_argument("--out", type=Path, default=Path("runs/evaluation"))
     p.add_argument("--real", type=Path, default=SHARED_DATA / "images" / "tabletop",
@@ -55,6 +61,10 @@ def register(sub: Any) -> None:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
+    if args.depth:
+        return _depth(args)
+    if args.data is None:
+        raise SystemExit("mmitf evaluate: --data is required (but with --depth)")
     from model_export.pack import run_evaluation
 
     report = run_evaluation(
@@ -80,4 +90,17 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     )
     print(report["markdown"])
     print(f"wrote {Path(args.out) / 'evaluation.json'} and {Path(args.out) / 'evaluation.md'}")
+    return 0
+
+
+def _depth(args: argparse.Namespace) -> int:
+    import json
+
+    from model_export.evaluate_depth import evaluate_depth, table
+
+    report = evaluate_depth(args.weights, n_scenes=args.depth_scenes)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "depth.json").write_text(json.dumps(report, indent=1))
+    print(table(report))
+    print(f"wrote {args.out / 'depth.json'}")
     return 0

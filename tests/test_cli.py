@@ -228,3 +228,24 @@ def test_a_command_of_an_extra_this_install_lacks_says_which_extra(monkeypatch, 
         monkeypatch.delitem(sys.modules, name)
     assert main(["train", "--data", "nowhere", "--out", "nowhere.pt"]) == 2
     assert "pip install 'mmitf[train]'" in capsys.readouterr().err
+
+
+def test_evaluate_depth_writes_its_report(tmp_path, capsys) -> None:
+    """``mmitf evaluate --depth`` on 3 held-out simulated RGB-D scenes: rays, places and the
+    table as the geometry recovers them, with and without the depth camera's faults."""
+    out = tmp_path / "eval"
+    assert main(["evaluate", "--depth", "--depth-scenes", "3", "--weights", str(ROOT / "weights"),
+                 "--out", str(out)]) == 0  # fmt: skip
+    report = json.loads((out / "depth.json").read_text())
+    assert report["scenes"] == "8000-8002"
+    for name in ("with_faults", "without_faults"):
+        r = report[name]
+        assert r["pointing_hands"] > 0 and r["ray_deg"]["index_line"]["median"] < 10
+        assert r["table"]["fitted"] > 0 and r["table"]["offset_cm"]["median"] < 2
+        assert r["place_cm"]["n"] > 0 and r["place_cm"]["median"] < 10
+    assert "pointed place error cm" in capsys.readouterr().out
+
+
+def test_evaluate_without_data_says_what_to_pass(capsys) -> None:
+    with pytest.raises(SystemExit, match="--data is required"):
+        main(["evaluate"])

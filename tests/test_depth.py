@@ -181,6 +181,44 @@ def test_the_table_is_fitted_around_hands_and_objects_and_a_wall_is_not_taken_fo
     assert with_up is not None and abs(with_up.normal @ normal) > 0.999
 
 
+def test_the_table_is_the_highest_large_level_not_the_floor_beyond_it() -> None:
+    normal = rotation("x", 35) @ np.array([0.0, -1.0, 0.0])
+    r1 = np.array([1.0, 0.0, 0.0]) - normal[0] * normal
+    r1 /= np.linalg.norm(r1)
+    up = Transform(np.stack([r1, np.cross(normal, r1), normal]), np.zeros(3))
+    # the far 60 % of the frame is the floor, 0.75 m below the table top (level too, and larger)
+    floor, top = plane_depth(normal, 1.25), plane_depth(normal, 0.5)
+    m = np.where(np.arange(H)[:, None] < 0.6 * H, floor, top).astype(np.float32)
+    m[330:360, 300:340] = plane_depth(normal, 0.42)[330:360, 300:340]  # a box's level top, 8 cm up
+    box = (300.0, 330.0, 340.0, 360.0)
+    by_count = fit_table(DepthMap(m), CAM, [box])
+    assert by_count is not None and by_count.offset == pytest.approx(1.25, abs=0.01)
+    plane = fit_table(DepthMap(m), CAM, [box], up)
+    assert plane is not None and plane.offset == pytest.approx(0.5, abs=0.005)
+    assert abs(plane.normal @ normal) > 0.9999
+    # a level too small to be the table (under LEVEL_SHARE of the most readings) is passed over
+    m[:, :] = floor
+    m[400:420, 100:140] = top[400:420, 100:140]
+    low = fit_table(DepthMap(m), CAM, [], up)
+    assert low is not None and low.offset == pytest.approx(1.25, abs=0.01)
+
+
+def test_an_object_centre_lies_behind_its_visible_surface() -> None:
+    from app.depth.targets import positions
+
+    m = np.full((H, W), 0.80, np.float32)  # a wall behind, 0.8 m away
+    m[200:260, 300:360] = 0.50  # a box 60 px (5 cm at 0.5 m) wide, its face 0.5 m away
+    box = (300.0, 200.0, 360.0, 260.0)
+    got = positions([box, None], [[330, 230], [100, 100]], CAM, DepthMap(m))
+    assert got[0] is not None and got[1] is not None
+    assert got[0][2] == pytest.approx(0.50 + 0.025, abs=1e-3)  # half of 5 cm behind the face
+    assert CAM.project(got[0][None])[0] == pytest.approx([330, 230], abs=0.5)
+    assert got[1][2] == pytest.approx(0.80, abs=0.02)  # no box: read around the centroid
+    holes = m.copy()
+    holes[200:260, 300:360] = 0  # a dark object: no reading in its box
+    assert positions([box], [[330, 230]], CAM, DepthMap(holes))[0] is None
+
+
 def test_a_ray_meets_the_table_in_front_of_the_hand_with_its_spread() -> None:
     table = plane_from([0, -1, 0], [0, 0.3, 0], "client")  # the plane y = 0.3, below the camera
     assert isinstance(table, Plane) and table.offset > 0

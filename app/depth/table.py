@@ -6,8 +6,10 @@ leaves out the hands and the objects (their boxes, grown by a quarter), and runs
 seeded generator (the same frame gives the same plane): three points make a candidate, the
 readings within 3 σ of the depth's noise at their distance (at least 1 cm) are its inliers, the
 candidate with the most wins and is refined by least squares on its inliers. Where the camera's
-transform to the robot is known, a candidate must face up in the robot's frame (within
-``UP_DEG``): a wall or the person's chest is not the table.
+transform to the robot is known, a candidate must be level in the robot's frame (within
+``UP_DEG``: a wall or the person's chest is not the table), and of the level planes that hold at
+least ``LEVEL_SHARE`` of the most readings the highest wins: the floor beyond the table is level
+too, and often larger in the frame.
 
 The pointed place (:func:`hit`) is where the ray meets the plane, in front of the hand; its
 uncertainty is the spread that the ray's angular error gives at that distance: across the ray's
@@ -31,7 +33,9 @@ from app.depth.ray import Ray
 Array = npt.NDArray[np.float64]
 SAMPLES = 6000
 ITERATIONS = 150
-UP_DEG = 30.0
+UP_DEG = 10.0
+LEVEL_SHARE = 0.3  # a level with this share of the most readings of any level may be the table
+BAND_M = 0.03  # the half height of a level
 MIN_INLIERS = 200
 GROW = 0.1  # the rectangle around the objects the fit looks in, grown by this share of its size
 
@@ -108,6 +112,54 @@ def fit_table(
     up = None
     if to_robot is not None:  # the robot's up, in the camera frame
         up = to_robot.rotation.T @ np.array([0.0, 0.0, 1.0])
+    if up is not None:  # the table's height first: the highest level of many readings
+        band = _level(pts @ up, tol)
+        if band is None:
+            return None
+        pts, tol = pts[band], tol[band]
+    best = _ransac(pts, tol, up, seed)
+    if best is None:
+        return None
+    n, a = best
+    inliers = pts[np.abs((pts - a) @ n) < tol]
+    centre = inliers.mean(axis=0)
+    _, _, vt = np.linalg.svd(inliers - centre)
+    n = vt[2]
+    d = -float(n @ centre)
+    if d < 0:
+        n, d = -n, -d
+    rms = float(np.sqrt(np.mean((inliers @ n + d) ** 2)))
+    return Plane(n, d, "fitted", len(inliers), rms)
+
+
+def _level(height: Array, tol: Array) -> npt.NDArray[np.bool_] | None:
+    """The readings near the highest level that holds ``LEVEL_SHARE`` of the most readings of
+    any level (and ``MIN_INLIERS``): levels are 1 cm bins of the height along the robot's up,
+    each counting the readings within ``BAND_M`` of it."""
+    reach = round(BAND_M / 0.01)
+    lo = float(height.min()) - reach * 0.01
+    counts = np.bincount(np.floor((height - lo) / 0.01).astype(np.int64))
+    counts = np.pad(counts, (0, reach + 1)).astype(np.float64)
+    near = np.convolve(counts, np.ones(2 * reach + 1), mode="same")
+    enough = max(float(MIN_INLIERS), LEVEL_SHARE * float(near.max()))
+    levels = np.flatnonzero(near >= enough)
+    if not levels.size:
+        return None
+    top = int(levels.max())  # the highest bin near enough readings
+    # the level itself: the fullest bin near it, and the median height of that bin's readings
+    window = slice(max(0, top - 2 * reach), top + 1)
+    fullest = window.start + int(np.argmax(counts[window]))
+    at = np.abs(height - (lo + (fullest + 0.5) * 0.01)) <= 0.01
+    level = float(np.median(height[at]))
+    within: npt.NDArray[np.bool_] = np.abs(height - level) < np.maximum(tol, BAND_M)
+    return within
+
+
+def _ransac(pts: Array, tol: Array, up: Array | None, seed: int) -> tuple[Array, Array] | None:
+    """The plane (normal, a point on it) with the most inliers of ``ITERATIONS`` seeded
+    candidates, each within ``UP_DEG`` of ``up`` where it is known."""
+    if len(pts) < MIN_INLIERS:
+        return None
     rng = np.random.default_rng(seed)
     best, best_count = None, 0
     cos_up = math.cos(math.radians(UP_DEG))
@@ -123,18 +175,7 @@ def fit_table(
         count = int((np.abs((pts - a) @ n) < tol).sum())
         if count > best_count:
             best, best_count = (n, a), count
-    if best is None or best_count < MIN_INLIERS:
-        return None
-    n, a = best
-    inliers = pts[np.abs((pts - a) @ n) < tol]
-    centre = inliers.mean(axis=0)
-    _, _, vt = np.linalg.svd(inliers - centre)
-    n = vt[2]
-    d = -float(n @ centre)
-    if d < 0:
-        n, d = -n, -d
-    rms = float(np.sqrt(np.mean((inliers @ n + d) ** 2)))
-    return Plane(n, d, "fitted", len(inliers), rms)
+    return best if best_count >= MIN_INLIERS else None
 
 
 def hit(ray: Ray, plane: Plane, error_deg: float) -> Place | str:
