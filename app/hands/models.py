@@ -12,6 +12,7 @@ camera and points with their right hand, on the image's left; MediaPipe calls it
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,16 +42,21 @@ class DetectedHand:
     landmarks: npt.NDArray[np.float64]  # (21, 2) pixels
     handedness: str | None  # the person's own hand, "Left" or "Right"
     score: float  # the handedness confidence
+    # the hand's metric shape (21, 3): MediaPipe's world landmarks, metres, origin at the hand's
+    # centre, x right and y down on the image, z away from the camera as the crop sees it
+    shape: npt.NDArray[np.float64] | None = None
 
 
 @dataclass(frozen=True)
 class Reading:
     """The landmark model on one region: landmarks in the frame's pixels (21, 2), the hand's
-    presence score, and MediaPipe's score for its label "Left" (a mirrored image's left)."""
+    presence score, MediaPipe's score for its label "Left" (a mirrored image's left), and the
+    hand's metric shape (21, 3), turned as the region is (:func:`world_shape`)."""
 
     landmarks: npt.NDArray[np.float64]
     presence: float
     left: float
+    shape: npt.NDArray[np.float64] | None = None
 
     def hand(self) -> DetectedHand:
         mirrored_left = self.left >= 0.5
@@ -58,7 +64,19 @@ class Reading:
             self.landmarks,
             "Right" if mirrored_left else "Left",  # the person's own hand (module docstring)
             self.left if mirrored_left else 1.0 - self.left,
+            self.shape,
         )
+
+
+def world_shape(world: npt.NDArray[np.float64], region: Region) -> npt.NDArray[np.float64]:
+    """The landmark model's world landmarks (21, 3) with x and y turned by the region's rotation,
+    as the crop was (MediaPipe's ``WorldLandmarkProjectionCalculator``): the shape's x and y
+    then run along the frame's."""
+    c, s = math.cos(region.rotation), math.sin(region.rotation)
+    out = world.copy()
+    out[:, 0] = c * world[:, 0] - s * world[:, 1]
+    out[:, 1] = s * world[:, 0] + c * world[:, 1]
+    return out
 
 
 class HandModelsError(RuntimeError):
@@ -148,11 +166,17 @@ class HandModels:
                 borderMode=cv2.BORDER_REPLICATE,
             )
             np.multiply(crop, np.float32(1 / 255), out=inputs[i])
-        landmarks, presence, left, _world = self.landmark.run(
+        landmarks, presence, left, world = self.landmark.run(
             None, {self.landmark.get_inputs()[0].name: inputs}
         )
         points = landmarks.reshape(len(crops), 21, 3)[:, :, :2].astype(np.float64)
+        shapes = world.reshape(len(crops), 21, 3).astype(np.float64)
         return [
-            Reading(project(points[i], region), float(presence[i, 0]), float(left[i, 0]))
+            Reading(
+                project(points[i], region),
+                float(presence[i, 0]),
+                float(left[i, 0]),
+                world_shape(shapes[i], region),
+            )
             for i, (_rgb, region) in enumerate(crops)
         ]
