@@ -15,15 +15,18 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import TypeAdapter, ValidationError
 
+from app.depth.space import object_pixel
 from app.errors import InvalidInput, _describe
 from app.features import NUM_LANDMARKS, FeatureError, check_coordinates
-from app.schemas import ObjectIn, PredictRequest
+from app.schemas import CameraIn, HandIn, ObjectIn, PredictRequest
 from app.settings import Settings
 
 if TYPE_CHECKING:
+    from app.depth.space import Camera
     from app.inference.engine import LoadedModel
 
 FloatArray = npt.NDArray[np.float64]
+MAX_SHAPE_M = 0.5  # a hand's world landmarks lie within this of its centre
 
 
 @dataclass(frozen=True)
@@ -36,6 +39,7 @@ class ObservedObject:
     box: tuple[float, float, float, float] | None
     score: float | None  # a detector's confidence; None for the client's objects
     source: str  # "client" or "detector"
+    position: tuple[float, float, float] | None = None  # the client's, the answer's frame
 
     def as_json(self) -> dict[str, Any]:
         return {"index": self.index, "label": self.label, "centroid": self.centroid,
@@ -48,6 +52,7 @@ class Hand:
 
     landmarks: FloatArray  # (21, 2)
     handedness: str | None
+    shape: FloatArray | None = None  # the metric shape (21, 3), MediaPipe's world landmarks
 
 
 @dataclass(frozen=True)
@@ -62,6 +67,7 @@ class Observation:
 
 
 _OBJECTS = TypeAdapter(list[ObjectIn])
+_CAMERA = TypeAdapter(CameraIn)
 
 
 def keypoints_request(doc: Any) -> PredictRequest:
@@ -81,7 +87,20 @@ def objects_in(doc: Any) -> list[ObjectIn]:
         raise InvalidInput(f"objects: {_describe(exc.errors())}") from exc
 
 
-def objects_from_request(objects: Sequence[ObjectIn], settings: Settings) -> list[ObservedObject]:
+def camera_in(doc: Any) -> CameraIn:
+    """A request's camera (``POST /predict``'s multipart ``camera``, a stream's config, the
+    image model's ``camera`` tensor), checked: a 422 (``invalid_camera``)."""
+    try:
+        return _CAMERA.validate_python(doc)
+    except ValidationError as exc:
+        raise InvalidInput(f"camera: {_describe(exc.errors())}", code="invalid_camera") from exc
+
+
+def objects_from_request(
+    objects: Sequence[ObjectIn], settings: Settings, camera: Camera | None = None
+) -> list[ObservedObject]:
+    """The client's objects as observed (an object given by its 3D position alone is where
+    ``camera`` projects it; without a camera, a 422)."""
     if len(objects) > settings.max_objects:
         raise InvalidInput(
             f"{len(objects)} objects sent; at most {settings.max_objects} are served "
@@ -93,18 +112,35 @@ def objects_from_request(objects: Sequence[ObjectIn], settings: Settings) -> lis
         if o.box is not None:
             x0, y0, x1, y1 = o.box
             centroid = ((x0 + x1) / 2.0, (y0 + y1) / 2.0)
-        else:
-            assert o.centroid is not None
+        elif o.centroid is not None:
             centroid = o.centroid
-        out.append(ObservedObject(i, o.label, centroid, o.box, None, "client"))
+        elif camera is None:
+            raise InvalidInput(
+                f"object {i} has a position and no pixels: send the camera (fx, fy, cx, cy) "
+                "to project it, or its centroid or box",
+                code="camera_required",
+            )
+        else:
+            assert o.position is not None  # the schema's check: one of the three
+            centroid = object_pixel(o.position, camera, i)
+        out.append(ObservedObject(i, o.label, centroid, o.box, None, "client", o.position))
     return out
+
+
+def hands_from_request(hands: Sequence[HandIn]) -> list[Hand]:
+    """A keypoints request's hands, unchecked (:func:`build_observation` checks them)."""
+    return [
+        Hand(np.asarray(h.landmarks, dtype=np.float64), h.handedness,
+             None if h.world_landmarks is None else np.asarray(h.world_landmarks, np.float64))
+        for h in hands
+    ]  # fmt: skip
 
 
 def build_observation(
     width: int,
     height: int,
     objects: list[ObservedObject],
-    hands: Sequence[tuple[Sequence[Sequence[float]] | FloatArray, str | None]],
+    hands: Sequence[Hand],
     settings: Settings,
     *,
     detected: bool = False,
@@ -121,14 +157,27 @@ def build_observation(
         )
     centroids = np.array([o.centroid for o in objects], dtype=np.float64).reshape(-1, 2)
     checked = []
-    for i, (landmarks, handedness) in enumerate(hands):
-        lm = np.asarray(landmarks, dtype=np.float64)
+    for i, hand in enumerate(hands):
+        lm = np.asarray(hand.landmarks, dtype=np.float64)
         if lm.shape != (NUM_LANDMARKS, 2):
             raise InvalidInput(
                 f"hand {i} has {len(lm)} landmarks; MediaPipe's 21 (x, y) points are expected",
                 code="invalid_landmarks",
             )
-        checked.append(Hand(lm, handedness))
+        shape = None if hand.shape is None else np.asarray(hand.shape, dtype=np.float64)
+        if shape is not None and shape.shape != (NUM_LANDMARKS, 3):
+            raise InvalidInput(
+                f"hand {i} has {len(shape)} world_landmarks; MediaPipe's 21 (x, y, z) points "
+                "in metres are expected",
+                code="invalid_landmarks",
+            )
+        if shape is not None and np.abs(shape).max() > MAX_SHAPE_M:
+            raise InvalidInput(
+                f"hand {i}'s world_landmarks lie over {MAX_SHAPE_M:g} m from the hand's centre: "
+                "they are MediaPipe's, in metres",
+                code="invalid_landmarks",
+            )
+        checked.append(Hand(lm, hand.handedness, shape))
     try:
         check_coordinates(
             [] if detected else [h.landmarks for h in checked],
@@ -187,7 +236,7 @@ def ms(seconds: float) -> float:
 def new_timings(**given: float) -> dict[str, float]:
     """The response's ``timings_ms``, in milliseconds."""
     return {"decode": 0.0, "hands": 0.0, "objects": 0.0, "queue": 0.0, "inference": 0.0,
-            "total": 0.0, **given}  # fmt: skip
+            "space": 0.0, "total": 0.0, **given}  # fmt: skip
 
 
 def response(

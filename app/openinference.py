@@ -18,13 +18,13 @@ from typing import Any, Literal
 import numpy as np
 import orjson
 
-from app.errors import BadRequest, ServiceError
+from app.errors import BadRequest, InvalidInput, ServiceError
 from app.inference import tensors as oip
 from app.inference.engine import LoadedModel
+from app.observation import camera_in, objects_in
 from app.observation import keypoints_request as checked_keypoints
-from app.observation import objects_in
 from app.pipeline import ImageRequest, Pipeline
-from app.schemas import ObjectIn, PredictRequest
+from app.schemas import CameraIn, ObjectIn, PredictRequest
 from app.state import ServiceState
 
 SERVER_NAME = "mmitf"
@@ -55,6 +55,13 @@ IMAGE_SIGNATURE = oip.Signature(
         oip.TensorSpec("image", oip.BYTES, (1,)),  # one JPEG or PNG
         oip.TensorSpec("centroids", "FP32", ("N", 2), optional=True),  # these, or boxes, or
         oip.TensorSpec("boxes", "FP32", ("N", 4), optional=True),  # neither: the detector's
+        # the 3D side (docs/depth.md): the camera (POST /predict's camera, as JSON), the depth
+        # aligned with the image (metres, 0 or NaN: no reading; or a 16-bit PNG), and the
+        # objects' positions (the answer's frame; with centroids or boxes, or alone)
+        oip.TensorSpec("camera", oip.BYTES, (1,), optional=True),
+        oip.TensorSpec("depth", "FP32", ("Y", "X"), optional=True, finite=False),
+        oip.TensorSpec("depth_png", oip.BYTES, (1,), optional=True),
+        oip.TensorSpec("positions", "FP32", ("N", 3), optional=True),
     ),
     (
         oip.TensorSpec("scores", "FP32", ("H", "T")),
@@ -62,6 +69,10 @@ IMAGE_SIGNATURE = oip.Signature(
         oip.TensorSpec("landmarks", "FP32", ("H", 21, 2)),  # each hand found, in pixels
         oip.TensorSpec("handedness", oip.BYTES, ("H",)),  # the person's own: Left or Right
         oip.TensorSpec("answer", oip.BYTES, (1,)),  # POST /predict's JSON answer, whole
+        # with a camera, in the answer's frame (NaN where there is none, or without a camera):
+        oip.TensorSpec("rays", "FP32", ("H", 6)),  # each hand's ray: origin, unit direction
+        oip.TensorSpec("places", "FP32", ("H", 3)),  # where it meets the table
+        oip.TensorSpec("positions", "FP32", ("N", 3)),  # each object's centre
     ),
 )
 
@@ -140,7 +151,9 @@ async def infer(
         return outputs(target, answer, None), answer
     if target.kind == "image":
         data = tensors["image"].reshape(-1)[0]
-        image = ImageRequest(data, image_objects(tensors), model=target.model.name)
+        camera, depth = image_space(tensors)
+        image = ImageRequest(data, image_objects(tensors), model=target.model.name,
+                             camera=camera, depth=depth)  # fmt: skip
         answer = await pipeline.predict_image(image, deadline, gone)
         return outputs(target, answer, None), answer
     results, _ = await pipeline.predictor.infer_tensors(target.model.name, tensors, deadline, gone)
@@ -172,17 +185,42 @@ def keypoints_request(tensors: dict[str, np.ndarray[Any, Any]]) -> PredictReques
 
 
 def image_objects(tensors: dict[str, np.ndarray[Any, Any]]) -> list[ObjectIn] | None:
-    """The objects an image request sends (its centroids or its boxes), or ``None``: the
-    detector's, where one is installed."""
+    """The objects an image request sends (its centroids or its boxes, and their positions; or
+    positions alone), or ``None``: the detector's, where one is installed."""
     if "centroids" in tensors and "boxes" in tensors:
         raise BadRequest("give the objects as centroids or as boxes, not both")
+    docs: list[dict[str, Any]] | None = None
     if "centroids" in tensors:
-        doc = [{"centroid": c} for c in tensors["centroids"].tolist()]
+        docs = [{"centroid": c} for c in tensors["centroids"].tolist()]
     elif "boxes" in tensors:
-        doc = [{"box": b} for b in tensors["boxes"].tolist()]
-    else:
-        return None
-    return objects_in(doc)
+        docs = [{"box": b} for b in tensors["boxes"].tolist()]
+    if "positions" in tensors:
+        at = tensors["positions"].tolist()
+        docs = [{**d, "position": p} for d, p in zip(docs or [{}] * len(at), at, strict=True)]
+    return None if docs is None else objects_in(docs)
+
+
+def image_space(
+    tensors: dict[str, np.ndarray[Any, Any]],
+) -> tuple[CameraIn | None, bytes | np.ndarray[Any, Any] | None]:
+    """An image request's camera (its JSON, checked) and depth (the PNG's bytes or the metres),
+    where it sends them."""
+    if "depth" in tensors and "depth_png" in tensors:
+        raise BadRequest("give the depth as depth (metres) or as depth_png, not both")
+    camera = None
+    if "camera" in tensors:
+        raw = tensors["camera"].reshape(-1)[0]
+        try:
+            doc = orjson.loads(raw)
+        except orjson.JSONDecodeError as exc:
+            raise InvalidInput(f"camera is not valid JSON: {exc}", code="invalid_camera") from exc
+        camera = camera_in(doc)
+    depth: bytes | np.ndarray[Any, Any] | None = None
+    if "depth_png" in tensors:
+        depth = bytes(tensors["depth_png"].reshape(-1)[0])
+    elif "depth" in tensors:
+        depth = tensors["depth"]
+    return camera, depth
 
 
 def answer_tensors(answer: dict[str, Any]) -> dict[str, np.ndarray[Any, Any]]:
@@ -199,10 +237,25 @@ def answer_tensors(answer: dict[str, Any]) -> dict[str, np.ndarray[Any, Any]]:
         scores[h, n], probs[h, n] = hand["no_object_score"], hand["no_object_probability"]
     landmarks = np.array([h["landmarks"] for h in hands], dtype=np.float32).reshape(-1, 21, 2)
     handedness = oip.as_bytes_array([(h["handedness"] or "").encode() for h in hands])
+    rays = np.full((len(hands), 6), np.nan, dtype=np.float32)
+    places = np.full((len(hands), 3), np.nan, dtype=np.float32)
+    for h, hand in enumerate(hands):
+        space = hand.get("space") or {}
+        if (ray := space.get("ray")) is not None:
+            rays[h] = [*ray["origin"], *ray["direction"]]
+        if (place := space.get("pointed_place")) is not None:
+            places[h] = place["point"]
+    positions = np.full((n, 3), np.nan, dtype=np.float32)
+    for i, o in enumerate(answer["objects"]):
+        if o.get("position") is not None:
+            positions[i] = o["position"]
     return {
         "scores": scores,
         "probabilities": probs,
         "landmarks": landmarks,
         "handedness": handedness,
         "answer": oip.as_bytes_array([orjson.dumps(answer)]),
+        "rays": rays,
+        "places": places,
+        "positions": positions,
     }

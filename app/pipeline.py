@@ -14,6 +14,8 @@ from typing import Any, TypeVar
 import numpy as np
 import numpy.typing as npt
 
+from app.depth.depthmap import DepthMap
+from app.depth.space import Camera, camera_of, locate, read_depth
 from app.errors import DeadlineExceeded, InvalidInput, Unavailable
 from app.gone import Gone
 from app.hands.batched import Hands
@@ -21,15 +23,17 @@ from app.hands.tracking import HandTrack
 from app.inference.engine import LoadedModel
 from app.inference.predictor import Predictor
 from app.observation import (
+    Hand,
     Observation,
     ObservedObject,
     build_observation,
+    hands_from_request,
     ms,
     new_timings,
     objects_from_request,
     response,
 )
-from app.schemas import ObjectIn, PredictRequest
+from app.schemas import CameraIn, ObjectIn, PredictRequest
 from app.settings import Settings
 from app.vision import decode as imaging
 from app.vision.detection_cache import SceneCache, SceneDetections
@@ -46,13 +50,22 @@ async def _timed(work: Awaitable[_T]) -> tuple[_T, float]:
 
 
 @dataclass(frozen=True)
+class Space:
+    """A request's camera, checked, and its depth, read (``None``: it sent none)."""
+
+    camera: Camera
+    depth: DepthMap | None
+
+
+@dataclass(frozen=True)
 class ImageRequest:
     """An encoded frame and how to answer it. Its objects: ``objects`` from the client; else the
     detections of ``scene`` (a ``POST /predict`` scene id: reused, re-detected in the background
     when due, only its first frame waits) or of ``detections`` (a stream's own: never waited
     for; the answer's ``detection`` says how old they are); else the detector's on this frame,
     looking for ``queries`` (or the configured list). ``track``: a stream's hands, followed from
-    its last frame (:class:`app.hands.tracking.HandTrack`)."""
+    its last frame (:class:`app.hands.tracking.HandTrack`). ``camera`` and ``depth``: the 3D
+    answers (:mod:`app.depth.space`)."""
 
     data: bytes
     objects: Sequence[ObjectIn] | None = None
@@ -62,6 +75,8 @@ class ImageRequest:
     scene: str | None = None
     detections: SceneDetections | None = None
     track: HandTrack | None = None
+    camera: CameraIn | None = None  # for answers in metres (app.depth.space)
+    depth: bytes | npt.NDArray[Any] | None = None  # a 16-bit PNG, or metres; needs the camera
 
 
 class Pipeline:
@@ -101,20 +116,38 @@ class Pipeline:
         self.scenes.close()
 
     async def predict_keypoints(
-        self, req: PredictRequest, model: str | None, deadline: float, gone: Gone | None = None
+        self,
+        req: PredictRequest,
+        model: str | None,
+        deadline: float,
+        gone: Gone | None = None,
+        camera: CameraIn | None = None,
+        depth: bytes | npt.NDArray[Any] | None = None,
     ) -> dict[str, Any]:
+        """The answer for a client's keypoints; ``camera``: a stream's, where the request
+        brings none; ``depth``: a depth frame aligned with the frame the landmarks are of."""
         start = time.perf_counter()
         chosen = self.predictor.model(model or req.model)
-        observation = self.keypoints_observation(req)
-        return await self.answer(
-            observation, chosen, req.top_k, deadline, start, new_timings(), gone
+        given = req.camera or camera
+        if depth is not None and given is None:
+            raise _camera_required()
+        cam = None if given is None else camera_of(given, req.image.width, req.image.height)
+        objects = objects_from_request(req.objects, self.settings, cam)
+        hands = hands_from_request(req.hands)
+        observation = build_observation(
+            req.image.width, req.image.height, objects, hands, self.settings
         )
-
-    def keypoints_observation(self, req: PredictRequest) -> Observation:
-        """A client's hands and objects, checked (422 on anything unusable)."""
-        objects = objects_from_request(req.objects, self.settings)
-        hands = [(h.landmarks, h.handedness) for h in req.hands]
-        return build_observation(req.image.width, req.image.height, objects, hands, self.settings)
+        timings, space = new_timings(), None
+        if cam is not None:
+            depth_map = None
+            if depth is not None:
+                t = time.perf_counter()
+                depth_map = await self.decoding.run(lambda: read_depth(depth, cam), deadline, gone)
+                timings["decode"] = ms(time.perf_counter() - t)
+            space = Space(cam, depth_map)
+        return await self.answer(
+            observation, chosen, req.top_k, deadline, start, timings, gone, space
+        )
 
     async def predict_image(
         self, req: ImageRequest, deadline: float, gone: Gone | None = None
@@ -136,16 +169,26 @@ class Pipeline:
         return result, jpeg
 
     async def decode(
-        self, data: bytes, deadline: float | None = None, gone: Gone | None = None
-    ) -> tuple[imaging.Decoded, float]:
-        """The frame, checked against the image limits and decoded on the decode line, and the
-        seconds that took; not decoded when the client has gone by its turn (``gone``)."""
+        self,
+        data: bytes,
+        deadline: float | None = None,
+        gone: Gone | None = None,
+        camera: CameraIn | None = None,
+        depth: bytes | npt.NDArray[Any] | None = None,
+    ) -> tuple[imaging.Decoded, Space | None, float]:
+        """The frame, checked against the image limits and decoded on the decode line, with its
+        camera checked against its size and its depth read (``camera``, ``depth``: 422s), and
+        the seconds that took; not decoded when the client has gone by its turn (``gone``)."""
         s = self.settings
 
-        def job() -> tuple[imaging.Decoded, float]:
+        def job() -> tuple[imaging.Decoded, Space | None, float]:
             t = time.perf_counter()
             decoded = imaging.decode(data, max_pixels=s.max_image_pixels, max_side=s.max_image_side)
-            return decoded, time.perf_counter() - t
+            space = None
+            if camera is not None:
+                cam = camera_of(camera, decoded.width, decoded.height)
+                space = Space(cam, None if depth is None else read_depth(depth, cam))
+            return decoded, space, time.perf_counter() - t
 
         return await self.decoding.run(job, deadline, gone)
 
@@ -161,10 +204,18 @@ class Pipeline:
                 '"objects", "objects": [...]} before the frames)',
                 code="objects_required",
             )
+        if req.depth is not None and req.camera is None:
+            raise _camera_required()
         settings = self.settings
-        objects = None if req.objects is None else objects_from_request(req.objects, settings)
+        objects = None
+        if req.objects is not None and req.camera is None:  # checked before the decode
+            objects = objects_from_request(req.objects, settings)
         cached = req.scene is not None or req.detections is not None
-        decoded, decode_s = await self.decode(req.data, deadline, gone)
+        decoded, space, decode_s = await self.decode(
+            req.data, deadline, gone, req.camera, req.depth
+        )
+        if req.objects is not None and space is not None:  # with positions the camera places
+            objects = objects_from_request(req.objects, settings, space.camera)
         timings = new_timings(decode=ms(decode_s))
         if objects is not None or cached:  # hands first, objects from them
             found, took = await self.hands.find(decoded.rgb, deadline, req.track)
@@ -189,11 +240,13 @@ class Pipeline:
             decoded.width,
             decoded.height,
             objects,
-            [(h.landmarks, h.handedness) for h in found[: settings.max_hands]],
+            [Hand(h.landmarks, h.handedness, h.shape) for h in found[: settings.max_hands]],
             settings,
             detected=True,
         )
-        result = await self.answer(observation, chosen, req.top_k, deadline, start, timings, gone)
+        result = await self.answer(
+            observation, chosen, req.top_k, deadline, start, timings, gone, space
+        )
         if detection is not None:
             result["detection"] = detection
         return result, decoded.rgb
@@ -226,14 +279,33 @@ class Pipeline:
         start: float,
         timings: dict[str, float],
         gone: Gone | None = None,
+        space: Space | None = None,
     ) -> dict[str, Any]:
+        """The answer to a checked observation: MM-ITF's ranking, and with ``space`` its 3D
+        part, made on the decode line (:func:`app.depth.space.locate`)."""
         t = time.perf_counter()
         scores, inference = await self.predictor.score(chosen.name, observation, deadline, gone)
         timings["inference"] = ms(inference)
         timings["queue"] = ms(max(0.0, time.perf_counter() - t - inference))
         answer = response(observation, chosen, scores, top_k, start, timings)
+        if space is not None:
+            t = time.perf_counter()
+            shapes = [h.shape for h in observation.hands]
+            given = [o.position for o in observation.objects]
+            await self.decoding.run(
+                lambda: locate(answer, space.camera, space.depth, shapes, given), deadline, gone
+            )
+            timings["space"] = ms(time.perf_counter() - t)
+            timings["total"] = ms(time.perf_counter() - start)
         # the deadline's promise is "served within it, or a 504": an event loop that lags under
         # overload may make the answer after its scores came in time
         if time.monotonic() > deadline:
             raise DeadlineExceeded("the request's deadline passed while its answer was made")
         return answer
+
+
+def _camera_required() -> InvalidInput:
+    return InvalidInput(
+        "a depth frame needs the camera it is aligned with: send camera (fx, fy, cx, cy)",
+        code="camera_required",
+    )

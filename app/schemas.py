@@ -7,6 +7,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, model_validator
 
+from app.depth.ray import DEFAULT_LINE, Line
 from app.inference.engine import ModelName
 
 
@@ -23,6 +24,9 @@ Finite = Annotated[float, Field(allow_inf_nan=False, strict=True)]
 Whole = Annotated[int, BeforeValidator(_a_number)]  # a count or a size
 Point = tuple[Finite, Finite]
 Box = tuple[Finite, Finite, Finite, Finite]
+Point3 = tuple[Finite, Finite, Finite]
+Vector3 = tuple[float, float, float]
+IN_FRAME = "metres, in the answer's frame (the robot's with camera.to_robot, else the camera's)"
 
 
 class _Strict(BaseModel):
@@ -39,26 +43,74 @@ class HandIn(_Strict):
     handedness: Literal["Left", "Right"] | None = Field(
         None, description="the person's own hand, as they would name it"
     )
+    world_landmarks: list[Point3] | None = Field(
+        None,
+        description="with camera: MediaPipe's 21 world landmarks, the hand's metric shape "
+        "(metres, origin at the hand's centre, x right and y down on the image), as its hand "
+        "landmarker gives them; they place the hand in 3D where depth is missing",
+    )
 
 
 class ObjectIn(_Strict):
     label: str | None = Field(None, max_length=200)
     centroid: Point | None = None
     box: Box | None = Field(None, description="[x0, y0, x1, y1] in pixels; its centre is used")
+    position: Point3 | None = Field(
+        None,
+        description=f"with camera: the object's centre, {IN_FRAME}; alone, its pixel is its "
+        "projection",
+    )
 
     @model_validator(mode="after")
     def _one_location(self) -> ObjectIn:
-        if (self.centroid is None) == (self.box is None):
-            raise ValueError("give an object either a centroid or a box, not both or neither")
+        if self.centroid is not None and self.box is not None:
+            raise ValueError("give an object a centroid or a box, not both")
+        if self.centroid is None and self.box is None and self.position is None:
+            raise ValueError("give an object a centroid, a box or a position")
         if self.box is not None and (self.box[2] < self.box[0] or self.box[3] < self.box[1]):
             raise ValueError("a box must satisfy x1 >= x0 and y1 >= y0")
         return self
+
+
+class TableIn(_Strict):
+    """The table top as a plane, where the client knows it (else it is fitted to the depth)."""
+
+    normal: Point3 = Field(description="its normal, either way up")
+    point: Point3 = Field(description=f"a point on it, {IN_FRAME}")
+
+
+class CameraIn(_Strict):
+    """The colour camera the frame (or the landmarks) come from, for answers in metres
+    (``docs/depth.md``): pinhole intrinsics in pixels of the colour frame, to which a depth
+    frame must be aligned pixel for pixel."""
+
+    fx: Finite = Field(description="focal length, pixels")
+    fy: Finite = Field(description="focal length, pixels")
+    cx: Finite = Field(description="principal point, pixels; inside the frame")
+    cy: Finite = Field(description="principal point, pixels; inside the frame")
+    distortion: list[Finite] | None = Field(
+        None, description="Brown–Conrady k1, k2, p1, p2[, k3] (OpenCV's order; none: undistorted)"
+    )
+    to_robot: list[list[Finite]] | None = Field(
+        None,
+        description="the rigid 4 x 4 transform (rows) from the camera's frame (x right, y down, "
+        "z forward) to the robot's base: with it, every 3D input and answer is in the robot's "
+        "frame",
+    )
+    depth_scale: Finite = Field(
+        0.001, gt=0, le=1, description="metres a unit of a depth PNG (millimetres: 0.001)"
+    )
+    table: TableIn | None = None
+    line: Line = Field(DEFAULT_LINE, description="the finger line the ray runs along")
 
 
 class PredictRequest(_Strict):
     image: ImageSize
     hands: list[HandIn]
     objects: list[ObjectIn]
+    camera: CameraIn | None = Field(
+        None, description="for answers in metres (docs/depth.md): each hand's ray and place"
+    )
     top_k: Whole | None = Field(None, ge=1, description="ranking length (all objects when absent)")
     model: ModelName | None = Field(
         None,
@@ -113,6 +165,10 @@ class ObjectOut(BaseModel):
     box: tuple[float, float, float, float] | None
     score: float | None = Field(description="the detector's confidence; null for client objects")
     source: Literal["client", "detector"]
+    position: Vector3 | None = Field(
+        None, description=f"with camera: the object's centre, {IN_FRAME}; null: no reading"
+    )
+    position_source: Literal["client", "depth"] | None = None
 
 
 class RankedObject(BaseModel):
@@ -126,6 +182,36 @@ class RankedObject(BaseModel):
         "objects and no_object_probability they sum to 1",
     )
     centroid: tuple[float, float]
+    angle_deg: float | None = Field(
+        None, description="with camera: degrees between the hand's ray and the object's centre"
+    )
+
+
+class RayOut(BaseModel):
+    origin: Vector3 = Field(description=f"the fingertip, {IN_FRAME}")
+    direction: Vector3 = Field(description="a unit vector")
+    line: Line
+
+
+class PlaceOut(BaseModel):
+    point: Vector3 = Field(description=f"where the ray meets the table, {IN_FRAME}")
+    distance_m: float = Field(description="from the ray's origin")
+    across_m: float = Field(description="1 sigma of the place, across the ray's track")
+    along_m: float = Field(description="1 sigma of the place, along it")
+
+
+class HandSpace(BaseModel):
+    landmarks: list[Vector3 | None] = Field(description=f"the 21 landmarks, {IN_FRAME}")
+    sources: list[Literal["depth", "shape", "none"]] = Field(
+        description="each landmark's: its own depth reading, the placed metric shape, or none"
+    )
+    placed_by: Literal["depth", "depth only", "pixels"] = Field(
+        description="depth: the shape placed by the depth; depth only: no shape, the readings "
+        "alone; pixels: no depth, the shape placed by its size (a tenth of the distance)"
+    )
+    ray: RayOut | None
+    pointed_place: PlaceOut | None
+    reason: str | None = Field(description="why there is no ray, or no pointed place")
 
 
 class HandOut(BaseModel):
@@ -139,6 +225,7 @@ class HandOut(BaseModel):
         ge=0, le=1, description="calibrated probability that the hand points at no object"
     )
     ranking: list[RankedObject]
+    space: HandSpace | None = Field(None, description="with camera: the hand in metres")
 
 
 class ModelInfo(BaseModel):
@@ -152,7 +239,26 @@ class Timings(BaseModel):
     objects: float = 0.0
     queue: float = 0.0
     inference: float = 0.0
+    space: float = 0.0
     total: float = 0.0
+
+
+class TableOut(BaseModel):
+    normal: Vector3 = Field(description="unit, towards the camera's side (up)")
+    point: Vector3 = Field(description="the middle of the readings fitted to, or the client's")
+    source: Literal["fitted", "client"]
+    inliers: int = Field(description="depth readings on it (0: the client's)")
+    rms_m: float = Field(description="their distance from it, root mean square")
+
+
+class SpaceOut(BaseModel):
+    frame: Literal["camera", "robot"] = Field(
+        description="what every 3D answer is in: the robot's base (camera.to_robot), else the "
+        "camera's (x right, y down, z forward); metres"
+    )
+    depth: bool = Field(description="whether a depth frame came with the request")
+    table: TableOut | None
+    table_reason: str | None = Field(description="why there is no table")
 
 
 class PredictResponse(BaseModel):
@@ -161,6 +267,7 @@ class PredictResponse(BaseModel):
     hands: list[HandOut]
     model: ModelInfo
     timings_ms: Timings
+    space: SpaceOut | None = Field(None, description="with camera: the frame of the 3D answers")
 
 
 class ServedModel(BaseModel):

@@ -165,7 +165,7 @@ def fastapi_overheads() -> dict[str, dict[str, float]]:
 def one_hand_job() -> tuple[Any, Any]:
     from app.inference.engine import load_models
     from app.inference.predictor import Job, batch_function
-    from app.observation import ObservedObject, build_observation
+    from app.observation import Hand, ObservedObject, build_observation
     from app.settings import Settings
 
     settings = Settings()
@@ -173,7 +173,7 @@ def one_hand_job() -> tuple[Any, Any]:
     landmarks = np.random.default_rng(0).uniform(100, 300, (21, 2))
     objects = [ObservedObject(i, None, (50.0 + 50 * i, 300.0), None, None, "client")
                for i in range(10)]  # fmt: skip
-    scene = build_observation(640, 480, objects, [(landmarks, None)], settings)
+    scene = build_observation(640, 480, objects, [Hand(landmarks, None)], settings)
     return batch_function(models["mmitf3"]), [Job(scene)]
 
 
@@ -189,7 +189,13 @@ def keypoints_request_parts() -> dict[str, float]:
     from app.inference.batches import Job, batch_features, batch_function
     from app.inference.engine import load_models
     from app.inference.worker import Worker
-    from app.observation import build_observation, new_timings, objects_from_request, response
+    from app.observation import (
+        build_observation,
+        hands_from_request,
+        new_timings,
+        objects_from_request,
+        response,
+    )
     from app.schemas import PredictRequest
     from app.settings import Settings
     from bench.peers import body_1280x720
@@ -200,7 +206,7 @@ def keypoints_request_parts() -> dict[str, float]:
     req = PredictRequest.model_validate(orjson.loads(body))
 
     def scene_of() -> Any:
-        hands = [(h.landmarks, h.handedness) for h in req.hands]
+        hands = hands_from_request(req.hands)
         objects = objects_from_request(req.objects, settings)
         return build_observation(req.image.width, req.image.height, objects, hands, settings)
 

@@ -15,7 +15,16 @@ from mmitf_cli.training import SHARED_DATA
 
 
 def register(sub: Any) -> None:
-    """Add ``evaluate`` to the ``mmitf`` parser's subcommands."""
+    """Add ``evaluate`` and ``rgbd`` to the ``mmitf`` parser's subcommands."""
+    r = sub.add_parser("rgbd", help="a simulated RGB-D frame as a request: keypoints and depth")
+    r.add_argument("out", type=Path, help="folder to write keypoints.json, depth.png, "
+                   "truth.json and preview.png to")  # fmt: skip
+    r.add_argument("--scene", type=int, default=8000,
+                   help="the simulated scene (default 8000: held out)")  # fmt: skip
+    r.add_argument("--frame", type=int, default=0, help="its frame (default 0)")
+    r.add_argument("--no-faults", action="store_true", help="the depth without its faults")
+    r.set_defaults(func=cmd_rgbd)
+
     p = sub.add_parser("evaluate", help="the paper's evaluation on simulated and real frames")
     p.add_argument("--data", type=Path, help="the simulated dataset (mmitf generate); required "
                    "but with --depth")  # fmt: skip
@@ -103,4 +112,41 @@ def _depth(args: argparse.Namespace) -> int:
     (args.out / "depth.json").write_text(json.dumps(report, indent=1))
     print(table(report))
     print(f"wrote {args.out / 'depth.json'}")
+    return 0
+
+
+def cmd_rgbd(args: argparse.Namespace) -> int:
+    """Write one simulated RGB-D frame as ``POST /predict``'s multipart parts (``keypoints``,
+    ``depth``), what is true of it, and a preview: the depth coloured, the hands drawn."""
+    import json
+
+    import cv2
+    import numpy as np
+
+    from model_export.rgbd import as_request, frame_of
+
+    fr = frame_of(args.scene, args.frame, faults=not args.no_faults)
+    request, png, truth = as_request(fr)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "keypoints.json").write_text(json.dumps(request) + "\n")
+    (args.out / "depth.png").write_bytes(png)
+    (args.out / "truth.json").write_text(json.dumps(truth, indent=1) + "\n")
+    depth = fr.depth
+    valid = depth > 0
+    lo, hi = np.percentile(depth[valid], [1, 99]) if valid.any() else (0.0, 1.0)
+    scaled = np.clip((depth - lo) / max(hi - lo, 1e-6) * 255, 0, 255).astype(np.uint8)
+    preview = cv2.applyColorMap(scaled, cv2.COLORMAP_TURBO)
+    preview[~valid] = 0
+    for o in fr.sample.objects:
+        x0, y0, x1, y1 = (round(v) for v in o.box)
+        cv2.rectangle(preview, (x0, y0), (x1, y1), (255, 255, 255), 1)
+    for h in fr.sample.hands:
+        for u, v in h.landmarks:
+            cv2.circle(preview, (round(u), round(v)), 2, (255, 255, 255), -1)
+    cv2.imwrite(str(args.out / "preview.png"), preview)
+    pointing = sum(h.target is not None for h in fr.sample.hands)
+    print(f"scene {args.scene} frame {args.frame}: {fr.sample.width} x {fr.sample.height}, "
+          f"{len(fr.sample.hands)} hand(s), {pointing} pointing, {len(fr.sample.objects)} objects, "
+          f"seen {fr.viewpoint} the table; wrote {args.out}/keypoints.json, depth.png, "
+          "truth.json, preview.png")  # fmt: skip
     return 0

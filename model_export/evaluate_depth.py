@@ -30,6 +30,7 @@ from app.depth.camera import Intrinsics, Transform
 from app.depth.depthmap import DepthMap
 from app.depth.hand import place
 from app.depth.ray import DEFAULT_LINE, LINES, ray
+from app.depth.space import RAY_ERROR_DEG
 from app.depth.table import fit_table, hit
 from app.depth.targets import positions
 from model_export.rgbd import RgbdConfig, RgbdFrame, frames
@@ -37,7 +38,6 @@ from model_export.rgbd import RgbdConfig, RgbdFrame, frames
 HELD_OUT = 8000  # the evaluation's first scene; tuning used 7000-7029
 DISTANCES = ((0.5, 1.0), (1.0, 1.5), (1.5, 2.0), (2.0, 2.7))
 AT = {"1 m": (0.75, 1.25), "2 m": (1.75, 2.25)}
-RAY_ERROR_DEG = 5.0  # the angular error the place's spread is given for
 
 
 def _angle(a: npt.NDArray[np.float64], b: npt.NDArray[np.float64]) -> float:

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -182,3 +183,66 @@ def _metric_shape(hand: Array, cam: Camera, rng: np.random.Generator, cfg: RgbdC
     scale = max(0.5, rng.normal(1.0, cfg.shape_scale))
     noisy = scale * local @ turn.T + rng.normal(0, cfg.shape_noise_m, local.shape)
     return np.asarray(noisy, dtype=np.float64)
+
+
+def as_request(fr: RgbdFrame) -> tuple[dict[str, Any], bytes, dict[str, Any]]:
+    """A frame as a client with a depth camera sends it: ``POST /predict``'s keypoints JSON (its
+    hands' pixels and world landmarks, the objects' boxes, the camera with its transform to the
+    robot), the depth as a 16-bit PNG in millimetres; and what is true, in the robot's frame."""
+    import cv2
+
+    fx, fy, cx, cy = fr.intrinsics
+    s = fr.sample
+    hands = [
+        {
+            "landmarks": np.round(h.landmarks, 2).tolist(),
+            "handedness": h.handedness,
+            "world_landmarks": np.round(shape, 5).tolist(),
+        }
+        for h, shape in zip(s.hands, fr.shapes, strict=True)
+    ]
+    objects = [{"label": o.label, "box": [round(float(v), 2) for v in o.box]} for o in s.objects]
+    camera = {"fx": fx, "fy": fy, "cx": cx, "cy": cy}
+    request = {
+        "image": {"width": s.width, "height": s.height},
+        "hands": hands,
+        "objects": objects,
+        "camera": {
+            **{k: round(v, 3) for k, v in camera.items()},
+            "to_robot": np.round(fr.to_robot, 6).tolist(),
+        },
+    }
+    mm = np.clip(np.round(fr.depth * 1000.0), 0, 65535).astype(np.uint16)
+    ok, png = cv2.imencode(".png", mm)
+    if not ok:
+        raise RuntimeError("OpenCV could not encode the depth PNG")
+    rot, t = fr.to_robot[:3, :3], fr.to_robot[:3, 3]
+
+    def robot(p: Array | None) -> list[float] | None:
+        return None if p is None else np.round(rot @ p + t, 4).tolist()
+
+    truth = {
+        "frame": "robot",
+        "hands": [
+            {
+                "target": h.target,
+                "ray": None
+                if r is None
+                else {"origin": robot(r[0]), "direction": np.round(rot @ r[1], 5).tolist()},
+                "pointed_place": robot(p),
+            }
+            for h, r, p in zip(s.hands, fr.rays, fr.places, strict=True)
+        ],
+        "objects": [robot(o) for o in fr.objects],
+        "viewpoint": fr.viewpoint,
+    }
+    return request, bytes(png), truth
+
+
+def frame_of(scene: int, index: int, faults: bool = True) -> RgbdFrame:
+    """One frame of the evaluation's (``frames``): scene ``scene``'s ``index``-th."""
+    cfg = RgbdConfig(n_scenes=1, frames_per_scene=index + 1, first_scene=scene)
+    for i, fr in enumerate(frames(cfg, faults)):
+        if i == index:
+            return fr
+    raise ValueError(f"scene {scene} has no frame {index}")

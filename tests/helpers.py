@@ -7,6 +7,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import math
 import os
 import socket
 import subprocess
@@ -242,3 +243,63 @@ def running_service(
             proc.kill()
             proc.wait(10)
         out.close()
+
+
+# --------------------------------------------------------------------------- depth
+
+EXAMPLES = ROOT / "docs" / "examples"
+# a 640 x 480 camera about 0.8 m above the table, looking down at it 40 degrees from level
+FX, CX, CY = 600.0, 320.0, 240.0
+DOWN = math.radians(40)
+TO_ROBOT = np.array(  # camera -> robot: x right, y forward, z up; the camera 0.8 m up
+    [[1, 0, 0, 0],
+     [0, -math.sin(DOWN), math.cos(DOWN), 0],
+     [0, -math.cos(DOWN), -math.sin(DOWN), 0.8],
+     [0, 0, 0, 1]],
+)  # fmt: skip
+
+
+def png16(a: np.ndarray[Any, Any]) -> bytes:
+    import cv2
+
+    ok, buf = cv2.imencode(".png", a)
+    assert ok
+    return bytes(buf)
+
+
+def plane_depth(width: int = 640, height: int = 480) -> np.ndarray[Any, Any]:
+    """The table top (robot z = 0) in the camera TO_ROBOT describes, metres."""
+    ys, xs = np.mgrid[0:height, 0:width]
+    rays = np.stack([(xs - CX) / FX, (ys - CY) / FX, np.ones_like(xs, dtype=float)], -1)
+    r, t = TO_ROBOT[:3, :3], TO_ROBOT[:3, 3]
+    up = (rays @ r.T)[..., 2]  # the robot z of a unit-z step along each pixel's ray
+    z = np.where(up < -1e-6, -t[2] / np.where(up < -1e-6, up, -1), 0)
+    return np.where((z > 0) & (z < 5), z, 0)
+
+
+def depth_camera(**more: Any) -> dict[str, Any]:
+    return {"fx": FX, "fy": FX, "cx": CX, "cy": CY, "to_robot": TO_ROBOT.tolist(), **more}
+
+
+def depth_frame() -> dict[str, Any]:
+    """docs/examples' frame, its objects, the camera ``TO_ROBOT`` describes, and a depth frame:
+    the table, the hand 0.25 m nearer the camera than the table behind it."""
+    import cv2
+
+    from app.hands.landmarker import HandLandmarker, read_rgb
+
+    image = (EXAMPLES / "pointing.png").read_bytes()
+    z = plane_depth()
+    with HandLandmarker() as lm:
+        (hand,) = lm.detect(read_rgb(str(EXAMPLES / "pointing.png")))
+    mask = np.zeros(z.shape, np.uint8)
+    cv2.fillConvexPoly(mask, cv2.convexHull(hand.landmarks.astype(np.int32)), (1,))
+    mask = cv2.dilate(mask, np.ones((9, 9), np.uint8))
+    z = np.where(mask > 0, z - 0.25, z)
+    return {
+        "image": image,
+        "objects": (EXAMPLES / "objects.json").read_text(),
+        "camera": json.dumps(depth_camera()),
+        "depth": png16(np.round(z * 1000).astype(np.uint16)),
+        "metres": z.astype(np.float32),
+    }

@@ -590,3 +590,57 @@ def test_streams_beyond_max_streams_are_refused_with_resource_exhausted(tmp_path
                 break
             time.sleep(0.1)
         assert error is None and result.get_response().id == "three"
+
+
+def _depth_inputs(frame: dict[str, Any], camera: bool = True) -> list[Any]:
+    import json
+
+    boxes = np.array([o["box"] for o in json.loads(frame["objects"])], dtype=np.float32)
+    named = {"image": np.array([frame["image"]], dtype=object), "boxes": boxes,
+             "depth_png": np.array([frame["depth"]], dtype=object)}  # fmt: skip
+    if camera:
+        named["camera"] = np.array([frame["camera"].encode()], dtype=object)
+    out = []
+    for name, value in named.items():
+        t = tgrpc.InferInput(name, list(value.shape), "BYTES" if value.dtype == object else "FP32")
+        t.set_data_from_numpy(value)
+        out.append(t)
+    return out
+
+
+@pytest.mark.system
+def test_the_image_model_answers_in_metres_over_grpc_and_its_streams(service) -> None:  # type: ignore[no-untyped-def]
+    """A frame with its camera and depth over gRPC: the rays, places and positions the answer
+    holds; on a stream the camera is given once (a parameter), each frame bringing its depth."""
+    import json
+
+    from .helpers import depth_frame
+
+    frame = depth_frame()
+    got = service["client"].infer("mmitf3-gated-image", _depth_inputs(frame))
+    answer = json.loads(got.as_numpy("answer")[0])
+    space = answer["hands"][0]["space"]
+    assert answer["space"]["frame"] == "robot" and space["placed_by"] == "depth"
+    ray = [*space["ray"]["origin"], *space["ray"]["direction"]]
+    np.testing.assert_allclose(got.as_numpy("rays")[0], ray, atol=1e-5)
+    positions = [o["position"] for o in answer["objects"]]
+    np.testing.assert_allclose(got.as_numpy("positions"), positions, atol=1e-5)
+    with pytest.raises(InferenceServerException) as info:  # depth without its camera
+        service["client"].infer("mmitf3-gated-image", _depth_inputs(frame, camera=False))
+    assert info.value.status() == "StatusCode.INVALID_ARGUMENT" and "camera" in info.value.message()
+    client = tgrpc.InferenceServerClient(url=service["grpc"])
+    results = _collect(client)
+    bare, camera = _depth_inputs(frame, camera=False), {"camera": frame["camera"]}
+    client.async_stream_infer("mmitf3-gated-image", bare, request_id="first", parameters=camera)
+    client.async_stream_infer("mmitf3-gated-image", bare, request_id="second")
+    client.async_stream_infer("mmitf3-gated-image", [], request_id="bad",
+                              parameters={"camera": '{"fx": 1}'})  # fmt: skip
+    answers = [results.get(timeout=30) for _ in range(3)]
+    client.stop_stream()
+    served = [r for r, e in answers if e is None]
+    assert [r.get_response().id for r in served] == ["first", "second"]
+    for r in served:
+        hand = json.loads(r.as_numpy("answer")[0])["hands"][0]
+        assert hand["space"]["ray"] is not None
+    (error,) = [e for _, e in answers if e is not None]
+    assert "camera" in error.message()

@@ -52,7 +52,15 @@ def test_keypoints_json_answers_the_contract(client) -> None:  # type: ignore[no
     assert scores == sorted(scores, reverse=True) and len(scores) == 2
     assert 0 <= hand["no_object_score"] <= 1
     assert out["model"]["name"] == DEFAULT_MODEL and len(out["model"]["version"]) == 12
-    assert set(out["timings_ms"]) == {"decode", "hands", "objects", "queue", "inference", "total"}
+    assert set(out["timings_ms"]) == {
+        "decode",
+        "hands",
+        "objects",
+        "queue",
+        "inference",
+        "space",
+        "total",
+    }
 
 
 def test_every_model_answers_calibrated_probabilities(client) -> None:  # type: ignore[no-untyped-def]
@@ -345,9 +353,9 @@ def test_multipart_objects_may_come_as_a_file_part(client, annotations) -> None:
     r = client.post("/predict", files=files)
     assert r.status_code == 200, r.text
     assert r.json()["hands"][0]["target"]["label"] == "red"
-    # a third file is one too many
-    files["extra"] = ("x.jpg", b"x", "image/jpeg")
-    assert error_of(client.post("/predict", files=files)) == (400, "bad_request")
+    # a fifth file is one too many (image, objects, camera and depth are four)
+    extra = {k: ("x", b"x", "image/jpeg") for k in ("camera", "depth", "extra")}
+    assert error_of(client.post("/predict", files={**files, **extra})) == (400, "bad_request")
     # a file part that is not UTF-8 is bad JSON, not a 500
     files = {"image": files["image"], "objects": ("objects.json", b"\xff\xfe[]", "text/plain")}
     r = client.post("/predict", files=files)

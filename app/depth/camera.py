@@ -22,6 +22,8 @@ import numpy.typing as npt
 from app.errors import InvalidInput
 
 Array = npt.NDArray[np.float64]
+FOCAL_SHARE = (0.05, 50.0)  # a focal length, in units of the frame's longer side: 170° to 1°
+MAX_TRANSLATION_M = 1000.0
 RIGID_TOLERANCE = 1e-3  # |RᵀR − I| and |det R − 1| a transform may be off by (float32 round trips)
 
 
@@ -60,8 +62,15 @@ class Intrinsics:
         """The intrinsics, or a 422 (``invalid_camera``) saying what is wrong with them."""
         fx, fy, cx, cy = _finite([fx, fy, cx, cy], "the intrinsics fx, fy, cx, cy")
         dist = tuple(_finite(list(distortion), "the distortion coefficients"))
-        if fx <= 0 or fy <= 0:
-            raise InvalidInput("the focal lengths fx and fy must be > 0", code="invalid_camera")
+        side = max(width, height)
+        if not all(FOCAL_SHARE[0] * side <= f <= FOCAL_SHARE[1] * side for f in (fx, fy)):
+            raise InvalidInput(
+                f"the focal lengths fx and fy must be {FOCAL_SHARE[0]:g} to {FOCAL_SHARE[1]:g} "
+                f"times the frame's longer side ({side} px: {FOCAL_SHARE[0] * side:g} to "
+                f"{FOCAL_SHARE[1] * side:g}), a field of view of about 170 to 1 degrees; they "
+                "are in pixels",
+                code="invalid_camera",
+            )
         if not (0 <= cx < width and 0 <= cy < height):
             raise InvalidInput(
                 f"the principal point ({cx:g}, {cy:g}) lies outside the {width} x {height} frame",
@@ -143,6 +152,11 @@ class Transform:
             raise InvalidInput(
                 "to_robot is not a rigid transform: its rotation part must be orthonormal with "
                 "determinant +1 (no scale, shear or reflection)",
+                code="invalid_camera",
+            )
+        if np.abs(m[:3, 3]).max() > MAX_TRANSLATION_M:
+            raise InvalidInput(
+                f"to_robot's translation is over {MAX_TRANSLATION_M:g} m: it is in metres",
                 code="invalid_camera",
             )
         return Transform(r.copy(), m[:3, 3].copy())

@@ -17,6 +17,7 @@ uses for where on the table a hand points.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal, get_args
 
 import numpy as np
 import numpy.typing as npt
@@ -24,8 +25,9 @@ import numpy.typing as npt
 from app.depth.hand import Hand3D
 
 Array = npt.NDArray[np.float64]
-LINES = ("index_line", "index_mcp_tip", "index_pip_tip")
-DEFAULT_LINE = "index_line"
+Line = Literal["index_line", "index_mcp_tip", "index_pip_tip"]
+LINES: tuple[Line, ...] = get_args(Line)
+DEFAULT_LINE: Line = "index_line"
 INDEX = (5, 6, 7, 8)
 
 

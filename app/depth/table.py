@@ -47,6 +47,7 @@ class Plane:
     normal: Array
     offset: float
     source: str  # "fitted" or "client"
+    point: Array  # the middle of the readings it was fitted to, or the client's point
     inliers: int = 0
     rms_m: float = 0.0
 
@@ -59,16 +60,17 @@ class Place:
     along_m: float  # 1 σ, along it
 
 
-def plane_from(normal: Sequence[float], point: Sequence[float], source: str) -> Plane | None:
+def plane_from(normal: npt.ArrayLike, point: npt.ArrayLike, source: str) -> Plane | None:
     n = np.asarray(normal, dtype=np.float64)
     length = float(np.linalg.norm(n))
     if not np.isfinite(length) or length < 1e-9:
         return None
     n = n / length
-    d = -float(n @ np.asarray(point, dtype=np.float64))
+    p = np.asarray(point, dtype=np.float64)
+    d = -float(n @ p)
     if d < 0:
         n, d = -n, -d
-    return Plane(n, d, source)
+    return Plane(n, d, source, p)
 
 
 Box = tuple[float, float, float, float]
@@ -123,13 +125,14 @@ def fit_table(
     n, a = best
     inliers = pts[np.abs((pts - a) @ n) < tol]
     centre = inliers.mean(axis=0)
-    _, _, vt = np.linalg.svd(inliers - centre)
-    n = vt[2]
+    spread = inliers - centre
+    _, vectors = np.linalg.eigh(spread.T @ spread)
+    n = vectors[:, 0]  # the direction the readings spread least along
     d = -float(n @ centre)
     if d < 0:
         n, d = -n, -d
     rms = float(np.sqrt(np.mean((inliers @ n + d) ** 2)))
-    return Plane(n, d, "fitted", len(inliers), rms)
+    return Plane(n, d, "fitted", centre, len(inliers), rms)
 
 
 def _level(height: Array, tol: Array) -> npt.NDArray[np.bool_] | None:
@@ -161,21 +164,19 @@ def _ransac(pts: Array, tol: Array, up: Array | None, seed: int) -> tuple[Array,
     if len(pts) < MIN_INLIERS:
         return None
     rng = np.random.default_rng(seed)
-    best, best_count = None, 0
-    cos_up = math.cos(math.radians(UP_DEG))
-    for _ in range(ITERATIONS):
-        a, b, c = pts[rng.choice(len(pts), 3, replace=False)]
-        n = np.cross(b - a, c - a)
-        length = float(np.linalg.norm(n))
-        if length < 1e-9:
-            continue
-        n /= length
-        if up is not None and abs(float(n @ up)) < cos_up:
-            continue
-        count = int((np.abs((pts - a) @ n) < tol).sum())
-        if count > best_count:
-            best, best_count = (n, a), count
-    return best if best_count >= MIN_INLIERS else None
+    a, b, c = pts[rng.integers(0, len(pts), (3, ITERATIONS))]  # all candidates at once
+    n = np.cross(b - a, c - a)
+    length = np.linalg.norm(n, axis=1)
+    ok = length > 1e-9  # three points on a line (or one point twice) make no plane
+    n[ok] /= length[ok, None]
+    if up is not None:
+        ok &= np.abs(n @ up) >= math.cos(math.radians(UP_DEG))
+    n, a = n[ok], a[ok]
+    if not len(n):
+        return None
+    counts = (np.abs(pts @ n.T - (a * n).sum(axis=1)) < tol[:, None]).sum(axis=0)
+    best = int(np.argmax(counts))
+    return (n[best], a[best]) if counts[best] >= MIN_INLIERS else None
 
 
 def hit(ray: Ray, plane: Plane, error_deg: float) -> Place | str:

@@ -5,9 +5,10 @@ Each request is a ``ModelInferRequest`` for any protocol model: ``{name}-image``
 frames (its ``centroids`` or ``boxes``, else the stream's objects, else the detector's),
 ``{name}-keypoints`` for a controller's hands, or a graph. A request's parameters may also carry
 what the websocket's messages do: ``objects`` (a string, the JSON list) fixes the stream's
-objects; any of ``top_k``, ``max_hands`` and the event settings configures the stream as a
-config message does (each left out takes its default). A request with such parameters and no
-inputs is only that, and gets no answer.
+objects; any of ``top_k``, ``max_hands``, ``camera`` (a string, the JSON object) and the event
+settings configures the stream as a config message does (each left out takes its default). An
+image request's own ``camera`` and ``depth`` (or ``depth_png``) tensors come with its frame. A
+request with such parameters and no inputs is only that, and gets no answer.
 
 Each served request is answered with its ``id``, and its response's parameters carry ``seq``,
 ``dropped`` and, for the image and keypoints kinds, ``events`` (JSON). A request that fails is
@@ -79,7 +80,9 @@ def _head(state: ServiceState, msg: Any) -> Head:
         req = tensors.parse(msg, target.signature)
         t, name, timeout = req.tensors, target.model.name, req.timeout_ms
         if target.kind == "image":
-            return ImageWork(t["image"].reshape(-1)[0], v2.image_objects(t), name, timeout, req)
+            camera, depth = v2.image_space(t)
+            image = t["image"].reshape(-1)[0]
+            return ImageWork(image, v2.image_objects(t), name, timeout, req, depth, camera)
         if target.kind == "keypoints":
             return KeypointsWork(v2.keypoints_request(t), name, timeout, req)
         return TensorsWork(name, t, timeout, req)

@@ -20,6 +20,7 @@ from app.inference.batches import Job, batch_features, batch_function
 from app.observation import (
     Observation,
     build_observation,
+    hands_from_request,
     new_timings,
     objects_from_request,
     response,
@@ -33,7 +34,7 @@ router = APIRouter(include_in_schema=False)
 async def _observation(request: Request, state: ServiceState) -> tuple[PredictRequest, Observation]:
     req = PredictRequest.model_validate(loads(await request.body(), "the body"))
     objects = objects_from_request(req.objects, state.settings)
-    hands = [(h.landmarks, h.handedness) for h in req.hands]
+    hands = hands_from_request(req.hands)
     return req, build_observation(req.image.width, req.image.height, objects, hands, state.settings)
 
 

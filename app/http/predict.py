@@ -11,6 +11,7 @@ mostly do (``bench/overheads.py`` times both).
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass, replace
 from typing import Any, get_args
 
 import orjson
@@ -33,14 +34,16 @@ from app.http.requests import (
     query,
 )
 from app.inference.engine import ModelName
-from app.observation import keypoints_request, objects_in
+from app.observation import camera_in, keypoints_request, objects_in
 from app.pipeline import ImageRequest
 from app.schemas import (
     MAX_QUERIES,
     MAX_QUERY_CHARS,
+    CameraIn,
     ErrorResponse,
     ObjectIn,
     PredictParams,
+    PredictRequest,
     PredictResponse,
 )
 
@@ -95,7 +98,6 @@ _BODY = {
             "multipart/form-data": {
                 "schema": {
                     "type": "object",
-                    "required": ["image"],
                     "additionalProperties": False,  # refused (_read_form)
                     "properties": {
                         "image": {
@@ -113,9 +115,32 @@ _BODY = {
                         },
                         "top_k": {"type": "integer", "minimum": 1},
                         "model": {"type": "string", "enum": list(get_args(ModelName))},
+                        "camera": {
+                            "$ref": "#/components/schemas/CameraIn",
+                            "description": "JSON: the colour camera, for answers in metres "
+                            "(docs/depth.md)",
+                        },
+                        "keypoints": {
+                            "$ref": "#/components/schemas/PredictRequest",
+                            "description": "instead of image (and then beside depth alone): "
+                            "a controller's keypoints, the JSON body, for a depth frame",
+                        },
+                        "depth": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": "with camera: a 16-bit single-channel PNG aligned "
+                            "with the frame pixel for pixel, camera.depth_scale metres a unit "
+                            "(millimetres, as RealSense and Azure Kinect write them); 0: no "
+                            "reading",
+                        },
                     },
                 },
-                "encoding": {"objects": {"contentType": "application/json"}},
+                "encoding": {
+                    "objects": {"contentType": "application/json"},
+                    "camera": {"contentType": "application/json"},
+                    "keypoints": {"contentType": "application/json"},
+                    "depth": {"contentType": "image/png"},
+                },
             },
             "image/jpeg": {"schema": {"type": "string", "format": "binary"}},
             "image/png": {"schema": {"type": "string", "format": "binary"}},
@@ -136,19 +161,36 @@ def _int_field(value: Any, name: str) -> int | None:
     return number
 
 
-FORM_FIELDS = ("image", "objects", "model", "top_k")
+FORM_FIELDS = ("image", "objects", "model", "top_k", "camera", "depth", "keypoints")
+KEYPOINTS_FIELDS = ("keypoints", "depth")
 
 
-async def _read_form(
-    fields: FormData, limit: int
-) -> tuple[bytes, list[ObjectIn] | None, str | None, int | None]:
-    """The multipart fields: image bytes, objects, model and top_k. Any other field, or one of
-    these twice, is refused, as the JSON body refuses unknown keys: a misspelt ``objects`` would
-    otherwise send the frame to the object detector, and a second image would go unanswered."""
-    image = fields.get("image")
-    if not isinstance(image, UploadFile):
+@dataclass(frozen=True)
+class FormParts:
+    image: bytes
+    objects: list[ObjectIn] | None
+    model: str | None
+    top_k: int | None
+    camera: CameraIn | None
+    depth: bytes | None
+    keypoints: PredictRequest | None = None
+
+
+async def _json_part(part: str | UploadFile) -> bytes | str:
+    # a file part's bytes go to orjson as they are: it refuses any that are not UTF-8
+    return part if isinstance(part, str) else await part.read()
+
+
+async def _read_form(fields: FormData, limit: int) -> FormParts:
+    """The multipart fields. Any other field, or one of these twice, is refused, as the JSON
+    body refuses unknown keys: a misspelt ``objects`` would otherwise send the frame to the
+    object detector, and a second image would go unanswered."""
+    image, keypoints = fields.get("image"), fields.get("keypoints")
+    if not isinstance(image, UploadFile) and keypoints is None:
         raise InvalidInput(
-            "the multipart body needs a file field `image` (JPEG or PNG)", code="image_required"
+            "the multipart body needs a file field `image` (JPEG or PNG), or `keypoints` (the "
+            "JSON body) with `depth`",
+            code="image_required",
         )
     unknown = sorted(set(fields.keys()) - set(FORM_FIELDS))
     if unknown:
@@ -163,16 +205,36 @@ async def _read_form(
                 f"the multipart body has {count} `{name}` fields; send one"
                 + (hint if name == "image" else "")
             )
+    depth = fields.get("depth")
+    if depth is not None and not isinstance(depth, UploadFile):
+        raise InvalidInput("depth must be a file part: the 16-bit PNG", code="invalid_depth")
+    depth_bytes = None if depth is None else await depth.read(limit + 1)
+    if keypoints is not None:  # a controller's landmarks and a depth frame
+        others = sorted(set(fields.keys()) - set(KEYPOINTS_FIELDS))
+        if others:
+            raise InvalidInput(
+                f"with keypoints the multipart body takes depth alone, not "
+                f"{', '.join(map(repr, others))}: the rest is in the keypoints JSON (its "
+                "objects, top_k, model and camera)"
+            )
+        req = keypoints_request(loads(await _json_part(keypoints), "the keypoints field"))
+        return FormParts(b"", None, None, None, None, depth_bytes, req)
+    if not isinstance(image, UploadFile):
+        raise InvalidInput("image must be a file part: the JPEG or PNG", code="image_required")
     data = await image.read(limit + 1)
     objects = None
     raw_objects = fields.get("objects")
     if raw_objects is not None:
-        # a file part's bytes go to orjson as they are: it refuses any that are not UTF-8
-        text = raw_objects if isinstance(raw_objects, str) else await raw_objects.read()
-        objects = objects_in(loads(text, "the objects field"))
+        objects = objects_in(loads(await _json_part(raw_objects), "the objects field"))
+    camera = None
+    raw_camera = fields.get("camera")
+    if raw_camera is not None:
+        camera = camera_in(loads(await _json_part(raw_camera), "the camera field"))
     model = fields.get("model")
     chosen = model if isinstance(model, str) and model else None
-    return data, objects, chosen, _int_field(fields.get("top_k"), "top_k")
+    return FormParts(
+        data, objects, chosen, _int_field(fields.get("top_k"), "top_k"), camera, depth_bytes
+    )
 
 
 def _queries(raw: str | None) -> list[str] | None:
@@ -223,10 +285,7 @@ async def predict(request: Request) -> Response:
 
 async def _keypoints(request: Request, params: PredictParams, admitted: Admitted) -> Response:
     if wants_drawing(request, params):
-        raise InvalidInput(
-            "annotate draws on an image: send a JPEG or PNG frame, or leave annotate out",
-            code="annotate_needs_image",
-        )
+        raise _annotate_needs_image()
     data = await body(request, state_of(request).settings.max_body_bytes)
     req = keypoints_request(loads(data, "the body"))
     gone = disconnected(request.receive)
@@ -234,21 +293,45 @@ async def _keypoints(request: Request, params: PredictParams, admitted: Admitted
     return Response(orjson.dumps(result), media_type="application/json")
 
 
+def _annotate_needs_image() -> InvalidInput:
+    return InvalidInput(
+        "annotate draws on an image: send a JPEG or PNG frame, or leave annotate out",
+        code="annotate_needs_image",
+    )
+
+
 async def _frame(
     request: Request, kind: str, params: PredictParams, admitted: Admitted
 ) -> Response:
     """A frame: multipart with its objects, or a raw JPEG / PNG body."""
     limit = state_of(request).settings.max_body_bytes
+    parts = FormParts(b"", None, params.model, params.top_k, None, None)
     if kind == "multipart/form-data":
-        fields = await form(request, limit, max_files=2, max_fields=8)
+        fields = await form(request, limit, max_files=4, max_fields=8)
         try:  # the form's files are closed however this ends
-            data, objects, chosen, k = await _read_form(fields, limit)
+            parts = await _read_form(fields, limit)
         finally:
             await fields.close()
-        chosen, k = params.model or chosen, params.top_k or k
+        if parts.keypoints is not None:
+            if wants_drawing(request, params):
+                raise _annotate_needs_image()
+            result = await admitted.pipeline.predict_keypoints(
+                parts.keypoints, params.model, admitted.deadline,
+                disconnected(request.receive), depth=parts.depth,
+            )  # fmt: skip
+            return Response(orjson.dumps(result), media_type="application/json")
     else:
-        data, objects, chosen, k = await body(request, limit), None, params.model, params.top_k
-    req = ImageRequest(data, objects, k, chosen, _queries(params.queries), params.scene)
+        parts = replace(parts, image=await body(request, limit))
+    req = ImageRequest(
+        parts.image,
+        parts.objects,
+        params.top_k or parts.top_k,
+        params.model or parts.model,
+        _queries(params.queries),
+        params.scene,
+        camera=parts.camera,
+        depth=parts.depth,
+    )
     pipeline, gone = admitted.pipeline, disconnected(request.receive)
     if not wants_drawing(request, params):
         result = await pipeline.predict_image(req, admitted.deadline, gone)

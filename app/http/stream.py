@@ -1,7 +1,9 @@
 """WS /stream: a stream session (:mod:`app.streams.session`) over a websocket, one connection per
 camera. The protocol (``docs/api.md``, "Streams"):
 
-- binary messages: one encoded frame each (JPEG or PNG);
+- binary messages: one encoded frame each (JPEG or PNG), or a frame and its depth in one
+  message (:func:`rgbd`: ``RGBD``, the colour frame's length as 4 bytes big-endian, the colour
+  frame, the depth PNG), the stream's camera set by its config (``docs/depth.md``);
 - text messages, JSON: a keypoints request (the body of ``POST /predict``),
   ``{"type": "objects", "objects": [...]}``, ``{"type": "config", ...}``
   (:mod:`app.streams.messages`), and first, when keys are set and the handshake had none (a
@@ -25,7 +27,7 @@ import orjson
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
 from app.access import Caller
-from app.errors import PayloadTooLarge, ServiceError
+from app.errors import InvalidInput, PayloadTooLarge, ServiceError
 from app.http.auth import CALLER_SCOPE_KEY, authenticated_by_message
 from app.observation import keypoints_request
 from app.rendering import POLICY_VIOLATION, close_code, render
@@ -63,11 +65,30 @@ async def stream(ws: WebSocket) -> None:
                 await asyncio.wait_for(asyncio.shield(sender), state.settings.drain_s + 1)
 
 
+RGBD = b"RGBD"
+
+
+def rgbd(message: bytes) -> ImageWork:
+    """A binary frame: an encoded frame, or ``RGBD`` + the colour frame's length (4 bytes,
+    big-endian) + the colour frame + its depth (a 16-bit PNG); a 422 when that does not add up."""
+    if not message.startswith(RGBD):
+        return ImageWork(message)
+    head = len(RGBD) + 4
+    size = int.from_bytes(message[len(RGBD) : head], "big") if len(message) >= head else -1
+    if size <= 0 or head + size >= len(message):
+        raise InvalidInput(
+            f"an RGBD message is 'RGBD', the colour frame's length (4 bytes, big-endian), the "
+            f"colour frame, then the depth PNG: this one's {len(message)} bytes do not hold that",
+            code="invalid_depth",
+        )
+    return ImageWork(message[head : head + size], depth=message[head + size :])
+
+
 def _head(message: bytes | dict[str, Any]) -> Head:
     """A frame's head: a binary frame is served by the stream's model; a keypoints request by
     the one it names, if it names one."""
     if isinstance(message, bytes):
-        return Head(None, False, lambda: ImageWork(message))
+        return Head(None, False, lambda: rgbd(message))
     named = message.get("model")
 
     def parse() -> KeypointsWork:

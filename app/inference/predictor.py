@@ -34,7 +34,7 @@ from app.inference.engine import LoadedModel, manifest_default
 from app.inference.faults import with_faults
 from app.inference.tensors import Signature, graph_signature, token_axes
 from app.inference.worker import Worker
-from app.observation import Observation, ObservedObject, build_observation
+from app.observation import Hand, Observation, ObservedObject, build_observation
 from app.settings import Settings
 
 log = logging.getLogger("mmitf")
@@ -101,7 +101,7 @@ class Predictor:
             640,
             480,
             [ObservedObject(0, None, (320.0, 240.0), None, None, "client")],
-            [(lm, None)],
+            [Hand(lm, None)],
             self.settings,
         )
 

@@ -83,6 +83,7 @@ class TensorSpec:
     datatype: str
     dims: tuple[str | int, ...]
     optional: bool = False  # an input a request may leave out
+    finite: bool = True  # its numbers must be finite (a depth's NaN is "no reading")
 
     @property
     def shape(self) -> list[int]:
@@ -167,7 +168,7 @@ def check_inputs(tensors: dict[str, npt.NDArray[Any]], signature: Signature) -> 
                                  f"{other!r} has {sizes[dim][0]}")  # fmt: skip
             else:
                 sizes[dim] = (n, spec.name)
-        if a.dtype.kind == "f" and not np.isfinite(a).all():
+        if spec.finite and a.dtype.kind == "f" and not np.isfinite(a).all():
             raise InvalidInput(f"input {spec.name!r} holds NaN or infinity")
 
 

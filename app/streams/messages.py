@@ -1,10 +1,10 @@
 """What a stream's client may say besides its frames, checked the same on every transport: the
-stream's ``objects`` and its ``config`` (model, top_k, max_hands and the event settings,
-``app/events.py``). The websocket sends them as JSON text messages (:func:`parse_text`, which
-also reads a keypoints request's JSON far enough to know it is one); a gRPC stream as a
-request's parameters (``app/grpc/stream.py``). Anything else, or a key a message does not take,
-is an :class:`InvalidInput` with code ``bad_message`` (``unknown_model`` for a model not
-served)."""
+stream's ``objects`` and its ``config`` (model, top_k, max_hands, the camera for answers in
+metres, and the event settings, ``app/events.py``). The websocket sends them as JSON text
+messages (:func:`parse_text`, which also reads a keypoints request's JSON far enough to know it
+is one); a gRPC stream as a request's parameters (``app/grpc/stream.py``). Anything else, or a
+key a message does not take, is an :class:`InvalidInput` with code ``bad_message``
+(``unknown_model`` for a model not served, ``invalid_camera`` for a camera that cannot be)."""
 
 from __future__ import annotations
 
@@ -17,12 +17,12 @@ import orjson
 
 from app.errors import InvalidInput
 from app.events import EventSettings
-from app.observation import objects_from_request, objects_in
-from app.schemas import ObjectIn
+from app.observation import camera_in, objects_from_request, objects_in
+from app.schemas import CameraIn, ObjectIn
 from app.settings import Settings
 
 EVENT_KEYS = frozenset(f.name for f in fields(EventSettings))
-CONFIG_KEYS = frozenset({"model", "top_k", "max_hands", *EVENT_KEYS})
+CONFIG_KEYS = frozenset({"model", "top_k", "max_hands", "camera", *EVENT_KEYS})
 KEYS = {"objects": frozenset({"type", "objects"}), "config": CONFIG_KEYS | {"type"}}
 
 
@@ -34,6 +34,7 @@ class Config:
     top_k: int | None = None
     max_hands: int | None = None  # hands tracked, 1 to MMITF_MAX_HANDS; None: that
     events: EventSettings = field(default_factory=EventSettings)
+    camera: CameraIn | None = None  # the stream's camera, for answers in metres
 
 
 def bad(message: str) -> InvalidInput:
@@ -101,4 +102,10 @@ def config(payload: Mapping[str, Any], settings: Settings, served: Collection[st
     events = EventSettings(**{k: float(v) for k, v in given.items()})
     if (why := events.check()) is not None:
         raise bad(why)
-    return Config(model, top_k, max_hands, events)
+    camera = payload.get("camera")
+    if isinstance(camera, str | bytes):  # a gRPC parameter: the JSON object as a string
+        try:
+            camera = orjson.loads(camera)
+        except orjson.JSONDecodeError as exc:
+            raise InvalidInput(f"camera is not valid JSON: {exc}", code="invalid_camera") from exc
+    return Config(model, top_k, max_hands, events, None if camera is None else camera_in(camera))

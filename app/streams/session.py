@@ -28,13 +28,15 @@ from collections.abc import AsyncIterator, Callable, Coroutine
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+import numpy.typing as npt
+
 from app.access import Caller, TokenBucket
 from app.admission import admit
 from app.errors import ServiceError, TooManyRequests, Unavailable, internal
 from app.events import EventTracker
 from app.hands.tracking import HandTrack
 from app.pipeline import ImageRequest, Pipeline
-from app.schemas import ObjectIn, PredictRequest
+from app.schemas import CameraIn, ObjectIn, PredictRequest
 from app.state import ServiceState
 from app.streams.backlog import Backlog
 from app.streams.messages import Config
@@ -53,6 +55,8 @@ class ImageWork:
     model: str | None = None
     timeout_ms: float | None = None
     tag: Any = None  # the transport's own, for its answer
+    depth: bytes | npt.NDArray[Any] | None = None  # aligned with the frame: a PNG, or metres
+    camera: CameraIn | None = None  # its own (else the stream's)
 
 
 @dataclass(frozen=True)
@@ -300,7 +304,9 @@ class StreamSession(Backlog[Frame]):
             )
         elif isinstance(work, KeypointsWork):
             whole = work.request.model_copy(update={"top_k": None})  # ranked whole for events
-            out.answer = await pipeline.predict_keypoints(whole, work.model or model, deadline)
+            out.answer = await pipeline.predict_keypoints(
+                whole, work.model or model, deadline, camera=self.config.camera
+            )
             top_k = work.request.top_k or top_k
         else:
             out.answer = await pipeline.predict_image(self._image(pipeline, work, model), deadline)
@@ -327,5 +333,11 @@ class StreamSession(Backlog[Frame]):
                 self.detections = pipeline.scenes.new()
             detections = self.detections
         return ImageRequest(
-            work.data, objects, model=model, detections=detections, track=self.track
+            work.data,
+            objects,
+            model=model,
+            detections=detections,
+            track=self.track,
+            camera=work.camera or self.config.camera,
+            depth=work.depth,
         )
