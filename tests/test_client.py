@@ -271,3 +271,65 @@ def test_the_client_builds_as_a_package_of_its_own(tmp_path) -> None:  # type: i
     assert {"mmitf_client/__init__.py", "mmitf_client/stream.py"} <= names
     meta = zipfile.ZipFile(wheel).read("mmitf_client-0.1.0.dist-info/METADATA").decode()
     assert sorted(re.findall(r"^Requires-Dist: (\w+)", meta, re.M)) == ["httpx", "websockets"]
+
+
+def test_depth_png_writes_the_16_bit_png_the_service_reads() -> None:
+    import cv2
+    import numpy as np
+    from mmitf_client import depth_png
+
+    mm = np.random.default_rng(0).integers(0, 65536, (48, 64), dtype=np.uint16)
+    back = cv2.imdecode(np.frombuffer(depth_png(mm), np.uint8), cv2.IMREAD_UNCHANGED)
+    assert back.dtype == np.uint16 and np.array_equal(back, mm)
+    assert depth_png([[0, 1], [2, 65535]])[:8] == b"\x89PNG\r\n\x1a\n"
+    for bad in ([[1, 2], [3]], [[70000]], []):
+        with pytest.raises(ValueError):
+            depth_png(bad)
+
+
+@pytest.mark.system
+def test_the_client_sends_a_camera_and_depth_and_reads_the_answer_in_metres(service) -> None:  # type: ignore[no-untyped-def]
+    """Keypoints with a depth frame (a simulated one, ``mmitf rgbd``), a frame with depth, and
+    a stream whose camera is set once and whose frames bring their depth."""
+    from mmitf_client import Camera, HandSpace, depth_png
+
+    from model_export.rgbd import as_request, frame_of
+
+    from .helpers import depth_frame
+
+    _, port = service
+    request, png, truth = as_request(frame_of(8003, 0))
+    cam = request["camera"]
+    camera = Camera(cam["fx"], cam["fy"], cam["cx"], cam["cy"], to_robot=cam["to_robot"])
+    with Client(f"http://127.0.0.1:{port}") as c:
+        p = c.predict_keypoints(640, 480, request["hands"], request["objects"],
+                                camera=camera, depth=png, deadline_ms=10_000)  # fmt: skip
+        space = p.hands[0].space
+        assert isinstance(space, HandSpace) and space.placed_by == "depth"
+        assert space.ray is not None and space.pointed_place is not None
+        assert p.space is not None and p.space["frame"] == "robot"
+        assert p.hands[0].ranking[0].angle_deg is not None
+        assert p.target is not None and p.target.index == truth["hands"][0]["target"]
+        with pytest.raises(ValueError, match="needs its camera"):
+            c.predict_keypoints(640, 480, request["hands"], request["objects"], depth=png)
+        with pytest.raises(InvalidInput) as err:  # a depth of another size than the frame
+            c.predict_keypoints(640, 480, request["hands"], request["objects"], camera=camera,
+                                depth=depth_png([[1000] * 64] * 48))  # fmt: skip
+        assert err.value.code == "invalid_depth"
+        frame = depth_frame()
+        objects = json.loads(frame["objects"])
+        p = c.predict_image(frame["image"], objects, camera=json.loads(frame["camera"]),
+                            depth=frame["depth"], deadline_ms=10_000)  # fmt: skip
+        assert p.hands[0].space is not None and p.hands[0].space.placed_by == "depth"
+
+    async def stream() -> None:
+        async with (
+            AsyncClient(f"http://127.0.0.1:{port}") as c,
+            c.stream(objects=objects, config={"camera": json.loads(frame["camera"])}) as s,
+        ):
+            await s.send_frame(frame["image"], frame["depth"])
+            got = await asyncio.wait_for(anext(s), 30)
+            assert isinstance(got, Prediction) and got.hands[0].space is not None
+            assert got.hands[0].space.ray is not None
+
+    asyncio.run(stream())

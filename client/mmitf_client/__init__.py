@@ -16,23 +16,28 @@ from mmitf_client.errors import (
 )
 from mmitf_client.http import AsyncClient, Client, Retry
 from mmitf_client.results import Event, Hand, Prediction, RankedObject
+from mmitf_client.space import Camera, HandSpace, Place, Ray, depth_png
 from mmitf_client.stream import FrameError, Stream, StreamClosed
 
 __all__ = [
     "AsyncClient",
     "BadRequest",
+    "Camera",
     "Client",
     "ConnectionFailed",
     "DeadlineExceeded",
     "Event",
     "FrameError",
     "Hand",
+    "HandSpace",
     "InvalidInput",
     "MmitfError",
     "PayloadTooLarge",
+    "Place",
     "Prediction",
     "RankedObject",
     "RateLimited",
+    "Ray",
     "Retry",
     "ServerError",
     "Stream",
@@ -40,5 +45,6 @@ __all__ = [
     "Unauthorized",
     "Unavailable",
     "UnsupportedMedia",
+    "depth_png",
 ]
 __version__ = "0.1.0"

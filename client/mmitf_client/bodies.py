@@ -13,9 +13,11 @@ def keypoints_body(
     hands: Sequence[Any],
     objects: Sequence[dict[str, Any]],
     top_k: int | None = None,
+    camera: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """The JSON body: ``hands`` as lists of 21 (x, y) pixel points, or dicts with
-    ``landmarks`` and ``handedness``; ``objects`` as ``{"label", "centroid" | "box"}``."""
+    ``landmarks``, ``handedness`` and ``world_landmarks``; ``objects`` as ``{"label",
+    "centroid" | "box" | "position"}``; ``camera`` for answers in metres."""
     out_hands = [h if isinstance(h, dict) else {"landmarks": [list(p) for p in h]} for h in hands]
     body: dict[str, Any] = {
         "image": {"width": width, "height": height},
@@ -24,4 +26,6 @@ def keypoints_body(
     }
     if top_k is not None:
         body["top_k"] = top_k
+    if camera is not None:
+        body["camera"] = camera
     return body

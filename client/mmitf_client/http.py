@@ -16,6 +16,7 @@ import httpx
 from mmitf_client.bodies import keypoints_body
 from mmitf_client.errors import ConnectionFailed, MmitfError, Unavailable, from_response
 from mmitf_client.results import Prediction
+from mmitf_client.space import Camera, camera_json
 from mmitf_client.stream import Stream
 
 Point = Sequence[float]
@@ -38,22 +39,54 @@ class Retry:
         return max(backoff, told)
 
 
+Depth = bytes | str | Path  # a 16-bit PNG (``depth_png`` makes one), or its file
+
+
+def _read(data: bytes | str | Path) -> bytes:
+    return Path(data).read_bytes() if isinstance(data, str | Path) else bytes(data)
+
+
+def _depth_part(depth: Depth) -> tuple[str, bytes, str]:
+    png = _read(depth)
+    if png[:8] != b"\x89PNG\r\n\x1a\n":
+        raise ValueError("the depth must be a 16-bit PNG (mmitf_client.depth_png makes one)")
+    return ("depth.png", png, "image/png")
+
+
 def _image_request(
-    image: bytes | str | Path, objects: Sequence[dict[str, Any]] | None
+    image: bytes | str | Path,
+    objects: Sequence[dict[str, Any]] | None,
+    camera: dict[str, Any] | None = None,
+    depth: Depth | None = None,
 ) -> dict[str, Any]:
-    data = Path(image).read_bytes() if isinstance(image, str | Path) else bytes(image)
+    data = _read(image)
     if data[:3] == b"\xff\xd8\xff":
         kind = "image/jpeg"
     elif data[:8] == b"\x89PNG\r\n\x1a\n":
         kind = "image/png"
     else:
         raise ValueError("the image is neither a JPEG nor a PNG")
-    if objects is None:
+    if depth is not None and camera is None:
+        raise ValueError("a depth frame needs its camera (camera=Camera(fx, fy, cx, cy))")
+    if objects is None and camera is None:
         return {"content": data, "headers": {"content-type": kind}}
-    return {
-        "files": {"image": ("frame", data, kind)},
-        "data": {"objects": json.dumps(list(objects))},
-    }
+    files: dict[str, Any] = {"image": ("frame", data, kind)}
+    if objects is not None:
+        files["objects"] = ("objects.json", json.dumps(list(objects)), "application/json")
+    if camera is not None:
+        files["camera"] = ("camera.json", json.dumps(camera), "application/json")
+    if depth is not None:
+        files["depth"] = _depth_part(depth)
+    return {"files": files}
+
+
+def _keypoints_request(body: dict[str, Any], depth: Depth | None) -> dict[str, Any]:
+    if depth is None:
+        return {"json": body}
+    if "camera" not in body:
+        raise ValueError("a depth frame needs its camera (camera=Camera(fx, fy, cx, cy))")
+    keypoints = ("keypoints.json", json.dumps(body), "application/json")
+    return {"files": {"keypoints": keypoints, "depth": _depth_part(depth)}}
 
 
 class _Base:
@@ -148,9 +181,12 @@ class Client(_Base):
         top_k: int | None = None,
         model: str | None = None,
         deadline_ms: float | None = None,
+        camera: Camera | dict[str, Any] | None = None,
+        depth: Depth | None = None,
     ) -> Prediction:
-        body = keypoints_body(width, height, hands, objects, top_k)  # top_k in the body
-        return self._post({"json": body}, None, model, deadline_ms)
+        """A controller's keypoints; with ``camera`` (and ``depth``) the answer in metres."""
+        body = keypoints_body(width, height, hands, objects, top_k, camera_json(camera))
+        return self._post(_keypoints_request(body, depth), None, model, deadline_ms)
 
     def predict_image(
         self,
@@ -160,8 +196,12 @@ class Client(_Base):
         top_k: int | None = None,
         model: str | None = None,
         deadline_ms: float | None = None,
+        camera: Camera | dict[str, Any] | None = None,
+        depth: Depth | None = None,
     ) -> Prediction:
-        return self._post(_image_request(image, objects), top_k, model, deadline_ms)
+        """A JPEG or PNG frame; with ``camera`` (and ``depth``, aligned) the answer in metres."""
+        content = _image_request(image, objects, camera_json(camera), depth)
+        return self._post(content, top_k, model, deadline_ms)
 
     def _post(
         self,
@@ -225,9 +265,12 @@ class AsyncClient(_Base):
         top_k: int | None = None,
         model: str | None = None,
         deadline_ms: float | None = None,
+        camera: Camera | dict[str, Any] | None = None,
+        depth: Depth | None = None,
     ) -> Prediction:
-        body = keypoints_body(width, height, hands, objects, top_k)  # top_k in the body
-        return await self._post({"json": body}, None, model, deadline_ms)
+        """A controller's keypoints; with ``camera`` (and ``depth``) the answer in metres."""
+        body = keypoints_body(width, height, hands, objects, top_k, camera_json(camera))
+        return await self._post(_keypoints_request(body, depth), None, model, deadline_ms)
 
     async def predict_image(
         self,
@@ -237,8 +280,12 @@ class AsyncClient(_Base):
         top_k: int | None = None,
         model: str | None = None,
         deadline_ms: float | None = None,
+        camera: Camera | dict[str, Any] | None = None,
+        depth: Depth | None = None,
     ) -> Prediction:
-        return await self._post(_image_request(image, objects), top_k, model, deadline_ms)
+        """A JPEG or PNG frame; with ``camera`` (and ``depth``, aligned) the answer in metres."""
+        content = _image_request(image, objects, camera_json(camera), depth)
+        return await self._post(content, top_k, model, deadline_ms)
 
     async def _post(
         self,

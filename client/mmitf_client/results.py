@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+from mmitf_client.space import HandSpace
+
 
 @dataclass(frozen=True)
 class RankedObject:
@@ -13,16 +15,19 @@ class RankedObject:
     score: float
     probability: float  # calibrated; with the hand's no_object_probability they sum to 1
     centroid: tuple[float, float]
+    angle_deg: float | None = None  # with a camera: between the hand's ray and the object
 
     @classmethod
     def of(cls, d: dict[str, Any]) -> RankedObject:
         x, y = d["centroid"]
+        angle = d.get("angle_deg")
         return cls(
             int(d["index"]),
             str(d["label"]),
             float(d["score"]),
             float(d["probability"]),
             (float(x), float(y)),
+            None if angle is None else float(angle),
         )
 
 
@@ -36,6 +41,7 @@ class Hand:
     no_object_probability: float
     ranking: list[RankedObject]
     track: int | None = None  # on streams: the hand's track across frames
+    space: HandSpace | None = None  # with a camera: the hand in metres
 
     @classmethod
     def of(cls, d: dict[str, Any]) -> Hand:
@@ -48,6 +54,7 @@ class Hand:
             no_object_probability=float(d["no_object_probability"]),
             ranking=[RankedObject.of(o) for o in d["ranking"]],
             track=d.get("track"),
+            space=HandSpace.of(d["space"]) if d.get("space") else None,
         )
 
 
@@ -90,6 +97,7 @@ class Prediction:
     seq: int | None = None  # on streams: the frame's number
     dropped: int = 0  # on streams: frames skipped since the previous answer
     events: list[Event] = field(default_factory=list)  # on streams
+    space: dict[str, Any] | None = None  # with a camera: the 3D answers' frame and the table
     raw: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
 
     @classmethod
@@ -105,6 +113,7 @@ class Prediction:
             seq=d.get("seq"),
             dropped=int(d.get("dropped", 0)),
             events=[Event.of(e) for e in d.get("events", [])],
+            space=d.get("space"),
             raw=d,
         )
 

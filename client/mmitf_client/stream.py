@@ -28,6 +28,7 @@ import websockets
 from mmitf_client.bodies import keypoints_body
 from mmitf_client.errors import ConnectionFailed, MmitfError, from_response
 from mmitf_client.results import Prediction
+from mmitf_client.space import camera_json
 
 RECONNECT_CODES = frozenset({1001, 1006, 1011, 1012, 1013})
 
@@ -92,14 +93,21 @@ class Stream:
         await self._send(json.dumps({"type": "objects", "objects": self.objects}))
 
     async def set_config(self, **config: Any) -> None:
-        """Sets every config key at once (``model``, ``top_k``, ``max_hands`` and the event
-        settings: ``docs/api.md``); kept for reconnections."""
+        """Sets every config key at once (``model``, ``top_k``, ``max_hands``, ``camera`` and
+        the event settings: ``docs/api.md``); kept for reconnections."""
+        if "camera" in config:
+            config["camera"] = camera_json(config["camera"])
         self.config = config
         await self._send(json.dumps({"type": "config", **config}))
 
-    async def send_frame(self, image: bytes) -> None:
-        """One JPEG or PNG frame."""
-        await self._send(bytes(image))
+    async def send_frame(self, image: bytes, depth: bytes | None = None) -> None:
+        """One JPEG or PNG frame, and its aligned depth (a 16-bit PNG: the config's camera
+        must be set), sent together in one message."""
+        if depth is None:
+            await self._send(bytes(image))
+            return
+        frame = bytes(image)
+        await self._send(b"RGBD" + len(frame).to_bytes(4, "big") + frame + bytes(depth))
 
     async def send_keypoints(
         self,
