@@ -24,6 +24,7 @@ ORDER = (
     "capacity",
     "hands",
     "frame_stages",
+    "depth",
     "profile",
     "overheads",
     "v2",

@@ -38,9 +38,9 @@ def test_the_readme_tour_runs_on_the_repo_alone() -> None:
     readme = (ROOT / "README.md").read_text()
     tour = readme.split("## A five-minute tour", 1)[1].split("\n## ", 1)[0]
     assert "../shared" not in tour
-    named = set(re.findall(r"docs/examples/[\w.-]+", tour))
+    named = {n.rstrip(".") for n in re.findall(r"docs/examples/[\w./-]+", tour)}
     assert {"docs/examples/pointing.png", "docs/examples/objects.json"} <= named
-    assert sorted(n for n in named if not (ROOT / n).is_file()) == []
+    assert sorted(n for n in named if not (ROOT / n).exists()) == []
     call = re.search(r"-F image=@(\S+) -F objects=@(\S+) -F top_k=(\d+)", tour)
     assert call is not None, "the tour's frame example (curl -F image=@... -F objects=@...)"
     frame, objects, top_k = ROOT / call[1], ROOT / call[2], int(call[3])
@@ -80,3 +80,50 @@ def test_the_readme_tour_runs_on_the_repo_alone() -> None:
     assert (hand["target"]["index"], hand["target"]["label"]) == (int(target[1]), target[2])
     assert abs(hand["target"]["probability"] - float(target[3])) < 0.05
     assert len(hand["ranking"]) == top_k and hand["ranking"][0]["label"] == target[2]
+
+
+def test_the_readme_depth_example_is_the_simulators_and_answers_in_metres(tmp_path) -> None:
+    """The tour's RGB-D example is what ``mmitf rgbd`` draws (the same request and depth), and
+    posting it as the tour does answers what it shows: the ray and the pointed place in the
+    robot's frame, within a few centimetres of what is true."""
+    import cv2
+    import numpy as np
+    from fastapi.testclient import TestClient
+
+    from app.main import create_app
+    from mmitf_cli.main import main
+
+    readme = (ROOT / "README.md").read_text()
+    tour = readme.split("## A five-minute tour", 1)[1].split("\n## ", 1)[0]
+    call = re.search(r"-F keypoints=@(\S+) -F depth=@(\S+)", tour)
+    made = re.search(r"`mmitf rgbd (\S+)`", tour)
+    assert call is not None and made is not None, "the tour's depth example"
+    keypoints, depth, folder = ROOT / call[1], ROOT / call[2], ROOT / made[1]
+    assert keypoints.parent == depth.parent == folder
+    truth = json.loads((folder / "truth.json").read_text())
+    # drawn again, the same frame (the committed one is scene 8003's first, held out)
+    assert main(["rgbd", str(tmp_path), "--scene", "8003", "--frame", "0"]) == 0
+    assert json.loads((tmp_path / "keypoints.json").read_text()) == json.loads(
+        keypoints.read_text()
+    )
+    assert json.loads((tmp_path / "truth.json").read_text()) == truth
+    read = [cv2.imread(str(p), cv2.IMREAD_UNCHANGED) for p in (tmp_path / "depth.png", depth)]
+    assert read[0].dtype == np.uint16 and np.array_equal(read[0], read[1])
+    with TestClient(create_app(Settings(weights_dir=ROOT / "weights"))) as client:
+        r = client.post("/predict", files={
+            "keypoints": ("keypoints.json", keypoints.read_bytes(), "application/json"),
+            "depth": ("depth.png", depth.read_bytes(), "image/png")})  # fmt: skip
+    assert r.status_code == 200, r.text
+    out = r.json()
+    shown = re.search(r'"pointed_place": \{"point": \[([-\d., ]+)\]', tour)
+    true_place = re.search(r"\(true: `\[([-\d., ]+)\]`\)", tour)
+    assert shown is not None and true_place is not None, "the place shown, and the true one"
+    (hand,) = out["hands"]
+    place = hand["space"]["pointed_place"]["point"]
+    assert np.allclose(place, [float(v) for v in shown[1].split(",")], atol=2e-3)
+    assert np.allclose([float(v) for v in true_place[1].split(",")],
+                       truth["hands"][0]["pointed_place"], atol=2e-3)  # fmt: skip
+    assert np.linalg.norm(np.subtract(place, truth["hands"][0]["pointed_place"])) < 0.04
+    assert (
+        out["space"]["frame"] == "robot" and hand["target"]["index"] == truth["hands"][0]["target"]
+    )

@@ -56,8 +56,10 @@ class Camera:
         return [round(float(v), 5) for v in q]
 
     def direction_out(self, d: Array) -> list[float]:
+        """A unit direction in the answer's frame (unit again: a transform given to 6 digits is
+        orthonormal to about 1e-6)."""
         q = d if self.to_robot is None else self.to_robot.directions(d[None])[0]
-        return [round(float(v), 6) for v in q]
+        return [round(float(v), 6) for v in q / np.linalg.norm(q)]
 
     def point_in(self, p: Sequence[float]) -> Array:
         """A point of the answer's frame in the camera's."""
