@@ -322,10 +322,13 @@ def test_the_client_sends_a_camera_and_depth_and_reads_the_answer_in_metres(serv
                             depth=frame["depth"], deadline_ms=10_000)  # fmt: skip
         assert p.hands[0].space is not None and p.hands[0].space.placed_by == "depth"
 
+    cam = json.loads(frame["camera"])
+    stream_camera = Camera(cam["fx"], cam["fy"], cam["cx"], cam["cy"], to_robot=cam["to_robot"])
+
     async def stream() -> None:
         async with (
             AsyncClient(f"http://127.0.0.1:{port}") as c,
-            c.stream(objects=objects, config={"camera": json.loads(frame["camera"])}) as s,
+            c.stream(objects=objects, config={"camera": stream_camera}) as s,
         ):
             await s.send_frame(frame["image"], frame["depth"])
             got = await asyncio.wait_for(anext(s), 30)

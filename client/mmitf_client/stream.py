@@ -63,6 +63,8 @@ class Stream:
         ) + "/stream"
         self.objects = list(objects) if objects is not None else None
         self.config = dict(config or {})
+        if "camera" in self.config:
+            self.config["camera"] = camera_json(self.config["camera"])
         self.api_key = api_key
         self.reconnect_s = reconnect_s
         self.reconnects = 0
