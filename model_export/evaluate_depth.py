@@ -74,7 +74,7 @@ def _rows(stream: Iterable[RgbdFrame], scorer: Any) -> list[dict[str, Any]]:
             sign = 1.0 if plane.normal @ up > 0 else -1.0
             table["normal_deg"] = _angle(plane.normal * sign, up)
             table["offset_cm"] = abs(sign * plane.offset - true_offset) * 100
-        centres = positions(boxes, fr.sample.centroids(), intr, depth)
+        centres = positions(boxes, fr.sample.centroids(), intr, depth, plane)
         items = hand_items([fr.sample])
         scores = scorer(items)
         for j, hd in enumerate(fr.sample.hands):
@@ -154,6 +154,15 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
         "by_3d_angle": share("angle_top1") if share else None,
         "mmitf_2d": share("mmitf_top1") if share else None,
     }
+    out["target_top1_by_viewpoint"] = {
+        v: {
+            "hands": len(seen),
+            "by_3d_angle": round(float(np.mean([r["angle_top1"] for r in seen])), 3),
+            "mmitf_2d": round(float(np.mean([r["mmitf_top1"] for r in seen])), 3),
+        }
+        for v in ("across", "beside")
+        if (seen := [r for r in hands if r["viewpoint"] == v])
+    }
     tables = {r["id"]: r["table"] for r in hands}.values()
     fitted = [t for t in tables if t["fitted"]]
     out["table"] = {
@@ -213,6 +222,12 @@ def table(report: dict[str, Any]) -> str:
                      f"(no reading {o['no_reading']} of {o['n'] + o['no_reading']})")  # fmt: skip
         t = r["target_top1"]
         lines.append(f"  target top-1: by 3D angle {t['by_3d_angle']}, MM-ITF 2D {t['mmitf_2d']}")
+        for k, t in r["target_top1_by_viewpoint"].items():
+            lines.append(f"    {k:10} by 3D angle {t['by_3d_angle']}, MM-ITF 2D {t['mmitf_2d']}  "
+                         f"(n {t['hands']})")  # fmt: skip
+        for k, s in r["place_cm_by_viewpoint"].items():
+            lines.append(f"  pointed place {k:7} median {s['median']}  p90 {s['p90']}  "
+                         f"(n {s['n']})")  # fmt: skip
         tb = r["table"]
         lines.append(f"  table: fitted {tb['fitted']} of {tb['frames']}, normal median "
                      f"{tb['normal_deg']['median']} deg, offset median {tb['offset_cm']['median']} "

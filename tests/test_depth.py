@@ -290,3 +290,20 @@ def test_a_hand_placed_by_depth_and_shape_gives_the_finger_line() -> None:
     assert np.linalg.norm(hand.points[8] - truth[8]) < 0.01
     # neither depth nor shape: nothing to place
     assert place(px, CAM, None, None) is None
+
+
+def test_a_flat_objects_centre_stays_above_the_table_it_lies_on() -> None:
+    from app.depth.targets import positions
+
+    normal = rotation("x", 35) @ np.array([0.0, -1.0, 0.0])
+    m = plane_depth(normal, 0.5)
+    top = plane_depth(normal, 0.49)  # a plate 1 cm thick lying on the table
+    m[260:300, 270:370] = top[260:300, 270:370]
+    box, centre = (270.0, 260.0, 370.0, 300.0), [[320.0, 280.0]]
+    table = fit_table(DepthMap(m), CAM, [box])
+    assert table is not None
+    (free,) = positions([box], centre, CAM, DepthMap(m))
+    (held,) = positions([box], centre, CAM, DepthMap(m), table)
+    assert free is not None and held is not None
+    assert float(table.normal @ free + table.offset) < 0  # pushed back by its width: under it
+    assert float(table.normal @ held + table.offset) == pytest.approx(0.005, abs=1e-3)

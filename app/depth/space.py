@@ -133,9 +133,10 @@ def locate(
     intr = camera.intrinsics
     objects, hands = answer["objects"], answer["hands"]
     boxes: list[Box | None] = [None if o["box"] is None else tuple(o["box"]) for o in objects]
+    table, table_reason = _table(camera, depth, hands, boxes)
     centres: list[Array | None] = [None] * len(objects)
     if depth is not None and objects:
-        centres = positions(boxes, [o["centroid"] for o in objects], intr, depth)
+        centres = positions(boxes, [o["centroid"] for o in objects], intr, depth, table)
     sources: list[str | None] = ["depth" if c is not None else None for c in centres]
     for i, given in enumerate(client_positions):
         if given is not None:
@@ -143,7 +144,6 @@ def locate(
     for o, c, src in zip(objects, centres, sources, strict=True):
         o["position"] = None if c is None else camera.point_out(c)
         o["position_source"] = src
-    table, table_reason = _table(camera, depth, hands, boxes)
     for hand, shape in zip(hands, shapes, strict=True):
         hand["space"] = _hand(hand, shape, camera, depth, table, table_reason, centres)
     answer["space"] = {

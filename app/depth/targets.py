@@ -5,7 +5,9 @@ The depth inside a box is the object's visible surface and, beside it, the table
 behind: the nearest supported cluster of readings in the box's inner half
 (:meth:`app.depth.depthmap.DepthMap.at` over a window that size) is the object's own surface,
 and its centre lies behind that by half the object's size across the view (a box seen as wide
-as it is deep), along the ray through the box's centre.
+as it is deep), along the ray through the box's centre. Where the table is known the centre is
+kept at least halfway up from the table to that surface: an object flatter than it is wide (a
+marker, a plate) seen from above would otherwise be put below the table.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import numpy.typing as npt
 
 from app.depth.camera import Intrinsics
 from app.depth.depthmap import DepthMap
+from app.depth.table import Plane
 
 Array = npt.NDArray[np.float64]
 Box = tuple[float, float, float, float]
@@ -28,6 +31,7 @@ def positions(
     centroids: npt.ArrayLike,
     intrinsics: Intrinsics,
     depth: DepthMap,
+    table: Plane | None = None,
 ) -> list[Array | None]:
     """Each object's centre in the camera frame, or None where its box has no reading (a dark
     or shiny object, a hole). Objects without a box are read around their centroid in a window
@@ -49,5 +53,12 @@ def positions(
             continue
         surface = float(z[0])
         across = width_px * surface / intrinsics.fx  # the object's size across the view, m
-        out.append(intrinsics.unproject(centre[None], [surface + across / 2])[0])
+        point = intrinsics.unproject(centre[None], [surface + across / 2])[0]
+        if table is not None:  # no lower than halfway up to the surface seen
+            seen = intrinsics.unproject(centre[None], [surface])[0]
+            low = 0.5 * float(table.normal @ seen + table.offset)
+            height = float(table.normal @ point + table.offset)
+            if height < low:
+                point = point + (low - height) * table.normal
+        out.append(point)
     return out
