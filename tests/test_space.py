@@ -289,3 +289,34 @@ def test_the_image_model_takes_depth_as_metres_or_a_png(client, frame, depth: st
     r = client.post("/v2/models/mmitf3-gated-image/infer", content=body,
                     headers={"Inference-Header-Content-Length": str(json_size)})  # fmt: skip
     assert r.status_code == want[0] and want[1] in r.json()["error"], r.text  # the protocol's
+
+
+def test_the_image_model_takes_objects_by_their_positions_alone(client, frame) -> None:  # type: ignore[no-untyped-def]
+    """V2's ``positions`` without pixels: each object is where the camera projects it."""
+    import tritonclient.http as thttp
+
+    first = client.post("/predict", files={
+        "image": ("f.png", frame["image"], "image/png"),
+        "objects": ("o.json", frame["objects"], "application/json"),
+        "camera": ("c.json", frame["camera"], "application/json"),
+        "depth": ("d.png", frame["depth"], "image/png")}).json()  # fmt: skip
+    at = np.array([o["position"] for o in first["objects"]], np.float32)
+    inputs = [i for i in _v2_inputs(frame, "depth_png") if i.name() != "boxes"]
+    where = thttp.InferInput("positions", list(at.shape), "FP32")
+    where.set_data_from_numpy(at, binary_data=True)
+    body, json_size = thttp.InferenceServerClient.generate_request_body([*inputs, where])
+    r = client.post("/v2/models/mmitf3-gated-image/infer", content=body,
+                    headers={"Inference-Header-Content-Length": str(json_size)})  # fmt: skip
+    assert r.status_code == 200, r.text
+    size = r.headers.get("Inference-Header-Content-Length")
+    result = thttp.InferenceServerClient.parse_response_body(
+        r.content, header_length=None if size is None else int(size)
+    )
+    answer = json.loads(result.as_numpy("answer")[0])
+    assert [o["position_source"] for o in answer["objects"]] == ["client"] * len(at)
+    for given, out in zip(first["objects"], answer["objects"], strict=True):
+        x0, y0, x1, y1 = given["box"]  # each projected into its own box
+        assert x0 <= out["centroid"][0] <= x1 and y0 <= out["centroid"][1] <= y1
+    red = next(o["index"] for o in first["objects"] if o["label"] == "red")
+    assert answer["hands"][0]["target"]["index"] == red  # V2 objects have no labels
+    np.testing.assert_allclose(result.as_numpy("positions"), at, atol=1e-4)
