@@ -131,17 +131,19 @@ def _add_sim_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--shape-sources", choices=["all", "kinivi"], default="all",
                    help="real shapes of all 31 recorders (default), or of kinivi's keypoint.csv "
                         "alone, as generator 3 drew them")  # fmt: skip
+    p.add_argument("--generator", type=int, choices=[3, 4], default=4,
+                   help="4 (default): every recorder's shapes, cameras beside the person, bent "
+                        "fingers, the index out with others; 3: the shipped transformers' data "
+                        "(kinivi's shapes alone, none of those)")  # fmt: skip
     p.add_argument("--leave-out-recorders", nargs="*", default=[], metavar="RECORDER",
                    help="draw no real shape of these recorders (a fold's data)")  # fmt: skip
 
 
-def _simulate(
-    args: argparse.Namespace,
-) -> tuple[SimConfig, list[SimulatedScene], list[Sample], Split]:
+def sim_config(args: argparse.Namespace) -> SimConfig:
+    """The simulator's config ``mmitf data`` (and ``synth``) draws with."""
     from dataclasses import replace
 
-    from model_export.shapes import HandShapes
-    from model_export.synth import SimConfig, generate
+    from model_export.synth import SimConfig
 
     cfg = SimConfig(
         n_scenes=args.scenes,
@@ -155,6 +157,21 @@ def _simulate(
         raised=args.raised,
         shape_sources=args.shape_sources,
     )
+    if args.generator == 3:  # what generator 4 added, off (SimConfig.from_json's legacy values)
+        cfg = replace(cfg, shape_sources="kinivi", side_cameras=0.0, bent_fingers=0.0,
+                      index_out=0.0)  # fmt: skip
+    return cfg
+
+
+def _simulate(
+    args: argparse.Namespace,
+) -> tuple[SimConfig, list[SimulatedScene], list[Sample], Split]:
+    from dataclasses import replace
+
+    from model_export.shapes import HandShapes
+    from model_export.synth import generate
+
+    cfg = sim_config(args)
     shapes = None
     if cfg.real_shapes > 0:
         shapes = HandShapes.load(args.hand_shapes or _default_hand_shapes(), cfg.shape_sources)

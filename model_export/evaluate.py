@@ -394,6 +394,7 @@ SHAPE_GROUPS: dict[str, tuple[str, ...]] = {
     "pointing": ("pointing",),
     "index_with_others": ("index_with_others",),
     "towards_camera": ("towards_camera",),
+    "foreshortened": ("pointing+foreshortened",),
     # pointing rows whose index finger does not reach out (HandShapes.clean): in no other group
     "unclean": ("unclean",),
     **{f"line_{line}": (f"line_{line}",) for line in ("dip", "pip", "mcp", "wrist", "off")},
@@ -489,11 +490,21 @@ def recorder_fold_check(
         idx = np.flatnonzero(fold == k)
         for i, sc in zip(idx, scorer(items.take(idx)), strict=True):
             scores[i] = sc
-    right = decide(scores, items.num_objects) == items.target
+    answered = decide(scores, items.num_objects)
+    right = answered == items.target
     keep = np.ones(len(items), dtype=bool)
+    missed = (
+        ~right
+        & (items.target < items.num_objects)
+        & np.array(["pointing" in ts and "unclean" not in ts for ts in tags], dtype=bool)
+    )  # a clean pointing hand answered wrong: "not pointing", or another object
     return {
         "folds": [sorted(r) for r, _ in fold_scorers],
         "cases": len(cases),
+        "pointing_misses": {
+            "not_pointing": int((missed & (answered == items.num_objects)).sum()),
+            "another_object": int((missed & (answered != items.num_objects)).sum()),
+        },
         "rates": _rates(tags, right, keep, SHAPE_GROUPS),
         "recorders": recorder_table(tags, right, keep),
         "items": items,

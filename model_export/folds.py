@@ -92,7 +92,7 @@ def fold_models(
     models = []
     for k, fold in enumerate(folds):
         if seen & set(fold):
-            key = _key(checkpoint, sorted(seen - set(fold)), train_cfg)
+            key = _key(checkpoint, sorted(seen - set(fold)), train_cfg, ds.meta.get("config"))
             kept = None if cache is None else Path(cache) / f"transformer-{key}.pt"
             if kept is not None and kept.is_file():
                 transformer = load_checkpoint(kept)[1]
@@ -145,12 +145,16 @@ def _retrained(
     return train_mmitf(train, val, model_cfg, train_cfg, progress=progress)
 
 
-def _key(checkpoint: Path, recorders: Sequence[str], train_cfg: Any) -> str:
-    """What a fold's transformer is trained from, as a short hash."""
+def _key(
+    checkpoint: Path, recorders: Sequence[str], train_cfg: Any, data_config: Any = None
+) -> str:
+    """What a fold's transformer is trained from (the checkpoint, the recorders, the budget and
+    the dataset it is drawn again from), as a short hash."""
     import hashlib
     import json
 
     from app.inference.engine import sha256
 
-    text = json.dumps([sha256(checkpoint), list(recorders), train_cfg.to_dict()], sort_keys=True)
+    text = json.dumps([sha256(checkpoint), list(recorders), train_cfg.to_dict(), data_config],
+                      sort_keys=True)  # fmt: skip
     return hashlib.sha256(text.encode()).hexdigest()[:12]

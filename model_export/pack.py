@@ -338,6 +338,7 @@ SHAPE_ROWS = (
     ("pointing", "pointing -> the target"),
     ("points_down", "… finger down the image"), ("points_left", "… to the left"),
     ("points_right", "… to the right"), ("towards_camera", "… at the webcam (foreshortened)"),
+    ("foreshortened", "… its tip within a palm of the wrist on the image (any class)"),
     ("not_pointing", "not pointing -> 'not pointing'"),
     ("line_dip", "… an object on the DIP -> TIP line"), ("line_pip", "… on PIP -> TIP"),
     ("line_mcp", "… on MCP -> TIP"), ("line_wrist", "… on wrist -> TIP"),
@@ -384,6 +385,10 @@ def _shape_lines(report: dict[str, Any], cols: Sequence[str]) -> list[str]:
         for row in fold["recorders"]:
             cells = [_rate(row[g]) if row.get(g) else "–" for g in ("pointing", "not_pointing")]
             lines.append(f"| {row['recorder']} | " + " | ".join(cells) + " |")
+        if (misses := fold.get("pointing_misses")) is not None:
+            lines += ["", f"Its pointing hands answered wrong: {misses['not_pointing']} as "
+                      f"\"not pointing\" (the head), {misses['another_object']} with another "
+                      "object (the transformer's ranking)."]  # fmt: skip
     return lines
 
 

@@ -224,6 +224,8 @@ def shape_case(
         all_tags = ["real_shape_check", f"family_{family}", *tags,
                     "pointing" if pointing else "resting",
                     f"points_{direction_name(finger)}" if pointing else f"line_{line}"]  # fmt: skip
+        if pointing and np.linalg.norm(lm[INDEX_TIP] - lm[WRIST]) < FORESHORTENED * hand_palm:
+            all_tags.append("foreshortened")
         kind = "point" if pointing else family
         return _sample(case_id, lm, centres, target, size, geo, kind, f"real:{case_id}",
                        all_tags)  # fmt: skip
@@ -231,6 +233,9 @@ def shape_case(
 
 
 NOT_POINTING_LINES = ("dip", "pip", "mcp", "wrist", "off")
+# a pointing case is "foreshortened" when, on the image, its index tip lies nearer the wrist than
+# this many palms (wrist to middle MCP): the finger points at or away from the camera
+FORESHORTENED = 1.0
 
 
 def shape_cases(

@@ -249,3 +249,26 @@ def test_evaluate_depth_writes_its_report(tmp_path, capsys) -> None:
 def test_evaluate_without_data_says_what_to_pass(capsys) -> None:
     with pytest.raises(SystemExit, match="--data is required"):
         main(["evaluate"])
+
+
+def test_data_generator_3_is_the_shipped_transformers_data() -> None:
+    """docs/model.md's data command draws what the shipped default's manifest says its data was
+    (generator 4 added cameras beside the person, bent fingers and index-out negatives, which
+    ``--shape-sources kinivi`` alone keeps)."""
+    import re
+
+    from mmitf_cli.main import build_parser
+    from mmitf_cli.training import sim_config
+    from model_export.synth import SimConfig
+
+    manifest = json.loads((ROOT / "weights" / "manifest.json").read_text())
+    entry = manifest["files"][f"{manifest['default']}.onnx"]
+    shipped = SimConfig.from_json(entry["training"]["data_config"])
+    doc = (ROOT / "docs" / "model.md").read_text()
+    command = re.search(r"^mmitf data (data/synth [^#\n]*)", doc, re.M)
+    assert command is not None, "docs/model.md's data command"
+    args = build_parser().parse_args(["data", *command[1].split()])
+    assert sim_config(args) == shipped
+    four = build_parser().parse_args(["data", "out", "--extra-train-scenes", "270",
+                                      "--shape-sources", "kinivi"])  # fmt: skip
+    assert sim_config(four) != shipped  # the flag alone draws generator 4's cameras and hands

@@ -74,6 +74,28 @@ def test_a_shape_case_puts_an_object_on_the_asked_line(kind: str, line: str) -> 
         assert ("pointing" in tags) == pointing and ("resting" in tags) != pointing
 
 
+def test_a_pointing_case_whose_tip_stays_near_the_wrist_is_foreshortened() -> None:
+    """The tag the real-shape tables' "foreshortened" row counts: the index tip within a palm of
+    the wrist on the image (the finger at or away from the camera)."""
+    from app.features import WRIST
+    from model_export.realchecks import FORESHORTENED, MIDDLE_MCP
+
+    row = row_of("point", 0)
+    short = row.copy()
+    # the finger end-on, its tip over the palm: PIP, DIP and tip between the MCP and the palm's
+    # middle, as a finger pointing at the camera from a hand held low shows on the image
+    middle = (row[0] + row[9]) / 2
+    short[6:9] = row[5] + (middle - row[5]) * np.array([[0.4], [0.6], [0.8]])
+    for shape, want in ((row, False), (short, True)):
+        case = shape_case("c", shape, True, "point", "mcp", np.random.default_rng(1))
+        assert case is not None
+        lm = case.hands[0].landmarks
+        reach = np.linalg.norm(lm[INDEX_TIP] - lm[WRIST]) / np.linalg.norm(
+            lm[MIDDLE_MCP] - lm[WRIST]
+        )
+        assert (reach < FORESHORTENED) == want == ("foreshortened" in case.hands[0].tags)
+
+
 @pytest.mark.slow
 def test_shape_cases_are_every_clean_row_of_the_asked_recorders(hand_shapes) -> None:
     recorders = ["Djerry11/NeuroRaceML", "huyg1108/hand-gesture-recognition-mediapipe-for-car"]
