@@ -334,6 +334,18 @@ class StreamInfo(BaseModel):
     )
 
 
+class SpaceInfo(BaseModel):
+    """What answers in metres take and give (``docs/depth.md``)."""
+
+    lines: list[Line] = Field(description="the finger lines a ray may run along (camera.line)")
+    default_line: Line
+    depth_range_m: tuple[float, float] = Field(description="readings outside are no reading")
+    focal_share: tuple[float, float] = Field(
+        description="fx and fy must lie between these times the frame's longer side"
+    )
+    ray_error_deg: float = Field(description="the ray's error a pointed place's spread is for")
+
+
 class ProvidersInfo(BaseModel):
     requested: list[str] = Field(description="MMITF_EXECUTION_PROVIDERS")
     available: list[str] = Field(description="those the installed onnxruntime has")
@@ -350,6 +362,7 @@ class InfoResponse(BaseModel):
     limits: LimitsInfo
     batching: BatchingInfo
     stream: StreamInfo
+    space: SpaceInfo
     execution_providers: ProvidersInfo
 
 

@@ -37,6 +37,9 @@ def test_health_ready_info_and_metrics(client) -> None:  # type: ignore[no-untyp
     assert "hand" in served["inputs"] and info["models"]["mmitf3"]["calibration"]["hands"] > 0
     assert info["limits"]["max_objects"] == 63 and info["objects"]["detector"] is None
     assert info["stream"] == {"max_streams": 16, "tracking": True, "backlog": 3, "palm_every": 3}
+    assert info["space"] == {"lines": ["index_line", "index_mcp_tip", "index_pip_tip"],
+                             "default_line": "index_line", "depth_range_m": [0.1, 10.0],
+                             "focal_share": [0.05, 50.0], "ray_error_deg": 5.0}  # fmt: skip
     assert info["batching"]["max_image_queue"] == 64
     client.post("/predict", json=body())
     text = client.get("/metrics").text

@@ -31,7 +31,10 @@ def test_info_describes_the_settings_a_client_meets() -> None:
     schemas = spec["components"]["schemas"]
     assert set(schemas["InfoResponse"]["properties"]) == {
         "status", "default_model", "models", "hands", "objects", "limits", "batching", "stream",
-        "execution_providers",
+        "space", "execution_providers",
+    }  # fmt: skip
+    assert set(schemas["SpaceInfo"]["properties"]) == {
+        "lines", "default_line", "depth_range_m", "focal_share", "ray_error_deg"
     }  # fmt: skip
     assert set(schemas["ProvidersInfo"]["properties"]) == {"requested", "available"}
     assert set(schemas["StreamInfo"]["properties"]) == {

@@ -4,6 +4,10 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Response
 
+from app.depth.camera import FOCAL_SHARE
+from app.depth.depthmap import MAX_M, MIN_M
+from app.depth.ray import DEFAULT_LINE, LINES
+from app.depth.space import RAY_ERROR_DEG
 from app.http.deps import StateDep
 from app.schemas import (
     BatchingInfo,
@@ -13,6 +17,7 @@ from app.schemas import (
     ObjectsInfo,
     ProvidersInfo,
     ServedModel,
+    SpaceInfo,
     StreamInfo,
 )
 from app.state import ServiceState
@@ -102,5 +107,12 @@ async def info(state: StateDep) -> InfoResponse:
             tracking=s.stream_tracking,
             backlog=s.stream_backlog,
             palm_every=s.stream_palm_every,
+        ),
+        space=SpaceInfo(
+            lines=list(LINES),
+            default_line=DEFAULT_LINE,
+            depth_range_m=(MIN_M, MAX_M),
+            focal_share=FOCAL_SHARE,
+            ray_error_deg=RAY_ERROR_DEG,
         ),
     )
