@@ -11,7 +11,7 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
-from app.inference import batcher as batcher_module
+from app.inference import forming
 from app.inference.batcher import Batcher
 from app.inference.queue_contract import Draining, Expired, QueueFull
 from app.inference.worker import Worker
@@ -241,7 +241,7 @@ def test_under_load_each_turn_of_the_wait_lets_a_transports_thread_hand_in_the_n
         yielded.release()
         assert handed.acquire(timeout=5)
 
-    monkeypatch.setattr(batcher_module, "_yield_core", yield_core)
+    monkeypatch.setattr(forming, "_yield_core", yield_core)
 
     async def main() -> None:
         rec = Recorder()

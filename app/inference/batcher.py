@@ -29,7 +29,8 @@ queue"):
   left with :class:`Draining`.
 
 The submitting side is synchronous (``put_nowait`` plus an event), as in Ray Serve's batching; the
-wait timer starts at a batch's first item. Batches run on a :class:`~app.inference.worker.Worker`, a
+wait timer starts at a batch's first item; how a batch forms is :mod:`app.inference.forming`.
+Batches run on a :class:`~app.inference.worker.Worker`, a
 thread of its own (shared by several queues when they should not run at once).
 """
 
@@ -38,13 +39,12 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import functools
-import os
 import time
-from collections import deque
 from collections.abc import Callable, Sequence
 from typing import Any, Generic, TypeVar
 
 from app.inference.entries import Entry, deliver, expire, fail, prune, timed
+from app.inference.forming import Pending
 from app.inference.queue_contract import (
     BatcherError,
     BatchObserver,
@@ -59,10 +59,6 @@ from app.inference.worker import UnitCost, Worker
 
 T = TypeVar("T")
 R = TypeVar("R")
-EMPTY_TURNS = 12  # loop turns in a row without a new request that end a batch's wait for more
-# each such turn is the process's too: the thread yields the core, so that a transport's own
-# threads (grpc.aio's poller, which brings its next call) run where they share one with the loop
-_yield_core = getattr(os, "sched_yield", lambda: None)
 
 
 class Batcher(Generic[T, R]):
@@ -93,8 +89,7 @@ class Batcher(Generic[T, R]):
         self._worker = worker or Worker("batcher")
         self._own_worker = worker is None
         self._observer: BatchObserver = observer or _NoObserver()
-        self._queue: deque[Entry[T, R]] = deque()
-        self._units = 0
+        self._pending: Pending[T, R] = Pending(self._observer)
         self._wake = asyncio.Event()
         self._task: asyncio.Task[None] | None = None
         self._accepting = False
@@ -112,7 +107,7 @@ class Batcher(Generic[T, R]):
 
     @property
     def queued_units(self) -> int:
-        return self._units
+        return self._pending.units
 
     @property
     def busy(self) -> bool:
@@ -138,9 +133,9 @@ class Batcher(Generic[T, R]):
         loop's lag (a request waits that long before its handler even runs), and, beyond what
         the next batch takes, the units ahead (and the batch in flight) times the measured
         cost per unit. An idle queue expects no wait: it runs what comes at once."""
-        if not self._queue and not self._inflight:
+        if not self._pending and not self._inflight:
             return 0.0
-        ahead = self._units + units
+        ahead = self._pending.units + units
         queued = 0.0 if ahead <= self.max_batch_size else (
             ahead + self._inflight_units) * self._cost.seconds  # fmt: skip
         return self._worker.lag_s + queued
@@ -153,8 +148,8 @@ class Batcher(Generic[T, R]):
             raise Draining("the service is shutting down" if self._task else "not started")
         if self.stalled:
             raise Stalled(f"a batch has run for {self.running_for_s:.1f} s, over {self.stall_s} s")
-        if self._units + units > self.max_queue:
-            raise QueueFull(f"the queue holds {self._units} of {self.max_queue}")
+        if self._pending.units + units > self.max_queue:
+            raise QueueFull(f"the queue holds {self._pending.units} of {self.max_queue}")
         if deadline is not None and deadline <= time.monotonic():
             raise Expired("the request's deadline had passed when it arrived")
 
@@ -173,7 +168,7 @@ class Batcher(Generic[T, R]):
         wait = self.expected_wait_s(units)
         if wait > budget:
             raise Overloaded(
-                f"the expected wait is {wait * 1e3:.0f} ms ({self._units} units queued at "
+                f"the expected wait is {wait * 1e3:.0f} ms ({self._pending.units} units queued at "
                 f"{self._cost.seconds * 1e3:.2f} ms each, the event loop "
                 f"{self._worker.lag_s * 1e3:.0f} ms behind), over the {budget * 1e3:.0f} ms "
                 "this request may wait",
@@ -219,11 +214,9 @@ class Batcher(Generic[T, R]):
                 max(0.0, deadline - time.monotonic()), expire, entry, self._observer
             )
         future.add_done_callback(functools.partial(self._settled_early, entry))
-        self._queue.append(entry)
-        self._units += units
+        self._pending.append(entry)
         if self._inflight:  # arriving while a batch runs: the sign of load
             self._arrived_while_running += 1
-        self._observer.queue_depth(self._units)
         self._wake.set()
         return future
 
@@ -236,7 +229,7 @@ class Batcher(Generic[T, R]):
 
     async def _loop(self) -> None:
         while True:
-            if not self._queue:
+            if not self._pending:
                 if not self._accepting:
                     return
                 self._cost.idle()
@@ -244,7 +237,7 @@ class Batcher(Generic[T, R]):
                 await self._wake.wait()
                 continue
             under_load = self._arrived_while_running > 0
-            batch = self._take()
+            batch = self._pending.take(self.max_batch_size)
             if (
                 batch
                 and self.max_wait_s > 0
@@ -252,7 +245,10 @@ class Batcher(Generic[T, R]):
                 and self._accepting
                 and sum(e.units for e in batch) < self.max_batch_size
             ):
-                batch += await self._wait_for_more(batch)
+                until = batch[0].enqueued + self.max_wait_s
+                batch += await self._pending.take_more(
+                    batch, self.max_batch_size, until, lambda: self._accepting
+                )
             batch = prune(batch, self._observer)
             if not batch:
                 continue
@@ -279,7 +275,7 @@ class Batcher(Generic[T, R]):
             self._inflight, self._inflight_units = [], 0
             ended = time.monotonic()
             self._observer.batch(len(batch), units, waits, ran[0], [e.origin for e in batch])
-            self._cost.ended(started, ended, units, more=bool(self._queue))
+            self._cost.ended(started, ended, units, more=bool(self._pending))
 
     def _settled_early(self, entry: Entry[T, R], _future: asyncio.Future[R]) -> None:
         """Every entry's future, when done: its deadline timer cancelled; one answered while it
@@ -287,10 +283,7 @@ class Batcher(Generic[T, R]):
         units ahead of a new request, and the depth metric, are what will run."""
         if entry.timer is not None:
             entry.timer.cancel()
-        if entry.queued:
-            entry.queued = False
-            self._units -= entry.units
-            self._observer.queue_depth(self._units)
+        self._pending.left(entry)
 
     def _done(self, batch: Sequence[Entry[T, R]], outcome: Any, ok: bool) -> None:
         """A batch's outcome: counted, then delivered to its callers."""
@@ -298,59 +291,8 @@ class Batcher(Generic[T, R]):
         self.failures_in_row = 0 if whole else self.failures_in_row + 1
         deliver(batch, outcome, ok)
 
-    def _dequeued(self, e: Entry[T, R]) -> None:
-        if e.queued:
-            e.queued = False
-            self._units -= e.units
-
-    def _take(self) -> list[Entry[T, R]]:
-        """Entries from the head of the queue, whole, up to ``max_batch_size`` units (a single
-        entry larger than that forms a batch of its own)."""
-        batch: list[Entry[T, R]] = []
-        units = 0
-        while self._queue:
-            e = self._queue[0]
-            if batch and units + e.units > self.max_batch_size:
-                break
-            self._queue.popleft()
-            self._dequeued(e)
-            batch.append(e)
-            units += e.units
-        self._observer.queue_depth(self._units)
-        return batch
-
-    async def _wait_for_more(self, batch: list[Entry[T, R]]) -> list[Entry[T, R]]:
-        """Under load, what else joins ``batch``: the queue is given loop turns while requests
-        keep arriving, each turn yielding the core (grpc.aio's poller thread, which hands the
-        loop one call at a time, brings the next), until ``EMPTY_TURNS`` turns in a row bring
-        none, the batch is full, or ``max_wait_ms`` has passed since its first request came."""
-        until = batch[0].enqueued + self.max_wait_s
-        more: list[Entry[T, R]] = []
-        units = sum(e.units for e in batch)
-        empty = 0
-        while units < self.max_batch_size and self._accepting and time.monotonic() < until:
-            if not self._queue:
-                if empty >= EMPTY_TURNS:
-                    break
-                _yield_core()
-                await asyncio.sleep(0)
-                empty += 1
-                continue
-            if units + self._queue[0].units > self.max_batch_size:
-                break
-            e = self._queue.popleft()
-            self._dequeued(e)
-            units += e.units
-            more.append(e)
-            empty = 0
-        self._observer.queue_depth(self._units)
-        return more
-
     def _fail_all(self, exc: BatcherError) -> None:
         """Every entry still running or queued fails with ``exc`` (the drain ran out of time)."""
         fail(self._inflight, exc)
-        fail(self._queue, exc)
         self._inflight, self._inflight_units = [], 0
-        self._queue.clear()
-        self._units = 0
-        self._observer.queue_depth(0)
+        self._pending.fail(exc)
