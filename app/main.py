@@ -181,7 +181,7 @@ def _document_request_bodies(app: FastAPI) -> None:
     put the JSON bodies' schemas, which their openapi_extra refer to, among the components
     (with the models they refer to); and the optional API keys' schemes."""
     from app.http.v2 import V2InferRequest
-    from app.schemas import PredictRequest
+    from app.schemas.requests import PredictRequest
 
     build = app.openapi
 

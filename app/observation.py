@@ -18,7 +18,7 @@ from pydantic import TypeAdapter, ValidationError
 from app.depth.space import object_pixel
 from app.errors import InvalidInput, _describe
 from app.features import NUM_LANDMARKS, FeatureError, check_coordinates
-from app.schemas import CameraIn, HandIn, ObjectIn, PredictRequest
+from app.schemas.requests import CameraIn, HandIn, ObjectIn, PredictRequest
 from app.settings import Settings
 
 if TYPE_CHECKING:

@@ -24,7 +24,7 @@ from app.inference.engine import LoadedModel
 from app.observation import camera_in, objects_in
 from app.observation import keypoints_request as checked_keypoints
 from app.pipeline import ImageRequest, Pipeline
-from app.schemas import CameraIn, ObjectIn, PredictRequest
+from app.schemas.requests import CameraIn, ObjectIn, PredictRequest
 from app.state import ServiceState
 
 SERVER_NAME = "mmitf"

@@ -33,7 +33,7 @@ from app.observation import (
     objects_from_request,
     response,
 )
-from app.schemas import CameraIn, ObjectIn, PredictRequest
+from app.schemas.requests import CameraIn, ObjectIn, PredictRequest
 from app.settings import Settings
 from app.vision import decode as imaging
 from app.vision.detection_cache import SceneCache, SceneDetections

@@ -85,7 +85,7 @@ def fastapi_overheads() -> dict[str, dict[str, float]]:
     from types import SimpleNamespace
 
     from app.http.requests import query
-    from app.schemas import PredictParams
+    from app.schemas.requests import PredictParams
 
     no_params = PredictParams()
     app = FastAPI()
@@ -196,7 +196,7 @@ def keypoints_request_parts() -> dict[str, float]:
         objects_from_request,
         response,
     )
-    from app.schemas import PredictRequest
+    from app.schemas.requests import PredictRequest
     from app.settings import Settings
     from bench.peers import body_1280x720
 

@@ -152,7 +152,7 @@ def cmd_predict(args: argparse.Namespace) -> int:
     from app.inference.predictor import Predictor
     from app.main import load_object_finder
     from app.pipeline import ImageRequest, Pipeline
-    from app.schemas import ObjectIn
+    from app.schemas.requests import ObjectIn
     from app.vision.object_finder import ObjectFinder
     from app.vision.objects import DetectorError
 

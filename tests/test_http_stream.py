@@ -9,7 +9,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from app.main import create_app
-from app.schemas import PredictResponse
+from app.schemas.answers import PredictResponse
 from app.settings import Settings
 
 from .helpers import TABLETOP, WEIGHTS, body, need

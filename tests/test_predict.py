@@ -14,7 +14,7 @@ from fastapi.testclient import TestClient
 
 from app.http.predict import FORM_FIELDS
 from app.main import create_app
-from app.schemas import PredictResponse
+from app.schemas.answers import PredictResponse
 from app.settings import Settings
 
 from .helpers import (
@@ -564,7 +564,7 @@ def test_the_queries_pattern_is_exactly_what_the_route_accepts(raw: str) -> None
 
     from app.errors import InvalidInput
     from app.http.predict import _queries
-    from app.schemas import QUERIES_PATTERN
+    from app.schemas.requests import QUERIES_PATTERN
 
     by_pattern = re.fullmatch(QUERIES_PATTERN, raw) is not None
     try:

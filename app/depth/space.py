@@ -25,7 +25,7 @@ from app.depth.ray import Line, Ray, ray
 from app.depth.table import Plane, fit_table, hit, plane_from
 from app.depth.targets import positions
 from app.errors import InvalidInput
-from app.schemas import CameraIn
+from app.schemas.requests import CameraIn
 
 Array = npt.NDArray[np.float64]
 RAY_ERROR_DEG = 5.0  # the ray's angular error the place's spread is given for (docs/depth.md)

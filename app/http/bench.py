@@ -25,7 +25,7 @@ from app.observation import (
     objects_from_request,
     response,
 )
-from app.schemas import PredictRequest
+from app.schemas.requests import PredictRequest
 from app.state import ServiceState
 
 router = APIRouter(include_in_schema=False)

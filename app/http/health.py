@@ -9,7 +9,7 @@ from app.depth.depthmap import MAX_M, MIN_M
 from app.depth.ray import DEFAULT_LINE, LINES
 from app.depth.space import RAY_ERROR_DEG
 from app.http.deps import StateDep
-from app.schemas import (
+from app.schemas.info import (
     BatchingInfo,
     HandsInfo,
     InfoResponse,

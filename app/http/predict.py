@@ -36,15 +36,14 @@ from app.http.requests import (
 from app.inference.engine import ModelName
 from app.observation import camera_in, keypoints_request, objects_in
 from app.pipeline import ImageRequest
-from app.schemas import (
+from app.schemas.answers import ErrorResponse, PredictResponse
+from app.schemas.requests import (
     MAX_QUERIES,
     MAX_QUERY_CHARS,
     CameraIn,
-    ErrorResponse,
     ObjectIn,
     PredictParams,
     PredictRequest,
-    PredictResponse,
 )
 
 router = APIRouter(tags=["predict"], route_class=ServiceRoute)

@@ -18,7 +18,7 @@ import orjson
 from app.errors import InvalidInput
 from app.events import EventSettings
 from app.observation import camera_in, objects_from_request, objects_in
-from app.schemas import CameraIn, ObjectIn
+from app.schemas.requests import CameraIn, ObjectIn
 from app.settings import Settings
 
 EVENT_KEYS = frozenset(f.name for f in fields(EventSettings))

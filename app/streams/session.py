@@ -36,7 +36,7 @@ from app.errors import ServiceError, TooManyRequests, Unavailable, internal
 from app.events import EventTracker
 from app.hands.tracking import HandTrack
 from app.pipeline import ImageRequest, Pipeline
-from app.schemas import CameraIn, ObjectIn, PredictRequest
+from app.schemas.requests import CameraIn, ObjectIn, PredictRequest
 from app.state import ServiceState
 from app.streams.backlog import Backlog
 from app.streams.messages import Config
