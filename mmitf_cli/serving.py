@@ -64,7 +64,7 @@ def register(sub: Any) -> None:
 
 
 def cmd_hands(args: argparse.Namespace) -> int:
-    from app.settings import DEFAULT_WEIGHTS
+    from app.settings.inference import DEFAULT_WEIGHTS
 
     try:
         from model_export.hand_models import ExportError, export

@@ -1,4 +1,4 @@
-"""Write the settings table of docs/operations.md from app/settings.py (tests fail when the two
+"""Write the settings table of docs/operations.md from app/settings/ (tests fail when the two
 differ): the lines between its markers are replaced.
 
 python scripts/dump_settings.py
@@ -14,7 +14,7 @@ sys.path.insert(0, str(ROOT))
 
 from app.settings import settings_table  # noqa: E402
 
-BEGIN = "<!-- the settings: made by scripts/dump_settings.py from app/settings.py -->\n"
+BEGIN = "<!-- the settings: made by scripts/dump_settings.py from app/settings/ -->\n"
 END = "<!-- end of the settings -->\n"
 
 if __name__ == "__main__":

@@ -12,7 +12,7 @@ from .helpers import ROOT
 
 
 def test_the_settings_table_is_made_from_the_settings() -> None:
-    """docs/operations.md's table of settings is the one ``app/settings.py`` gives: every setting,
+    """docs/operations.md's table of settings is the one ``app/settings/`` gives: every setting,
     its default and its description, none dropped and none stale."""
     text = (ROOT / "docs" / "operations.md").read_text()
     begin, end = "<!-- the settings: made by", "<!-- end of the settings -->"

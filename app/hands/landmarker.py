@@ -35,7 +35,7 @@ class HandLandmarker:
         palm_every: int = 1,
         providers: Sequence[str] = (CPU,),
     ) -> None:
-        from app.settings import DEFAULT_WEIGHTS
+        from app.settings.inference import DEFAULT_WEIGHTS
 
         self.models = HandModels(
             folder or DEFAULT_WEIGHTS / "hands",
