@@ -34,7 +34,7 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench import load, write_results  # noqa: E402
+from bench import load, median_s, write_results  # noqa: E402
 from bench.procfs import cpu_s  # noqa: E402
 
 SIZES = ((640, 480), (1280, 720))
@@ -54,25 +54,17 @@ def _depth_for(jpeg: bytes, camera: dict[str, Any]) -> bytes:
     import numpy as np
 
     from app.hands.landmarker import HandLandmarker
+    from model_export.depth_sim import hand_raised, table_image
 
     rgb = cv2.cvtColor(cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR),
                        cv2.COLOR_BGR2RGB)  # fmt: skip
     h, w = rgb.shape[:2]
-    ys, xs = np.mgrid[0:h, 0:w]
-    rays = np.stack([(xs - camera["cx"]) / camera["fx"], (ys - camera["cy"]) / camera["fy"],
-                     np.ones((h, w))], -1)  # fmt: skip
-    m = np.asarray(camera["to_robot"], dtype=np.float64)
-    up = (rays @ m[:3, :3].T)[..., 2]
-    z = np.where(up < -1e-6, -m[2, 3] / np.where(up < -1e-6, up, -1.0), 0.0)
-    z = np.where((z > 0) & (z < 5), z, 0.0)
     with HandLandmarker() as lm:
         hands = lm.detect(rgb)
     if not hands:
         raise RuntimeError(f"no hand found in the {w} x {h} frame")
-    mask = np.zeros((h, w), np.uint8)
-    cv2.fillConvexPoly(mask, cv2.convexHull(hands[0].landmarks.astype(np.int32)), (1,))
-    mask = cv2.dilate(mask, np.ones((9, 9), np.uint8))
-    z = np.where(mask > 0, z - 0.25, z)
+    intrinsics = [camera[k] for k in ("fx", "fy", "cx", "cy")]
+    z = hand_raised(table_image(intrinsics, camera["to_robot"], w, h), hands[0].landmarks, 0.25)
     ok, png = cv2.imencode(".png", np.round(z * 1000).astype(np.uint16))
     assert ok
     return bytes(png)
@@ -115,7 +107,15 @@ def requests() -> dict[str, dict[str, Any]]:
 
 
 def in_process(kinds: dict[str, dict[str, Any]], repeats: int = 30) -> dict[str, Any]:
-    """The depth PNG's read and ``locate`` alone, ms (median of ``repeats``), by kind."""
+    """The depth PNG's read and ``locate`` alone, ms (median of ``repeats``), by frame size."""
+    return {
+        name.replace("keypoints ", "").replace(" depth", ""): _alone(kw, repeats)
+        for name, kw in kinds.items()
+        if name.startswith("keypoints") and name.endswith("depth")
+    }
+
+
+def _alone(kw: dict[str, Any], repeats: int) -> dict[str, Any]:
     import copy
 
     import numpy as np
@@ -123,38 +123,28 @@ def in_process(kinds: dict[str, dict[str, Any]], repeats: int = 30) -> dict[str,
     from app.depth.space import camera_of, locate, read_depth
     from app.observation import camera_in
 
-    out: dict[str, Any] = {}
-    for name, kw in kinds.items():
-        if not name.startswith("keypoints") or not name.endswith("depth"):
-            continue
-        request = json.loads(kw["files"]["keypoints"][1])
-        png = kw["files"]["depth"][1]
-        w, h = request["image"]["width"], request["image"]["height"]
-        cam = camera_of(camera_in(request["camera"]), w, h)
-        reads, locates = [], []
-        depth = read_depth(png, cam)
-        objects = [{"box": o["box"], "centroid": [(o["box"][0] + o["box"][2]) / 2,
-                                                  (o["box"][1] + o["box"][3]) / 2]}
-                   for o in request["objects"]]  # fmt: skip
-        hands = [{"landmarks": hd["landmarks"], "target": None,
-                  "ranking": [{"index": i} for i in range(len(objects))]}
-                 for hd in request["hands"]]  # fmt: skip
-        shapes = [np.asarray(hd["world_landmarks"]) for hd in request["hands"]]
-        for _ in range(repeats):
-            t = time.perf_counter()
-            read_depth(png, cam)
-            reads.append((time.perf_counter() - t) * 1e3)
-            answer = copy.deepcopy({"objects": objects, "hands": hands})
-            t = time.perf_counter()
-            locate(answer, cam, depth, shapes, [None] * len(objects))
-            locates.append((time.perf_counter() - t) * 1e3)
-        out[name.replace("keypoints ", "").replace(" depth", "")] = {
-            "objects": len(objects),
-            "hands": len(hands),
-            "read_depth_ms": round(statistics.median(reads), 2),
-            "locate_ms": round(statistics.median(locates), 2),
-        }
-    return out
+    request = json.loads(kw["files"]["keypoints"][1])
+    png = kw["files"]["depth"][1]
+    w, h = request["image"]["width"], request["image"]["height"]
+    cam = camera_of(camera_in(request["camera"]), w, h)
+    depth = read_depth(png, cam)
+    boxes = [o["box"] for o in request["objects"]]
+    objects = [{"box": b, "centroid": [(b[0] + b[2]) / 2, (b[1] + b[3]) / 2]} for b in boxes]
+    hands = [{"landmarks": hd["landmarks"], "target": None,
+              "ranking": [{"index": i} for i in range(len(objects))]}
+             for hd in request["hands"]]  # fmt: skip
+    shapes = [np.asarray(hd["world_landmarks"]) for hd in request["hands"]]
+
+    def one_locate() -> None:
+        answer = copy.deepcopy({"objects": objects, "hands": hands})
+        locate(answer, cam, depth, shapes, [None] * len(objects))
+
+    return {
+        "objects": len(objects),
+        "hands": len(hands),
+        "read_depth_ms": round(median_s(lambda: read_depth(png, cam), repeats, 0) * 1e3, 2),
+        "locate_ms": round(median_s(one_locate, repeats, 0) * 1e3, 2),
+    }
 
 
 def main() -> None:

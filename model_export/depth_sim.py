@@ -87,6 +87,44 @@ def arm_capsules(shoulder: Array, wrist: Array, upper: float, fore: float) -> li
     return [Capsule(shoulder, elbow, 0.045, PERSON), Capsule(elbow, wrist, 0.035, PERSON)]
 
 
+def plane_image(
+    normal: npt.ArrayLike, offset: float, intrinsics: Sequence[float], width: int, height: int
+) -> npt.NDArray[np.float32]:
+    """The depth (z, metres) a pinhole of ``intrinsics`` (fx, fy, cx, cy) sees of the plane
+    ``normal · X + offset = 0`` (camera frame), 0 where it does not see it."""
+    fx, fy, cx, cy = intrinsics
+    ys, xs = np.mgrid[0:height, 0:width]
+    rays = np.stack([(xs - cx) / fx, (ys - cy) / fy, np.ones((height, width))], -1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = -offset / (rays @ np.asarray(normal, dtype=np.float64))
+    z[(z <= 0) | ~np.isfinite(z)] = 0
+    return z.astype(np.float32)
+
+
+def table_image(
+    intrinsics: Sequence[float], to_robot: npt.ArrayLike, width: int, height: int
+) -> npt.NDArray[np.float32]:
+    """The depth of the robot's z = 0 plane (the table top) through a camera ``to_robot`` (4 × 4,
+    camera → robot) places, as far as 5 m."""
+    m = np.asarray(to_robot, dtype=np.float64)
+    z = plane_image(m[2, :3], float(m[2, 3]), intrinsics, width, height)
+    return np.where(z < 5, z, 0).astype(np.float32)
+
+
+def hand_raised(
+    depth: npt.NDArray[np.float32], landmarks: npt.ArrayLike, by_m: float, grow_px: int = 4
+) -> npt.NDArray[np.float32]:
+    """``depth`` with the hand's outline (its landmarks' hull, grown by ``grow_px``) ``by_m``
+    nearer the camera: a hand held over the table, for a photo that has no depth of its own."""
+    import cv2
+
+    mask = np.zeros(depth.shape, np.uint8)
+    hull = cv2.convexHull(np.asarray(landmarks, dtype=np.float64).astype(np.int32))
+    cv2.fillConvexPoly(mask, hull, (1,))
+    grown = cv2.dilate(mask, np.ones((2 * grow_px + 1, 2 * grow_px + 1), np.uint8))
+    return np.where((grown > 0) & (depth > 0), depth - by_m, depth).astype(np.float32)
+
+
 def _pixel_rays(cam: Camera) -> tuple[Array, Array]:
     """Each pixel's ray in the world, scaled so that its camera-frame z is 1 (H, W, 3), and the
     camera-frame rays (H, W, 3)."""

@@ -267,16 +267,6 @@ def png16(a: np.ndarray[Any, Any]) -> bytes:
     return bytes(buf)
 
 
-def plane_depth(width: int = 640, height: int = 480) -> np.ndarray[Any, Any]:
-    """The table top (robot z = 0) in the camera TO_ROBOT describes, metres."""
-    ys, xs = np.mgrid[0:height, 0:width]
-    rays = np.stack([(xs - CX) / FX, (ys - CY) / FX, np.ones_like(xs, dtype=float)], -1)
-    r, t = TO_ROBOT[:3, :3], TO_ROBOT[:3, 3]
-    up = (rays @ r.T)[..., 2]  # the robot z of a unit-z step along each pixel's ray
-    z = np.where(up < -1e-6, -t[2] / np.where(up < -1e-6, up, -1), 0)
-    return np.where((z > 0) & (z < 5), z, 0)
-
-
 def depth_camera(**more: Any) -> dict[str, Any]:
     return {"fx": FX, "fy": FX, "cx": CX, "cy": CY, "to_robot": TO_ROBOT.tolist(), **more}
 
@@ -284,18 +274,13 @@ def depth_camera(**more: Any) -> dict[str, Any]:
 def depth_frame() -> dict[str, Any]:
     """docs/examples' frame, its objects, the camera ``TO_ROBOT`` describes, and a depth frame:
     the table, the hand 0.25 m nearer the camera than the table behind it."""
-    import cv2
-
     from app.hands.landmarker import HandLandmarker, read_rgb
+    from model_export.depth_sim import hand_raised, table_image
 
     image = (EXAMPLES / "pointing.png").read_bytes()
-    z = plane_depth()
     with HandLandmarker() as lm:
         (hand,) = lm.detect(read_rgb(str(EXAMPLES / "pointing.png")))
-    mask = np.zeros(z.shape, np.uint8)
-    cv2.fillConvexPoly(mask, cv2.convexHull(hand.landmarks.astype(np.int32)), (1,))
-    mask = cv2.dilate(mask, np.ones((9, 9), np.uint8))
-    z = np.where(mask > 0, z - 0.25, z)
+    z = hand_raised(table_image((FX, FX, CX, CY), TO_ROBOT, 640, 480), hand.landmarks, 0.25)
     return {
         "image": image,
         "objects": (EXAMPLES / "objects.json").read_text(),

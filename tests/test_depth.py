@@ -29,14 +29,11 @@ def rotation(axis: str, deg: float) -> np.ndarray:
     return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
 
 
-def plane_depth(normal: np.ndarray, offset: float, cam: Intrinsics = CAM) -> np.ndarray:
+def plane_depth(normal: np.ndarray, offset: float) -> np.ndarray:
     """The depth image of the plane normal · X + offset = 0."""
-    ys, xs = np.mgrid[0:H, 0:W]
-    q = cam.normalized(np.stack([xs.ravel(), ys.ravel()], 1))
-    rays = np.c_[q, np.ones(len(q))]
-    z = -offset / (rays @ normal)
-    z[(z <= 0) | ~np.isfinite(z)] = 0
-    return z.reshape(H, W).astype(np.float32)
+    from model_export.depth_sim import plane_image
+
+    return plane_image(normal, offset, (CAM.fx, CAM.fy, CAM.cx, CAM.cy), W, H)
 
 
 def png16(a: np.ndarray) -> bytes:
