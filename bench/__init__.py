@@ -8,6 +8,7 @@ import json
 import os
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -57,3 +58,18 @@ def write_results(out: Path, data: dict[str, Any], section: str | None = None) -
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(stamped, indent=1) + "\n")
     print(f"wrote {out}")
+
+
+def median_s(fn: Callable[[], Any], repeats: int, warmup: int | None = None) -> float:
+    """``fn``'s median wall time over ``repeats`` calls, seconds, after ``warmup`` calls (a tenth
+    of ``repeats`` unless given): the suite's one timer of a call in process."""
+    import statistics
+
+    for _ in range(repeats // 10 if warmup is None else warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)

@@ -51,7 +51,7 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench import load, write_results
+from bench import load, median_s, write_results
 from bench.procfs import window
 
 MEDIAPIPE_PYTHON = load.ROOT / ".venv-mp" / "bin" / "python"
@@ -203,7 +203,6 @@ def floors(frames: dict[str, Any], repeats: int = 50) -> dict[str, dict[str, flo
     """What a frame must cost, each step alone on the server's core (p50 ms), in this process:
     its decode, the palm detector on it, and the landmark model on the hand's region (the crop
     and the run: what a tracked frame runs), as the service runs them (one thread)."""
-    import statistics as st
 
     import simplejpeg
 
@@ -228,14 +227,7 @@ def floors(frames: dict[str, Any], repeats: int = 50) -> dict[str, dict[str, flo
             region = lm.track.regions[0]
 
             def p50(fn: Any) -> float:
-                for _ in range(5):
-                    fn()
-                times = []
-                for _ in range(repeats):
-                    t = time.perf_counter()
-                    fn()
-                    times.append(time.perf_counter() - t)
-                return round(st.median(times) * 1e3, 3)
+                return round(median_s(fn, repeats, warmup=5) * 1e3, 3)
 
             row = {
                 "decode": p50(lambda j=jpeg: decode(j, max_pixels=10**8, max_side=10**5)),

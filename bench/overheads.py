@@ -60,18 +60,11 @@ sys.path.insert(0, str(ROOT))
 IMAGES = ROOT.parent / "shared" / "data" / "images"
 
 from app.http.deps import StateDep, state_of  # noqa: E402
-from bench import write_results  # noqa: E402
+from bench import median_s, write_results  # noqa: E402
 
 
 def median_us(fn: Callable[[], Any], repeats: int = 2000) -> float:
-    for _ in range(repeats // 10):
-        fn()
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return round(statistics.median(times) * 1e6, 1)
+    return round(median_s(fn, repeats) * 1e6, 1)
 
 
 async def _stand_in_pipeline(state: StateDep) -> Any:  # the pipeline as a declared dependency
