@@ -502,8 +502,8 @@ def recorder_fold_check(
         "folds": [sorted(r) for r, _ in fold_scorers],
         "cases": len(cases),
         "pointing_misses": {
-            "not_pointing": int((missed & (answered == items.num_objects)).sum()),
-            "another_object": int((missed & (answered != items.num_objects)).sum()),
+            "not_pointing": int((missed & (answered < 0)).sum()),
+            "another_object": int((missed & (answered >= 0)).sum()),
         },
         "rates": _rates(tags, right, keep, SHAPE_GROUPS),
         "recorders": recorder_table(tags, right, keep),

@@ -160,3 +160,29 @@ def test_the_evaluation_scores_the_photos_and_the_geometry_rule_never_says_none(
     assert rates["geometry"]["index_up"]["n"] == 10
     assert rates["geometry"]["index_up"]["correct"] >= 5
     assert 0 <= rates["baseline"]["not_pointing"]["rate"] <= 1
+
+
+def test_the_fold_check_tells_a_head_s_miss_from_another_object() -> None:
+    """A pointing hand answered "not pointing" is the head's miss, one answered with another
+    object the ranking's: the split ``mmitf evaluate`` prints."""
+    from model_export.evaluate import recorder_fold_check
+
+    rngs = [np.random.default_rng(i) for i in range(6)]
+    cases = [shape_case(f"c{i}", row_of("point", i), True, "point", "mcp", rng,
+                        ["recorder:someone"]) for i, rng in enumerate(rngs)]  # fmt: skip
+    assert all(c is not None for c in cases)
+
+    def answer(pick):  # type: ignore[no-untyped-def]
+        def scorer(items):  # type: ignore[no-untyped-def]
+            pairs = zip(items.num_objects, items.target, strict=True)
+            return [np.eye(n + 1)[pick(n, t)] for n, t in pairs]
+
+        return scorer
+
+    none = recorder_fold_check([(["someone"], answer(lambda n, t: n))], cases)
+    other = recorder_fold_check([(["someone"], answer(lambda n, t: (t + 1) % n))], cases)
+    right = recorder_fold_check([(["someone"], answer(lambda n, t: t))], cases)
+    assert none["pointing_misses"] == {"not_pointing": 6, "another_object": 0}
+    assert other["pointing_misses"] == {"not_pointing": 0, "another_object": 6}
+    assert right["pointing_misses"] == {"not_pointing": 0, "another_object": 0}
+
