@@ -395,8 +395,10 @@ SHAPE_GROUPS: dict[str, tuple[str, ...]] = {
     "index_with_others": ("index_with_others",),
     "towards_camera": ("towards_camera",),
     "foreshortened": ("pointing+foreshortened",),
-    # pointing rows whose index finger does not reach out (HandShapes.clean): in no other group
-    "unclean": ("unclean",),
+    # rows that do not show their class's shape (HandShapes.clean), in no other group: pointing
+    # rows whose index finger does not reach out, not-pointing rows that show the index alone
+    "unclean": ("unclean_pointing",),
+    "unclean_not_pointing": ("unclean_resting",),
     **{f"line_{line}": (f"line_{line}",) for line in ("dip", "pip", "mcp", "wrist", "off")},
     **{f"points_{d}": (f"points_{d}",) for d in ("down", "left", "right")},
     **{f"family_{f}": (f"family_{f}",) for f in FAMILIES},

@@ -346,6 +346,8 @@ SHAPE_ROWS = (
     ("index_with_others", "… index finger out with others"),
     ("unclean", "pointing rows that show no pointing shape (left out above) -> the object on "
      "the finger's line"),
+    ("unclean_not_pointing", "not-pointing rows that show the index alone, their class's "
+     "other finger curled (left out above) -> 'not pointing'"),
     *((f"family_{f}", f"… family {f}") for f in FAMILIES if f != "point"),
 )  # fmt: skip
 

@@ -251,9 +251,10 @@ def shape_cases(
     ``pool`` rows when given; only every ``every``-th row number, for a quick look), in row
     order. A not-pointing row's line is the row number's turn through ``NOT_POINTING_LINES``,
     so consecutive frames of one recording cover every line. Each case is tagged with its row's
-    recorder (``recorder:NAME``) and class (``class:NAME``). With ``unclean``, the pointing rows
-    that show no pointing shape come too, tagged ``unclean`` (and ``unclean_pointing`` for
-    ``pointing``), so that they count in no group of the clean ones."""
+    recorder (``recorder:NAME``) and class (``class:NAME``). With ``unclean``, the rows that do
+    not show their class's shape (``HandShapes.clean``) come too, tagged ``unclean`` and each
+    other tag but recorder and class prefixed ``unclean_`` (``unclean_pointing``,
+    ``unclean_resting``, ...), so that they count in no group of the clean ones."""
     ok = (shapes.clean | unclean) & (np.arange(len(shapes.rows)) % every == 0)
     if recorders is not None:
         ok &= np.isin(shapes.recorder, list(recorders))
@@ -271,10 +272,9 @@ def shape_cases(
         if pointing and shapes.orig_class[i] in TOWARDS_CAMERA:
             tags.append("towards_camera")
         case = shape_case(f"shape-{i}", shapes.rows[i], pointing, fam, line, rng, tags)
-        if case is not None and not shapes.clean[i]:
-            marked = ("pointing", "towards_camera")
-            case.hands[0].tags = ["unclean", *(f"unclean_{t}" if t in marked or
-                                               t.startswith("points_") else t
+        if case is not None and not shapes.clean[i]:  # in no group of the clean rows
+            kept = ("recorder:", "class:", "real_shape_check")
+            case.hands[0].tags = ["unclean", *(t if t.startswith(kept) else f"unclean_{t}"
                                                for t in case.hands[0].tags)]  # fmt: skip
         if case is not None:
             out.append(case)

@@ -43,13 +43,21 @@ PALM = np.array([0, 1, 5, 9, 13, 17])  # what a resting shape is fitted on
 # does not show the shape its class names (index out, the others curled): a frame recorded on
 # the way into or out of the gesture. The pointing classes' medians are 1.7 to 4.3 (INDEX.csv).
 MIN_POINTING_REACH = 1.2
+# The not-pointing families whose classes show a finger out beside the index: the middle finger
+# (V, three, four, an open palm, the middle finger alone), or the little finger (horns). A row
+# where that finger reaches no farther than the curled fingers shows the index alone, by the
+# pointing classes' own measure (MIN_POINTING_REACH): a frame on the way into the gesture, or a
+# finger MediaPipe lost (issue 38: AnisHerdev's "Scissor", Sajithrajan03's "I_love_You").
+MIDDLE_OUT = ("v", "three", "four", "palm", "middle")
+LITTLE_OUT = ("horns",)
 
 
-def reach_ratio(rows: Array) -> npt.NDArray[np.float64]:
-    """|index tip - wrist| / |middle tip - wrist| per row (..., 21, 2)."""
-    index = np.linalg.norm(rows[..., 8, :] - rows[..., 0, :], axis=-1)
+def reach_ratio(rows: Array, finger_tip: int = 8) -> npt.NDArray[np.float64]:
+    """|tip - wrist| / |middle tip - wrist| per row (..., 21, 2), of the index finger unless
+    another ``finger_tip`` is named."""
+    tip = np.linalg.norm(rows[..., finger_tip, :] - rows[..., 0, :], axis=-1)
     middle = np.linalg.norm(rows[..., 12, :] - rows[..., 0, :], axis=-1)
-    out: npt.NDArray[np.float64] = index / np.maximum(middle, 1e-9)
+    out: npt.NDArray[np.float64] = tip / np.maximum(middle, 1e-9)
     return out
 
 
@@ -84,9 +92,15 @@ class HandShapes:
 
     @cached_property
     def clean(self) -> npt.NDArray[np.bool_]:
-        """Rows that show the shape their label says: every not-pointing row, and the pointing
-        rows whose index finger reaches out (MIN_POINTING_REACH)."""
-        out: npt.NDArray[np.bool_] = ~self.pointing | (reach_ratio(self.rows) >= MIN_POINTING_REACH)
+        """Rows that show the shape their label says: the pointing rows whose index finger
+        reaches out (MIN_POINTING_REACH), and every not-pointing row but those of MIDDLE_OUT
+        that pass that test (their middle finger is not out) and those of LITTLE_OUT whose
+        little finger fails it (it is not out)."""
+        index_out = reach_ratio(self.rows) >= MIN_POINTING_REACH
+        little_out = reach_ratio(self.rows, 20) >= MIN_POINTING_REACH
+        shown = np.where(np.isin(self.family, MIDDLE_OUT), ~index_out,
+                         np.where(np.isin(self.family, LITTLE_OUT), little_out, True))  # fmt: skip
+        out: npt.NDArray[np.bool_] = np.where(self.pointing, index_out, shown)
         return out
 
     @staticmethod

@@ -186,3 +186,18 @@ def test_the_fold_check_tells_a_head_s_miss_from_another_object() -> None:
     assert other["pointing_misses"] == {"not_pointing": 0, "another_object": 6}
     assert right["pointing_misses"] == {"not_pointing": 0, "another_object": 0}
 
+
+@pytest.mark.slow
+def test_not_pointing_rows_that_show_the_index_alone_count_in_no_clean_group(hand_shapes) -> None:
+    """AnisHerdev's "Scissor" frames whose middle finger is curled show the index alone: with
+    ``unclean`` they come as ``unclean_resting``, in none of the clean rows' groups."""
+    recorder = "AnisHerdev/RockPaperScissor_AIML_Tkinter_CV"
+    own = hand_shapes.recorder == recorder
+    assert 20 < (~hand_shapes.clean[own]).sum() < 0.2 * own.sum()
+    cases = shape_cases(hand_shapes, recorders=[recorder], unclean=True)
+    unclean = [c.hands[0].tags for c in cases if "unclean" in c.hands[0].tags]
+    assert len(unclean) >= 0.9 * (~hand_shapes.clean[own]).sum()
+    for tags in unclean:
+        assert "unclean_resting" in tags and f"recorder:{recorder}" in tags
+        assert not {"resting", "family_v", "index_with_others"} & set(tags)
+    assert len(cases) - len(unclean) >= 0.98 * hand_shapes.clean[own].sum()

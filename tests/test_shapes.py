@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from model_export.recorders import KINIVI
-from model_export.shapes import BLOCK_ROWS, chirality, place_shape, similarity_fit
+from model_export.shapes import BLOCK_ROWS, HandShapes, chirality, place_shape, similarity_fit
 
 
 def test_similarity_fit_recovers_a_known_transform() -> None:
@@ -83,3 +83,26 @@ def test_a_pointing_shape_keeps_the_simulated_finger_line(hand_shapes) -> None:
         a, b = placed[8] - placed[5], sim[8] - sim[5]
         cos = a @ b / (np.linalg.norm(a) * np.linalg.norm(b))
         assert cos > 1 - 1e-12  # the index finger lies along the simulated one
+
+
+def test_a_not_pointing_row_that_shows_the_index_alone_is_not_clean() -> None:
+    """A V whose middle finger is curled, or horns whose little finger is, shows the index alone
+    by the pointing rows' own measure; a V, horns, a fist and a pointing finger show their class."""
+    from model_export.hand import sample_pose, skeleton
+
+    def row(kind: str) -> np.ndarray:
+        local = skeleton(sample_pose(kind, np.random.default_rng(4)))
+        return np.stack([local[:, 0], -local[:, 1]], 1)
+
+    cases = [("point", "v", False), ("peace", "v", True), ("point", "horns", False),
+             ("horns", "horns", True), ("fist", "fist", True), ("point", "point", True),
+             ("open", "point", False)]  # fmt: skip
+    shapes = HandShapes(
+        rows=np.stack([row(kind) for kind, _, _ in cases]),
+        pointing=np.array([fam == "point" for _, fam, _ in cases]),
+        family=np.array([fam for _, fam, _ in cases]),
+        recorder=np.array(["someone"] * len(cases)),
+        orig_class=np.array([fam for _, fam, _ in cases]),
+        pool=np.array(["train"] * len(cases)),
+    )
+    assert shapes.clean.tolist() == [want for _, _, want in cases]
