@@ -18,6 +18,7 @@ segments", Int. J. Morphol. 28(3)); P ≈ 0.47 of hand length, hand length ≈ 0
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -39,9 +40,12 @@ _THUMB_CMC = np.array([0.30, 0.32, 0.06])
 _THUMB_SEGMENTS = np.array([0.42, 0.36, 0.29])  # CMC -> MCP -> IP -> tip
 
 KINDS = ("point", "flat", "relaxed", "fist", "open", "half", "ok", "thumbs_up", "grasp", "hold",
-         "peace", "horns", "three")  # fmt: skip
+         "peace", "horns", "three", "pinch", "measure", "point_flexed")  # fmt: skip
 # which fingers (index, middle, ring, little) are out in the shapes with the index out with others
 _OUT_FINGERS = {"peace": (0, 1), "horns": (0, 3), "three": (0, 1, 2)}
+# the gap between the thumb's and the index finger's tips, palm lengths: a pinch closes it, the C
+# of "measure" (a size shown between finger and thumb) holds it open
+_TIP_GAP = {"pinch": (0.0, 0.15), "measure": (0.25, 0.7)}
 
 
 @dataclass(frozen=True)
@@ -66,7 +70,10 @@ def sample_pose(kind: str, rng: np.random.Generator) -> HandPose:
     fist with the thumb out), ``grasp`` (the open C of a hand about to take an object) or ``hold``
     (the closed C of a hand holding one), or the index finger out with others: ``peace`` (V),
     ``horns`` (index and little finger; the thumb out too, "I love you", a third of the time) or
-    ``three``. Only ``point`` is a pointing shape."""
+    ``three``; or the thumb and the index curled towards each other, the others folded: ``pinch``
+    (their tips together) or ``measure`` (a C, a size held between them). ``point`` and
+    ``point_flexed`` (the index bent at its knuckle alone, as a finger pointed at the camera
+    with the palm towards it is) are the pointing shapes."""
     if kind == "point":
         index = [_u(rng, -5, 30), _u(rng, 0, 15), _u(rng, 0, 10)]
         curled = np.stack([_u(rng, 50, 95, 3), _u(rng, 70, 110, 3), _u(rng, 25, 65, 3)], axis=1)
@@ -130,6 +137,17 @@ def sample_pose(kind: str, rng: np.random.Generator) -> HandPose:
         else:  # tucked over the curled fingers
             thumb = (_u(rng, 8, 25), _u(rng, 35, 55), (_u(rng, 20, 45), _u(rng, 15, 40)))
         spread = _u(rng, 0.3, 1.0)
+    elif kind == "point_flexed":  # the finger bent at its knuckle alone, straight beyond it
+        index = [_u(rng, 40, 95), _u(rng, 0, 20), _u(rng, 0, 15)]
+        curled = np.stack([_u(rng, 50, 95, 3), _u(rng, 70, 110, 3), _u(rng, 25, 65, 3)], axis=1)
+        flexion = np.vstack([index, curled])
+        if rng.random() < 0.5:  # tucked over the curled middle finger
+            thumb = (_u(rng, 8, 25), _u(rng, 35, 55), (_u(rng, 20, 45), _u(rng, 15, 40)))
+        else:  # stuck out
+            thumb = (_u(rng, 40, 70), _u(rng, 5, 30), (_u(rng, 0, 15), _u(rng, 0, 20)))
+        spread = _u(rng, 0.0, 0.3)
+    elif kind in _TIP_GAP:
+        return _thumb_to_index(kind, rng)
     else:
         raise ValueError(f"unknown hand kind {kind!r}; expected one of {KINDS}")
     abduction, palmar, thumb_flex = thumb
@@ -140,6 +158,44 @@ def sample_pose(kind: str, rng: np.random.Generator) -> HandPose:
         thumb_palmar=float(palmar),
         thumb_flexion=(float(thumb_flex[0]), float(thumb_flex[1])),
     )
+
+
+@lru_cache(maxsize=1)
+def _thumbs() -> tuple[Array, Array]:
+    """20,000 thumbs drawn once, (abduction, palmar, MCP, IP) degrees (N, 4), and their tips in
+    the hand's frame (N, 3): a thumb's tip does not depend on the fingers."""
+    rng = np.random.default_rng(21)
+    angles = np.stack([rng.uniform(10, 80, 20000), rng.uniform(0, 70, 20000),
+                       rng.uniform(0, 50, 20000), rng.uniform(0, 50, 20000)], axis=1)  # fmt: skip
+    flat = np.zeros((4, 3))
+    tips = np.array([skeleton(HandPose(flat, 0.0, a[0], a[1], (a[2], a[3])))[4] for a in angles])
+    return angles, tips
+
+
+def _thumb_to_index(kind: str, rng: np.random.Generator) -> HandPose:
+    """A ``pinch`` or ``measure`` pose: the index finger curled (a pinch more), the others folded
+    tight or half, and a thumb drawn from those (:func:`_thumbs`) whose tip lies ``_TIP_GAP``
+    from the index tip; the index is drawn again while no thumb reaches it."""
+    lo, hi = _TIP_GAP[kind]
+    angles, tips = _thumbs()
+    for _ in range(100):
+        if kind == "pinch":
+            index = [_u(rng, 20, 55), _u(rng, 35, 75), _u(rng, 15, 45)]
+        else:
+            index = [_u(rng, 20, 50), _u(rng, 45, 75), _u(rng, 20, 45)]
+        if rng.random() < 0.7:  # the others folded into the palm
+            others = np.stack([_u(rng, 50, 95, 3), _u(rng, 70, 110, 3), _u(rng, 25, 65, 3)], 1)
+        else:  # half closed, loosely
+            others = np.stack([_u(rng, 20, 60, 3), _u(rng, 30, 80, 3), _u(rng, 10, 45, 3)], 1)
+        flexion = np.vstack([index, others])
+        spread = float(_u(rng, 0.0, 0.3))
+        tip = skeleton(HandPose(flexion, spread, 0.0, 0.0, (0.0, 0.0)))[8]
+        gap = np.linalg.norm(tips - tip, axis=1)
+        fits = np.flatnonzero((gap >= lo) & (gap <= hi))
+        if fits.size:
+            a = angles[int(rng.choice(fits))]
+            return HandPose(flexion, spread, float(a[0]), float(a[1]), (float(a[2]), float(a[3])))
+    raise RuntimeError(f"no thumb reaches the index finger for {kind!r}")  # pragma: no cover
 
 
 def skeleton(pose: HandPose) -> Array:
@@ -230,3 +286,20 @@ def rotate_about(vector: Array, axis: Array, angle: float) -> Array:
         + k * np.dot(k, vector) * (1 - np.cos(angle))
     )
     return rotated
+
+
+def seen_from(world: Array, rng: np.random.Generator) -> tuple[Array, Array]:
+    """A hand's landmarks (21, 3) seen through a pinhole from a random side (every direction
+    alike), at 3 to 8 palm lengths from the palm's middle, the image turned any way about its
+    axis: (21, 2) in image units (the ``hand`` feature drops the scale), and the unit direction
+    the camera looks in (in ``world``'s frame)."""
+    d = rng.normal(size=3)
+    d /= np.linalg.norm(d)
+    x = np.cross(d, rng.normal(size=3))
+    x /= np.linalg.norm(x)
+    y = np.cross(d, x)
+    centre = (world[0] + world[9]) / 2
+    rel = world - (centre - d * rng.uniform(3.0, 8.0))
+    z = rel @ d
+    out: Array = np.stack([rel @ x / z, rel @ y / z], axis=-1)
+    return out, d

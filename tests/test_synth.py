@@ -105,7 +105,7 @@ def test_the_mix_of_frames_over_a_full_dataset() -> None:
     assert 0.4 < len(pointing) / len(hands) < 0.65
     placements = {h.placement for h in hands}
     assert placements == {"pointing", "table", "hanging", "body", *HARD_PLACEMENTS}
-    assert {h.kind for h in hands} == set(KINDS)
+    assert {h.kind for h in hands} == set(KINDS) - {"point_flexed"}  # the head's poses alone
     tags = {t for h in hands for t in h.tags}
     for tag in ("bimanual", "aligned_front", "aligned_behind", "one_object", "many_objects",
                 "hard_negative", "finger_on_object"):  # fmt: skip
@@ -463,3 +463,20 @@ def test_generator_4_s_views_bent_fingers_and_index_out_negatives() -> None:
         dip_off_line(replace(base, bent_fingers=1.0))
         > dip_off_line(replace(base, bent_fingers=0.0)) + 3
     )
+
+
+def test_a_pinch_and_a_c_hold_their_gap_and_a_flexed_point_bends_at_its_knuckle() -> None:
+    from model_export.hand import sample_pose, skeleton
+
+    rng = np.random.default_rng(3)
+    for kind, (lo, hi) in (("pinch", (0.0, 0.15)), ("measure", (0.25, 0.7))):
+        for _ in range(30):
+            pose = sample_pose(kind, rng)
+            sk = skeleton(pose)
+            assert lo <= np.linalg.norm(sk[4] - sk[8]) <= hi  # the thumb's tip to the index's
+            assert pose.flexion[0, 1] >= 35  # the index curled at its middle joint: no pointing
+            assert pose.flexion[1:, 0].min() >= 20  # the others folded
+    for _ in range(30):
+        pose = sample_pose("point_flexed", rng)
+        assert pose.flexion[0, 0] >= 40 and pose.flexion[0, 1:].max() <= 20
+
