@@ -131,8 +131,9 @@ def _add_sim_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--shape-sources", choices=["all", "kinivi"], default="all",
                    help="real shapes of all 31 recorders (default), or of kinivi's keypoint.csv "
                         "alone, as generator 3 drew them")  # fmt: skip
-    p.add_argument("--generator", type=int, choices=[3, 4], default=4,
-                   help="4 (default): every recorder's shapes, cameras beside the person, bent "
+    p.add_argument("--generator", type=int, choices=[3, 4, 5], default=5,
+                   help="5 (default): 4 and hard negatives that pinch or hold a C between thumb "
+                        "and index; 4: every recorder's shapes, cameras beside the person, bent "
                         "fingers, the index out with others; 3: the shipped transformers' data "
                         "(kinivi's shapes alone, none of those)")  # fmt: skip
     p.add_argument("--leave-out-recorders", nargs="*", default=[], metavar="RECORDER",
@@ -157,7 +158,9 @@ def sim_config(args: argparse.Namespace) -> SimConfig:
         raised=args.raised,
         shape_sources=args.shape_sources,
     )
-    if args.generator == 3:  # what generator 4 added, off (SimConfig.from_json's legacy values)
+    if args.generator < 5:  # what generator 5 added, off (SimConfig.from_json's legacy values)
+        cfg = replace(cfg, pinch=0.0)
+    if args.generator == 3:  # ... and what generator 4 added
         cfg = replace(cfg, shape_sources="kinivi", side_cameras=0.0, bent_fingers=0.0,
                       index_out=0.0)  # fmt: skip
     return cfg

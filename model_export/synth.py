@@ -42,8 +42,8 @@ from model_export.shapes import HandShapes, place_shape
 
 Array = npt.NDArray[np.float64]
 # 2: hard negatives (hands held up, reaching, grasping, holding); 3: raised; 4: real shapes of all
-# 31 recorders, by family (``shape_sources="all"``)
-GENERATOR_VERSION = 4
+# 31 recorders, by family (``shape_sources="all"``); 5: the pinch and the C of "measure"
+GENERATOR_VERSION = 5
 
 
 def seed_version(cfg: SimConfig) -> int:
@@ -147,6 +147,9 @@ class SimConfig:
     side_cameras: float = 0.25
     bent_fingers: float = 0.2
     index_out: float = 1.0
+    # generator 5 (0 in a config stored before it): the weight of the hard negatives with the
+    # thumb and the index curled towards each other, a pinch or a C (HARD_NEGATIVES)
+    pinch: float = 1.0
 
     def to_json(self) -> dict[str, Any]:
         d = self.__dict__.copy()
@@ -168,7 +171,7 @@ class SimConfig:
         args = dict(d)
         args["jitter_px"] = tuple(args.get("jitter_px", (1.0, 3.0)))
         for key, legacy in (("shape_sources", "kinivi"), ("side_cameras", 0.0),
-                            ("bent_fingers", 0.0), ("index_out", 0.0)):  # fmt: skip
+                            ("bent_fingers", 0.0), ("index_out", 0.0), ("pinch", 0.0)):  # fmt: skip
             args.setdefault(key, legacy)
         if args.get("shape_recorders") is not None:
             args["shape_recorders"] = tuple(args["shape_recorders"])
@@ -633,8 +636,11 @@ HARD_NEGATIVES = (("air", "fist", 0.17), ("air", "open", 0.10), ("air", "relaxed
                   ("raised", "thumbs_up", 0.02),
                   ("air", "peace", 0.06), ("air", "horns", 0.04), ("air", "three", 0.03),
                   ("raised", "peace", 0.04), ("raised", "horns", 0.03),
-                  ("raised", "three", 0.02))  # fmt: skip
+                  ("raised", "three", 0.02),
+                  ("air", "pinch", 0.04), ("air", "measure", 0.04),
+                  ("raised", "pinch", 0.03), ("raised", "measure", 0.03))  # fmt: skip
 INDEX_OUT = ("peace", "horns", "three")  # the index finger out with others (SimConfig.index_out)
+PINCH = ("pinch", "measure")  # the thumb and the index towards each other (SimConfig.pinch)
 AIMED_SHARE = 0.6  # of the "air" hands: the DIP -> TIP line aimed at an object
 
 
@@ -655,14 +661,15 @@ def _in_cone(axis: Array, rng: np.random.Generator, max_deg: float) -> Array:
 
 
 def _hard_negative_kind(
-    rng: np.random.Generator, raised: float = 1.0, index_out: float = 0.0
+    rng: np.random.Generator, raised: float = 1.0, index_out: float = 0.0, pinch: float = 0.0
 ) -> tuple[str, str, bool]:
     """(placement, shape, aimed) of a hard negative, drawn from ``HARD_NEGATIVES``, the raised
-    hands' weights scaled by ``raised`` (``SimConfig.raised``) and those with the index finger
-    out with others by ``index_out`` (each listed after the hands before them, so that 0 draws
-    as the table without them did)."""
+    hands' weights scaled by ``raised`` (``SimConfig.raised``), those with the index finger out
+    with others by ``index_out`` and the pinches by ``pinch`` (each listed after the hands
+    before them, so that 0 draws as the table without them did)."""
     weights = np.array([r[2] * (raised if r[0] == "raised" else 1.0)
                         * (index_out if r[1] in INDEX_OUT else 1.0)
+                        * (pinch if r[1] in PINCH else 1.0)
                         for r in HARD_NEGATIVES])  # fmt: skip
     where, kind, _ = HARD_NEGATIVES[int(rng.choice(len(HARD_NEGATIVES), p=weights / weights.sum()))]
     return where, kind, where == "air" and rng.random() < AIMED_SHARE
@@ -907,7 +914,7 @@ def _frame_hands(
     hands: list[_Hand] = []
     placement: str | None = None
     hard: dict[str, tuple[str, str, bool] | None] = {
-        side: _hard_negative_kind(rng, cfg.raised, cfg.index_out)
+        side: _hard_negative_kind(rng, cfg.raised, cfg.index_out, cfg.pinch)
         if rng.random() < cfg.hard_negatives
         else None
         for side, _ in sides_targets

@@ -272,3 +272,6 @@ def test_data_generator_3_is_the_shipped_transformers_data() -> None:
     four = build_parser().parse_args(["data", "out", "--extra-train-scenes", "270",
                                       "--shape-sources", "kinivi"])  # fmt: skip
     assert sim_config(four) != shipped  # the flag alone draws generator 4's cameras and hands
+    assert sim_config(four).pinch == 1.0  # and generator 5's pinches
+    g4 = build_parser().parse_args(["data", "out", "--generator", "4"])
+    assert sim_config(g4).pinch == 0.0 and sim_config(g4).index_out == 1.0

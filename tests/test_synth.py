@@ -133,7 +133,7 @@ def test_raised_hands_and_the_first_generator() -> None:
     assert raised and all(h.target is None and "hard_negative" in h.tags for h in raised)
     kinds = [h.kind for h in raised]
     assert max(set(kinds), key=kinds.count) == "fist"
-    assert seed_version(cfg) == 3 and GENERATOR_VERSION == 4  # 4 lays out 3's scenes
+    assert seed_version(cfg) == 3 and GENERATOR_VERSION == 5  # 4 and 5 lay out 3's scenes
     off = replace(cfg, raised=0.0)
     assert seed_version(off) == 2
     _, samples, _ = generate(off)
@@ -263,10 +263,12 @@ def test_generator_3_s_data_regenerates_from_its_stored_config(hand_shapes) -> N
     from .helpers import HAND_SHAPES
 
     cfg = SimConfig(n_scenes=10, frames_per_scene=10, n_test=2, n_folds=4, real_shapes=0.5)
-    new_keys = ("shape_sources", "shape_recorders", "side_cameras", "bent_fingers", "index_out")
+    new_keys = ("shape_sources", "shape_recorders", "side_cameras", "bent_fingers", "index_out",
+                "pinch")  # fmt: skip
     stored = {k: v for k, v in cfg.to_json().items() if k not in new_keys}
     legacy = SimConfig.from_json(stored)
     assert legacy.shape_sources == "kinivi" and legacy.side_cameras == legacy.index_out == 0
+    assert legacy.pinch == 0
     _, old, _ = generate(legacy, HandShapes.load(HAND_SHAPES, "kinivi"))
     _, again, _ = generate(legacy, hand_shapes)  # the same rows, numbered alike
     assert [s.to_json() for s in old] == [s.to_json() for s in again]
@@ -480,3 +482,18 @@ def test_a_pinch_and_a_c_hold_their_gap_and_a_flexed_point_bends_at_its_knuckle(
         pose = sample_pose("point_flexed", rng)
         assert pose.flexion[0, 0] >= 40 and pose.flexion[0, 1:].max() <= 20
 
+
+@pytest.mark.slow
+def test_generator_5_s_pinches_are_hard_negatives_and_0_draws_none() -> None:
+    from model_export.synth import PINCH
+
+    base = SimConfig(n_scenes=24, frames_per_scene=10, n_test=2, n_folds=4, real_shapes=0.0,
+                     hard_negatives=1.0)  # fmt: skip
+    _, samples, _ = generate(replace(base, pinch=3.0))
+    pinches = [h for s in samples for h in s.hands if h.kind in PINCH]
+    assert {h.kind for h in pinches} == set(PINCH)
+    assert len(pinches) > 10 and all(h.target is None and "hard_negative" in h.tags
+                                      for h in pinches)  # fmt: skip
+    assert {h.placement for h in pinches} == {"air", "raised"}
+    _, without, _ = generate(replace(base, pinch=0.0))
+    assert not any(h.kind in PINCH for s in without for h in s.hands)
