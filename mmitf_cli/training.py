@@ -77,7 +77,7 @@ def register(sub: Any) -> None:
                         "$MMITF_HAND_SHAPES or ../shared/data/hand_shapes)")  # fmt: skip
     p.add_argument("--leave-out", nargs="*", default=[], metavar="RECORDER",
                    help="recorders the head does not learn from (a fold's head)")  # fmt: skip
-    p.add_argument("--head-steps", type=int, help="the head's training steps (default 3000)")
+    p.add_argument("--head-steps", type=int, help="the head's training steps (default 6000)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_train)
 

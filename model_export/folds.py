@@ -83,16 +83,11 @@ def fold_models(
     gated = shipped.cfg.pointing_head
     transformer_cfg = replace(shipped.cfg, pointing_head=False)
     stored = (ckpt.get("pointing_head") or {}).get("config", {})
-    head_cfg = HeadConfig(
-        **{
-            k: tuple(v) if isinstance(v, list) else v  # type: ignore[arg-type]
-            for k, v in stored.items()
-        }
-    )
+    head_cfg = HeadConfig.from_dict(stored)
     models = []
     for k, fold in enumerate(folds):
         if seen & set(fold):
-            key = _key(checkpoint, sorted(seen - set(fold)), train_cfg, ds.meta.get("config"))
+            key = _key(shipped, sorted(seen - set(fold)), train_cfg, ds.meta.get("config"))
             kept = None if cache is None else Path(cache) / f"transformer-{key}.pt"
             if kept is not None and kept.is_file():
                 transformer = load_checkpoint(kept)[1]
@@ -145,16 +140,18 @@ def _retrained(
     return train_mmitf(train, val, model_cfg, train_cfg, progress=progress)
 
 
-def _key(
-    checkpoint: Path, recorders: Sequence[str], train_cfg: Any, data_config: Any = None
-) -> str:
-    """What a fold's transformer is trained from (the checkpoint, the recorders, the budget and
-    the dataset it is drawn again from), as a short hash."""
+def _key(model: Any, recorders: Sequence[str], train_cfg: Any, data_config: Any = None) -> str:
+    """What a fold's transformer is trained from (the shipped transformer's weights, not its
+    head's: a head trained again reuses it; the recorders, the budget and the dataset it is
+    drawn again from), as a short hash."""
     import hashlib
     import json
 
-    from app.inference.engine import sha256
-
-    text = json.dumps([sha256(checkpoint), list(recorders), train_cfg.to_dict(), data_config],
+    weights = hashlib.sha256()
+    for name, tensor in sorted(model.state_dict().items()):
+        if not name.startswith("pointing."):
+            weights.update(name.encode())
+            weights.update(tensor.detach().cpu().numpy().tobytes())
+    text = json.dumps([weights.hexdigest(), list(recorders), train_cfg.to_dict(), data_config],
                       sort_keys=True)  # fmt: skip
     return hashlib.sha256(text.encode()).hexdigest()[:12]

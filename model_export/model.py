@@ -66,6 +66,8 @@ class MMITFConfig:
     # recorders' shapes) decides whether the hand points, and the transformer's scores only rank
     # the objects: log P(object i) = log p + log softmax(object logits)_i, log P(none) = log(1 - p)
     pointing_head: bool = False
+    # the head's hidden width (128 in the heads trained before issue 38)
+    pointing_hidden: int = 128
 
     def __post_init__(self) -> None:
         if self.d_model % 4 or self.d_model % self.heads:
@@ -225,6 +227,7 @@ class PointingHead(nn.Module):
 
     def __init__(self, hidden: int = 128) -> None:
         super().__init__()
+        self.hidden = hidden
         self.net = nn.Sequential(
             nn.Linear(2 * NUM_LANDMARKS, hidden),
             nn.GELU(),
@@ -286,7 +289,7 @@ class MMITF(nn.Module):
         self.memory_norm = nn.LayerNorm(d)
         self.decoder = nn.ModuleList(DecoderBlock(cfg) for _ in range(cfg.decoder_layers))
         self.head = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, d), nn.GELU(), nn.Linear(d, 1))
-        self.pointing = PointingHead() if cfg.pointing_head else None
+        self.pointing = PointingHead(cfg.pointing_hidden) if cfg.pointing_head else None
         nn.init.normal_(self.landmark_embed, std=0.02)
 
     def logits(

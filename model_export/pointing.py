@@ -13,8 +13,12 @@ the camera could see it:
 
 Rows are drawn so that each recorder's pointing and not-pointing rows weigh the same (a recorder
 with 3,000 frames of one gesture counts as much as one with 100), and pointing and not-pointing
-hands half each. Its input is the ``hand`` feature (``app/features/``); ``model.gate`` combines
-it with the transformer's ranking.
+hands half each. Besides the recorders' rows, a share of every batch is the simulated training
+scenes' hands (the robot's camera), and a share the simulator's own shapes that no recorder shows
+(:func:`posed_hands`: a pinch and the C of "measure", and pointing hands beside them), each seen
+by a pinhole from any side: from the palm, the back, along the forearm, as a wearable or a
+camera over the shoulder sees a hand. Its input is the ``hand`` feature (``app/features/``);
+``model.gate`` combines it with the transformer's ranking.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, replace
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +37,7 @@ from torch import nn
 
 from app.features import hand_shape
 from model_export.dataset import Sample
+from model_export.hand import chiral, sample_pose, seen_from, skeleton
 from model_export.model import PointingHead
 from model_export.shapes import HandShapes
 
@@ -41,7 +47,7 @@ Array = npt.NDArray[np.float64]
 @dataclass(frozen=True)
 class HeadConfig:
     # steps and width chosen on the leave-recorder-out folds (docs/model.md)
-    steps: int = 3000
+    steps: int = 6000
     batch_size: int = 256
     lr: float = 2e-3
     weight_decay: float = 0.01
@@ -50,11 +56,55 @@ class HeadConfig:
     # this share of every batch is the simulated training scenes' hands, as the robot's camera
     # sees them (the rest the recorders' webcam shapes)
     sim_share: float = 0.3
+    # this share of every batch is :func:`posed_hands` (0 in a head trained before them)
+    poses: float = 0.2
+    hidden: int = 512  # the MLP's first hidden width (128 before them)
     seed: int = 0
     threads: int = 1
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+    @staticmethod
+    def from_dict(d: dict[str, Any]) -> HeadConfig:
+        """The config a checkpoint stored; one stored before ``poses`` had none."""
+        args: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+        args.setdefault("poses", 0.0)
+        args.setdefault("hidden", 128)
+        return HeadConfig(**args)
+
+
+# the simulator's shapes of :func:`posed_hands`, drawn in turn: not pointing (the pinch and the C
+# of "measure" half of them, which no recorder shows; the rest the generator's hard negatives),
+# and pointing (the finger bent at its knuckle, as at a webcam, twice as often as straight)
+POSED_NOT_POINTING = ("pinch", "measure", "fist", "pinch", "measure", "half", "pinch", "measure",
+                      "thumbs_up", "horns", "peace", "three")  # fmt: skip
+POSED_POINTING = ("point_flexed", "point_flexed", "point")
+POSED_HANDS = 8000  # drawn once per seed
+POSED_POINTING_SHARE = 0.6  # chosen on the folds: 0.5 and 0.7 read fewer pointing hands
+END_ON_DEG = 30.0  # a pointing hand is not seen from within this of its index finger's line
+
+
+@lru_cache(maxsize=4)
+def posed_hands(seed: int, n: int = POSED_HANDS) -> tuple[Array, npt.NDArray[np.bool_]]:
+    """``n`` simulated hands (landmarks (n, 21, 2), pointing (n,)): every other one pointing,
+    the kinds of ``POSED_NOT_POINTING`` and ``POSED_POINTING`` in turn, either hand, each seen
+    from a random side (``hand.seen_from``; a pointing one never within END_ON_DEG of its finger,
+    where it is a dot)."""
+    rng = np.random.default_rng([seed, 38])
+    out = np.empty((n, 21, 2))
+    pointing = np.arange(n) % 10 < round(10 * POSED_POINTING_SHARE)
+    turn = np.where(pointing, np.cumsum(pointing), np.cumsum(~pointing)) - 1
+    for i in range(n):
+        kinds = POSED_POINTING if pointing[i] else POSED_NOT_POINTING
+        kind = kinds[turn[i] % len(kinds)]
+        world = chiral(skeleton(sample_pose(kind, rng)), "Right" if rng.random() < 0.5 else "Left")
+        finger = (world[8] - world[5]) / np.linalg.norm(world[8] - world[5])
+        while True:
+            out[i], d = seen_from(world, rng)
+            if not pointing[i] or abs(float(finger @ d)) < np.cos(np.deg2rad(END_ON_DEG)):
+                break
+    return out, pointing
 
 
 def as_seen(rows: Array, rng: np.random.Generator, cfg: HeadConfig) -> Array:
@@ -116,20 +166,23 @@ def train_pointing_head(
     rng = np.random.default_rng(cfg.seed)
     rows = np.flatnonzero(np.isin(shapes.recorder, list(recorders)) & shapes.clean)
     p = _weights(shapes, rows)
-    head = PointingHead()
+    head = PointingHead(cfg.hidden)
     opt = torch.optim.AdamW(head.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     bce = nn.BCEWithLogitsLoss()
     target = torch.from_numpy(shapes.pointing.astype(np.float32))
     n_sim = round(cfg.sim_share * cfg.batch_size) if simulated is not None else 0
+    n_posed = round(cfg.poses * cfg.batch_size)
     start = time.perf_counter()
+    posed = posed_hands(cfg.seed) if n_posed else None
     head.train()
     for _ in range(cfg.steps):
-        batch = rng.choice(rows, cfg.batch_size - n_sim, p=p)
+        batch = rng.choice(rows, cfg.batch_size - n_sim - n_posed, p=p)
         lm, y = shapes.rows[batch], target[batch]
-        if simulated is not None and n_sim:
-            pick = rng.integers(0, len(simulated[0]), n_sim)
-            lm = np.concatenate([lm, simulated[0][pick]])
-            y = torch.cat([y, torch.from_numpy(simulated[1][pick].astype(np.float32))])
+        for pool, k in ((simulated, n_sim), (posed, n_posed)):
+            if pool is not None and k:
+                pick = rng.integers(0, len(pool[0]), k)
+                lm = np.concatenate([lm, pool[0][pick]])
+                y = torch.cat([y, torch.from_numpy(pool[1][pick].astype(np.float32))])
         hand = torch.from_numpy(hand_shape(as_seen(lm, rng, cfg)).astype(np.float32))
         loss = bce(head.one_view(hand), y)
         opt.zero_grad(set_to_none=True)
@@ -141,6 +194,7 @@ def train_pointing_head(
         "rows": len(rows),
         "pointing_rows": int(shapes.pointing[rows].sum()),
         "simulated_hands": 0 if simulated is None else len(simulated[0]),
+        "posed_hands": 0 if posed is None else len(posed[0]),
         "config": cfg.to_dict(),
         "seconds": round(time.perf_counter() - start, 1),
     }
@@ -162,7 +216,7 @@ def gated_model(transformer: Any, head: PointingHead) -> Any:
 
     if transformer.cfg.pointing_head:
         raise ValueError("the transformer already has a pointing head")
-    model = MMITF(replace(transformer.cfg, pointing_head=True))
+    model = MMITF(replace(transformer.cfg, pointing_head=True, pointing_hidden=head.hidden))
     missing, unexpected = model.load_state_dict(transformer.state_dict(), strict=False)
     if unexpected or any(not k.startswith("pointing.") for k in missing):
         raise ValueError(f"the transformer's weights do not fit: {missing} {unexpected}")
@@ -174,9 +228,11 @@ def gated_model(transformer: Any, head: PointingHead) -> Any:
 
 def without_head(model: Any) -> Any:
     """A gated MM-ITF's transformer alone (a new module, the head's weights left out)."""
-    from model_export.model import MMITF
+    from model_export.model import MMITF, MMITFConfig
 
-    transformer = MMITF(replace(model.cfg, pointing_head=False))
+    transformer = MMITF(
+        replace(model.cfg, pointing_head=False, pointing_hidden=MMITFConfig.pointing_hidden)
+    )
     transformer.load_state_dict({n: v for n, v in model.state_dict().items()
                                  if not n.startswith("pointing.")})  # fmt: skip
     transformer.eval()

@@ -21,6 +21,7 @@ from model_export.pointing import (
     as_seen,
     gated_model,
     head_pointing,
+    posed_hands,
     sim_hands,
     train_pointing_head,
     without_head,
@@ -77,6 +78,7 @@ def test_the_head_learns_pointing_from_real_recorders_and_keeps_its_record(hand_
     head, record = train_pointing_head(hand_shapes, train, HeadConfig(steps=300))
     assert record["recorders"] == sorted(train) and record["pointing_rows"] > 500
     assert record["config"]["steps"] == 300 and record["simulated_hands"] == 0
+    assert record["posed_hands"] == len(posed_hands(0)[0]) and head.hidden == 512
     other = (hand_shapes.recorder == "Bikrm10/Hand-gesture-detection") & hand_shapes.clean
     rows = np.flatnonzero(other & np.isin(hand_shapes.family, ["point", "fist", "palm"]))
     p = head_pointing(head, hand_shapes.rows[rows] * 300.0)  # pixels: scale drops out
@@ -136,9 +138,12 @@ def test_a_gated_model_exports_with_parity_and_its_scores_sum_to_one(tmp_path) -
 def test_gated_model_joins_a_trained_transformer_and_a_head() -> None:
     torch.manual_seed(2)
     plain = MMITFConfig(hand_shape="token", finger_angles=True, relation_location=True)
-    transformer, head = MMITF(plain).eval(), PointingHead().eval()
+    transformer, head = MMITF(plain).eval(), PointingHead(64).eval()
     model = gated_model(transformer, head)
     assert model.cfg.pointing_head and model.pointing is not None
+    assert model.cfg.pointing_hidden == 64  # what a checkpoint builds it again from
+    again = MMITF(MMITFConfig(**model.cfg.to_dict()))
+    again.load_state_dict(model.state_dict())
     b = random_batch(3, 5, np.random.default_rng(5))
     args = [torch.from_numpy(b.as_inputs()[n]) for n in ("pose", "objects", "relation", "mask",
                                                         "hand", "angles")]  # fmt: skip
@@ -152,3 +157,38 @@ def test_gated_model_joins_a_trained_transformer_and_a_head() -> None:
     assert all(torch.equal(v, transformer.state_dict()[k]) for k, v in back.state_dict().items())
     with pytest.raises(ValueError, match="reads the hand's shape"):
         MMITFConfig(pointing_head=True)
+
+
+def test_posed_hands_are_the_simulator_s_shapes_seen_from_every_side() -> None:
+    """The head's share of simulated shapes no recorder shows: pinches whose thumb and index tips
+    meet on the image from any side, beside pointing hands never seen end-on."""
+    lm, pointing = posed_hands(7, 600)
+    assert lm.shape == (600, 21, 2) and pointing.mean() == pytest.approx(0.6)
+    np.testing.assert_array_equal(posed_hands(7, 600)[0], lm)  # drawn the same every time
+    size = np.linalg.norm(lm - lm[:, :1], axis=-1).max(1)
+    gap = np.linalg.norm(lm[:, 4] - lm[:, 8], axis=-1) / size
+    assert (gap[~pointing] < 0.1).mean() > 0.2  # the pinches: a quarter of the others
+    assert (gap[pointing] < 0.1).mean() < 0.05
+    finger = np.linalg.norm(lm[:, 8] - lm[:, 5], axis=-1) / size
+    assert finger[pointing].min() > 0.15  # never a dot
+    # seen from every side: the palm's normal on the image points both ways
+    a, b = lm[:, 5] - lm[:, 0], lm[:, 17] - lm[:, 0]
+    side = np.sign(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])
+    assert 0.3 < (side > 0).mean() < 0.7
+
+
+def test_a_head_stored_before_the_posed_hands_is_trained_again_as_it_was() -> None:
+    stored = {
+        "steps": 3000,
+        "batch_size": 256,
+        "lr": 0.002,
+        "weight_decay": 0.01,
+        "squash": [0.5, 1.0],
+        "noise": 0.01,
+        "sim_share": 0.3,
+        "seed": 0,
+        "threads": 1,
+    }
+    cfg = HeadConfig.from_dict(stored)
+    assert cfg.poses == 0.0 and cfg.hidden == 128 and cfg.squash == (0.5, 1.0)
+    assert HeadConfig.from_dict(HeadConfig().to_dict()) == HeadConfig()
