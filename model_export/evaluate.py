@@ -474,6 +474,28 @@ def real_shape_check(
     return out
 
 
+# groups of the posed cases (``realchecks.posed_cases``)
+POSED_GROUPS: dict[str, tuple[str, ...]] = {
+    "all": ("resting",),
+    **{f"{k}_{v}": (f"class:{k}+view_{v}",) for k in ("pinch", "measure")
+       for v in ("behind", "any")},
+}  # fmt: skip
+
+
+def posed_check(scorers: dict[str, Scorer], n: int = 300, seed: int = 0) -> dict[str, Any]:
+    """The simulator's pinches and Cs (``realchecks.posed_cases``) -> "not pointing", per kind
+    and view, for each scorer."""
+    from model_export.realchecks import posed_cases
+
+    cases = posed_cases(n, seed)
+    _, tags, right = answers_right(scorers, cases)
+    keep = np.ones(len(cases), dtype=bool)
+    return {
+        "cases": len(cases),
+        "rates": {k: _rates(tags, ok, keep, POSED_GROUPS) for k, ok in right.items()},
+    }
+
+
 def recorder_fold_check(
     fold_scorers: Sequence[tuple[Sequence[str], Scorer]], cases: Sequence[Sample]
 ) -> dict[str, Any]:

@@ -185,9 +185,9 @@ def _worst_recorder(rows: Sequence[dict[str, Any]], group: str) -> float | None:
 
 
 def targets(report: dict[str, Any], kind: str) -> list[dict[str, Any]]:
-    """Issue 27's targets for the served model ``kind``: what it reached, the bar, met or not.
-    Real shapes are out-of-recorder: the leave-recorder-out folds' when they ran, else the
-    shipped file's on the recorders it did not learn from."""
+    """Issue 38's targets for the served model ``kind`` (issue 27's, raised): what it reached,
+    the bar, met or not. Real shapes are out-of-recorder: the leave-recorder-out folds' when
+    they ran, else the shipped file's on the recorders it did not learn from."""
     rows: list[dict[str, Any]] = []
 
     def add(name: str, value: float | None, bar: float | None) -> None:
@@ -202,24 +202,31 @@ def targets(report: dict[str, Any], kind: str) -> list[dict[str, Any]]:
     recorders = folds["recorders"] if folds else shipped.get("recorders", {}).get(kind)
     where = "leave-recorder-out folds" if folds else "recorders it did not learn from"
     if rates:
-        add(f"real pointing shapes -> the target ({where})", rates["pointing"]["rate"], 0.97)
+        add(f"real pointing shapes -> the target ({where})", rates["pointing"]["rate"], 0.98)
         add(f"... worst recorder (>= {MIN_RECORDER_HANDS} hands)",
-            _worst_recorder(recorders or [], "pointing"), 0.90)  # fmt: skip
+            _worst_recorder(recorders or [], "pointing"), 0.95)  # fmt: skip
         add(f"real not-pointing shapes -> 'not pointing', objects on every line ({where})",
-            rates["not_pointing"]["rate"], 0.98)  # fmt: skip
-        add("... index finger out with others (V, horns, three)",
-            rates["index_with_others"]["rate"], 0.93)  # fmt: skip
+            rates["not_pointing"]["rate"], 0.99)  # fmt: skip
+        families = [rates[f"family_{f}"]["rate"] for f in FAMILIES if f != "point"
+                    and rates.get(f"family_{f}", {}).get("n", 0) >= MIN_RECORDER_HANDS]  # fmt: skip
+        add("... worst family (V, horns, three, fist, ...)", min(families, default=None), 0.97)
         add(f"... worst recorder (>= {MIN_RECORDER_HANDS} hands)",
-            _worst_recorder(recorders or [], "not_pointing"), 0.90)  # fmt: skip
+            _worst_recorder(recorders or [], "not_pointing"), 0.97)  # fmt: skip
+    posed = report.get("posed", {}).get("rates", {}).get(kind)
+    if posed:
+        add(
+            "simulated pinch and C seen from behind the hand -> 'not pointing'",
+            min(posed["pinch_behind"]["rate"], posed["measure_behind"]["rate"]),
+            0.97,
+        )
     photos = report.get("photos", {}).get("rates", {})
     if kind in photos:
         add("real photos, not_pointing -> 'not pointing' (DIP -> TIP and MCP -> TIP layouts)",
             photos[kind]["not_pointing"]["rate"], 1.0)  # fmt: skip
     bd = report["breakdown"].get(kind, {})
-    add("simulated test scenes, top-1", report["test"][kind]["accuracy"], 0.95)
-    if "baseline" in report["breakdown"] and bd.get("aligned", {}).get("n"):
-        add("aligned-distractor cases (>= baseline + 0.15)", bd["aligned"]["accuracy"],
-            report["breakdown"]["baseline"]["aligned"]["accuracy"] + 0.15)  # fmt: skip
+    add("simulated test scenes, top-1", report["test"][kind]["accuracy"], 0.97)
+    if bd.get("aligned", {}).get("n"):
+        add("aligned-distractor cases", bd["aligned"]["accuracy"], 0.92)
     real = report.get("real", {}).get("all_correct", {})
     if kind in real:
         add("the three real tabletop frames right", float(real[kind]), 1.0)
@@ -285,6 +292,20 @@ def _markdown(report: dict[str, Any]) -> str:
                   f"{dip['p50']:.4f} ({dip['p10']:.4f} / {dip['p90']:.4f})."]  # fmt: skip
     if report.get("real_shapes"):
         lines += _shape_lines(report, cols)
+    if report.get("posed"):
+        rates = report["posed"]["rates"]
+        cols_k = [k for k in cols if k in rates]
+        lines += ["", "The simulator's pinches and Cs (`realchecks.posed_cases`: the thumb and the "
+                  "index curled towards each other, which no recorder shows), either hand, an "
+                  "object on one of the finger's lines in turn -> 'not pointing': rate of the "
+                  "right answer (hands)", "",
+                  "| case | " + " | ".join(_title(k) for k in cols_k) + " |",
+                  "|---|" + "---|" * len(cols_k)]  # fmt: skip
+        for g, label in (("pinch_behind", "pinch, seen from behind the hand"),
+                         ("pinch_any", "pinch, from any side"),
+                         ("measure_behind", "C of thumb and index, seen from behind"),
+                         ("measure_any", "C of thumb and index, from any side")):  # fmt: skip
+            lines.append(f"| {label} | " + " | ".join(_rate(rates[k][g]) for k in cols_k) + " |")
     if report.get("photos"):
         rates = report["photos"]["rates"]
         cols_k = [k for k in cols if k in rates]
@@ -326,10 +347,10 @@ def _markdown(report: dict[str, Any]) -> str:
                          + " | ".join(cells) + " |")  # fmt: skip
     if report.get("targets"):
         default = report["default"]
-        lines += ["", f"Targets of issue 27 for the served default ({_title(default)}):", "",
+        lines += ["", f"Targets of issue 38 for the served default ({_title(default)}):", "",
                   "| target | value | bar | met |", "|---|---|---|---|"]  # fmt: skip
         for t in report["targets"]:
-            lines.append(f"| {t['target']} | {t['value']:.3f} | {t['bar']:.3f} | "
+            lines.append(f"| {t['target']} | {t['value']:.4f} | {t['bar']:.2f} | "
                          f"{'yes' if t['met'] else '**no**'} |")  # fmt: skip
     return "\n".join(lines) + "\n"
 
@@ -422,6 +443,7 @@ def run_evaluation(
         feature_scale,
         geometry_scorer,
         photo_check,
+        posed_check,
         real_shape_check,
     )
     from model_export.model import MMITFConfig
@@ -478,6 +500,7 @@ def run_evaluation(
         cases = shape_cases(shapes, every=shape_every, unclean=True)
         seen = {e["kind"]: trained_on(e, shapes.recorders) for e in manifest["files"].values()}
         report["real_shapes"] = real_shape_check(checks, cases, seen)
+        report["posed"] = posed_check(checks)
         if recorder_folds:
             report["recorder_folds"] = _recorder_folds(
                 manifest, weights, data, shapes, cases, recorder_folds, fold_models, cv_epochs,

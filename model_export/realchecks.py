@@ -281,6 +281,50 @@ def shape_cases(
     return out
 
 
+# --------------------------------------------------------------------------- posed hands
+
+# the simulator's shapes that no recorder shows, as the real shapes' cases place them: the thumb
+# and the index curled towards each other, seen from behind the hand (the camera on the back of
+# the hand and behind the wrist, as a wearable or a robot over the shoulder sees it) or from any
+# side: the family issue 38 named, which the recorders lack
+POSED_KINDS = ("pinch", "measure")
+POSED_VIEWS = ("behind", "any")
+
+
+def _behind(d: Array) -> bool:
+    """Whether a camera looking along ``d`` (the hand's own frame: b distal, c palmar) sees the
+    back of the hand from behind its wrist."""
+    return bool(d[1] > 0.3 and d[2] > 0.3)
+
+
+def posed_cases(n: int = 300, seed: int = 0) -> list[Sample]:
+    """``n`` cases of each of ``POSED_KINDS`` seen from each of ``POSED_VIEWS``, either hand, an
+    object on one of the index finger's lines in turn (or none), as ``shape_case`` lays out a
+    real not-pointing row; tagged ``class:KIND`` and ``view_VIEW``, recorder ``simulator``."""
+    from model_export.hand import chiral, sample_pose, seen_from, skeleton
+
+    out = []
+    for kind in POSED_KINDS:
+        for view in POSED_VIEWS:
+            rng = np.random.default_rng([seed, POSED_KINDS.index(kind), POSED_VIEWS.index(view)])
+            made = 0
+            while made < n:
+                side = "Right" if rng.random() < 0.5 else "Left"
+                world = chiral(skeleton(sample_pose(kind, rng)), side)
+                px, d = seen_from(world, rng)
+                if view == "behind" and not _behind(d):
+                    continue
+                row = px - px[WRIST]
+                line = NOT_POINTING_LINES[made % len(NOT_POINTING_LINES)]
+                case = shape_case(f"posed-{kind}-{view}-{made}", row / np.abs(row).max(), False,
+                                  "posed", line, rng, ["recorder:simulator", f"class:{kind}",
+                                                       f"view_{view}"])  # fmt: skip
+                if case is not None:
+                    out.append(case)
+                    made += 1
+    return out
+
+
 # --------------------------------------------------------------------------- real photos
 
 
