@@ -63,6 +63,22 @@ def _u(rng: np.random.Generator, lo: float, hi: float, size: int | None = None) 
     return rng.uniform(lo, hi, size)
 
 
+def _curled(rng: np.random.Generator, fingers: int) -> Any:
+    """MCP, PIP and DIP flexion of ``fingers`` fingers folded into the palm, (fingers, 3)."""
+    return np.stack([_u(rng, 50, 95, fingers), _u(rng, 70, 110, fingers),
+                     _u(rng, 25, 65, fingers)], axis=1)  # fmt: skip
+
+
+def _tucked_thumb(rng: np.random.Generator) -> Any:
+    """(abduction, palmar, (MCP, IP)) of a thumb tucked over the curled middle finger."""
+    return (_u(rng, 8, 25), _u(rng, 35, 55), (_u(rng, 20, 45), _u(rng, 15, 40)))
+
+
+def _stuck_out_thumb(rng: np.random.Generator) -> Any:
+    """... of a thumb stuck out from the hand."""
+    return (_u(rng, 40, 70), _u(rng, 5, 30), (_u(rng, 0, 15), _u(rng, 0, 20)))
+
+
 def sample_pose(kind: str, rng: np.random.Generator) -> HandPose:
     """Joint angles of a hand shape: ``point`` (index out, others curled), ``flat`` (on a table),
     ``relaxed``, ``fist``, ``open`` (fingers out and spread, as a hand hanging by the body),
@@ -76,15 +92,15 @@ def sample_pose(kind: str, rng: np.random.Generator) -> HandPose:
     with the palm towards it is) are the pointing shapes."""
     if kind == "point":
         index = [_u(rng, -5, 30), _u(rng, 0, 15), _u(rng, 0, 10)]
-        curled = np.stack([_u(rng, 50, 95, 3), _u(rng, 70, 110, 3), _u(rng, 25, 65, 3)], axis=1)
+        curled = _curled(rng, 3)
         flexion = np.vstack([index, curled])
         style = rng.choice(3, p=[0.5, 0.3, 0.2])
         if style == 0:  # tucked over the curled middle finger
-            thumb = (_u(rng, 8, 25), _u(rng, 35, 55), (_u(rng, 20, 45), _u(rng, 15, 40)))
+            thumb = _tucked_thumb(rng)
         elif style == 1:  # along the side of the hand
             thumb = (_u(rng, 15, 35), _u(rng, 15, 40), (_u(rng, 0, 20), _u(rng, 0, 25)))
         else:  # stuck out
-            thumb = (_u(rng, 40, 70), _u(rng, 5, 30), (_u(rng, 0, 15), _u(rng, 0, 20)))
+            thumb = _stuck_out_thumb(rng)
         spread = _u(rng, 0.0, 0.3)
     elif kind == "flat":
         flexion = np.stack([_u(rng, -10, 15, 4), _u(rng, 0, 15, 4), _u(rng, 0, 10, 4)], axis=1)
@@ -129,22 +145,20 @@ def sample_pose(kind: str, rng: np.random.Generator) -> HandPose:
         thumb = (_u(rng, 30, 55), _u(rng, 40, 65), (_u(rng, 15, 35), _u(rng, 10, 30)))
         spread = _u(rng, 0.0, 0.3)
     elif kind in _OUT_FINGERS:
-        flexion = np.stack([_u(rng, 50, 95, 4), _u(rng, 70, 110, 4), _u(rng, 25, 65, 4)], axis=1)
+        flexion = _curled(rng, 4)
         for f in _OUT_FINGERS[kind]:  # the fingers out, nearly straight
             flexion[f] = [_u(rng, -5, 20), _u(rng, 0, 15), _u(rng, 0, 10)]
         if kind == "horns" and rng.random() < 1 / 3:  # "I love you": the thumb out as well
             thumb = (_u(rng, 45, 75), _u(rng, 5, 25), (_u(rng, 0, 15), _u(rng, 0, 15)))
         else:  # tucked over the curled fingers
-            thumb = (_u(rng, 8, 25), _u(rng, 35, 55), (_u(rng, 20, 45), _u(rng, 15, 40)))
+            thumb = _tucked_thumb(rng)
         spread = _u(rng, 0.3, 1.0)
     elif kind == "point_flexed":  # the finger bent at its knuckle alone, straight beyond it
         index = [_u(rng, 40, 95), _u(rng, 0, 20), _u(rng, 0, 15)]
-        curled = np.stack([_u(rng, 50, 95, 3), _u(rng, 70, 110, 3), _u(rng, 25, 65, 3)], axis=1)
+        curled = _curled(rng, 3)
         flexion = np.vstack([index, curled])
-        if rng.random() < 0.5:  # tucked over the curled middle finger
-            thumb = (_u(rng, 8, 25), _u(rng, 35, 55), (_u(rng, 20, 45), _u(rng, 15, 40)))
-        else:  # stuck out
-            thumb = (_u(rng, 40, 70), _u(rng, 5, 30), (_u(rng, 0, 15), _u(rng, 0, 20)))
+        # tucked over the curled middle finger, or stuck out
+        thumb = _tucked_thumb(rng) if rng.random() < 0.5 else _stuck_out_thumb(rng)
         spread = _u(rng, 0.0, 0.3)
     elif kind in _TIP_GAP:
         return _thumb_to_index(kind, rng)
@@ -184,7 +198,7 @@ def _thumb_to_index(kind: str, rng: np.random.Generator) -> HandPose:
         else:
             index = [_u(rng, 20, 50), _u(rng, 45, 75), _u(rng, 20, 45)]
         if rng.random() < 0.7:  # the others folded into the palm
-            others = np.stack([_u(rng, 50, 95, 3), _u(rng, 70, 110, 3), _u(rng, 25, 65, 3)], 1)
+            others = _curled(rng, 3)
         else:  # half closed, loosely
             others = np.stack([_u(rng, 20, 60, 3), _u(rng, 30, 80, 3), _u(rng, 10, 45, 3)], 1)
         flexion = np.vstack([index, others])

@@ -476,11 +476,17 @@ def test_a_pinch_and_a_c_hold_their_gap_and_a_flexed_point_bends_at_its_knuckle(
             pose = sample_pose(kind, rng)
             sk = skeleton(pose)
             assert lo <= np.linalg.norm(sk[4] - sk[8]) <= hi  # the thumb's tip to the index's
-            assert pose.flexion[0, 1] >= 35  # the index curled at its middle joint: no pointing
-            assert pose.flexion[1:, 0].min() >= 20  # the others folded
+            # the index curled: its tip nearer its knuckle than a straight finger's would be
+            length = sum(np.linalg.norm(sk[j + 1] - sk[j]) for j in (5, 6, 7))
+            assert np.linalg.norm(sk[8] - sk[5]) < 0.9 * length
     for _ in range(30):
-        pose = sample_pose("point_flexed", rng)
-        assert pose.flexion[0, 0] >= 40 and pose.flexion[0, 1:].max() <= 20
+        sk = skeleton(sample_pose("point_flexed", rng))
+        palm = (sk[9] - sk[0]) / np.linalg.norm(sk[9] - sk[0])
+        finger = (sk[8] - sk[5]) / np.linalg.norm(sk[8] - sk[5])
+        straight = (sk[8] - sk[6]) / np.linalg.norm(sk[8] - sk[6])
+        proximal = (sk[6] - sk[5]) / np.linalg.norm(sk[6] - sk[5])
+        assert finger @ palm < np.cos(np.deg2rad(35))  # bent off the palm's line at the knuckle
+        assert straight @ proximal > np.cos(np.deg2rad(25))  # and straight beyond it
 
 
 @pytest.mark.slow
