@@ -190,12 +190,11 @@ def _simulate(
 
 def cmd_data(args: argparse.Namespace) -> int:
     from model_export.dataset import save_dataset
-    from model_export.synth import GENERATOR_VERSION
 
     start = time.perf_counter()
     cfg, scenes, samples, split = _simulate(args)
     meta = {
-        "generator": GENERATOR_VERSION,
+        "generator": args.generator,  # what it drew (--generator), not the newest there is
         "config": cfg.to_json(),
         "command": args.invocation,
         "hand_shapes": str(args.hand_shapes or _default_hand_shapes())

@@ -48,8 +48,9 @@ GENERATOR_VERSION = 5
 
 def seed_version(cfg: SimConfig) -> int:
     """The version in the scenes' seeds: without raised hands (``raised=0``) generator 3 draws
-    what generator 2 did, seeds included, so that the first models' data regenerate. Generator 4
-    keeps generator 3's seeds: its scenes are laid out the same; only real shapes differ."""
+    what generator 2 did, seeds included, so that the first models' data regenerate. Generators
+    4 and 5 keep generator 3's seeds: their scenes are laid out the same; only real shapes (4)
+    and hard negatives (5) differ."""
     return 3 if cfg.raised > 0 else 2
 
 
