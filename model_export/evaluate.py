@@ -395,9 +395,9 @@ SHAPE_GROUPS: dict[str, tuple[str, ...]] = {
     "index_with_others": ("index_with_others",),
     "towards_camera": ("towards_camera",),
     "foreshortened": ("pointing+foreshortened",),
-    # rows that do not show their class's shape (HandShapes.clean), in no other group: pointing
-    # rows whose index finger does not reach out, not-pointing rows that show the index alone
-    "unclean": ("unclean_pointing",),
+    # rows that do not show their class's shape (HandShapes.shows_class), in no other group:
+    # pointing rows whose index finger does not reach out, not-pointing rows of the index alone
+    "unclean_pointing": ("unclean_pointing",),
     "unclean_not_pointing": ("unclean_resting",),
     **{f"line_{line}": (f"line_{line}",) for line in ("dip", "pip", "mcp", "wrist", "off")},
     **{f"points_{d}": (f"points_{d}",) for d in ("down", "left", "right")},
@@ -472,28 +472,6 @@ def real_shape_check(
         out["rates"][kind] = _rates(tags, ok, keep, SHAPE_GROUPS)
         out["recorders"][kind] = recorder_table(tags, ok, keep)
     return out
-
-
-# groups of the posed cases (``realchecks.posed_cases``)
-POSED_GROUPS: dict[str, tuple[str, ...]] = {
-    "all": ("resting",),
-    **{f"{k}_{v}": (f"class:{k}+view_{v}",) for k in ("pinch", "measure")
-       for v in ("behind", "any")},
-}  # fmt: skip
-
-
-def posed_check(scorers: dict[str, Scorer], n: int = 300, seed: int = 0) -> dict[str, Any]:
-    """The simulator's pinches and Cs (``realchecks.posed_cases``) -> "not pointing", per kind
-    and view, for each scorer."""
-    from model_export.realchecks import posed_cases
-
-    cases = posed_cases(n, seed)
-    _, tags, right = answers_right(scorers, cases)
-    keep = np.ones(len(cases), dtype=bool)
-    return {
-        "cases": len(cases),
-        "rates": {k: _rates(tags, ok, keep, POSED_GROUPS) for k, ok in right.items()},
-    }
 
 
 def recorder_fold_check(

@@ -71,7 +71,7 @@ def fold_models(
     A transformer trained again is kept in ``cache`` (a folder), named by what it was trained
     from, and taken from there the next time."""
     from model_export.model import MMITF
-    from model_export.pointing import HeadConfig, with_head, without_head
+    from model_export.pointing import HeadConfig, transformer_config, with_head, without_head
     from model_export.train import load_checkpoint, save_checkpoint
 
     _, shipped, ckpt = load_checkpoint(checkpoint)
@@ -81,13 +81,14 @@ def fold_models(
     data_config = ckpt.get("data_meta", {}).get("config")
     seen = set(data_recorders(data_config, shapes.recorders))
     gated = shipped.cfg.pointing_head
-    transformer_cfg = replace(shipped.cfg, pointing_head=False)
+    transformer_cfg = transformer_config(shipped.cfg)
     stored = (ckpt.get("pointing_head") or {}).get("config", {})
     head_cfg = HeadConfig.from_dict(stored)
     models = []
     for k, fold in enumerate(folds):
         if seen & set(fold):
-            key = _key(shipped, sorted(seen - set(fold)), train_cfg, ds.meta.get("config"))
+            key = _key(shipped, sorted(seen - set(fold)), train_cfg, ds.meta.get("config"),
+                       int(ckpt.get("fold") or 0))  # fmt: skip
             kept = None if cache is None else Path(cache) / f"transformer-{key}.pt"
             if kept is not None and kept.is_file():
                 transformer = load_checkpoint(kept)[1]
@@ -140,18 +141,24 @@ def _retrained(
     return train_mmitf(train, val, model_cfg, train_cfg, progress=progress)
 
 
-def _key(model: Any, recorders: Sequence[str], train_cfg: Any, data_config: Any = None) -> str:
-    """What a fold's transformer is trained from (the shipped transformer's weights, not its
-    head's: a head trained again reuses it; the recorders, the budget and the dataset it is
-    drawn again from), as a short hash."""
+def _key(
+    model: Any, recorders: Sequence[str], train_cfg: Any, data_config: Any = None, fold: int = 0
+) -> str:
+    """What a fold's transformer is trained from, as a short hash: the shipped transformer (its
+    config without the head, and its weights, not the head's: a head trained again reuses it),
+    the recorders, the budget, the dataset it is drawn again from and the scenes' fold."""
     import hashlib
     import json
+    from dataclasses import asdict
+
+    from model_export.pointing import transformer_config
 
     weights = hashlib.sha256()
     for name, tensor in sorted(model.state_dict().items()):
         if not name.startswith("pointing."):
             weights.update(name.encode())
             weights.update(tensor.detach().cpu().numpy().tobytes())
-    text = json.dumps([weights.hexdigest(), list(recorders), train_cfg.to_dict(), data_config],
+    text = json.dumps([weights.hexdigest(), asdict(transformer_config(model.cfg)),
+                       list(recorders), train_cfg.to_dict(), data_config, fold],
                       sort_keys=True)  # fmt: skip
     return hashlib.sha256(text.encode()).hexdigest()[:12]

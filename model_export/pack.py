@@ -23,6 +23,7 @@ from model_export.evaluate import (
     patch_confusion,
     real_frame_check,
 )
+from model_export.pinchcases import pinch_check, pinch_labels
 from model_export.recorders import FAMILIES
 from model_export.variants import FILE_NAMES, ORDER, TITLES
 
@@ -177,6 +178,7 @@ MANIFEST_TAGS = ("pointing", "resting", "hard_negative", "finger_on_object", "al
 
 
 MIN_RECORDER_HANDS = 20  # a recorder's rate counts against a bar from this many hands up
+MIN_FAMILY_HANDS = 20  # ... and a family's
 
 
 def _worst_recorder(rows: Sequence[dict[str, Any]], group: str) -> float | None:
@@ -208,15 +210,15 @@ def targets(report: dict[str, Any], kind: str) -> list[dict[str, Any]]:
         add(f"real not-pointing shapes -> 'not pointing', objects on every line ({where})",
             rates["not_pointing"]["rate"], 0.99)  # fmt: skip
         families = [rates[f"family_{f}"]["rate"] for f in FAMILIES if f != "point"
-                    and rates.get(f"family_{f}", {}).get("n", 0) >= MIN_RECORDER_HANDS]  # fmt: skip
+                    and rates.get(f"family_{f}", {}).get("n", 0) >= MIN_FAMILY_HANDS]  # fmt: skip
         add("... worst family (V, horns, three, fist, ...)", min(families, default=None), 0.97)
         add(f"... worst recorder (>= {MIN_RECORDER_HANDS} hands)",
             _worst_recorder(recorders or [], "not_pointing"), 0.97)  # fmt: skip
-    posed = report.get("posed", {}).get("rates", {}).get(kind)
-    if posed:
+    pinch = report.get("pinch", {}).get("rates", {}).get(kind)
+    if pinch:
         add(
             "simulated pinch and C seen from behind the hand -> 'not pointing'",
-            min(posed["pinch_behind"]["rate"], posed["measure_behind"]["rate"]),
+            min(pinch["pinch_behind"]["rate"], pinch["measure_behind"]["rate"]),
             0.97,
         )
     photos = report.get("photos", {}).get("rates", {})
@@ -238,7 +240,8 @@ def targets(report: dict[str, Any], kind: str) -> list[dict[str, Any]]:
 
 
 def _rate(cell: dict[str, Any]) -> str:
-    return f"{cell['rate']:.3f} ({cell['correct']}/{cell['n']})"
+    rate = cell["correct"] / cell["n"] if cell["n"] else float("nan")
+    return f"{rate:.3f} ({cell['correct']}/{cell['n']})"
 
 
 def _markdown(report: dict[str, Any]) -> str:
@@ -292,19 +295,16 @@ def _markdown(report: dict[str, Any]) -> str:
                   f"{dip['p50']:.4f} ({dip['p10']:.4f} / {dip['p90']:.4f})."]  # fmt: skip
     if report.get("real_shapes"):
         lines += _shape_lines(report, cols)
-    if report.get("posed"):
-        rates = report["posed"]["rates"]
+    if report.get("pinch"):
+        rates = report["pinch"]["rates"]
         cols_k = [k for k in cols if k in rates]
-        lines += ["", "The simulator's pinches and Cs (`realchecks.posed_cases`: the thumb and the "
-                  "index curled towards each other, which no recorder shows), either hand, an "
+        lines += ["", "The simulator's pinches and Cs (`model_export/pinchcases.py`: the thumb and "
+                  "the index curled towards each other, which no recorder shows), either hand, an "
                   "object on one of the finger's lines in turn -> 'not pointing': rate of the "
                   "right answer (hands)", "",
                   "| case | " + " | ".join(_title(k) for k in cols_k) + " |",
                   "|---|" + "---|" * len(cols_k)]  # fmt: skip
-        for g, label in (("pinch_behind", "pinch, seen from behind the hand"),
-                         ("pinch_any", "pinch, from any side"),
-                         ("measure_behind", "C of thumb and index, seen from behind"),
-                         ("measure_any", "C of thumb and index, from any side")):  # fmt: skip
+        for g, label in pinch_labels():
             lines.append(f"| {label} | " + " | ".join(_rate(rates[k][g]) for k in cols_k) + " |")
     if report.get("photos"):
         rates = report["photos"]["rates"]
@@ -365,8 +365,8 @@ SHAPE_ROWS = (
     ("line_mcp", "… on MCP -> TIP"), ("line_wrist", "… on wrist -> TIP"),
     ("line_off", "… on none of them"),
     ("index_with_others", "… index finger out with others"),
-    ("unclean", "pointing rows that show no pointing shape (left out above) -> the object on "
-     "the finger's line"),
+    ("unclean_pointing", "pointing rows that show no pointing shape (left out above) -> the "
+     "object on the finger's line"),
     ("unclean_not_pointing", "not-pointing rows that show the index alone, their class's "
      "other finger curled (left out above) -> 'not pointing'"),
     *((f"family_{f}", f"… family {f}") for f in FAMILIES if f != "point"),
@@ -443,7 +443,6 @@ def run_evaluation(
         feature_scale,
         geometry_scorer,
         photo_check,
-        posed_check,
         real_shape_check,
     )
     from model_export.model import MMITFConfig
@@ -500,7 +499,7 @@ def run_evaluation(
         cases = shape_cases(shapes, every=shape_every, unclean=True)
         seen = {e["kind"]: trained_on(e, shapes.recorders) for e in manifest["files"].values()}
         report["real_shapes"] = real_shape_check(checks, cases, seen)
-        report["posed"] = posed_check(checks)
+        report["pinch"] = pinch_check(checks)
         if recorder_folds:
             report["recorder_folds"] = _recorder_folds(
                 manifest, weights, data, shapes, cases, recorder_folds, fold_models, cv_epochs,

@@ -59,6 +59,9 @@ class HeadConfig:
     # this share of every batch is :func:`posed_hands` (0 in a head trained before them)
     poses: float = 0.2
     hidden: int = 512  # the MLP's first hidden width (128 before them)
+    # learn from the rows that show their class (HandShapes.shows_class); False: the clean rows,
+    # as heads before issue 38 did
+    shown_only: bool = True
     seed: int = 0
     threads: int = 1
 
@@ -71,6 +74,7 @@ class HeadConfig:
         args: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
         args.setdefault("poses", 0.0)
         args.setdefault("hidden", 128)
+        args.setdefault("shown_only", False)
         return HeadConfig(**args)
 
 
@@ -87,10 +91,10 @@ END_ON_DEG = 30.0  # a pointing hand is not seen from within this of its index f
 
 @lru_cache(maxsize=4)
 def posed_hands(seed: int, n: int = POSED_HANDS) -> tuple[Array, npt.NDArray[np.bool_]]:
-    """``n`` simulated hands (landmarks (n, 21, 2), pointing (n,)): every other one pointing,
-    the kinds of ``POSED_NOT_POINTING`` and ``POSED_POINTING`` in turn, either hand, each seen
-    from a random side (``hand.seen_from``; a pointing one never within END_ON_DEG of its finger,
-    where it is a dot)."""
+    """``n`` simulated hands (landmarks (n, 21, 2), pointing (n,)): POSED_POINTING_SHARE of each
+    ten pointing, the kinds of ``POSED_NOT_POINTING`` and ``POSED_POINTING`` in turn, either
+    hand, each seen from a random side (``hand.seen_from``; a pointing one never within
+    END_ON_DEG of its finger, where it is a dot)."""
     rng = np.random.default_rng([seed, 38])
     out = np.empty((n, 21, 2))
     pointing = np.arange(n) % 10 < round(10 * POSED_POINTING_SHARE)
@@ -164,7 +168,8 @@ def train_pointing_head(
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    rows = np.flatnonzero(np.isin(shapes.recorder, list(recorders)) & shapes.clean)
+    rows = np.flatnonzero(np.isin(shapes.recorder, list(recorders))
+                          & (shapes.shows_class if cfg.shown_only else shapes.clean))  # fmt: skip
     p = _weights(shapes, rows)
     head = PointingHead(cfg.hidden)
     opt = torch.optim.AdamW(head.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -226,13 +231,18 @@ def gated_model(transformer: Any, head: PointingHead) -> Any:
     return model
 
 
+def transformer_config(cfg: Any) -> Any:
+    """A gated MM-ITF's config without its head (the head's width back to its default)."""
+    from model_export.model import MMITFConfig
+
+    return replace(cfg, pointing_head=False, pointing_hidden=MMITFConfig.pointing_hidden)
+
+
 def without_head(model: Any) -> Any:
     """A gated MM-ITF's transformer alone (a new module, the head's weights left out)."""
-    from model_export.model import MMITF, MMITFConfig
+    from model_export.model import MMITF
 
-    transformer = MMITF(
-        replace(model.cfg, pointing_head=False, pointing_hidden=MMITFConfig.pointing_hidden)
-    )
+    transformer = MMITF(transformer_config(model.cfg))
     transformer.load_state_dict({n: v for n, v in model.state_dict().items()
                                  if not n.startswith("pointing.")})  # fmt: skip
     transformer.eval()

@@ -18,7 +18,8 @@ Two sets, both built the same way every time (seeded):
 
   Each case carries its recorder, class, family (``recorders.py``), line or direction as tags;
   ``evaluate`` scores each model only on recorders it did not learn from. Rows labelled pointing
-  that show no pointing shape (``HandShapes.clean``) are left out, or tagged ``unclean``.
+  that show no pointing shape and not-pointing rows that show the index alone
+  (``HandShapes.shows_class``) are left out, or tagged ``unclean``.
 
 - **real photos** (:func:`photo_cases`): MediaPipe on the photos of ``shared/data/images/hands``
   (``labels.csv``: ``not_pointing`` fists and open hands, ``index_up`` fingers held up), each hand
@@ -247,15 +248,15 @@ def shape_cases(
     every: int = 1,
     unclean: bool = False,
 ) -> list[Sample]:
-    """One case per clean row (``HandShapes.clean``) of ``recorders`` (all when None; only the
-    ``pool`` rows when given; only every ``every``-th row number, for a quick look), in row
-    order. A not-pointing row's line is the row number's turn through ``NOT_POINTING_LINES``,
-    so consecutive frames of one recording cover every line. Each case is tagged with its row's
-    recorder (``recorder:NAME``) and class (``class:NAME``). With ``unclean``, the rows that do
-    not show their class's shape (``HandShapes.clean``) come too, tagged ``unclean`` and each
-    other tag but recorder and class prefixed ``unclean_`` (``unclean_pointing``,
-    ``unclean_resting``, ...), so that they count in no group of the clean ones."""
-    ok = (shapes.clean | unclean) & (np.arange(len(shapes.rows)) % every == 0)
+    """One case per row that shows its class (``HandShapes.shows_class``) of ``recorders`` (all
+    when None; only the ``pool`` rows when given; only every ``every``-th row number, for a
+    quick look), in row order. A not-pointing row's line is the row number's turn through
+    ``NOT_POINTING_LINES``, so consecutive frames of one recording cover every line. Each case is
+    tagged with its row's recorder (``recorder:NAME``) and class (``class:NAME``). With
+    ``unclean``, the rows that do not show their class's shape come too, tagged ``unclean`` and
+    each other tag but recorder and class prefixed ``unclean_`` (``unclean_pointing``,
+    ``unclean_resting``, ...), so that they count in no group of the others."""
+    ok = (shapes.shows_class | unclean) & (np.arange(len(shapes.rows)) % every == 0)
     if recorders is not None:
         ok &= np.isin(shapes.recorder, list(recorders))
     if pool is not None:
@@ -272,56 +273,12 @@ def shape_cases(
         if pointing and shapes.orig_class[i] in TOWARDS_CAMERA:
             tags.append("towards_camera")
         case = shape_case(f"shape-{i}", shapes.rows[i], pointing, fam, line, rng, tags)
-        if case is not None and not shapes.clean[i]:  # in no group of the clean rows
+        if case is not None and not shapes.shows_class[i]:  # in no group of the others
             kept = ("recorder:", "class:", "real_shape_check")
             case.hands[0].tags = ["unclean", *(t if t.startswith(kept) else f"unclean_{t}"
                                                for t in case.hands[0].tags)]  # fmt: skip
         if case is not None:
             out.append(case)
-    return out
-
-
-# --------------------------------------------------------------------------- posed hands
-
-# the simulator's shapes that no recorder shows, as the real shapes' cases place them: the thumb
-# and the index curled towards each other, seen from behind the hand (the camera on the back of
-# the hand and behind the wrist, as a wearable or a robot over the shoulder sees it) or from any
-# side: the family issue 38 named, which the recorders lack
-POSED_KINDS = ("pinch", "measure")
-POSED_VIEWS = ("behind", "any")
-
-
-def _behind(d: Array) -> bool:
-    """Whether a camera looking along ``d`` (the hand's own frame: b distal, c palmar) sees the
-    back of the hand from behind its wrist."""
-    return bool(d[1] > 0.3 and d[2] > 0.3)
-
-
-def posed_cases(n: int = 300, seed: int = 0) -> list[Sample]:
-    """``n`` cases of each of ``POSED_KINDS`` seen from each of ``POSED_VIEWS``, either hand, an
-    object on one of the index finger's lines in turn (or none), as ``shape_case`` lays out a
-    real not-pointing row; tagged ``class:KIND`` and ``view_VIEW``, recorder ``simulator``."""
-    from model_export.hand import chiral, sample_pose, seen_from, skeleton
-
-    out = []
-    for kind in POSED_KINDS:
-        for view in POSED_VIEWS:
-            rng = np.random.default_rng([seed, POSED_KINDS.index(kind), POSED_VIEWS.index(view)])
-            made = 0
-            while made < n:
-                side = "Right" if rng.random() < 0.5 else "Left"
-                world = chiral(skeleton(sample_pose(kind, rng)), side)
-                px, d = seen_from(world, rng)
-                if view == "behind" and not _behind(d):
-                    continue
-                row = px - px[WRIST]
-                line = NOT_POINTING_LINES[made % len(NOT_POINTING_LINES)]
-                case = shape_case(f"posed-{kind}-{view}-{made}", row / np.abs(row).max(), False,
-                                  "posed", line, rng, ["recorder:simulator", f"class:{kind}",
-                                                       f"view_{view}"])  # fmt: skip
-                if case is not None:
-                    out.append(case)
-                    made += 1
     return out
 
 

@@ -92,15 +92,22 @@ class HandShapes:
 
     @cached_property
     def clean(self) -> npt.NDArray[np.bool_]:
-        """Rows that show the shape their label says: the pointing rows whose index finger
-        reaches out (MIN_POINTING_REACH), and every not-pointing row but those of MIDDLE_OUT
-        that pass that test (their middle finger is not out) and those of LITTLE_OUT whose
-        little finger fails it (it is not out)."""
+        """The pointing rows whose index finger reaches out (MIN_POINTING_REACH), and every
+        not-pointing row: the rows the generator draws, and heads before issue 38 learnt from."""
+        out: npt.NDArray[np.bool_] = ~self.pointing | (reach_ratio(self.rows) >= MIN_POINTING_REACH)
+        return out
+
+    @cached_property
+    def shows_class(self) -> npt.NDArray[np.bool_]:
+        """Rows that show the shape their class names: the clean rows, less the not-pointing rows
+        that show the index alone (those of MIDDLE_OUT whose middle finger is not out by the
+        pointing rows' test, and those of LITTLE_OUT whose little finger is not out by it). What
+        ``mmitf evaluate`` scores and the head learns from (``HeadConfig.shown_only``)."""
         index_out = reach_ratio(self.rows) >= MIN_POINTING_REACH
         little_out = reach_ratio(self.rows, 20) >= MIN_POINTING_REACH
         shown = np.where(np.isin(self.family, MIDDLE_OUT), ~index_out,
                          np.where(np.isin(self.family, LITTLE_OUT), little_out, True))  # fmt: skip
-        out: npt.NDArray[np.bool_] = np.where(self.pointing, index_out, shown)
+        out: npt.NDArray[np.bool_] = self.clean & (self.pointing | shown)
         return out
 
     @staticmethod

@@ -192,3 +192,40 @@ def test_a_head_stored_before_the_posed_hands_is_trained_again_as_it_was() -> No
     cfg = HeadConfig.from_dict(stored)
     assert cfg.poses == 0.0 and cfg.hidden == 128 and cfg.squash == (0.5, 1.0)
     assert HeadConfig.from_dict(HeadConfig().to_dict()) == HeadConfig()
+
+
+def test_a_fold_s_transformer_is_cached_by_the_transformer_not_the_head() -> None:
+    """Two gated models with the same transformer and different heads share a fold's cached
+    transformer; another transformer, budget or fold does not."""
+    from model_export.folds import _key
+    from model_export.train import TrainConfig
+
+    torch.manual_seed(3)
+    plain = MMITFConfig(hand_shape="token", finger_angles=True, relation_location=True)
+    transformer = MMITF(plain).eval()
+    a = gated_model(transformer, PointingHead(64).eval())
+    b = gated_model(transformer, PointingHead(512).eval())
+    budget = TrainConfig()
+    assert _key(a, ["r"], budget, {"seed": 0}) == _key(b, ["r"], budget, {"seed": 0})
+    other = gated_model(MMITF(plain).eval(), PointingHead(64).eval())
+    assert _key(other, ["r"], budget, {"seed": 0}) != _key(a, ["r"], budget, {"seed": 0})
+    assert _key(a, ["r"], budget, {"seed": 0}, fold=1) != _key(a, ["r"], budget, {"seed": 0})
+    fewer = TrainConfig(epochs=2)
+    assert _key(a, ["r"], fewer, {"seed": 0}) != _key(a, ["r"], budget, {"seed": 0})
+
+
+@pytest.mark.slow
+def test_a_head_stored_before_issue_38_learns_from_the_rows_it_learnt_from(hand_shapes) -> None:
+    """A legacy config trains on the clean rows; today's on those that show their class."""
+    recorders = ["AnisHerdev/RockPaperScissor_AIML_Tkinter_CV", "Insitee/ASL"]
+    own = np.isin(hand_shapes.recorder, recorders)
+    legacy = HeadConfig.from_dict({"steps": 1, "squash": [0.5, 1.0]})
+    _, record = train_pointing_head(hand_shapes, recorders, legacy)
+    assert record["rows"] == int((own & hand_shapes.clean).sum())
+    assert record["posed_hands"] == 0
+    _, record = train_pointing_head(hand_shapes, recorders, HeadConfig(steps=1))
+    assert (
+        record["rows"]
+        == int((own & hand_shapes.shows_class).sum())
+        < int((own & hand_shapes.clean).sum())
+    )

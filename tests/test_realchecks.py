@@ -101,7 +101,7 @@ def test_shape_cases_are_every_clean_row_of_the_asked_recorders(hand_shapes) -> 
     recorders = ["Djerry11/NeuroRaceML", "huyg1108/hand-gesture-recognition-mediapipe-for-car"]
     cases = shape_cases(hand_shapes, recorders=recorders)
     rows = [int(c.hands[0].shape.split("-")[1]) for c in cases]
-    wanted = np.flatnonzero(np.isin(hand_shapes.recorder, recorders) & hand_shapes.clean)
+    wanted = np.flatnonzero(np.isin(hand_shapes.recorder, recorders) & hand_shapes.shows_class)
     assert len(rows) == len(set(rows)) and len(rows) >= 0.98 * len(wanted)
     assert set(rows) <= set(wanted.tolist())
     # Djerry11's frames between gestures, labelled "Gear 1", are no pointing shape: left out
@@ -193,11 +193,29 @@ def test_not_pointing_rows_that_show_the_index_alone_count_in_no_clean_group(han
     ``unclean`` they come as ``unclean_resting``, in none of the clean rows' groups."""
     recorder = "AnisHerdev/RockPaperScissor_AIML_Tkinter_CV"
     own = hand_shapes.recorder == recorder
-    assert 20 < (~hand_shapes.clean[own]).sum() < 0.2 * own.sum()
+    assert 20 < (~hand_shapes.shows_class[own]).sum() < 0.2 * own.sum()
+    assert hand_shapes.clean[own].all()  # the generator still draws them
     cases = shape_cases(hand_shapes, recorders=[recorder], unclean=True)
     unclean = [c.hands[0].tags for c in cases if "unclean" in c.hands[0].tags]
-    assert len(unclean) >= 0.9 * (~hand_shapes.clean[own]).sum()
+    assert len(unclean) >= 0.9 * (~hand_shapes.shows_class[own]).sum()
     for tags in unclean:
         assert "unclean_resting" in tags and f"recorder:{recorder}" in tags
         assert not {"resting", "family_v", "index_with_others"} & set(tags)
-    assert len(cases) - len(unclean) >= 0.98 * hand_shapes.clean[own].sum()
+    assert len(cases) - len(unclean) >= 0.98 * hand_shapes.shows_class[own].sum()
+
+
+def test_pinch_cases_are_the_simulator_s_pinches_laid_out_as_real_rows() -> None:
+    from model_export.pinchcases import PINCH_KINDS, PINCH_VIEWS, behind, pinch_cases
+
+    cases = pinch_cases(n=10, seed=3)
+    assert len(cases) == 10 * len(PINCH_KINDS) * len(PINCH_VIEWS)
+    for case in cases:
+        (hand,) = case.hands
+        kind = next(t[6:] for t in hand.tags if t.startswith("class:"))
+        line = next(t[5:] for t in hand.tags if t.startswith("line_"))
+        check_case(case, False, line)
+        assert {"recorder:simulator", "resting"} <= set(hand.tags)
+        lm = hand.landmarks
+        gap = np.linalg.norm(lm[4] - lm[8]) / np.linalg.norm(lm - lm[0], axis=1).max()
+        assert gap < 0.2 if kind == "pinch" else gap > 0.02  # the tips meet on the image
+    assert behind(np.array([0.0, 0.6, 0.6])) and not behind(np.array([0.0, 0.6, -0.6]))

@@ -85,7 +85,7 @@ def test_a_pointing_shape_keeps_the_simulated_finger_line(hand_shapes) -> None:
         assert cos > 1 - 1e-12  # the index finger lies along the simulated one
 
 
-def test_a_not_pointing_row_that_shows_the_index_alone_is_not_clean() -> None:
+def test_a_not_pointing_row_that_shows_the_index_alone_does_not_show_its_class() -> None:
     """A V whose middle finger is curled, or horns whose little finger is, shows the index alone
     by the pointing rows' own measure; a V, horns, a fist and a pointing finger show their class."""
     from model_export.hand import sample_pose, skeleton
@@ -105,4 +105,6 @@ def test_a_not_pointing_row_that_shows_the_index_alone_is_not_clean() -> None:
         orig_class=np.array([fam for _, fam, _ in cases]),
         pool=np.array(["train"] * len(cases)),
     )
-    assert shapes.clean.tolist() == [want for _, _, want in cases]
+    assert shapes.shows_class.tolist() == [want for _, _, want in cases]
+    # the rows the generator draws keep every not-pointing row (generator 4's data as it was)
+    assert shapes.clean.tolist() == [want or fam != "point" for _, fam, want in cases]

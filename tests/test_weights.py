@@ -151,12 +151,13 @@ def test_the_manifest_real_hand_figures_reproduce() -> None:
 def test_the_default_s_pinch_figure_reproduces() -> None:
     """The simulator's pinches and Cs seen from behind, scored again with the shipped default,
     give the manifest's target value (docs/model.md's pinch row)."""
-    from model_export.evaluate import onnx_scorer, posed_check
+    from model_export.evaluate import onnx_scorer
+    from model_export.pinchcases import pinch_check
 
     name = f"{MANIFEST['default']}.onnx"
     entry = MANIFEST["files"][name]
     (target,) = [t for t in entry["evaluation"]["targets"] if "pinch" in t["target"]]
-    rates = posed_check({"default": onnx_scorer(entry["kind"], WEIGHTS / name)})["rates"]
+    rates = pinch_check({"default": onnx_scorer(entry["kind"], WEIGHTS / name)})["rates"]
     got = min(rates["default"]["pinch_behind"]["rate"], rates["default"]["measure_behind"]["rate"])
     assert got == pytest.approx(target["value"], abs=1 / 300 + 1e-4)
     assert target["met"] and got >= target["bar"]
