@@ -136,6 +136,16 @@ def hands_from_request(hands: Sequence[HandIn]) -> list[Hand]:
     ]  # fmt: skip
 
 
+def keypoints_observation(
+    req: PredictRequest, settings: Settings, camera: Camera | None = None
+) -> Observation:
+    """A client's keypoints request as observed: its objects (placed by ``camera`` where they
+    come as positions) and hands, checked (422 on anything unusable)."""
+    objects = objects_from_request(req.objects, settings, camera)
+    hands = hands_from_request(req.hands)
+    return build_observation(req.image.width, req.image.height, objects, hands, settings)
+
+
 def build_observation(
     width: int,
     height: int,

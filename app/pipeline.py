@@ -27,7 +27,7 @@ from app.observation import (
     Observation,
     ObservedObject,
     build_observation,
-    hands_from_request,
+    keypoints_observation,
     ms,
     new_timings,
     objects_from_request,
@@ -132,11 +132,7 @@ class Pipeline:
         if depth is not None and given is None:
             raise _camera_required()
         cam = None if given is None else camera_of(given, req.image.width, req.image.height)
-        objects = objects_from_request(req.objects, self.settings, cam)
-        hands = hands_from_request(req.hands)
-        observation = build_observation(
-            req.image.width, req.image.height, objects, hands, self.settings
-        )
+        observation = keypoints_observation(req, self.settings, cam)
         timings, space = new_timings(), None
         if cam is not None:
             depth_map = None

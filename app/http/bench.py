@@ -17,14 +17,7 @@ from fastapi import APIRouter, Request, Response
 from app.http.deps import state_of
 from app.http.requests import loads
 from app.inference.batches import Job, batch_features, batch_function
-from app.observation import (
-    Observation,
-    build_observation,
-    hands_from_request,
-    new_timings,
-    objects_from_request,
-    response,
-)
+from app.observation import Observation, keypoints_observation, new_timings, response
 from app.schemas.requests import PredictRequest
 from app.state import ServiceState
 
@@ -33,9 +26,7 @@ router = APIRouter(include_in_schema=False)
 
 async def _observation(request: Request, state: ServiceState) -> tuple[PredictRequest, Observation]:
     req = PredictRequest.model_validate(loads(await request.body(), "the body"))
-    objects = objects_from_request(req.objects, state.settings)
-    hands = hands_from_request(req.hands)
-    return req, build_observation(req.image.width, req.image.height, objects, hands, state.settings)
+    return req, keypoints_observation(req, state.settings)
 
 
 @router.post("/_bench/features")
