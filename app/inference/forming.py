@@ -8,7 +8,7 @@ import asyncio
 import os
 import time
 from collections import deque
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from typing import Generic, TypeVar
 
 from app.inference.entries import Entry, fail
@@ -33,9 +33,6 @@ class Pending(Generic[T, R]):
 
     def __bool__(self) -> bool:
         return bool(self._entries)
-
-    def __iter__(self) -> Iterator[Entry[T, R]]:
-        return iter(self._entries)
 
     def append(self, entry: Entry[T, R]) -> None:
         self._entries.append(entry)
